@@ -1,0 +1,1 @@
+"""mixcvar_ros: risk-averse CVaR policy gradient with mixture policies on ROS 2."""

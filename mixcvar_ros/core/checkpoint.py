@@ -1,0 +1,123 @@
+"""Safetensors checkpoints and weight messages of every learnable part.
+
+A blob is a safetensors file whose metadata names the component (e.g. 'pi_adj_w',
+'pi_neutral', 'iql'), its version and its architecture (JSON). Loading checks all three and
+every tensor name and shape before it touches the module, so a mismatch leaves the module as it
+was and raises CheckpointError. Nothing is ever pickled.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Iterable
+from pathlib import Path
+from typing import NamedTuple
+
+import torch
+from safetensors import SafetensorError
+from safetensors.torch import load as load_bytes
+from safetensors.torch import save as save_bytes
+from torch import nn
+
+from mixcvar_ros.core.errors import CheckpointError
+
+FORMAT = 'mixcvar_ros/1'
+
+
+class BlobInfo(NamedTuple):
+    """What a weights blob says about itself."""
+
+    component: str
+    version: int
+    architecture: dict
+
+
+def architecture_of(module: nn.Module) -> dict:
+    """Return the module's architecture() if it has one, else its class name."""
+    method = getattr(module, 'architecture', None)
+    return method() if callable(method) else {'class': type(module).__name__}
+
+
+def module_tensors(module: nn.Module, skip: Iterable[str] = ()) -> dict[str, torch.Tensor]:
+    """Return the module's state as contiguous CPU tensors, without keys under skip prefixes."""
+    skip = tuple(skip)
+    return {name: tensor.detach().cpu().contiguous().clone()
+            for name, tensor in module.state_dict().items() if not name.startswith(skip)}
+
+
+def to_bytes(module: nn.Module, component: str, version: int = 0,
+             skip: Iterable[str] = ()) -> bytes:
+    """Serialise the module (minus keys under skip prefixes) as safetensors bytes."""
+    metadata = {'format': FORMAT, 'component': component, 'version': str(int(version)),
+                'architecture': json.dumps(architecture_of(module), sort_keys=True)}
+    return save_bytes(module_tensors(module, skip), metadata=metadata)
+
+
+def read_info(data: bytes) -> tuple[BlobInfo, dict[str, torch.Tensor]]:
+    """Parse a blob into its BlobInfo and tensors; CheckpointError if it is not one of ours."""
+    try:
+        tensors = load_bytes(bytes(data))
+        header_len = int.from_bytes(bytes(data[:8]), 'little')
+        header = json.loads(bytes(data[8:8 + header_len]))
+    except (SafetensorError, ValueError, UnicodeDecodeError) as exc:
+        raise CheckpointError(f'not a safetensors blob: {exc}') from None
+    meta = header.get('__metadata__') or {}
+    if meta.get('format') != FORMAT:
+        raise CheckpointError(f'not a {FORMAT} blob (format={meta.get("format")!r})')
+    try:
+        info = BlobInfo(meta['component'], int(meta['version']), json.loads(meta['architecture']))
+    except (KeyError, ValueError) as exc:
+        raise CheckpointError(f'blob metadata is incomplete: {exc}') from None
+    return info, tensors
+
+
+def load_into(module: nn.Module, data: bytes, component: str,
+              skip: Iterable[str] = ()) -> BlobInfo:
+    """Check a blob against the module and copy its tensors in; the module is untouched on error."""
+    info, tensors = read_info(data)
+    if info.component != component:
+        raise CheckpointError(f'blob holds component {info.component!r}, expected {component!r}')
+    expected_arch = architecture_of(module)
+    if info.architecture != expected_arch:
+        raise CheckpointError(f'architecture mismatch for {component!r}: blob has '
+                              f'{info.architecture}, module is {expected_arch}')
+    own = module_tensors(module, skip)
+    missing, extra = sorted(set(own) - set(tensors)), sorted(set(tensors) - set(own))
+    if missing or extra:
+        raise CheckpointError(f'tensor names differ for {component!r}: missing {missing}, '
+                              f'unexpected {extra}')
+    for name, tensor in tensors.items():
+        if tensor.shape != own[name].shape or tensor.dtype != own[name].dtype:
+            raise CheckpointError(f'{component!r} tensor {name!r} is {tuple(tensor.shape)} '
+                                  f'{tensor.dtype}, module has {tuple(own[name].shape)} '
+                                  f'{own[name].dtype}')
+        if tensor.is_floating_point() and not torch.all(torch.isfinite(tensor)):
+            raise CheckpointError(f'{component!r} tensor {name!r} contains NaN or inf')
+    module.load_state_dict(tensors, strict=False)
+    return info
+
+
+def save_checkpoint(path: str | os.PathLike, module: nn.Module, component: str,
+                    version: int = 0, skip: Iterable[str] = ()) -> Path:
+    """Write the module to path atomically (write a temporary file, then rename)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + '.tmp')
+    tmp.write_bytes(to_bytes(module, component, version, skip))
+    os.replace(tmp, path)
+    return path
+
+
+def load_checkpoint(path: str | os.PathLike, module: nn.Module, component: str,
+                    skip: Iterable[str] = ()) -> BlobInfo:
+    """Load a checkpoint file into the module, naming the file in any error."""
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise CheckpointError(f'{path}: cannot read ({exc.strerror})') from None
+    try:
+        return load_into(module, data, component, skip)
+    except CheckpointError as exc:
+        raise CheckpointError(f'{path}: {exc}') from None

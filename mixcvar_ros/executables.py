@@ -1,0 +1,10 @@
+"""The package's executables: name -> "module:function".
+
+The single list that `setup.py` turns into console scripts (what `ros2 run mixcvar_ros <name>`
+finds under lib/mixcvar_ros/) and that `python -m mixcvar_ros <name>` dispatches on. Plain data:
+setup.py reads it without importing the package.
+"""
+
+EXECUTABLES = {
+    'learner': 'mixcvar_ros.nodes.learner:main',
+}

@@ -1,0 +1,63 @@
+"""Safetensors checkpoints: round trip, and clear refusals that leave the module untouched."""
+
+import pytest
+import torch
+from safetensors.torch import save as save_raw
+
+from mixcvar_ros.core.checkpoint import (
+    load_checkpoint, load_into, read_info, save_checkpoint, to_bytes,
+)
+from mixcvar_ros.core.errors import CheckpointError
+from mixcvar_ros.core.networks import GaussianActor
+from mixcvar_ros.core.policies import GaussianMixturePolicy
+
+
+def test_round_trip_carries_component_version_and_architecture(tmp_path):
+    source = GaussianMixturePolicy(4, 2, (16, 16), [-3, -3], [3, 3])
+    target = GaussianMixturePolicy(4, 2, (16, 16), [-3, -3], [3, 3])
+    path = save_checkpoint(tmp_path / 'ck' / 'mix.safetensors', source, 'pi_adj_w', 7,
+                           skip=('neutral.',))
+    assert not list(tmp_path.glob('ck/*.tmp'))
+    info = load_checkpoint(path, target, 'pi_adj_w', skip=('neutral.',))
+    assert info.version == 7 and info.architecture['class'] == 'GaussianMixturePolicy'
+    obs = torch.randn(5, 4)
+    with torch.no_grad():
+        assert torch.equal(source.adjustable(obs)[0], target.adjustable(obs)[0])
+    # The neutral part was skipped, so it still differs.
+    assert not torch.equal(source.neutral.log_std, target.neutral.log_std) or not torch.equal(
+        source.neutral.net[0].weight, target.neutral.net[0].weight)
+
+
+def test_architecture_mismatch_is_refused_and_module_untouched():
+    blob = to_bytes(GaussianActor(4, 2, (16, 16)), 'pi_neutral', 1)
+    other = GaussianActor(4, 2, (32, 32))
+    before = {k: v.clone() for k, v in other.state_dict().items()}
+    with pytest.raises(CheckpointError, match='architecture'):
+        load_into(other, blob, 'pi_neutral')
+    assert all(torch.equal(before[k], v) for k, v in other.state_dict().items())
+
+
+def test_wrong_component_shape_and_garbage_are_refused():
+    actor = GaussianActor(4, 2, (16,))
+    blob = to_bytes(actor, 'pi_neutral', 1)
+    with pytest.raises(CheckpointError, match="component 'pi_neutral', expected 'pi_adj_w'"):
+        load_into(actor, blob, 'pi_adj_w')
+    with pytest.raises(CheckpointError, match='safetensors'):
+        load_into(actor, b'\x00garbage-bytes', 'pi_neutral')
+    # A blob that claims the right architecture but has a mis-shaped tensor.
+    _, tensors = read_info(blob)
+    tensors['log_std'] = torch.zeros(3)
+    meta = {'format': 'mixcvar_ros/1', 'component': 'pi_neutral', 'version': '1',
+            'architecture': __import__('json').dumps(actor.architecture(), sort_keys=True)}
+    with pytest.raises(CheckpointError, match="'log_std' is \\(3,\\)"):
+        load_into(actor, save_raw(tensors, metadata=meta), 'pi_neutral')
+    tensors['log_std'] = torch.full((2,), float('nan'))
+    with pytest.raises(CheckpointError, match='NaN'):
+        load_into(actor, save_raw(tensors, metadata=meta), 'pi_neutral')
+    with pytest.raises(CheckpointError, match='format'):
+        load_into(actor, save_raw({'x': torch.zeros(1)}), 'pi_neutral')
+
+
+def test_missing_file_names_the_path(tmp_path):
+    with pytest.raises(CheckpointError, match='nothere.safetensors'):
+        load_checkpoint(tmp_path / 'nothere.safetensors', GaussianActor(2, 1), 'pi_neutral')
