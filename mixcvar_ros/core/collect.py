@@ -1,0 +1,92 @@
+"""Exactly-on-policy episode collection from a vectorised environment (no ROS).
+
+`EpisodeCollector.collect(n)` runs B slots until n complete episodes exist, starting no more
+than n episodes, so every episode of a batch comes from the same policy version. Slots whose
+quota is filled stay idle until the next call.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import gymnasium
+import numpy as np
+import torch
+
+from mixcvar_ros.core.episodes import Episode
+from mixcvar_ros.core.policies import Policy
+
+
+def env_action(space: gymnasium.Space, actions: np.ndarray) -> np.ndarray:
+    """Map sampled actions onto what the env accepts: clip Gaussian samples into the box.
+
+    Log-probabilities stay those of the unclipped samples, the standard treatment of a
+    Gaussian policy on a bounded action space.
+    """
+    if isinstance(space, gymnasium.spaces.Box):
+        return np.clip(actions, space.low, space.high).astype(space.dtype)
+    return actions.astype(np.int64)
+
+
+@dataclass
+class _SlotTrace:
+    observations: list = field(default_factory=list)
+    actions: list = field(default_factory=list)
+    rewards: list = field(default_factory=list)
+    noisy_steps: int = 0
+
+
+class EpisodeCollector:
+    """Collects complete episodes of one policy from a sim_bridge VectorEnv."""
+
+    def __init__(self, vec_env, policy: Policy, seed: int = 0):
+        self.env = vec_env
+        self.policy = policy
+        self.generator = torch.Generator().manual_seed(int(seed))
+        self.action_space = vec_env.single_action_space
+        self.total_steps = 0
+
+    def collect(self, n: int, version: int = 0) -> list[Episode]:
+        """Run the slots until n episodes are complete; return them in completion order."""
+        env = self.env
+        traces = [_SlotTrace() for _ in range(env.num_envs)]
+        first = list(range(min(n, env.num_envs)))
+        obs = env.reset(first)
+        started, done = len(first), []
+        while len(done) < n:
+            with torch.no_grad():
+                sampled = self.policy.sample(self.policy.obs_tensor(obs), self.generator).numpy()
+            if not self.policy.discrete:
+                sampled = sampled.reshape((env.num_envs,) + self.action_space.shape)
+            step = env.step(env_action(self.action_space, sampled))
+            acted_on, obs = obs, step.obs
+            for i in np.flatnonzero(step.stepped):
+                trace = traces[i]
+                trace.observations.append(acted_on[i])
+                trace.actions.append(sampled[i])
+                trace.rewards.append(step.reward[i])
+                trace.noisy_steps += int(bool(step.infos[i].get('in_noisy_region', False)))
+                if step.terminated[i] or step.truncated[i]:
+                    done.append(self._finish(trace, step, i, version))
+                    traces[i] = _SlotTrace()
+                    if started < n:
+                        obs = env.reset([i])
+                        started += 1
+            self.total_steps += int(step.stepped.sum())
+        return done
+
+    @staticmethod
+    def _finish(trace: _SlotTrace, step, i: int, version: int) -> Episode:
+        info = dict(step.infos[i])
+        info['noisy_steps'] = trace.noisy_steps
+        if 'x_position' in info:
+            info['final_x'] = float(info['x_position'])
+        return Episode(
+            observations=np.asarray(trace.observations),
+            actions=np.asarray(trace.actions),
+            rewards=np.asarray(trace.rewards, dtype=np.float64),
+            final_observation=np.asarray(step.obs[i]),
+            terminated=bool(step.terminated[i]),
+            policy_version=version,
+            info=info,
+        )

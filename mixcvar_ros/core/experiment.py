@@ -1,0 +1,257 @@
+"""Experiments: the paper's domains, their hyperparameters, and the risk-averse measure of each.
+
+An ExperimentConfig is the flat set of values every node of a run shares or needs; the ROS
+nodes declare one parameter per field (with the description given here) and the params YAML of
+each domain in config/ holds the appendix's values. Loading a domain's YAML gives the defaults;
+explicit overrides win.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from mixcvar_ros.core.episodes import Episode
+from mixcvar_ros.core.errors import CoreInputError
+from mixcvar_ros.core.iql import IQLConfig
+from mixcvar_ros.core.pg import ALGORITHMS, OPTIMIZERS, PGConfig
+
+NEUTRAL_SOURCES = ('maze_precomputed', 'iql', 'checkpoint')
+
+
+def _rate(flags: Sequence[bool]) -> float:
+    return float(np.mean(flags)) if len(flags) else float('nan')
+
+
+def maze_long_path_rate(episodes: Sequence[Episode]) -> float:
+    """Return the fraction of risk-averse maze episodes (up first, reach G, <= 14 moves)."""
+    return _rate([bool(e.info.get('risk_averse', False)) for e in episodes])
+
+
+def left_landing_rate(episodes: Sequence[Episode]) -> float:
+    """Return the fraction of LunarLander episodes that landed left of the pad centre."""
+    return _rate([e.info.get('landing_side') == 'left' for e in episodes])
+
+
+def safe_region_rate(episodes: Sequence[Episode]) -> float:
+    """Return the fraction of steps spent outside the noisy region (pendulum: X <= 0.04)."""
+    steps = sum(e.length for e in episodes)
+    noisy = sum(int(e.info.get('noisy_steps', 0)) for e in episodes)
+    return 1.0 - noisy / steps if steps else float('nan')
+
+
+def positive_final_x_rate(episodes: Sequence[Episode]) -> float:
+    """Return the fraction of episodes that end at X > 0, away from the noisy region X < -3."""
+    return _rate([float(e.info.get('final_x', 0.0)) > 0.0 for e in episodes])
+
+
+@dataclass(frozen=True)
+class Domain:
+    """One of the paper's domains."""
+
+    env_id: str
+    risk_averse_rate: Callable[[Sequence[Episode]], float]
+    risk_averse_meaning: str
+
+
+DOMAINS: dict[str, Domain] = {
+    'maze': Domain('mixcvar/RiskyMaze-v0', maze_long_path_rate,
+                   'long-path rate: first move up, reaches G, <= 14 moves'),
+    'lunar_lander': Domain('mixcvar/RiskyLunarLander-v0', left_landing_rate,
+                           'left-landing rate'),
+    'inverted_pendulum': Domain('mixcvar/RiskyInvertedPendulum-v0', safe_region_rate,
+                                'fraction of steps at X <= 0.04'),
+    'half_cheetah': Domain('mixcvar/RiskyHalfCheetah-v0', positive_final_x_rate,
+                           'fraction of episodes ending at X > 0'),
+    'ant': Domain('mixcvar/RiskyAnt-v0', positive_final_x_rate,
+                  'fraction of episodes ending at X > 0'),
+}
+
+
+def meta(description: str, **constraints: Any) -> dict[str, Any]:
+    """Attach a parameter description (and ranges / choices / read_only) to a field."""
+    return {'description': description, **constraints}
+
+
+@dataclass
+class ExperimentConfig:
+    """Everything a run needs; one ROS parameter per field."""
+
+    experiment: str = field(default='maze', metadata=meta(
+        'paper domain whose params YAML gives the defaults', choices=tuple(DOMAINS),
+        read_only=True))
+    env: str = field(default='', metadata=meta(
+        'gymnasium id of the environment; empty = the domain\'s', read_only=True))
+    noise_mode: str = field(default='', metadata=meta(
+        'region noise of the MuJoCo envs: entry | per_step; empty = env default',
+        choices=('', 'entry', 'per_step'), read_only=True))
+    seed: int = field(default=0, metadata=meta('seed of envs, policy sampling and networks',
+                                               min=0, max=2**31 - 1, read_only=True))
+    num_envs: int = field(default=0, metadata=meta(
+        'environments stepped together (B); 0 = batch_size', min=0, max=1024, read_only=True))
+    batch_size: int = field(default=50, metadata=meta(
+        'episodes per policy-gradient update (N)', min=1, max=100000))
+    alpha: float = field(default=0.1, metadata=meta('CVaR level of the objective',
+                                                    min=1e-6, max=1.0))
+    gamma: float = field(default=0.999, metadata=meta('discount of R(tau) and of IQL',
+                                                      min=1e-6, max=1.0, read_only=True))
+    algorithm: str = field(default='mix', metadata=meta(
+        'episodic learner: mix | cvar_pg | reinforce', choices=ALGORITHMS, read_only=True))
+    lr: float = field(default=1e-2, metadata=meta(
+        'policy learning rate (pi_adj and w for mix)', min=1e-9, max=10.0))
+    value_lr: float = field(default=1e-1, metadata=meta(
+        'REINFORCE baseline learning rate (appendix: 10x lr)', min=1e-9, max=10.0))
+    optimizer: str = field(default='sgd', metadata=meta(
+        'optimizer of the policy-gradient step: adam | sgd', choices=OPTIMIZERS, read_only=True))
+    hidden_sizes: list[int] = field(default_factory=lambda: [128, 128], metadata=meta(
+        'hidden layer sizes of every network (ignored by the tabular maze)', read_only=True))
+    init_log_std: float = field(default=0.0, metadata=meta(
+        'initial log-std of Gaussian policies', min=-5.0, max=2.0, read_only=True))
+    max_grad_norm: float = field(default=0.0, metadata=meta(
+        'clip the policy gradient to this norm; 0 = off (paper)', min=0.0, max=1e9))
+    max_updates: int = field(default=200, metadata=meta(
+        'the run stops by itself after this many policy updates', min=1, max=10**9))
+    neutral_source: str = field(default='maze_precomputed', metadata=meta(
+        'where pi_neutral comes from: maze_precomputed | iql | checkpoint',
+        choices=NEUTRAL_SOURCES, read_only=True))
+    neutral_temperature: float = field(default=0.1, metadata=meta(
+        'temperature of the maze\'s softmax(Q*/T) pi_neutral', min=1e-4, max=100.0,
+        read_only=True))
+    neutral_checkpoint: str = field(default='', metadata=meta(
+        'safetensors file of a pre-trained pi_neutral (neutral_source: checkpoint)',
+        read_only=True))
+    iql_every: int = field(default=50, metadata=meta(
+        'IQL update frequency C, in policy updates', min=1, max=10**6))
+    iql_lr: float = field(default=1e-4, metadata=meta('IQL learning rate (Q, V, actor)',
+                                                      min=1e-9, max=10.0))
+    iql_expectile: float = field(default=0.8, metadata=meta('IQL expectile eta',
+                                                            min=0.01, max=0.99))
+    iql_beta: float = field(default=1.0, metadata=meta('IQL temperature beta',
+                                                       min=1e-3, max=1e3))
+    iql_batch_size: int = field(default=256, metadata=meta('IQL minibatch size',
+                                                           min=1, max=65536))
+    iql_transitions: int = field(default=200000, metadata=meta(
+        'transitions sampled per IQL update (appendix: 2e5)', min=1, max=10**9))
+    checkpoint_every: int = field(default=50, metadata=meta(
+        'write safetensors checkpoints every this many updates (and at the end)',
+        min=1, max=10**9))
+    run_dir: str = field(default='', metadata=meta(
+        'run directory (metrics.csv, checkpoints/, plots/); empty = runs/<experiment>-<time>',
+        read_only=True))
+
+    def __post_init__(self) -> None:
+        """Validate the fields that ranges alone do not cover."""
+        check_fields(self)
+
+    @property
+    def domain(self) -> Domain:
+        """Return the Domain of this experiment."""
+        return DOMAINS[self.experiment]
+
+    @property
+    def env_id(self) -> str:
+        """Return the environment id (the domain's unless env overrides it)."""
+        return self.env or self.domain.env_id
+
+    @property
+    def slots(self) -> int:
+        """Return B, the number of environments stepped together."""
+        return self.num_envs or self.batch_size
+
+    def pg_config(self) -> PGConfig:
+        """Return the policy-gradient learner's config."""
+        return PGConfig(algorithm=self.algorithm, alpha=self.alpha, lr=self.lr,
+                        value_lr=self.value_lr, optimizer=self.optimizer, gamma=self.gamma,
+                        max_grad_norm=self.max_grad_norm)
+
+    def iql_config(self) -> IQLConfig:
+        """Return IQL's config."""
+        return IQLConfig(gamma=self.gamma, expectile=self.iql_expectile, beta=self.iql_beta,
+                         lr=self.iql_lr, hidden=tuple(self.hidden_sizes),
+                         batch_size=self.iql_batch_size,
+                         transitions_per_update=self.iql_transitions)
+
+    def env_kwargs(self) -> dict[str, Any]:
+        """Return constructor arguments for the environment."""
+        return {'noise_mode': self.noise_mode} if self.noise_mode else {}
+
+
+def check_value(name: str, value: Any) -> Any:
+    """Check one field's value against its type, range and choices; return it normalised."""
+    spec = {f.name: f for f in dataclasses.fields(ExperimentConfig)}
+    if name not in spec:
+        raise CoreInputError(f'unknown parameter {name!r}')
+    f, m = spec[name], spec[name].metadata
+    kind = {'int': int, 'float': float, 'str': str, 'list[int]': list}[f.type]
+    if kind is float and isinstance(value, int) and not isinstance(value, bool):
+        value = float(value)
+    if kind is list:
+        if not isinstance(value, (list, tuple)) or not value or not all(
+                isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in value):
+            raise CoreInputError(f'{name} must be a non-empty list of positive integers, '
+                                 f'got {value!r}')
+        return list(value)
+    if not isinstance(value, kind) or isinstance(value, bool):
+        raise CoreInputError(f'{name} must be of type {kind.__name__}, got {value!r}')
+    if 'choices' in m and value not in m['choices']:
+        raise CoreInputError(f'{name} must be one of {m["choices"]}, got {value!r}')
+    if 'min' in m and not (m['min'] <= value <= m['max']):
+        raise CoreInputError(f'{name} must be in [{m["min"]}, {m["max"]}], got {value!r}')
+    return value
+
+
+def check_fields(config: ExperimentConfig) -> None:
+    """Check every field of a config, naming the first that is wrong."""
+    for f in dataclasses.fields(config):
+        setattr(config, f.name, check_value(f.name, getattr(config, f.name)))
+    if config.neutral_source == 'checkpoint' and not config.neutral_checkpoint:
+        raise CoreInputError('neutral_checkpoint must name a file when neutral_source is '
+                             'checkpoint')
+
+
+def config_dir() -> Path:
+    """Return the params YAML folder: a source checkout's config/, else the installed share/."""
+    source = Path(__file__).resolve().parents[2] / 'config'
+    if (source / 'maze.yaml').is_file():
+        return source
+    try:
+        from ament_index_python.packages import get_package_share_directory
+        return Path(get_package_share_directory('mixcvar_ros')) / 'config'
+    except (ImportError, LookupError, OSError) as exc:
+        raise CoreInputError(f'cannot find the params YAML folder: not in a source checkout '
+                             f'and mixcvar_ros is not in the ament index ({exc})') from None
+
+
+def domain_parameters(experiment: str,
+                      nodes: Sequence[str] = ('learner', 'iql')) -> dict[str, Any]:
+    """Return a domain's YAML params: its '/**' section, then each node's section in turn."""
+    if experiment not in DOMAINS:
+        raise CoreInputError(f'experiment must be one of {tuple(DOMAINS)}, got {experiment!r}')
+    path = config_dir() / f'{experiment}.yaml'
+    try:
+        document = yaml.safe_load(path.read_text())
+    except (OSError, yaml.YAMLError) as exc:
+        raise CoreInputError(f'{path}: cannot read the params file: {exc}') from None
+    values: dict[str, Any] = {}
+    for section in ('/**', *nodes):
+        values.update(((document or {}).get(section) or {}).get('ros__parameters') or {})
+    return values
+
+
+def load_experiment(experiment: str, overrides: Mapping[str, Any] | None = None,
+                    nodes: Sequence[str] = ('learner', 'iql')) -> ExperimentConfig:
+    """Return the domain's config from its YAML, with overrides applied on top."""
+    known = {f.name for f in dataclasses.fields(ExperimentConfig)}
+    values = {k: v for k, v in domain_parameters(experiment, nodes).items() if k in known}
+    values.update(overrides or {})
+    values['experiment'] = experiment
+    unknown = sorted(set(values) - known)
+    if unknown:
+        raise CoreInputError(f'unknown parameters: {unknown}')
+    return ExperimentConfig(**values)

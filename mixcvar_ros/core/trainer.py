@@ -1,0 +1,185 @@
+"""The ROS-free training loop: collect N episodes, update, (every C updates) IQL, record.
+
+This is Algorithm 1 of the paper in one process, the loop a user would write by hand. The
+learner executable runs it until the node graph takes over the collection; it is also the
+reference that the graph's throughput is measured against.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import gymnasium
+import numpy as np
+import torch
+
+from mixcvar_ros.core.buffer import TransitionBuffer
+from mixcvar_ros.core.checkpoint import load_checkpoint, load_into, save_checkpoint, to_bytes
+from mixcvar_ros.core.collect import EpisodeCollector
+from mixcvar_ros.core.experiment import ExperimentConfig
+from mixcvar_ros.core.iql import IQL
+from mixcvar_ros.core.metrics import MetricsWriter
+from mixcvar_ros.core.networks import TabularValue, ValueNet
+from mixcvar_ros.core.pg import EpisodicPGLearner
+from mixcvar_ros.core.plots import plot_run
+from mixcvar_ros.core.policies import (
+    CategoricalMixturePolicy, CategoricalMLPPolicy, GaussianMixturePolicy, GaussianMLPPolicy,
+    Policy, TabularMixturePolicy, TabularSoftmaxPolicy,
+)
+
+
+def build_policy(cfg: ExperimentConfig, obs_space: gymnasium.Space,
+                 act_space: gymnasium.Space) -> tuple[Policy, torch.nn.Module | None]:
+    """Return the policy for the config's algorithm and spaces, and REINFORCE's value net."""
+    mix = cfg.algorithm == 'mix'
+    hidden = tuple(cfg.hidden_sizes)
+    if isinstance(obs_space, gymnasium.spaces.Discrete):
+        n_states, n_actions = int(obs_space.n), int(act_space.n)
+        policy: Policy = (TabularMixturePolicy(n_states, n_actions) if mix
+                          else TabularSoftmaxPolicy(n_states, n_actions))
+        value = TabularValue(n_states)
+    else:
+        obs_dim = int(np.prod(obs_space.shape))
+        value = ValueNet(obs_dim, hidden)
+        if isinstance(act_space, gymnasium.spaces.Discrete):
+            kind = CategoricalMixturePolicy if mix else CategoricalMLPPolicy
+            policy = kind(obs_dim, int(act_space.n), hidden)
+        else:
+            kind = GaussianMixturePolicy if mix else GaussianMLPPolicy
+            policy = kind(obs_dim, int(np.prod(act_space.shape)), hidden,
+                          act_space.low.tolist(), act_space.high.tolist(), cfg.init_log_std)
+    return policy, (value if cfg.algorithm == 'reinforce' else None)
+
+
+def default_run_dir(cfg: ExperimentConfig) -> Path:
+    """Return runs/<experiment>-<algorithm>-s<seed>-<timestamp> under the working directory."""
+    stamp = time.strftime('%Y%m%d-%H%M%S')
+    return Path('runs') / f'{cfg.experiment}-{cfg.algorithm}-s{cfg.seed}-{stamp}'
+
+
+class LocalTrainer:
+    """Runs one experiment in this process: envs, policy, learner, IQL, metrics, checkpoints."""
+
+    def __init__(self, cfg: ExperimentConfig, log: Callable[[str], None] = print):
+        from sim_bridge.vector import VectorEnv
+
+        self.cfg = cfg
+        self.log = log
+        torch.manual_seed(cfg.seed)
+        self.env = VectorEnv(cfg.env_id, cfg.slots, cfg.seed, cfg.env_kwargs())
+        obs_space, act_space = self.env.single_observation_space, self.env.single_action_space
+        self.policy, value = build_policy(cfg, obs_space, act_space)
+        self.learner = EpisodicPGLearner(self.policy, cfg.pg_config(), value)
+        self.collector = EpisodeCollector(self.env, self.policy, cfg.seed)
+        self.iql: IQL | None = None
+        self.buffer: TransitionBuffer | None = None
+        self._install_neutral(obs_space, act_space)
+        self.run_dir = Path(cfg.run_dir) if cfg.run_dir else default_run_dir(cfg)
+        self.metrics = MetricsWriter(self.run_dir)
+        self.updates = 0
+        self.episodes = 0
+        self.iql_updates = 0
+        self.started = time.monotonic()
+
+    def _install_neutral(self, obs_space: gymnasium.Space, act_space: gymnasium.Space) -> None:
+        cfg = self.cfg
+        if cfg.algorithm != 'mix':
+            return
+        if cfg.neutral_source == 'maze_precomputed':
+            from sim_bridge.envs import risk_neutral_policy
+            self.policy.set_neutral(risk_neutral_policy(cfg.neutral_temperature, cfg.gamma))
+        elif cfg.neutral_source == 'checkpoint':
+            load_checkpoint(cfg.neutral_checkpoint, self.policy.neutral, 'pi_neutral')
+        else:
+            discrete = isinstance(act_space, gymnasium.spaces.Discrete)
+            obs_dim = int(np.prod(obs_space.shape))
+            self.iql = (IQL(obs_dim, cfg.iql_config(), n_actions=int(act_space.n)) if discrete
+                        else IQL(obs_dim, cfg.iql_config(),
+                                 act_dim=int(np.prod(act_space.shape)),
+                                 action_low=act_space.low.tolist(),
+                                 action_high=act_space.high.tolist()))
+            self.buffer = TransitionBuffer(discrete, cfg.seed)
+            # Start the mixture from IQL's (untrained) actor so both hold the same weights.
+            load_into(self.policy.neutral, to_bytes(self.iql.actor, 'pi_neutral'), 'pi_neutral')
+
+    @property
+    def done(self) -> bool:
+        """Return True once max_updates updates are done."""
+        return self.updates >= self.cfg.max_updates
+
+    def step(self) -> dict:
+        """Collect one batch, apply one update (and IQL every C updates); return the row."""
+        cfg = self.cfg
+        batch = self.collector.collect(cfg.batch_size, version=self.updates)
+        stats = self.learner.update(batch)
+        self.updates += 1
+        self.episodes += len(batch)
+        if self.buffer is not None:
+            for episode in batch:
+                self.buffer.add_episode(episode)
+            if self.updates % cfg.iql_every == 0 and len(self.buffer) >= cfg.iql_batch_size:
+                iql_stats = self.iql.train(self.buffer.sample)
+                load_into(self.policy.neutral, to_bytes(self.iql.actor, 'pi_neutral',
+                                                        self.iql_updates), 'pi_neutral')
+                self.iql_updates += 1
+                self.log(f'iql update {self.iql_updates}: {iql_stats.steps} steps, '
+                         f'q_loss {iql_stats.q_loss:.3f}, v_loss {iql_stats.v_loss:.3f}')
+        final_x = [e.info['final_x'] for e in batch if 'final_x' in e.info]
+        row = {
+            'update': self.updates, 'episodes': self.episodes,
+            'env_steps': self.collector.total_steps, 'mean_return': stats.mean_return,
+            'cvar_return': stats.cvar_return,
+            'risk_averse_rate': cfg.domain.risk_averse_rate(batch),
+            'grad_norm': stats.grad_norm, 'mean_w': stats.mean_w,
+            'wall_time_s': round(time.monotonic() - self.started, 3),
+            'q_alpha': stats.q_alpha, 'n_tail': stats.n_tail,
+            'n_contributing': stats.n_contributing, 'objective_cvar': stats.objective_cvar,
+            'final_x': float(np.mean(final_x)) if final_x else float('nan'),
+            'wasted_fraction': 0.0, 'iql_updates': self.iql_updates,
+            'lr': self.learner.config.lr, 'alpha': self.learner.config.alpha,
+            'policy_version': self.updates,
+        }
+        self.metrics.write(row)
+        if self.updates % cfg.checkpoint_every == 0:
+            self.save_checkpoints()
+        return row
+
+    def save_checkpoints(self) -> list[Path]:
+        """Write every learnable part as safetensors under run_dir/checkpoints/.
+
+        policy.safetensors is the whole policy (what the policy node deploys); for MIX the
+        parts also go separately, as they travel between nodes: pi_adj_w (adjustable policy and
+        weight) and pi_neutral (IQL's actor).
+        """
+        folder = self.run_dir / 'checkpoints'
+        paths = [save_checkpoint(folder / 'policy.safetensors', self.policy, 'policy',
+                                 self.updates)]
+        if self.cfg.algorithm == 'mix':
+            paths.append(save_checkpoint(folder / 'pi_adj_w.safetensors', self.policy,
+                                         'pi_adj_w', self.updates,
+                                         skip=('neutral.', 'neutral_probs')))
+            neutral = getattr(self.policy, 'neutral', None)
+            if isinstance(neutral, torch.nn.Module):
+                paths.append(save_checkpoint(folder / 'pi_neutral.safetensors', neutral,
+                                             'pi_neutral', self.iql_updates))
+        return paths
+
+    def finish(self) -> Path:
+        """Write the final checkpoints and plots, close everything; return the run directory."""
+        self.save_checkpoints()
+        self.metrics.close()
+        self.env.close()
+        if self.updates:
+            plot_run(self.run_dir, f'{self.cfg.experiment} / {self.cfg.algorithm} / '
+                                   f'seed {self.cfg.seed}')
+        return self.run_dir
+
+    def progress_line(self, row: dict) -> str:
+        """Return the one-line progress report of an update."""
+        rate = row['env_steps'] / max(row['wall_time_s'], 1e-9)
+        return (f'update {row["update"]}/{self.cfg.max_updates}  episodes {row["episodes"]}  '
+                f'steps/s {rate:,.0f}  return {row["mean_return"]:.2f}  '
+                f'CVaR {row["cvar_return"]:.2f}  risk-averse {row["risk_averse_rate"]:.2f}  '
+                f'w {row["mean_w"]:.2f}')
