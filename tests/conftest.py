@@ -18,6 +18,7 @@ KNOWN_WARNINGS = (
 
 
 def pytest_configure(config):
-    """Register the known-warning filters for every test."""
+    """Register the known-warning filters and our markers."""
+    config.addinivalue_line('markers', 'linter: an ament linter run over the sources')
     for line in KNOWN_WARNINGS:
         config.addinivalue_line('filterwarnings', line)

@@ -53,5 +53,3 @@ class TransitionBuffer:
     def __len__(self) -> int:
         """Return the number of stored transitions."""
         return self.size
-
-

@@ -74,7 +74,7 @@ def read_info(data: bytes) -> tuple[BlobInfo, dict[str, torch.Tensor]]:
 
 def load_into(module: nn.Module, data: bytes, component: str,
               skip: Iterable[str] = ()) -> BlobInfo:
-    """Check a blob against the module and copy its tensors in; the module is untouched on error."""
+    """Check a blob against the module, then copy its tensors in (untouched on error)."""
     info, tensors = read_info(data)
     if info.component != component:
         raise CheckpointError(f'blob holds component {info.component!r}, expected {component!r}')

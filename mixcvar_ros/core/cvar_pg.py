@@ -1,6 +1,7 @@
 """The CVaR policy-gradient estimator (paper Eq. 5, Tamar et al. 2015) as a surrogate loss.
 
-    grad CVaR_alpha ~= 1/(alpha N) sum_i 1{R_i <= q_alpha} (R_i - q_alpha) sum_t grad log pi(a_it|s_it)
+    grad CVaR_alpha ~= 1/(alpha N) sum_i 1{R_i <= q_alpha} (R_i - q_alpha) g_i,
+    g_i = sum_t grad log pi(a_it | s_it)
 
 The surrogate is -sum_i c_i * logp_i with the coefficients c_i held constant, so autograd of the
 surrogate is exactly minus the estimator. When every tail return equals q_alpha (a flat lower

@@ -12,4 +12,4 @@ class NonFiniteUpdateError(FloatingPointError):
 
 
 class CheckpointError(ValueError):
-    """A checkpoint cannot be loaded into the given module (names, shapes or architecture differ)."""
+    """A checkpoint cannot be loaded into a module (names, shapes or architecture differ)."""

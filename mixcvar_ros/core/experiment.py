@@ -23,6 +23,9 @@ from mixcvar_ros.core.iql import IQLConfig
 from mixcvar_ros.core.pg import ALGORITHMS, OPTIMIZERS, PGConfig
 
 NEUTRAL_SOURCES = ('maze_precomputed', 'iql', 'checkpoint')
+# Parameters a running learner applies from its next update on; every other one is read-only.
+LIVE_PARAMETERS = frozenset({'lr', 'alpha', 'batch_size', 'max_updates', 'checkpoint_every',
+                             'iql_every', 'iql_lr', 'max_grad_norm'})
 
 
 def _rate(flags: Sequence[bool]) -> float:
@@ -106,7 +109,7 @@ class ExperimentConfig:
     lr: float = field(default=1e-2, metadata=meta(
         'policy learning rate (pi_adj and w for mix)', min=1e-9, max=10.0))
     value_lr: float = field(default=1e-1, metadata=meta(
-        'REINFORCE baseline learning rate (appendix: 10x lr)', min=1e-9, max=10.0))
+        'REINFORCE baseline learning rate (appendix: 10x lr)', min=1e-9, max=10.0, read_only=True))
     optimizer: str = field(default='sgd', metadata=meta(
         'optimizer of the policy-gradient step: adam | sgd', choices=OPTIMIZERS, read_only=True))
     hidden_sizes: list[int] = field(default_factory=lambda: [128, 128], metadata=meta(
@@ -131,13 +134,13 @@ class ExperimentConfig:
     iql_lr: float = field(default=1e-4, metadata=meta('IQL learning rate (Q, V, actor)',
                                                       min=1e-9, max=10.0))
     iql_expectile: float = field(default=0.8, metadata=meta('IQL expectile eta',
-                                                            min=0.01, max=0.99))
+                                                            min=0.01, max=0.99, read_only=True))
     iql_beta: float = field(default=1.0, metadata=meta('IQL temperature beta',
-                                                       min=1e-3, max=1e3))
+                                                       min=1e-3, max=1e3, read_only=True))
     iql_batch_size: int = field(default=256, metadata=meta('IQL minibatch size',
-                                                           min=1, max=65536))
+                                                           min=1, max=65536, read_only=True))
     iql_transitions: int = field(default=200000, metadata=meta(
-        'transitions sampled per IQL update (appendix: 2e5)', min=1, max=10**9))
+        'transitions sampled per IQL update (appendix: 2e5)', min=1, max=10**9, read_only=True))
     checkpoint_every: int = field(default=50, metadata=meta(
         'write safetensors checkpoints every this many updates (and at the end)',
         min=1, max=10**9))

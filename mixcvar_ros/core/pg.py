@@ -45,7 +45,8 @@ class PGConfig:
         self.alpha = check_alpha(self.alpha)
         for name in ('lr', 'value_lr'):
             if not (np.isfinite(getattr(self, name)) and getattr(self, name) > 0):
-                raise CoreInputError(f'{name} must be a positive number, got {getattr(self, name)}')
+                raise CoreInputError(f'{name} must be a positive number, '
+                                     f'got {getattr(self, name)}')
         if not (0.0 < self.gamma <= 1.0):
             raise CoreInputError(f'gamma must be in (0, 1], got {self.gamma}')
         if not self.max_grad_norm >= 0:

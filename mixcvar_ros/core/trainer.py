@@ -18,7 +18,8 @@ import torch
 from mixcvar_ros.core.buffer import TransitionBuffer
 from mixcvar_ros.core.checkpoint import load_checkpoint, load_into, save_checkpoint, to_bytes
 from mixcvar_ros.core.collect import EpisodeCollector
-from mixcvar_ros.core.experiment import ExperimentConfig
+from mixcvar_ros.core.experiment import LIVE_PARAMETERS, ExperimentConfig, check_value
+from mixcvar_ros.core.errors import CoreInputError
 from mixcvar_ros.core.iql import IQL
 from mixcvar_ros.core.metrics import MetricsWriter
 from mixcvar_ros.core.networks import TabularValue, ValueNet
@@ -103,6 +104,21 @@ class LocalTrainer:
             self.buffer = TransitionBuffer(discrete, cfg.seed)
             # Start the mixture from IQL's (untrained) actor so both hold the same weights.
             load_into(self.policy.neutral, to_bytes(self.iql.actor, 'pi_neutral'), 'pi_neutral')
+
+    def apply_live(self, name: str, value: object) -> None:
+        """Change a live parameter (LIVE_PARAMETERS); it takes effect at the next update."""
+        if name not in LIVE_PARAMETERS:
+            raise CoreInputError(f'{name} cannot change while a run is going')
+        value = check_value(name, value)
+        if name == 'lr':
+            self.learner.set_learning_rate(value)
+        elif name == 'alpha':
+            self.learner.set_alpha(value)
+        elif name == 'max_grad_norm':
+            self.learner.config.max_grad_norm = value
+        elif name == 'iql_lr' and self.iql is not None:
+            self.iql.set_learning_rate(value)
+        setattr(self.cfg, name, value)
 
     @property
     def done(self) -> bool:

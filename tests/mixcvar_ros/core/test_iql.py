@@ -35,10 +35,8 @@ def test_discrete_chain_recovers_the_better_actions_and_masks_terminals():
     # found by bootstrapping through V(s1) while terminal transitions do not bootstrap.
     s0, s1, end = [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]
     rows = [(s0, 0, 0.5, end, 1), (s0, 1, 0.0, s1, 0), (s1, 0, 1.0, end, 1), (s1, 1, 0.0, end, 1)]
-    arrays = {
-        'obs': np.array([r[0] for r in rows] * 50), 'actions': np.array([r[1] for r in rows] * 50),
-        'rewards': np.array([r[2] for r in rows] * 50), 'next_obs': np.array([r[3] for r in rows] * 50),
-        'terminals': np.array([r[4] for r in rows] * 50)}
+    keys = ('obs', 'actions', 'rewards', 'next_obs', 'terminals')
+    arrays = {key: np.array([row[i] for row in rows] * 50) for i, key in enumerate(keys)}
     torch.manual_seed(0)
     # AWR gives pi ~ behaviour * exp(beta A): with A(s0, a1) - A(s0, a0) ~ 0.4, beta = 10
     # makes the better action ~98% likely.
@@ -48,7 +46,8 @@ def test_discrete_chain_recovers_the_better_actions_and_masks_terminals():
     assert stats.steps == 1500
     with torch.no_grad():
         probs = iql.actor.log_probs(torch.tensor([s0, s1])).exp()
-        q_term = float(torch.min(*[q(torch.tensor([s0]), torch.tensor([0])) for q in iql.q_nets]))
+        q_term = float(torch.min(*[q(torch.tensor([s0]), torch.tensor([0]))
+                                   for q in iql.q_nets]))
         v_s1 = float(iql.value(torch.tensor([s1])))
     assert probs[0, 1] > 0.9 and probs[1, 0] > 0.9
     assert q_term == pytest.approx(0.5, abs=0.05)      # r only: no bootstrap at a terminal

@@ -1,0 +1,33 @@
+"""`python -m mixcvar_ros <executable> [args]`: what `ros2 run mixcvar_ros <executable>` runs.
+
+The same entry points (mixcvar_ros.executables) with the same argv, so `--ros-args` handling
+is identical; for machines that have the ROS wheels but no ros2 CLI.
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+
+from mixcvar_ros.executables import EXECUTABLES
+
+
+def main() -> int:
+    """Dispatch to the executable named by the first argument."""
+    if len(sys.argv) < 2 or sys.argv[1] in ('-h', '--help'):
+        sys.stdout.write('usage: python -m mixcvar_ros <executable> [args]\n'
+                         f'executables: {", ".join(EXECUTABLES)}\n')
+        return 0 if len(sys.argv) >= 2 else 2
+    name = sys.argv[1]
+    if name not in EXECUTABLES:
+        sys.stderr.write(f'python -m mixcvar_ros: no executable {name!r}; '
+                         f'executables: {", ".join(EXECUTABLES)}\n')
+        return 2
+    module_name, function = EXECUTABLES[name].split(':')
+    # ros2 run starts the console script with argv[0] = the executable's path.
+    sys.argv = [name, *sys.argv[2:]]
+    return getattr(importlib.import_module(module_name), function)() or 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,80 @@
+"""The package as ROS 2 sees it: colcon build, the `ros2 run` lookup, and `python -m`."""
+
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from mixcvar_ros.executables import EXECUTABLES
+
+REPO = Path(__file__).resolve().parents[1]
+BIN = Path(sys.executable).parent
+SKIP = ('.venv', '.git', 'build', 'install', 'log', 'runs', '__pycache__', '.pytest_cache')
+
+
+@pytest.fixture(scope='module')
+def workspace(tmp_path_factory):
+    """Build a copy of the package with real `colcon build` in a fresh workspace."""
+    if not (BIN / 'colcon').exists():
+        pytest.fail(f'colcon is not installed next to {sys.executable} (the [test] extra)')
+    ws = tmp_path_factory.mktemp('ws')
+    shutil.copytree(REPO, ws / 'src' / 'mixcvar_ros', ignore=shutil.ignore_patterns(*SKIP))
+    env = {k: v for k, v in os.environ.items() if k not in ('AMENT_PREFIX_PATH',)}
+    env['PATH'] = f'{BIN}{os.pathsep}{env["PATH"]}'
+    result = subprocess.run([str(BIN / 'colcon'), 'build', '--event-handlers', 'console_direct-'],
+                            cwd=ws, env=env, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stdout + result.stderr
+    return ws
+
+
+def in_workspace(ws, command):
+    """Run a shell command after sourcing the workspace's install/setup.sh."""
+    env = {k: v for k, v in os.environ.items() if k not in ('AMENT_PREFIX_PATH', 'PYTHONPATH')}
+    script = f'. "{ws}/install/setup.sh" && {command}'
+    return subprocess.run(['bash', '-c', script], cwd=ws, env=env, capture_output=True,
+                          text=True, timeout=120)
+
+
+def test_colcon_install_has_the_ament_layout(workspace):
+    share = workspace / 'install' / 'mixcvar_ros' / 'share'
+    assert (share / 'ament_index' / 'resource_index' / 'packages' / 'mixcvar_ros').is_file()
+    assert (share / 'mixcvar_ros' / 'package.xml').is_file()
+    configs = sorted(p.name for p in (share / 'mixcvar_ros' / 'config').glob('*.yaml'))
+    assert configs == sorted(p.name for p in (REPO / 'config').glob('*.yaml'))
+
+
+@pytest.mark.parametrize('name', sorted(EXECUTABLES))
+def test_ros2_run_lookup_resolves_and_runs_help(workspace, name):
+    # ros2 run: get_package_prefix(pkg) / lib / pkg / executable.
+    lookup = in_workspace(workspace, (
+        f'"{sys.executable}" -c "from ament_index_python.packages import get_package_prefix; '
+        f"print(get_package_prefix('mixcvar_ros'))\""))
+    assert lookup.returncode == 0, lookup.stderr
+    prefix = Path(lookup.stdout.strip())
+    assert prefix == workspace / 'install' / 'mixcvar_ros'
+    exe = prefix / 'lib' / 'mixcvar_ros' / name
+    assert exe.is_file() and os.access(exe, os.X_OK)
+    run = in_workspace(workspace, f'"{exe}" --help')
+    assert run.returncode == 0, run.stderr
+    assert 'usage' in run.stdout
+    # The installed executable imports the installed package, not this checkout.
+    where = in_workspace(workspace, f'"{sys.executable}" -c "import mixcvar_ros; '
+                                    f'print(mixcvar_ros.__file__)"')
+    assert str(workspace / 'install') in where.stdout
+
+
+@pytest.mark.parametrize('name', sorted(EXECUTABLES))
+def test_python_dash_m_runs_the_same_entry_point(name):
+    run = subprocess.run([sys.executable, '-m', 'mixcvar_ros', name, '--help'], cwd=REPO,
+                         capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, run.stderr
+    assert 'usage' in run.stdout
+
+
+def test_python_dash_m_refuses_unknown_executables():
+    run = subprocess.run([sys.executable, '-m', 'mixcvar_ros', 'no_such_node'], cwd=REPO,
+                         capture_output=True, text=True, timeout=60)
+    assert run.returncode == 2 and 'no_such_node' in run.stderr
