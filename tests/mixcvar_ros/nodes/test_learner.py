@@ -1,0 +1,114 @@
+"""The learner node: parameters (ranges, types, read-only, live), runs, and a clean SIGTERM."""
+
+import csv
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import rclpy
+from rclpy.parameter import Parameter
+
+from mixcvar_ros.nodes.learner import LearnerNode
+
+REPO = Path(__file__).resolve().parents[3]
+
+
+@pytest.fixture
+def learner(tmp_path):
+    """Return a LearnerNode on the maze with a small budget, in its own rclpy context."""
+    rclpy.init(args=['learner', '--ros-args', '-p', 'max_updates:=3',
+                     '-p', f'run_dir:={tmp_path / "run"}'])
+    node = LearnerNode()
+    yield node
+    node.destroy_node()
+    rclpy.shutdown()
+
+
+def rows(run_dir):
+    """Return metrics.csv as dicts."""
+    with (Path(run_dir) / 'metrics.csv').open() as fh:
+        return list(csv.DictReader(fh))
+
+
+def test_yaml_gives_defaults_and_overrides_win(learner):
+    assert learner.config.experiment == 'maze'
+    assert learner.get_parameter('batch_size').value == 50      # config/maze.yaml
+    assert learner.get_parameter('optimizer').value == 'sgd'
+    assert learner.get_parameter('max_updates').value == 3      # -p override
+
+
+def test_out_of_range_wrong_type_and_read_only_sets_are_refused(learner):
+    bad_range = learner.set_parameters([Parameter('alpha', value=1.5)])[0]
+    assert not bad_range.successful and 'alpha' in bad_range.reason
+    wrong_type = learner.set_parameters([Parameter('batch_size', value='many')])[0]
+    assert not wrong_type.successful
+    read_only = learner.set_parameters([Parameter('seed', value=3)])[0]
+    assert not read_only.successful and 'read-only' in read_only.reason
+    choice = learner.set_parameters([Parameter('algorithm', value='ppo')])[0]
+    assert not choice.successful
+    assert learner.get_parameter('alpha').value == pytest.approx(0.1)
+
+
+def test_live_learning_rate_change_applies_at_the_next_update(learner):
+    learner.train_step()
+    assert learner.set_parameters([Parameter('lr', value=0.05)])[0].successful
+    assert learner.trainer.learner.optimizer.param_groups[0]['lr'] == pytest.approx(0.01)
+    learner.train_step()
+    assert learner.trainer.learner.optimizer.param_groups[0]['lr'] == pytest.approx(0.05)
+    learner.train_step()
+    assert learner.finished
+    run_dir = learner.trainer.finish()
+    table = rows(run_dir)
+    assert [float(r['lr']) for r in table] == [0.01, 0.05, 0.05]
+    assert [int(r['episodes']) for r in table] == [50, 100, 150]
+
+
+def run_learner(args, **kwargs):
+    """Start `python -m mixcvar_ros learner` with args."""
+    return subprocess.Popen([sys.executable, '-m', 'mixcvar_ros', 'learner', '--ros-args', *args],
+                            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=dict(os.environ), **kwargs)
+
+
+def test_a_short_run_writes_the_run_directory(tmp_path):
+    proc = run_learner(['-p', 'max_updates:=4', '-p', f'run_dir:={tmp_path}'])
+    out, err = proc.communicate(timeout=180)
+    assert proc.returncode == 0, err
+    assert f'run directory: {tmp_path}' in out
+    table = rows(tmp_path)
+    assert len(table) == 4
+    for column in ('update', 'episodes', 'env_steps', 'mean_return', 'cvar_return',
+                   'risk_averse_rate', 'grad_norm', 'mean_w', 'wall_time_s'):
+        assert table[-1][column] != ''
+    assert float(table[-1]['cvar_return']) <= float(table[-1]['mean_return'])
+    for name in ('policy', 'pi_adj_w'):
+        assert (tmp_path / 'checkpoints' / f'{name}.safetensors').stat().st_size > 0
+    assert (tmp_path / 'plots' / 'learning_curves.png').stat().st_size > 0
+    assert 'update 4/4' in err   # the progress lines go to the ROS log (stderr)
+
+
+def test_invalid_parameter_exits_2_with_a_reason(tmp_path):
+    proc = run_learner(['-p', 'alpha:=0.0', '-p', f'run_dir:={tmp_path}'])
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 2
+    assert 'alpha' in err
+
+
+def test_sigterm_stops_cleanly_with_checkpoint_and_plots(tmp_path):
+    proc = run_learner(['-p', 'max_updates:=100000', '-p', f'run_dir:={tmp_path}'])
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline:
+        if (tmp_path / 'metrics.csv').exists() and len(rows(tmp_path)) >= 2:
+            break
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGTERM)
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 0, err
+    assert 'stopped by signal' in err
+    assert (tmp_path / 'checkpoints' / 'policy.safetensors').exists()
+    assert (tmp_path / 'plots' / 'learning_curves.png').exists()
+    assert 2 <= len(rows(tmp_path)) < 100000
