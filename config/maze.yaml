@@ -15,7 +15,7 @@ learner:
     optimizer: sgd        # the appendix uses plain SGD in the maze
     lr: 0.01              # MIX / CVaR-PG / REINFORCE policy learning rate (appendix)
     value_lr: 0.1         # REINFORCE baseline: 10x the policy rate (appendix)
-    max_updates: 200
+    max_updates: 600       # ~30k episodes: MIX passes a 0.9 long-path rate (docs/algorithms.md)
     neutral_source: maze_precomputed
     neutral_temperature: 0.1   # the paper leaves it open ("small entropy"): see docs
     checkpoint_every: 50

@@ -1,0 +1,1 @@
+"""How every record of the node graph maps onto common_interfaces messages (no custom .msg)."""

@@ -1,0 +1,357 @@
+"""Step a batch of B environments of one id together, with explicit episode boundaries.
+
+Unlike gymnasium's vector envs there is no autoreset: a slot whose episode ended stays
+idle (not stepped, ``active[i]`` False) until ``reset([i])`` is called, so a caller can
+collect batches made entirely by one policy version. Slot ``i`` is seeded once, on its
+first reset, with ``slot_seed(seed, i)`` (the i-th child of ``numpy.random.SeedSequence
+(seed)``, independent of B); later resets continue that slot's own stream, so a run is
+reproducible given the same sequence of calls.
+
+Backends (same results, different speed; see docs/environments.md for measurements):
+
+- ``"loop"`` (default): the environments in this process, stepped in a plain loop, only
+  the active slots.
+- ``"gym_sync"``: gymnasium's SyncVectorEnv (autoreset disabled) around the same envs.
+- ``"gym_async"``: gymnasium's AsyncVectorEnv, one worker process per slot.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Any, Callable, NamedTuple, Sequence
+
+import gymnasium
+from gymnasium import spaces
+import numpy as np
+
+from sim_bridge.envs import check_env_id
+from sim_bridge.envs.common import InvalidActionError, InvalidParameterError
+
+BACKENDS = ('loop', 'gym_sync', 'gym_async')
+DEFAULT_BACKEND = 'loop'
+# Key under which _IdleWrapper passes a slot's true step result through gymnasium's
+# vector info merging (an object array keeps each slot's dict and flags untouched).
+_SLOT_KEY = 'mixcvar_slot'
+
+
+class VectorStep(NamedTuple):
+    """The result of one VectorEnv.step over all B slots."""
+
+    obs: np.ndarray
+    """(B, *obs_shape): next observation; a slot that just ended has its final one."""
+    reward: np.ndarray
+    """(B,) float64, 0 for slots that did not step."""
+    terminated: np.ndarray
+    """(B,) bool."""
+    truncated: np.ndarray
+    """(B,) bool."""
+    stepped: np.ndarray
+    """(B,) bool: which slots actually stepped in this call."""
+    infos: list[dict[str, Any]]
+    """Per-slot info of this step ({} for slots that did not step)."""
+
+
+class _SlotResult(NamedTuple):
+    """One slot's outcome, carried through gymnasium vector envs by _IdleWrapper."""
+
+    stepped: bool
+    terminated: bool
+    truncated: bool
+    info: dict[str, Any]
+
+
+def slot_seed(seed: int, slot: int) -> int:
+    """Return the seed of slot ``slot``'s first reset: child ``slot`` of SeedSequence(seed)."""
+    sequence = np.random.SeedSequence(seed, spawn_key=(slot,))
+    return int(sequence.generate_state(1, dtype=np.uint64)[0])
+
+
+def _make_env(env_id: str, env_kwargs: dict[str, Any]) -> gymnasium.Env:
+    """Create one slot's environment (no passive checker: the VectorEnv validates)."""
+    # Imported for the side effect of registering the ids in a fresh worker process.
+    import sim_bridge.envs  # noqa: F401
+
+    return gymnasium.make(env_id, disable_env_checker=True, **env_kwargs)
+
+
+class _IdleWrapper(gymnasium.Wrapper):
+    """Make a finished env a no-op inside gymnasium's vector envs.
+
+    gymnasium steps every sub-env on every call and, with autoreset disabled, asserts
+    that none is stepped after it ended. This wrapper reports terminated/truncated as
+    False to gymnasium, passes the true flags in ``info[_SLOT_KEY]``, and ignores steps
+    (returning its last observation and reward 0) while its episode is over.
+    """
+
+    def __init__(self, env: gymnasium.Env) -> None:
+        """Wrap ``env``; it starts idle until its first reset."""
+        super().__init__(env)
+        self._idle = True
+        self._last_obs: Any = None
+
+    def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
+        """Reset the env and become active."""
+        obs, info = self.env.reset(**kwargs)
+        self._idle = False
+        self._last_obs = obs
+        return obs, {_SLOT_KEY: _SlotResult(False, False, False, info)}
+
+    def step(self, action: Any) -> tuple[Any, float, bool, bool, dict[str, Any]]:
+        """Step the env, or do nothing if its episode is over."""
+        if self._idle:
+            obs = self._last_obs
+            if obs is None:
+                obs = self.observation_space.sample() * 0
+            return obs, 0.0, False, False, {_SLOT_KEY: _SlotResult(False, False, False, {})}
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        self._last_obs = obs
+        self._idle = bool(terminated or truncated)
+        result = _SlotResult(True, bool(terminated), bool(truncated), info)
+        return obs, float(reward), False, False, {_SLOT_KEY: result}
+
+
+def _wrapped_env(env_id: str, env_kwargs: dict[str, Any]) -> gymnasium.Env:
+    """Create one slot's env wrapped for gymnasium's vector envs (picklable factory)."""
+    return _IdleWrapper(_make_env(env_id, env_kwargs))
+
+
+class _LoopBackend:
+    """The slots' envs in this process, only the active ones stepped."""
+
+    def __init__(self, env_id: str, num_envs: int, env_kwargs: dict[str, Any]) -> None:
+        """Create ``num_envs`` envs."""
+        self.envs = [_make_env(env_id, env_kwargs) for _ in range(num_envs)]
+
+    def reset(self, slots: Sequence[int], seeds: Sequence[int | None]
+              ) -> list[tuple[Any, dict[str, Any]]]:
+        """Reset the given slots; return their (obs, info)."""
+        return [self.envs[i].reset(seed=s) for i, s in zip(slots, seeds)]
+
+    def step(self, actions: Sequence[Any], active: np.ndarray
+             ) -> list[tuple[Any, float, bool, bool, dict[str, Any]] | None]:
+        """Step the active slots; None for the others."""
+        return [self.envs[i].step(actions[i]) if active[i] else None
+                for i in range(len(self.envs))]
+
+    def close(self) -> None:
+        """Close every env."""
+        for env in self.envs:
+            env.close()
+
+
+class _GymVectorBackend:
+    """gymnasium's SyncVectorEnv or AsyncVectorEnv with autoreset disabled."""
+
+    def __init__(self, env_id: str, num_envs: int, env_kwargs: dict[str, Any],
+                 asynchronous: bool) -> None:
+        """Create the gymnasium vector env of ``num_envs`` wrapped envs."""
+        fns: list[Callable[[], gymnasium.Env]] = [
+            functools.partial(_wrapped_env, env_id, env_kwargs) for _ in range(num_envs)]
+        mode = gymnasium.vector.AutoresetMode.DISABLED
+        self.num_envs = num_envs
+        self.vec: gymnasium.vector.VectorEnv
+        if asynchronous:
+            self.vec = gymnasium.vector.AsyncVectorEnv(fns, autoreset_mode=mode)
+        else:
+            self.vec = gymnasium.vector.SyncVectorEnv(fns, autoreset_mode=mode)
+
+    def reset(self, slots: Sequence[int], seeds: Sequence[int | None]
+              ) -> list[tuple[Any, dict[str, Any]]]:
+        """Reset the given slots through reset_mask; return their (obs, info)."""
+        mask = np.zeros(self.num_envs, dtype=bool)
+        mask[list(slots)] = True
+        seed_list: list[int | None] = [None] * self.num_envs
+        for i, s in zip(slots, seeds):
+            seed_list[i] = s
+        obs, infos = self.vec.reset(seed=seed_list, options={'reset_mask': mask})
+        return [(obs[i], infos[_SLOT_KEY][i].info) for i in slots]
+
+    def step(self, actions: np.ndarray, active: np.ndarray
+             ) -> list[tuple[Any, float, bool, bool, dict[str, Any]] | None]:
+        """Step all slots (idle ones are no-ops inside _IdleWrapper)."""
+        obs, reward, _, _, infos = self.vec.step(actions)
+        results: list[tuple[Any, float, bool, bool, dict[str, Any]] | None] = []
+        for i in range(self.num_envs):
+            slot: _SlotResult = infos[_SLOT_KEY][i]
+            results.append((obs[i], float(reward[i]), slot.terminated, slot.truncated,
+                            slot.info) if slot.stepped else None)
+        return results
+
+    def close(self) -> None:
+        """Close the gymnasium vector env (and its workers)."""
+        self.vec.close()
+
+
+class VectorEnv:
+    """B environments of one id, stepped together, each slot idle until told to reset."""
+
+    def __init__(self, env_id: str, num_envs: int, seed: int,
+                 env_kwargs: dict[str, Any] | None = None,
+                 backend: str = DEFAULT_BACKEND) -> None:
+        """Create ``num_envs`` environments of ``env_id`` (kwargs ``env_kwargs``)."""
+        check_env_id(env_id)
+        if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) \
+                or num_envs < 1:
+            raise InvalidParameterError(f'num_envs must be a positive integer, got {num_envs!r}')
+        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+            raise InvalidParameterError(f'seed must be a non-negative integer, got {seed!r}')
+        if backend not in BACKENDS:
+            raise InvalidParameterError(f'backend must be one of {BACKENDS}, got {backend!r}')
+        self.env_id = env_id
+        self.num_envs = int(num_envs)
+        self.seed = int(seed)
+        self.backend = backend
+        self.env_kwargs = dict(env_kwargs or {})
+        self._backend: _LoopBackend | _GymVectorBackend
+        if backend == 'loop':
+            self._backend = _LoopBackend(env_id, self.num_envs, self.env_kwargs)
+            first = self._backend.envs[0]
+        else:
+            # A probe env in this process fails fast, with our own exception types, on bad
+            # kwargs (a worker process would report them as a generic error).
+            first = _make_env(env_id, self.env_kwargs)
+            first.close()
+            self._backend = _GymVectorBackend(env_id, self.num_envs, self.env_kwargs,
+                                              asynchronous=backend == 'gym_async')
+        self.single_observation_space: spaces.Space = first.observation_space
+        self.single_action_space: spaces.Space = first.action_space
+        if not isinstance(self.single_action_space, (spaces.Discrete, spaces.Box)):
+            self._backend.close()
+            raise InvalidParameterError(
+                f'{env_id}: only Discrete and Box action spaces are supported, '
+                f'got {self.single_action_space}')
+        if isinstance(self.single_action_space, spaces.Box):
+            self._low = self.single_action_space.low.reshape(-1).astype(np.float64)
+            self._high = self.single_action_space.high.reshape(-1).astype(np.float64)
+            self._bounded = bool(np.isfinite(self._low).all() and np.isfinite(self._high).all())
+        obs_space = self.single_observation_space
+        self._obs = np.zeros((self.num_envs, *obs_space.shape), dtype=obs_space.dtype)
+        self.active = np.zeros(self.num_envs, dtype=bool)
+        self.episode_index = np.full(self.num_envs, -1, dtype=np.int64)
+        """Index of each slot's current (or last) episode, -1 before its first reset."""
+        self.episode_steps = np.zeros(self.num_envs, dtype=np.int64)
+        """Steps taken in each slot's current (or last) episode."""
+        self.reset_infos: list[dict[str, Any]] = [{} for _ in range(self.num_envs)]
+        """Each slot's info from its latest reset."""
+        self._seeded = np.zeros(self.num_envs, dtype=bool)
+        self._closed = False
+
+    def reset(self, slots: Sequence[int] | None = None) -> np.ndarray:
+        """Start a new episode in ``slots`` (all if None); return the obs of ALL slots.
+
+        Resetting a slot that is inside an episode abandons that episode.
+        """
+        self._check_open()
+        chosen = list(range(self.num_envs)) if slots is None else self._check_slots(slots)
+        if not chosen:
+            return self._obs.copy()
+        seeds: list[int | None] = []
+        for i in chosen:
+            seeds.append(None if self._seeded[i] else slot_seed(self.seed, i))
+            self._seeded[i] = True
+        for i, (obs, info) in zip(chosen, self._backend.reset(chosen, seeds)):
+            self._obs[i] = obs
+            self.reset_infos[i] = info
+            self.active[i] = True
+            self.episode_index[i] += 1
+            self.episode_steps[i] = 0
+        return self._obs.copy()
+
+    def step(self, actions: np.ndarray) -> VectorStep:
+        """Step every active slot with its action; idle slots' actions are ignored."""
+        self._check_open()
+        batch = self._check_actions(actions)
+        active = self.active.copy()
+        reward = np.zeros(self.num_envs, dtype=np.float64)
+        terminated = np.zeros(self.num_envs, dtype=bool)
+        truncated = np.zeros(self.num_envs, dtype=bool)
+        infos: list[dict[str, Any]] = [{} for _ in range(self.num_envs)]
+        stepped = np.zeros(self.num_envs, dtype=bool)
+        if active.any():
+            for i, result in enumerate(self._backend.step(batch, active)):
+                if result is None:
+                    continue
+                obs, r, term, trunc, info = result
+                self._obs[i] = obs
+                reward[i] = r
+                terminated[i] = term
+                truncated[i] = trunc
+                infos[i] = info
+                stepped[i] = True
+            self.episode_steps[stepped] += 1
+            self.active[terminated | truncated] = False
+        return VectorStep(self._obs.copy(), reward, terminated, truncated, stepped, infos)
+
+    def close(self) -> None:
+        """Close every environment (and worker processes); further calls raise."""
+        if not self._closed:
+            self._closed = True
+            self.active[:] = False
+            self._backend.close()
+
+    def __enter__(self) -> VectorEnv:
+        """Return self (use as a context manager to close on exit)."""
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        """Close the environments."""
+        self.close()
+
+    def _check_open(self) -> None:
+        """Raise if close() was called."""
+        if self._closed:
+            raise RuntimeError('VectorEnv is closed')
+
+    def _check_slots(self, slots: Sequence[int]) -> list[int]:
+        """Return ``slots`` as a list of distinct valid slot indices, else raise."""
+        chosen: list[int] = []
+        for slot in slots:
+            if isinstance(slot, (bool, np.bool_)) or not isinstance(slot, (int, np.integer)) \
+                    or not 0 <= slot < self.num_envs:
+                raise InvalidParameterError(
+                    f'slot {slot!r} is not an index in 0..{self.num_envs - 1}')
+            if int(slot) in chosen:
+                raise InvalidParameterError(f'slot {slot} is listed twice')
+            chosen.append(int(slot))
+        return chosen
+
+    def _check_actions(self, actions: Any) -> np.ndarray:
+        """Validate the batch of actions; bounds are checked for the active slots only."""
+        if not isinstance(actions, np.ndarray):
+            raise InvalidActionError(
+                f'actions must be a numpy array, got {type(actions).__name__}')
+        space = self.single_action_space
+        expected = (self.num_envs, *space.shape)
+        if actions.shape != expected:
+            raise InvalidActionError(
+                f'actions must have shape {expected} (num_envs, *action_shape), '
+                f'got {actions.shape}')
+        active = self.active
+        if isinstance(space, spaces.Discrete):
+            if actions.dtype.kind not in 'iu':
+                raise InvalidActionError(
+                    f'actions for {space} must have an integer dtype, got {actions.dtype}')
+            low, high = space.start, space.start + space.n - 1
+            bad = active & ((actions < low) | (actions > high))
+            if bad.any():
+                slots = np.flatnonzero(bad).tolist()
+                raise InvalidActionError(
+                    f'actions {actions[bad].tolist()} of slots {slots} are outside {space} '
+                    f'(valid: {low}..{high})')
+            return actions
+        assert isinstance(space, spaces.Box)
+        if actions.dtype.kind != 'f':
+            raise InvalidActionError(
+                f'actions for {space} must have a floating dtype, got {actions.dtype}')
+        flat = actions.reshape(self.num_envs, -1)
+        # NaN fails both comparisons; infinities need their own test only for open bounds.
+        inside = ((flat >= self._low) & (flat <= self._high)).all(axis=1)
+        if not self._bounded:
+            inside &= np.isfinite(flat).all(axis=1)
+        if not inside[active].all():
+            bad = active & ~inside
+            slots = np.flatnonzero(bad).tolist()
+            raise InvalidActionError(
+                f'actions of slots {slots} are non-finite or outside the bounds '
+                f'[{space.low.tolist()}, {space.high.tolist()}]: {actions[bad].tolist()}')
+        return actions
