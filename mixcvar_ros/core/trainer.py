@@ -18,6 +18,7 @@ import torch
 from mixcvar_ros.core.buffer import TransitionBuffer
 from mixcvar_ros.core.checkpoint import load_checkpoint, load_into, save_checkpoint, to_bytes
 from mixcvar_ros.core.collect import EpisodeCollector
+from mixcvar_ros.core.episodes import Episode
 from mixcvar_ros.core.experiment import LIVE_PARAMETERS, ExperimentConfig, check_value
 from mixcvar_ros.core.errors import CoreInputError
 from mixcvar_ros.core.iql import IQL
@@ -60,50 +61,69 @@ def default_run_dir(cfg: ExperimentConfig) -> Path:
     return Path('runs') / f'{cfg.experiment}-{cfg.algorithm}-s{cfg.seed}-{stamp}'
 
 
-class LocalTrainer:
-    """Runs one experiment in this process: envs, policy, learner, IQL, metrics, checkpoints."""
+def make_iql(cfg: ExperimentConfig, obs_space: gymnasium.Space,
+             act_space: gymnasium.Space) -> IQL:
+    """Return IQL for the spaces, with the config's hyperparameters."""
+    obs_dim = int(np.prod(obs_space.shape))
+    if isinstance(act_space, gymnasium.spaces.Discrete):
+        return IQL(obs_dim, cfg.iql_config(), n_actions=int(act_space.n))
+    return IQL(obs_dim, cfg.iql_config(), act_dim=int(np.prod(act_space.shape)),
+               action_low=act_space.low.tolist(), action_high=act_space.high.tolist())
 
-    def __init__(self, cfg: ExperimentConfig, log: Callable[[str], None] = print):
-        from sim_bridge.vector import VectorEnv
 
+class TrainingRun:
+    """The learner's side of a run: policy, policy-gradient learner, metrics and checkpoints.
+
+    It consumes batches of episodes however they were collected: LocalTrainer collects them in
+    this process, the learner node receives them over topics.
+    """
+
+    def __init__(self, cfg: ExperimentConfig, obs_space: gymnasium.Space,
+                 act_space: gymnasium.Space, log: Callable[[str], None] = print):
         self.cfg = cfg
         self.log = log
         torch.manual_seed(cfg.seed)
-        self.env = VectorEnv(cfg.env_id, cfg.slots, cfg.seed, cfg.env_kwargs())
-        obs_space, act_space = self.env.single_observation_space, self.env.single_action_space
+        self.obs_space, self.act_space = obs_space, act_space
         self.policy, value = build_policy(cfg, obs_space, act_space)
         self.learner = EpisodicPGLearner(self.policy, cfg.pg_config(), value)
-        self.collector = EpisodeCollector(self.env, self.policy, cfg.seed)
-        self.iql: IQL | None = None
-        self.buffer: TransitionBuffer | None = None
-        self._install_neutral(obs_space, act_space)
+        self.neutral_version = -1     # the pi_neutral version inside the policy (-1: fixed)
+        self.iql_updates = 0
+        if cfg.algorithm == 'mix':
+            if cfg.neutral_source == 'maze_precomputed':
+                from sim_bridge.envs import risk_neutral_policy
+                self.policy.set_neutral(risk_neutral_policy(cfg.neutral_temperature, cfg.gamma))
+            elif cfg.neutral_source == 'checkpoint':
+                load_checkpoint(cfg.neutral_checkpoint, self.policy.neutral, 'pi_neutral')
         self.run_dir = Path(cfg.run_dir) if cfg.run_dir else default_run_dir(cfg)
         self.metrics = MetricsWriter(self.run_dir)
         self.updates = 0
         self.episodes = 0
-        self.iql_updates = 0
+        self.env_steps = 0
+        self.wasted = 0               # episodes that arrived from an older policy version
         self.started = time.monotonic()
 
-    def _install_neutral(self, obs_space: gymnasium.Space, act_space: gymnasium.Space) -> None:
-        cfg = self.cfg
-        if cfg.algorithm != 'mix':
-            return
-        if cfg.neutral_source == 'maze_precomputed':
-            from sim_bridge.envs import risk_neutral_policy
-            self.policy.set_neutral(risk_neutral_policy(cfg.neutral_temperature, cfg.gamma))
-        elif cfg.neutral_source == 'checkpoint':
-            load_checkpoint(cfg.neutral_checkpoint, self.policy.neutral, 'pi_neutral')
-        else:
-            discrete = isinstance(act_space, gymnasium.spaces.Discrete)
-            obs_dim = int(np.prod(obs_space.shape))
-            self.iql = (IQL(obs_dim, cfg.iql_config(), n_actions=int(act_space.n)) if discrete
-                        else IQL(obs_dim, cfg.iql_config(),
-                                 act_dim=int(np.prod(act_space.shape)),
-                                 action_low=act_space.low.tolist(),
-                                 action_high=act_space.high.tolist()))
-            self.buffer = TransitionBuffer(discrete, cfg.seed)
-            # Start the mixture from IQL's (untrained) actor so both hold the same weights.
-            load_into(self.policy.neutral, to_bytes(self.iql.actor, 'pi_neutral'), 'pi_neutral')
+    @property
+    def uses_iql(self) -> bool:
+        """Return True when pi_neutral is trained by IQL during the run."""
+        return self.cfg.algorithm == 'mix' and self.cfg.neutral_source == 'iql'
+
+    @property
+    def iql_due(self) -> bool:
+        """Return True when IQL must run before the next batch (every C updates)."""
+        return self.uses_iql and self.updates > 0 and self.updates % self.cfg.iql_every == 0
+
+    def policy_blob(self) -> bytes:
+        """Return the weights the policy node needs from the learner (pi_adj and w for MIX)."""
+        if self.cfg.algorithm == 'mix':
+            return to_bytes(self.policy, 'pi_adj_w', self.updates,
+                            skip=('neutral.', 'neutral_probs'))
+        return to_bytes(self.policy, 'policy', self.updates)
+
+    def load_neutral(self, blob: bytes) -> int:
+        """Install IQL's actor weights as pi_neutral; return their version."""
+        info = load_into(self.policy.neutral, blob, 'pi_neutral')
+        self.neutral_version = info.version
+        return info.version
 
     def apply_live(self, name: str, value: object) -> None:
         """Change a live parameter (LIVE_PARAMETERS); it takes effect at the next update."""
@@ -116,8 +136,6 @@ class LocalTrainer:
             self.learner.set_alpha(value)
         elif name == 'max_grad_norm':
             self.learner.config.max_grad_norm = value
-        elif name == 'iql_lr' and self.iql is not None:
-            self.iql.set_learning_rate(value)
         setattr(self.cfg, name, value)
 
     @property
@@ -125,27 +143,18 @@ class LocalTrainer:
         """Return True once max_updates updates are done."""
         return self.updates >= self.cfg.max_updates
 
-    def step(self) -> dict:
-        """Collect one batch, apply one update (and IQL every C updates); return the row."""
+    def update(self, batch: list[Episode], wasted: int = 0) -> dict:
+        """Apply one update to a single-version batch; record and return its metrics row."""
         cfg = self.cfg
-        batch = self.collector.collect(cfg.batch_size, version=self.updates)
         stats = self.learner.update(batch)
         self.updates += 1
         self.episodes += len(batch)
-        if self.buffer is not None:
-            for episode in batch:
-                self.buffer.add_episode(episode)
-            if self.updates % cfg.iql_every == 0 and len(self.buffer) >= cfg.iql_batch_size:
-                iql_stats = self.iql.train(self.buffer.sample)
-                load_into(self.policy.neutral, to_bytes(self.iql.actor, 'pi_neutral',
-                                                        self.iql_updates), 'pi_neutral')
-                self.iql_updates += 1
-                self.log(f'iql update {self.iql_updates}: {iql_stats.steps} steps, '
-                         f'q_loss {iql_stats.q_loss:.3f}, v_loss {iql_stats.v_loss:.3f}')
+        self.env_steps += sum(e.length for e in batch)
+        self.wasted += wasted
         final_x = [e.info['final_x'] for e in batch if 'final_x' in e.info]
         row = {
             'update': self.updates, 'episodes': self.episodes,
-            'env_steps': self.collector.total_steps, 'mean_return': stats.mean_return,
+            'env_steps': self.env_steps, 'mean_return': stats.mean_return,
             'cvar_return': stats.cvar_return,
             'risk_averse_rate': cfg.domain.risk_averse_rate(batch),
             'grad_norm': stats.grad_norm, 'mean_w': stats.mean_w,
@@ -153,7 +162,8 @@ class LocalTrainer:
             'q_alpha': stats.q_alpha, 'n_tail': stats.n_tail,
             'n_contributing': stats.n_contributing, 'objective_cvar': stats.objective_cvar,
             'final_x': float(np.mean(final_x)) if final_x else float('nan'),
-            'wasted_fraction': 0.0, 'iql_updates': self.iql_updates,
+            'wasted_fraction': self.wasted / max(1, self.wasted + self.episodes),
+            'iql_updates': self.iql_updates,
             'lr': self.learner.config.lr, 'alpha': self.learner.config.alpha,
             'policy_version': self.updates,
         }
@@ -186,7 +196,6 @@ class LocalTrainer:
         """Write the final checkpoints and plots, close everything; return the run directory."""
         self.save_checkpoints()
         self.metrics.close()
-        self.env.close()
         if self.updates:
             plot_run(self.run_dir, f'{self.cfg.experiment} / {self.cfg.algorithm} / '
                                    f'seed {self.cfg.seed}')
@@ -199,3 +208,48 @@ class LocalTrainer:
                 f'steps/s {rate:,.0f}  return {row["mean_return"]:.2f}  '
                 f'CVaR {row["cvar_return"]:.2f}  risk-averse {row["risk_averse_rate"]:.2f}  '
                 f'w {row["mean_w"]:.2f}')
+
+
+class LocalTrainer(TrainingRun):
+    """Runs one experiment in this process: envs, episode collection and IQL on top of a run."""
+
+    def __init__(self, cfg: ExperimentConfig, log: Callable[[str], None] = print):
+        from sim_bridge.vector import VectorEnv
+
+        self.env = VectorEnv(cfg.env_id, cfg.slots, cfg.seed, cfg.env_kwargs())
+        super().__init__(cfg, self.env.single_observation_space,
+                         self.env.single_action_space, log)
+        self.collector = EpisodeCollector(self.env, self.policy, cfg.seed)
+        self.iql: IQL | None = None
+        self.buffer: TransitionBuffer | None = None
+        if self.uses_iql:
+            self.iql = make_iql(cfg, self.obs_space, self.act_space)
+            self.buffer = TransitionBuffer(self.iql.discrete, cfg.seed)
+            # Start the mixture from IQL's (untrained) actor so both hold the same weights.
+            self.load_neutral(to_bytes(self.iql.actor, 'pi_neutral', 0))
+
+    def apply_live(self, name: str, value: object) -> None:
+        """Change a live parameter, including IQL's learning rate."""
+        super().apply_live(name, value)
+        if name == 'iql_lr' and self.iql is not None:
+            self.iql.set_learning_rate(self.cfg.iql_lr)
+
+    def step(self) -> dict:
+        """Collect one batch, apply one update (and IQL every C updates); return the row."""
+        batch = self.collector.collect(self.cfg.batch_size, version=self.updates)
+        row = self.update(batch)
+        if self.buffer is not None:
+            for episode in batch:
+                self.buffer.add_episode(episode)
+            if self.iql_due and len(self.buffer) >= self.cfg.iql_batch_size:
+                stats = self.iql.train(self.buffer.sample)
+                self.iql_updates += 1
+                self.load_neutral(to_bytes(self.iql.actor, 'pi_neutral', self.iql_updates))
+                self.log(f'iql update {self.iql_updates}: {stats.steps} steps, '
+                         f'q_loss {stats.q_loss:.3f}, v_loss {stats.v_loss:.3f}')
+        return row
+
+    def finish(self) -> Path:
+        """Close the environments, then write the final checkpoints and plots."""
+        self.env.close()
+        return super().finish()
