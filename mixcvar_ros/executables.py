@@ -7,4 +7,8 @@ setup.py reads it without importing the package.
 
 EXECUTABLES = {
     'learner': 'mixcvar_ros.nodes.learner:main',
+    'sim_bridge': 'sim_bridge.node:main',
+    'policy': 'mixcvar_ros.nodes.policy:main',
+    'rollout': 'mixcvar_ros.nodes.rollout:main',
+    'iql': 'mixcvar_ros.nodes.iql:main',
 }

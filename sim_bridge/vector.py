@@ -215,6 +215,8 @@ class VectorEnv:
                                               asynchronous=backend == 'gym_async')
         self.single_observation_space: spaces.Space = first.observation_space
         self.single_action_space: spaces.Space = first.action_space
+        # Control period in seconds (MuJoCo: frame_skip * timestep); 0 where the env has none.
+        self.dt = float(getattr(first.unwrapped, 'dt', 0.0) or 0.0)
         if not isinstance(self.single_action_space, (spaces.Discrete, spaces.Box)):
             self._backend.close()
             raise InvalidParameterError(
@@ -281,6 +283,11 @@ class VectorEnv:
             self.episode_steps[stepped] += 1
             self.active[terminated | truncated] = False
         return VectorStep(self._obs.copy(), reward, terminated, truncated, stepped, infos)
+
+    @property
+    def observations(self) -> np.ndarray:
+        """Return a copy of every slot's current observation, shape (B, *obs_shape)."""
+        return self._obs.copy()
 
     def close(self) -> None:
         """Close every environment (and worker processes); further calls raise."""

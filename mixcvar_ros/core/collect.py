@@ -13,7 +13,7 @@ import gymnasium
 import numpy as np
 import torch
 
-from mixcvar_ros.core.episodes import Episode
+from mixcvar_ros.core.episodes import Episode, summarize_info
 from mixcvar_ros.core.policies import Policy
 
 
@@ -77,10 +77,6 @@ class EpisodeCollector:
 
     @staticmethod
     def _finish(trace: _SlotTrace, step, i: int, version: int) -> Episode:
-        info = dict(step.infos[i])
-        info['noisy_steps'] = trace.noisy_steps
-        if 'x_position' in info:
-            info['final_x'] = float(info['x_position'])
         return Episode(
             observations=np.asarray(trace.observations),
             actions=np.asarray(trace.actions),
@@ -88,5 +84,5 @@ class EpisodeCollector:
             final_observation=np.asarray(step.obs[i]),
             terminated=bool(step.terminated[i]),
             policy_version=version,
-            info=info,
+            info=summarize_info(step.infos[i], trace.noisy_steps),
         )

@@ -58,6 +58,15 @@ def reward_to_go(rewards: np.ndarray, gamma: float) -> np.ndarray:
     return out
 
 
+def summarize_info(last_info: dict, noisy_steps: int) -> dict:
+    """Return the episode-level facts: the last step's info plus noisy-step count and final X."""
+    info = {k: v for k, v in last_info.items() if v is not None}
+    info['noisy_steps'] = int(noisy_steps)
+    if 'x_position' in info:
+        info['final_x'] = float(info['x_position'])
+    return info
+
+
 def check_batch(episodes: Sequence[Episode]) -> None:
     """Reject an empty batch or one with non-finite rewards, naming the episode."""
     if len(episodes) == 0:

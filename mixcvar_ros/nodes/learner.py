@@ -1,42 +1,58 @@
-"""The learner node: trains (pi_adj, w) by CVaR-PG and writes the run directory.
+"""The learner node: collects N single-version episodes, applies CVaR-PG, publishes weights.
 
-Until the node graph collects episodes over topics, the learner steps its environments
-in-process through the ROS-free trainer (core.trainer.LocalTrainer); the node adds ROS
-parameters (declared with descriptors, validated, some changeable live), logging and a clean
-stop on Ctrl-C / SIGTERM.
+One update of Algorithm 1, over the graph: publish `collect` (N episodes of version v) ->
+take the `episodes` of version v as they come (older ones are counted as wasted: they go to the
+store and to IQL, never into a CVaR-PG batch) -> update (pi_adj, w) -> publish
+`weights/policy` version v + 1 -> every C updates ask iql (`iql_request`) and wait for the new
+`weights/pi_neutral` -> next collect. It writes metrics.csv, checkpoints and plots.
+
+`nodes` lists the nodes this process also hosts on its executor (default: all of them); with
+`nodes:=[]` they run as their own processes (`ros2 run mixcvar_ros sim_bridge`, ...) in the same
+namespace and find each other over DDS.
 """
 
 from __future__ import annotations
 
-import signal
 import sys
 
-import rclpy
-from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
-from rclpy.executors import SingleThreadedExecutor
+from rcl_interfaces.msg import ParameterDescriptor, ParameterType
 from rclpy.node import Node
-from rclpy.signals import SignalHandlerOptions
-from rclpy.utilities import remove_ros_args
+from rclpy.parameter import Parameter
 
-from mixcvar_ros.core.errors import CoreInputError
+from mixcvar_ros.core.errors import CheckpointError
 from mixcvar_ros.core.experiment import LIVE_PARAMETERS
-from mixcvar_ros.core.trainer import LocalTrainer
-from mixcvar_ros.nodes.params import FIELDS, declare_experiment, validate_parameters
+from mixcvar_ros.core.trainer import TrainingRun
+from mixcvar_ros.nodes.common import RecordIO
+from mixcvar_ros.nodes.iql import record_to_episode
+from mixcvar_ros.nodes.params import FIELDS, declare_experiment, field_default, \
+    validate_parameters
+from mixcvar_ros.nodes.policy import env_spaces
+from msg_schemas.records import CollectRequest, EpisodeRecord, IQLRequest
 
-USAGE = """usage: ros2 run mixcvar_ros learner [--ros-args -p NAME:=VALUE ... | --params-file FILE]
+HOSTABLE = ('sim_bridge', 'policy', 'rollout', 'iql')
 
-Trains a risk-averse policy with CVaR policy gradient (algorithm mix | cvar_pg | reinforce) on
-one of the paper's domains, and writes metrics.csv, checkpoints/*.safetensors and plots/ to the
-run directory. -p experiment:=<domain> picks the domain whose params YAML gives the defaults.
 
-parameters:
-"""
+def node_class(name: str) -> type:
+    """Return the Node class of a hostable node name."""
+    if name == 'sim_bridge':
+        from sim_bridge.node import SimBridgeNode
+        return SimBridgeNode
+    if name == 'policy':
+        from mixcvar_ros.nodes.policy import PolicyNode
+        return PolicyNode
+    if name == 'rollout':
+        from mixcvar_ros.nodes.rollout import RolloutNode
+        return RolloutNode
+    from mixcvar_ros.nodes.iql import IQLNode
+    return IQLNode
 
 
 def usage() -> str:
-    """Return the --help text: every parameter with its description."""
-    from mixcvar_ros.nodes.params import field_default
-    lines = [USAGE]
+    """Return the --help text: what the learner does and every parameter."""
+    lines = ['usage: ros2 run mixcvar_ros learner [--ros-args -p NAME:=VALUE ... '
+             '| --params-file FILE]', '', __doc__.strip(), '', 'parameters:',
+             f'  nodes (default {list(HOSTABLE)!r}) [read-only]',
+             '      nodes hosted in this process; [] = each node runs as its own process']
     for name, f in FIELDS.items():
         flag = '' if name in LIVE_PARAMETERS else ' [read-only]'
         lines.append(f'  {name} (default {field_default(name)!r}){flag}\n'
@@ -45,18 +61,62 @@ def usage() -> str:
 
 
 class LearnerNode(Node):
-    """Holds the run's parameters and drives one policy update per `train_step()`."""
+    """Drives the run: collect requests, CVaR-PG updates, weights, metrics."""
 
-    def __init__(self):
-        super().__init__('learner')
+    def __init__(self, **kwargs):
+        super().__init__('learner', **kwargs)
         self.config = declare_experiment(self)
+        hosted = self.declare_parameter('nodes', list(HOSTABLE), ParameterDescriptor(
+            type=ParameterType.PARAMETER_STRING_ARRAY, read_only=True,
+            description='nodes hosted in this process (sim_bridge, policy, rollout, iql); '
+                        '[] = each runs as its own process')).value
+        self.hosted = list(hosted or [])
+        unknown = sorted(set(self.hosted) - set(HOSTABLE))
+        if unknown:
+            raise ValueError(f'nodes: unknown {unknown}; choose from {list(HOSTABLE)}')
+        obs_space, act_space = env_spaces(self.config.env_id, self.config.env_kwargs())
+        self.run = TrainingRun(self.config, obs_space, act_space, log=self.get_logger().info)
         self._pending: dict[str, object] = {}
         self.add_on_set_parameters_callback(self._on_set_parameters)
-        self.trainer = LocalTrainer(self.config, log=self.get_logger().info)
+        self.batch = []
+        self.received = 0             # every episode seen on the topic (what iql has seen)
+        self.request_id = 0
+        self.awaiting_neutral: int | None = None
+        self.io = RecordIO(self)
+        for name in ('weights/policy', 'collect', 'iql_request'):
+            self.io.publisher(name)
+        self.io.subscribe('episodes', self.on_episode)
+        self.io.subscribe('weights/pi_neutral', self.on_neutral)
+        cfg = self.config
         self.get_logger().info(
-            f'{self.config.experiment}: {self.config.algorithm} on {self.config.env_id}, '
-            f'N={self.config.batch_size}, alpha={self.config.alpha}, '
-            f'{self.config.max_updates} updates -> {self.trainer.run_dir}')
+            f'{cfg.experiment}: {cfg.algorithm} on {cfg.env_id}, N={cfg.batch_size}, '
+            f'B={cfg.slots}, alpha={cfg.alpha}, {cfg.max_updates} updates -> '
+            f'{self.run.run_dir}')
+
+    @property
+    def run_dir(self):
+        """Return the run directory."""
+        return self.run.run_dir
+
+    @property
+    def finished(self) -> bool:
+        """Return True once the budget of updates is spent."""
+        return self.run.done
+
+    def start(self) -> None:
+        """Publish the initial weights and the first collect request (or wait for pi_neutral)."""
+        self.io.publish('weights/policy', self.run.policy_blob())
+        if self.run.uses_iql:
+            self.awaiting_neutral = 0
+        else:
+            self.request()
+
+    def request(self) -> None:
+        """Ask for N episodes of the current policy version."""
+        self.request_id += 1
+        self.io.publish('collect', CollectRequest(
+            request_id=self.request_id, version=self.run.updates,
+            neutral_version=self.run.neutral_version, episodes=self.config.batch_size))
 
     def _on_set_parameters(self, parameters):
         result = validate_parameters(parameters)
@@ -66,60 +126,97 @@ class LearnerNode(Node):
                     self._pending[param.name] = param.value
         return result
 
-    @property
-    def finished(self) -> bool:
-        """Return True once the budget of updates is spent."""
-        return self.trainer.done
+    def on_neutral(self, blob: bytes) -> None:
+        """Install IQL's pi_neutral; collect again once the awaited version is in."""
+        if not self.run.uses_iql:
+            self.io.dropped.drop('weights/pi_neutral', 'pi_neutral is not trained by IQL here')
+            return
+        try:
+            version = self.run.load_neutral(blob)
+        except CheckpointError as exc:
+            self.io.dropped.drop('weights/pi_neutral', str(exc))
+            return
+        if self.awaiting_neutral is not None and version >= self.awaiting_neutral:
+            self.awaiting_neutral = None
+            self.run.iql_updates = version
+            if not self.finished:
+                self.request()
 
-    def train_step(self) -> None:
-        """Apply parameter changes made since the last update, then run one update."""
+    def on_episode(self, record: EpisodeRecord) -> None:
+        """Keep episodes of the current version; update once N are in."""
+        self.received += 1
+        current = record.version == self.run.updates and (
+            not self.run.uses_iql or record.neutral_version == self.run.neutral_version)
+        if not current or self.finished or len(self.batch) >= self.config.batch_size:
+            self.run.wasted += 1
+            return
+        self.batch.append(record_to_episode(record))
+        if len(self.batch) == self.config.batch_size:
+            self.update()
+
+    def update(self) -> None:
+        """Apply live parameter changes, one CVaR-PG update, and publish the new weights."""
         for name, value in self._pending.items():
-            self.trainer.apply_live(name, value)
+            self.run.apply_live(name, list(value) if isinstance(value, (list, tuple)) else value)
             self.get_logger().info(f'parameter {name} := {value} applies from update '
-                                   f'{self.trainer.updates + 1}')
+                                   f'{self.run.updates + 1}')
         self._pending.clear()
-        row = self.trainer.step()
-        self.get_logger().info(self.trainer.progress_line(row))
+        batch, self.batch = self.batch, []
+        row = self.run.update(batch)
+        self.get_logger().info(self.run.progress_line(row))
+        self.io.publish('weights/policy', self.run.policy_blob())
+        if self.finished:
+            return
+        if self.run.iql_due:
+            self.awaiting_neutral = self.run.neutral_version + 1
+            self.io.publish('iql_request', IQLRequest(
+                update=self.run.updates, episodes=self.received,
+                neutral_version=self.awaiting_neutral))
+        else:
+            self.request()
+
+
+def host(names: list[str], run_dir: str, **kwargs) -> list[Node]:
+    """Create the hosted nodes, all writing to the learner's run directory."""
+    overrides = [Parameter('run_dir', value=str(run_dir))]
+    return [node_class(name)(parameter_overrides=overrides, **kwargs) for name in names]
 
 
 def main(args: list[str] | None = None) -> int:
-    """Run the learner until max_updates or Ctrl-C / SIGTERM; exit 0 after a clean stop."""
-    argv = sys.argv if args is None else args
-    if any(a in ('-h', '--help') for a in remove_ros_args(argv)[1:]):
+    """Run the learner (and the nodes it hosts) until max_updates or SIGINT / SIGTERM."""
+    import rclpy
+    from rclpy.signals import SignalHandlerOptions
+
+    from mixcvar_ros.nodes.launch import SETUP_ERRORS, StopFlag, spin, wants_help
+
+    argv = list(sys.argv if args is None else args)
+    if wants_help(argv):
         sys.stdout.write(usage())
         return 0
-    stop = {'requested': False}
-
-    def request_stop(signum, frame):
-        stop['requested'] = True
-
     rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
-    previous = {s: signal.signal(s, request_stop) for s in (signal.SIGINT, signal.SIGTERM)}
-    node = None
+    learner, hosted = None, []
     try:
-        try:
-            node = LearnerNode()
-        except (CoreInputError, InvalidParameterValueException,
-                InvalidParameterTypeException) as exc:
-            sys.stderr.write(f'learner: invalid parameter: {exc}\n')
-            return 2
-        executor = SingleThreadedExecutor()
-        executor.add_node(node)
-        while not (stop['requested'] or node.finished):
-            executor.spin_once(timeout_sec=0.0)   # serve parameter requests between updates
-            node.train_step()
-        run_dir = node.trainer.finish()
-        reason = 'stopped by signal' if stop['requested'] else 'budget reached'
-        node.get_logger().info(f'{reason} after {node.trainer.updates} updates')
+        with StopFlag() as stop:
+            try:
+                learner = LearnerNode()
+                hosted = host(learner.hosted, learner.run_dir)
+            except SETUP_ERRORS as exc:
+                sys.stderr.write(f'learner: invalid parameter: {exc}\n')
+                return 2
+            learner.start()
+            spin([learner, *hosted], stop, until=lambda: learner.finished)
+            reason = 'stopped by signal' if stop.requested else 'budget reached'
+        run_dir = learner.run.finish()
+        learner.get_logger().info(f'{reason} after {learner.run.updates} updates')
         sys.stdout.write(f'run directory: {run_dir.resolve()}\n')
         return 0
     finally:
-        if node is not None:
+        for node in reversed(hosted):
             node.destroy_node()
+        if learner is not None:
+            learner.destroy_node()
         if rclpy.ok():
             rclpy.shutdown()
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
 
 
 if __name__ == '__main__':

@@ -9,23 +9,15 @@ import time
 from pathlib import Path
 
 import pytest
-import rclpy
 from rclpy.parameter import Parameter
-
-from mixcvar_ros.nodes.learner import LearnerNode
 
 REPO = Path(__file__).resolve().parents[3]
 
 
 @pytest.fixture
-def learner(tmp_path):
-    """Return a LearnerNode on the maze with a small budget, in its own rclpy context."""
-    rclpy.init(args=['learner', '--ros-args', '-p', 'max_updates:=3',
-                     '-p', f'run_dir:={tmp_path / "run"}'])
-    node = LearnerNode()
-    yield node
-    node.destroy_node()
-    rclpy.shutdown()
+def maze(graph, tmp_path):
+    """Return the maze graph (learner hosting every node) with a small budget."""
+    return graph('-p', 'max_updates:=3', '-p', f'run_dir:={tmp_path / "run"}')
 
 
 def rows(run_dir):
@@ -34,14 +26,17 @@ def rows(run_dir):
         return list(csv.DictReader(fh))
 
 
-def test_yaml_gives_defaults_and_overrides_win(learner):
+def test_yaml_gives_defaults_and_overrides_win(maze):
+    learner = maze.learner
     assert learner.config.experiment == 'maze'
     assert learner.get_parameter('batch_size').value == 50      # config/maze.yaml
     assert learner.get_parameter('optimizer').value == 'sgd'
     assert learner.get_parameter('max_updates').value == 3      # -p override
+    assert maze.node('sim_bridge').config.batch_size == 50      # shared '/**' values
 
 
-def test_out_of_range_wrong_type_and_read_only_sets_are_refused(learner):
+def test_out_of_range_wrong_type_and_read_only_sets_are_refused(maze):
+    learner = maze.learner
     bad_range = learner.set_parameters([Parameter('alpha', value=1.5)])[0]
     assert not bad_range.successful and 'alpha' in bad_range.reason
     wrong_type = learner.set_parameters([Parameter('batch_size', value='many')])[0]
@@ -53,15 +48,12 @@ def test_out_of_range_wrong_type_and_read_only_sets_are_refused(learner):
     assert learner.get_parameter('alpha').value == pytest.approx(0.1)
 
 
-def test_live_learning_rate_change_applies_at_the_next_update(learner):
-    learner.train_step()
+def test_live_learning_rate_change_applies_at_the_next_update(maze):
+    learner = maze.learner
+    maze.spin_until(lambda: learner.run.updates >= 1)
     assert learner.set_parameters([Parameter('lr', value=0.05)])[0].successful
-    assert learner.trainer.learner.optimizer.param_groups[0]['lr'] == pytest.approx(0.01)
-    learner.train_step()
-    assert learner.trainer.learner.optimizer.param_groups[0]['lr'] == pytest.approx(0.05)
-    learner.train_step()
-    assert learner.finished
-    run_dir = learner.trainer.finish()
+    assert learner.run.learner.optimizer.param_groups[0]['lr'] == pytest.approx(0.01)
+    run_dir = maze.run()
     table = rows(run_dir)
     assert [float(r['lr']) for r in table] == [0.01, 0.05, 0.05]
     assert [int(r['episodes']) for r in table] == [50, 100, 150]

@@ -1,0 +1,115 @@
+"""Assembling episodes from the graph's step streams (state, action, reward), paired by seq.
+
+The three topics arrive independently (in order per topic, not across topics), so steps are
+buffered by sequence number until all three parts of a step are there. Each slot's trace
+becomes an Episode when its reward says terminated or truncated.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from mixcvar_ros.core.episodes import Episode, summarize_info
+
+# How the numeric info columns of the reward stream map back onto env info values.
+LANDING_SIDES = {-1.0: 'left', 1.0: 'right'}
+
+
+def info_from_row(names: Sequence[str], row: np.ndarray) -> dict[str, Any]:
+    """Return the env info a numeric info row stands for (NaN = not reported)."""
+    info: dict[str, Any] = {}
+    for name, value in zip(names, row):
+        if np.isnan(value):
+            continue
+        if name == 'landing_side':
+            info[name] = LANDING_SIDES.get(float(value))
+        elif name in ('in_noisy_region', 'risk_averse'):
+            info[name] = bool(value)
+        else:
+            info[name] = float(value)
+    return info
+
+
+def info_to_row(names: Sequence[str], info: dict[str, Any]) -> np.ndarray:
+    """Return the numeric info row of an env info dict (NaN where a field is absent)."""
+    row = np.full(len(names), np.nan)
+    for j, name in enumerate(names):
+        value = info.get(name)
+        if name == 'landing_side':
+            row[j] = {'left': -1.0, 'right': 1.0}.get(value, 0.0) if name in info else np.nan
+        elif value is not None:
+            row[j] = float(value)
+    return row
+
+
+class AssembledEpisode(NamedTuple):
+    """A completed episode and where it came from."""
+
+    slot: int
+    episode: int
+    neutral_version: int
+    data: Episode
+
+
+@dataclass
+class _Trace:
+    episode: int
+    observations: list = field(default_factory=list)
+    actions: list = field(default_factory=list)
+    rewards: list = field(default_factory=list)
+    noisy_steps: int = 0
+
+
+class EpisodeAssembler:
+    """Pairs StateBatch / ActionBatch / RewardBatch records by seq into per-slot episodes."""
+
+    def __init__(self, info_names: Sequence[str], max_pending: int = 1000):
+        self.info_names = tuple(info_names)
+        self.max_pending = max_pending
+        self._parts: dict[int, dict[str, Any]] = {}
+        self._traces: dict[int, _Trace] = {}
+        self.steps = 0
+        self.discarded_steps = 0   # incomplete steps pushed out by max_pending
+
+    def add(self, kind: str, record: Any) -> list[AssembledEpisode]:
+        """Add a 'state', 'action' or 'reward' record; return the episodes it completed."""
+        parts = self._parts.setdefault(int(record.seq), {})
+        parts[kind] = record
+        if len(self._parts) > self.max_pending:
+            oldest = min(self._parts)
+            del self._parts[oldest]
+            self.discarded_steps += 1
+        if len(parts) < 3:
+            return []
+        del self._parts[int(record.seq)]
+        return self._step(parts['state'], parts['action'], parts['reward'])
+
+    def _step(self, state: Any, action: Any, reward: Any) -> list[AssembledEpisode]:
+        done = []
+        for i in np.flatnonzero(reward.stepped):
+            i = int(i)
+            episode = int(state.episode[i])
+            trace = self._traces.get(i)
+            if trace is None or trace.episode != episode:
+                trace = self._traces[i] = _Trace(episode)
+            info = info_from_row(self.info_names, reward.info[i])
+            trace.observations.append(state.obs[i])
+            trace.actions.append(action.actions[i])
+            trace.rewards.append(float(reward.reward[i]))
+            trace.noisy_steps += int(bool(info.get('in_noisy_region', False)))
+            self.steps += 1
+            if reward.terminated[i] or reward.truncated[i]:
+                del self._traces[i]
+                done.append(AssembledEpisode(i, episode, int(action.neutral_version), Episode(
+                    observations=np.asarray(trace.observations),
+                    actions=np.asarray(trace.actions),
+                    rewards=np.asarray(trace.rewards, dtype=np.float64),
+                    final_observation=np.asarray(reward.next_obs[i]),
+                    terminated=bool(reward.terminated[i]),
+                    policy_version=int(action.version[i]),
+                    info=summarize_info(info, trace.noisy_steps))))
+        return done

@@ -1,0 +1,155 @@
+"""The policy node: one forward pass of the mixture policy per `state`, for all B slots.
+
+It holds the current pi_adj/w weights (`weights/policy`, from the learner) and pi_neutral
+(`weights/pi_neutral`, from iql), swaps new ones in between steps, and tags every action with
+the version that produced it. A state whose episodes need a version it does not hold yet waits
+until those weights arrive. With `-p checkpoint:=<policy.safetensors>` it runs alone as a
+deployable controller.
+"""
+
+from __future__ import annotations
+
+import sys
+
+import gymnasium
+import numpy as np
+import torch
+from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.node import Node
+
+from mixcvar_ros.core.checkpoint import load_checkpoint, load_into
+from mixcvar_ros.core.errors import CheckpointError
+from mixcvar_ros.core.trainer import build_policy
+from mixcvar_ros.nodes.common import RecordIO
+from mixcvar_ros.nodes.params import declare_experiment
+from msg_schemas.records import ActionBatch, StateBatch
+
+SHARED = ('env', 'noise_mode', 'seed', 'algorithm', 'hidden_sizes', 'init_log_std',
+          'neutral_source', 'neutral_temperature', 'neutral_checkpoint', 'gamma')
+
+
+def env_spaces(env_id: str, env_kwargs: dict) -> tuple[gymnasium.Space, gymnasium.Space]:
+    """Return the observation and action spaces of an env id (a probe env, closed at once)."""
+    import sim_bridge.envs
+    env = sim_bridge.envs.make(env_id, **env_kwargs)
+    try:
+        return env.observation_space, env.action_space
+    finally:
+        env.close()
+
+
+class PolicyNode(Node):
+    """Serves actions for `state` with the current mixture weights."""
+
+    def __init__(self, **kwargs):
+        super().__init__('policy', **kwargs)
+        self.config = declare_experiment(self, SHARED)
+        self.checkpoint = self.declare_parameter('checkpoint', '', ParameterDescriptor(
+            description='policy.safetensors to deploy without a learner (empty: learn)',
+            read_only=True)).value
+        cfg = self.config
+        torch.manual_seed(cfg.seed)
+        obs_space, self.action_space = env_spaces(cfg.env_id, cfg.env_kwargs())
+        self.policy, _ = build_policy(cfg, obs_space, self.action_space)
+        self.mix = cfg.algorithm == 'mix'
+        self.version = -1             # -1: no weights from the learner yet
+        self.neutral_version = -1
+        if self.mix and cfg.neutral_source == 'maze_precomputed':
+            from sim_bridge.envs import risk_neutral_policy
+            self.policy.set_neutral(risk_neutral_policy(cfg.neutral_temperature, cfg.gamma))
+        elif self.mix and cfg.neutral_source == 'checkpoint':
+            load_checkpoint(cfg.neutral_checkpoint, self.policy.neutral, 'pi_neutral')
+        self.deployed = bool(self.checkpoint)
+        if self.deployed:
+            info = load_checkpoint(self.checkpoint, self.policy, 'policy')
+            self.version = info.version
+            self.get_logger().info(f'deploying {self.checkpoint} (version {info.version})')
+        self.generator = torch.Generator().manual_seed(cfg.seed + 1)
+        self.pending: StateBatch | None = None
+        self.actions_sent = 0
+        self.io = RecordIO(self)
+        self.io.publisher('action')
+        self.io.subscribe('state', self.on_state)
+        if not self.deployed:
+            self.io.subscribe('weights/policy', self.on_policy_weights)
+            self.io.subscribe('weights/pi_neutral', self.on_neutral_weights)
+
+    def on_policy_weights(self, blob: bytes) -> None:
+        """Swap in the learner's weights (checked before anything changes)."""
+        component = 'pi_adj_w' if self.mix else 'policy'
+        skip = ('neutral.', 'neutral_probs') if self.mix else ()
+        try:
+            info = load_into(self.policy, blob, component, skip=skip)
+        except CheckpointError as exc:
+            self.io.dropped.drop('weights/policy', str(exc))
+            return
+        self.version = info.version
+        self.serve_pending()
+
+    def on_neutral_weights(self, blob: bytes) -> None:
+        """Swap in IQL's pi_neutral."""
+        if not self.mix or not isinstance(getattr(self.policy, 'neutral', None),
+                                          torch.nn.Module):
+            self.io.dropped.drop('weights/pi_neutral', 'this policy has no network pi_neutral')
+            return
+        try:
+            info = load_into(self.policy.neutral, blob, 'pi_neutral')
+        except CheckpointError as exc:
+            self.io.dropped.drop('weights/pi_neutral', str(exc))
+            return
+        self.neutral_version = info.version
+        self.serve_pending()
+
+    def ready_for(self, state: StateBatch) -> bool:
+        """Return True if the weights held are the ones the state's episodes require."""
+        if self.deployed:
+            return True
+        needed = state.version[state.active]
+        if needed.size and needed.max() >= 0 and np.any(needed != self.version):
+            return False
+        return state.neutral_version < 0 or state.neutral_version == self.neutral_version
+
+    def on_state(self, state: StateBatch) -> None:
+        """Act on a state now, or hold it until the weights it requires arrive."""
+        if state.obs.shape[1:] != (int(np.prod(self.policy_obs_shape())),):
+            self.io.dropped.drop('state', f'obs width {state.obs.shape[1]} does not fit the '
+                                          f'policy ({self.policy_obs_shape()})')
+            return
+        if self.ready_for(state):
+            self.pending = None
+            self.act(state)
+        else:
+            self.pending = state
+
+    def serve_pending(self) -> None:
+        """Act on a held state once its weights are in."""
+        if self.pending is not None and self.ready_for(self.pending):
+            state, self.pending = self.pending, None
+            self.act(state)
+
+    def policy_obs_shape(self) -> tuple[int, ...]:
+        """Return the observation shape the policy takes (1 for tabular state indices)."""
+        return (1,) if self.policy.tabular else (self.policy.arch['obs_dim'],)
+
+    def act(self, state: StateBatch) -> None:
+        """Sample actions for every slot in one forward pass and publish them."""
+        obs = state.obs[:, 0] if self.policy.tabular else state.obs.astype(np.float32)
+        with torch.no_grad():
+            sampled = self.policy.sample(self.policy.obs_tensor(obs), self.generator)
+        actions = sampled.numpy().astype(np.float64).reshape(len(state.obs), -1)
+        actions[~state.active] = 0.0
+        version = np.where(state.active, self.version, -1).astype(np.int64)
+        self.io.publish('action', ActionBatch(seq=state.seq, version=version,
+                                              neutral_version=self.neutral_version,
+                                              actions=actions))
+        self.actions_sent += 1
+
+
+def main(args: list[str] | None = None) -> int:
+    """Run the policy node alone."""
+    from mixcvar_ros.nodes.launch import run_single
+    return run_single(PolicyNode, args, 'policy', __doc__)
+
+
+if __name__ == '__main__':
+    sys.exit(main())

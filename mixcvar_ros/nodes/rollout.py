@@ -1,0 +1,108 @@
+"""The rollout node: records the step streams to the MCAP store and assembles episodes.
+
+It subscribes `state`, `action` and `reward` as serialized messages, appends each one to the
+run's rosbag2-compatible MCAP store (run_dir/bag) exactly as received, pairs them by seq into
+per-slot episodes, and publishes every completed episode on `episodes` for the learner and iql.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+from rcl_interfaces.msg import IntegerRange, ParameterDescriptor
+from rclpy.node import Node
+
+from mixcvar_ros.core.assembler import EpisodeAssembler
+from mixcvar_ros.nodes.common import CODECS, RecordIO
+from mixcvar_ros.nodes.params import declare_experiment
+from mixcvar_ros.store.writer import BagWriter
+from msg_schemas.records import INFO_FIELDS, EpisodeRecord
+from msg_schemas.qos import offered_qos_yaml, qos_for
+
+RECORDED = ('state', 'action', 'reward', 'collect')
+COMPRESSIONS = ('zstd', 'lz4', 'none')
+
+
+def type_name(msg_type: type) -> str:
+    """Return 'pkg/msg/Type' of an rclpy message class."""
+    module = msg_type.__module__.split('.')[0]
+    return f'{module}/msg/{msg_type.__name__}'
+
+
+def fresh_bag_dir(run_dir: Path) -> Path:
+    """Return run_dir/bag, or bag_1, bag_2, ... if earlier bags are there (never overwritten)."""
+    candidate, n = run_dir / 'bag', 0
+    while candidate.exists():
+        n += 1
+        candidate = run_dir / f'bag_{n}'
+    return candidate
+
+
+class RolloutNode(Node):
+    """Appends the step streams to the store and publishes completed episodes."""
+
+    def __init__(self, **kwargs):
+        super().__init__('rollout', **kwargs)
+        self.config = declare_experiment(self, ('run_dir',))
+        compression = self.declare_parameter('store_compression', 'zstd', ParameterDescriptor(
+            description='MCAP chunk compression: zstd | lz4 | none', read_only=True)).value
+        split_mb = self.declare_parameter('store_split_mb', 256, ParameterDescriptor(
+            description='start a new .mcap file after this many MiB', read_only=True,
+            integer_range=[IntegerRange(from_value=1, to_value=1 << 20, step=1)])).value
+        max_mb = self.declare_parameter('store_max_mb', 0, ParameterDescriptor(
+            description='cap the store at this many MiB, dropping the oldest files; 0 = none',
+            read_only=True,
+            integer_range=[IntegerRange(from_value=0, to_value=1 << 30, step=1)])).value
+        if compression not in COMPRESSIONS:
+            raise ValueError(f'store_compression must be one of {COMPRESSIONS}, '
+                             f'got {compression!r}')
+        if not self.config.run_dir:
+            raise ValueError('run_dir must be set for the rollout node (the store goes to '
+                             'run_dir/bag)')
+        self.bag_dir = fresh_bag_dir(Path(self.config.run_dir))
+        self.writer = BagWriter(self.bag_dir, compression=compression,
+                                max_file_bytes=split_mb << 20, max_total_bytes=max_mb << 20)
+        self.io = RecordIO(self)
+        self.io.publisher('episodes')
+        self.assembler = EpisodeAssembler(INFO_FIELDS)
+        self.episodes_published = 0
+        self.get_logger().info(f'recording to {self.bag_dir}')
+        for name in RECORDED:
+            topic = self.resolve_topic_name(name)
+            self.writer.add_topic(topic, type_name(CODECS[name][0]),
+                                  offered_qos_yaml(qos_for(name)))
+            self.io.subscribe(name, self._recorder(name, topic), raw=True)
+
+    def _recorder(self, name: str, topic: str):
+        def on_message(record, data: bytes) -> None:
+            self.writer.write(topic, data, self.get_clock().now().nanoseconds)
+            if name == 'collect':
+                return
+            for done in self.assembler.add(name, record):
+                episode = done.data
+                self.io.publish('episodes', EpisodeRecord(
+                    slot=done.slot, episode=done.episode, version=episode.policy_version,
+                    neutral_version=done.neutral_version,
+                    observations=episode.observations.astype('float64'),
+                    actions=episode.actions.astype('float64').reshape(episode.length, -1),
+                    rewards=episode.rewards,
+                    final_observation=episode.final_observation.astype('float64'),
+                    terminated=episode.terminated, info=episode.info))
+                self.episodes_published += 1
+        return on_message
+
+    def destroy_node(self) -> None:
+        """Close the store (its last file and metadata.yaml), then the node."""
+        self.writer.close()
+        super().destroy_node()
+
+
+def main(args: list[str] | None = None) -> int:
+    """Run the rollout node alone."""
+    from mixcvar_ros.nodes.launch import run_single
+    return run_single(RolloutNode, args, 'rollout', __doc__)
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,496 @@
+"""Write a rosbag2 bag directory of split, chunked MCAP files from already-serialized CDR.
+
+A bag is what ``ros2 bag record -s mcap`` leaves: ``metadata.yaml`` (rosbag2 BagMetadata
+version 9) and ``<bagname>_0.mcap``, ``<bagname>_1.mcap``, ... Each MCAP has profile ``ros2``,
+one ``ros2msg`` schema per type with the full concatenated definition (see ``msgdefs``), one
+``cdr`` channel per topic whose metadata holds ``offered_qos_profiles`` (and
+``topic_type_hash``), and chunks compressed with zstd, lz4 or nothing.
+
+Crash safety: the MCAP writer emits whole records only, a chunk at a time; the file is opened
+unbuffered, so every chunk reaches the OS as soon as it is finished, and a ``kill -9`` leaves
+the open file readable up to its last complete chunk. Closed files are complete (summary and
+indexes written, fsynced) before ``metadata.yaml`` is rewritten to list them (temp file +
+``os.replace``). This module does not need rclpy.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Mapping, NamedTuple, Sequence
+
+import yaml
+from mcap.writer import CompressionType, Writer as McapWriter, __version__ as MCAP_VERSION
+
+from .errors import (
+    BagExistsError,
+    StoreClosedError,
+    StoreConfigError,
+    StoreError,
+    UnknownTopicError,
+)
+from .msgdefs import full_definition, normalize_type_name, type_description_hash
+
+METADATA_VERSION = 9
+METADATA_FILE = 'metadata.yaml'
+ROS_DISTRO = 'jazzy'
+LIBRARY = f'mixcvar_ros.store; mcap-python/{MCAP_VERSION}'
+COMPRESSIONS = {'zstd': CompressionType.ZSTD, 'lz4': CompressionType.LZ4,
+                'none': CompressionType.NONE}
+# RMW_DURATION_INFINITE as rosbag2 writes it (what Fast DDS reports for "unspecified").
+INFINITE = {'sec': 9223372036, 'nsec': 854775807}
+
+
+def _duration(value: Any) -> dict[str, int]:
+    """Convert a QoS duration (mapping, nanoseconds, or None = infinite) to ``{sec, nsec}``."""
+    if value is None:
+        return dict(INFINITE)
+    if isinstance(value, Mapping):
+        return {'sec': int(value['sec']), 'nsec': int(value['nsec'])}
+    nanoseconds = int(value)
+    return {'sec': nanoseconds // 1_000_000_000, 'nsec': nanoseconds % 1_000_000_000}
+
+
+def qos_profile_dict(*, history: str = 'keep_last', depth: int = 10,
+                     reliability: str = 'reliable', durability: str = 'volatile',
+                     deadline: Any = None, lifespan: Any = None, liveliness: str = 'automatic',
+                     liveliness_lease_duration: Any = None,
+                     avoid_ros_namespace_conventions: bool = False) -> dict[str, Any]:
+    """One offered QoS profile in rosbag2's version-9 form (policy names, ``{sec, nsec}``)."""
+    return {
+        'history': history, 'depth': int(depth), 'reliability': reliability,
+        'durability': durability, 'deadline': _duration(deadline),
+        'lifespan': _duration(lifespan), 'liveliness': liveliness,
+        'liveliness_lease_duration': _duration(liveliness_lease_duration),
+        'avoid_ros_namespace_conventions': bool(avoid_ros_namespace_conventions),
+    }
+
+
+def qos_profiles_yaml(profiles: Sequence[Mapping[str, Any]]) -> str:
+    """Dump a list of profile dicts as an ``offered_qos_profiles`` YAML string."""
+    return yaml.safe_dump([dict(p) for p in profiles], sort_keys=False,
+                          default_flow_style=False).strip()
+
+
+def qos_profile_yaml(**policies: Any) -> str:
+    """``offered_qos_profiles`` YAML for one publisher; keywords as in ``qos_profile_dict``."""
+    return qos_profiles_yaml([qos_profile_dict(**policies)])
+
+
+def qos_yaml_from_profile(profile: Any) -> str:
+    """``offered_qos_profiles`` YAML of an ``rclpy.qos.QoSProfile`` (duck-typed, no import).
+
+    Written as the DDS layer reports an offer (what rosbag2 records): zero ("unspecified")
+    durations as infinite, ``system_default`` policies as Fast DDS's defaults.
+    """
+    def nanoseconds(duration: Any) -> Any:
+        value = int(getattr(duration, 'nanoseconds', 0))
+        return None if value == 0 else value
+
+    def policy(value: Any, default: str) -> str:
+        name = str(value.name).lower()
+        return default if name == 'system_default' else name
+
+    return qos_profile_yaml(
+        history=policy(profile.history, 'keep_last'), depth=profile.depth,
+        reliability=policy(profile.reliability, 'reliable'),
+        durability=policy(profile.durability, 'volatile'),
+        deadline=nanoseconds(profile.deadline), lifespan=nanoseconds(profile.lifespan),
+        liveliness=policy(profile.liveliness, 'automatic'),
+        liveliness_lease_duration=nanoseconds(profile.liveliness_lease_duration),
+        avoid_ros_namespace_conventions=profile.avoid_ros_namespace_conventions)
+
+
+def _parse_qos_yaml(topic: str, text: str) -> list[dict[str, Any]]:
+    if not text.strip():
+        return []
+    try:
+        loaded = yaml.safe_load(text)
+    except yaml.YAMLError as err:
+        raise StoreConfigError(f'offered_qos_yaml of {topic!r} is not YAML: {err}') from None
+    if not isinstance(loaded, list) or not all(isinstance(p, dict) for p in loaded):
+        raise StoreConfigError(
+            f'offered_qos_yaml of {topic!r} must be a YAML list of QoS mappings, got {text!r}')
+    return loaded
+
+
+@dataclass(frozen=True)
+class TopicInfo:
+    """One recorded topic: what metadata.yaml and the MCAP channel say about it."""
+
+    name: str
+    type_name: str
+    offered_qos_yaml: str
+    offered_qos_profiles: tuple[dict[str, Any], ...]
+    type_description_hash: str
+    definition: str
+    serialization_format: str = 'cdr'
+
+
+@dataclass
+class BagFileInfo:
+    """One closed file of the bag, as listed in metadata.yaml's ``files``."""
+
+    path: str
+    starting_time_ns: int
+    duration_ns: int
+    message_count: int
+    size_bytes: int
+    topic_counts: dict[str, int] = field(default_factory=dict)
+
+
+class DroppedFile(NamedTuple):
+    """A closed file the disk cap deleted (oldest first)."""
+
+    path: str
+    message_count: int
+    size_bytes: int
+    total_bytes_after: int
+
+
+class _ChunkFlushingFile:
+    """Unbuffered file for the MCAP writer: each record group it writes reaches the OS at once.
+
+    The MCAP writer buffers a chunk in memory and writes it (and its message index) when it is
+    full, so unbuffered writes cost a few syscalls per chunk, not per message. ``tell`` is kept
+    here rather than asked of the OS.
+    """
+
+    def __init__(self, path: Path) -> None:
+        self._file = io.FileIO(str(path), 'xb')
+        self.position = 0
+
+    def write(self, data: bytes) -> int:
+        view = memoryview(data)
+        while view:
+            written = self._file.write(view)
+            if written is None:  # pragma: no cover - only for non-blocking files
+                continue
+            view = view[written:]
+        self.position += len(data)
+        return len(data)
+
+    def tell(self) -> int:
+        return self.position
+
+    def flush(self) -> None:
+        """Nothing is buffered here; kept for the MCAP writer's interface."""
+
+    def fsync(self) -> None:
+        os.fsync(self._file.fileno())
+
+    def close(self) -> None:
+        self._file.close()
+
+
+class _OpenFile:
+    """The file being written: its MCAP writer, channel ids and running statistics."""
+
+    def __init__(self, path: Path, compression: CompressionType, chunk_size: int) -> None:
+        self.path = path
+        self.stream = _ChunkFlushingFile(path)
+        self.mcap = McapWriter(self.stream, chunk_size=chunk_size, compression=compression)
+        self.mcap.start(profile='ros2', library=LIBRARY)
+        self.schema_ids: dict[str, int] = {}
+        self.channel_ids: dict[str, int] = {}
+        self.topic_names: dict[int, str] = {}
+        self.counts: dict[int, int] = {}
+        self.add_message = self.mcap.add_message
+        self.message_count = 0
+        self.start_ns = 0
+        self.end_ns = 0
+
+    def add_topic(self, topic: TopicInfo) -> None:
+        schema_id = self.schema_ids.get(topic.type_name)
+        if schema_id is None:
+            schema_id = self.mcap.register_schema(
+                name=topic.type_name, encoding='ros2msg',
+                data=topic.definition.encode('utf-8'))
+            self.schema_ids[topic.type_name] = schema_id
+        channel_id = self.mcap.register_channel(
+            topic=topic.name, message_encoding=topic.serialization_format, schema_id=schema_id,
+            metadata={'offered_qos_profiles': topic.offered_qos_yaml,
+                      'topic_type_hash': topic.type_description_hash})
+        self.channel_ids[topic.name] = channel_id
+        self.topic_names[channel_id] = topic.name
+        self.counts[channel_id] = 0
+
+
+class BagWriter:
+    """Write a rosbag2-compatible bag directory of split MCAP files.
+
+    ``path`` is the bag directory (created; it must not already hold a bag). Files are split
+    when the current one reaches ``max_file_bytes`` bytes on disk (checked as chunks are
+    written, so a file can pass it by up to one chunk) or ``max_file_messages`` messages, or
+    when ``split()`` is called. ``max_total_bytes > 0`` caps the bag: each time a file closes,
+    the oldest closed files are deleted (never the newest) until the bag fits, each reported
+    in ``dropped_files`` and to ``on_drop``. ``on_file_closed`` is called with each file's
+    ``BagFileInfo`` once it is complete and listed in metadata.yaml. Not thread-safe.
+    """
+
+    def __init__(self, path: str | os.PathLike[str], *, compression: str = 'zstd',
+                 chunk_size: int = 1024 * 1024, max_file_bytes: int = 0,
+                 max_file_messages: int = 0, max_total_bytes: int = 0,
+                 on_drop: Callable[[DroppedFile], None] | None = None,
+                 on_file_closed: Callable[[BagFileInfo], None] | None = None,
+                 fsync: bool = True, custom_data: Mapping[str, str] | None = None,
+                 msg_prefixes: Sequence[Path] | None = None) -> None:
+        """Create the bag directory; the first file is opened at the first write."""
+        if compression not in COMPRESSIONS:
+            raise StoreConfigError(
+                f'compression must be one of {sorted(COMPRESSIONS)}, got {compression!r}')
+        for name, value in (('chunk_size', chunk_size), ('max_file_bytes', max_file_bytes),
+                            ('max_file_messages', max_file_messages),
+                            ('max_total_bytes', max_total_bytes)):
+            if not isinstance(value, int) or isinstance(value, bool) or value < 0:
+                raise StoreConfigError(f'{name} must be an int >= 0, got {value!r}')
+        if max_total_bytes and not (max_file_bytes or max_file_messages):
+            raise StoreConfigError(
+                'max_total_bytes needs max_file_bytes or max_file_messages: the cap drops '
+                'whole closed files, so the bag must be split into several')
+        self.path = Path(path)
+        if (self.path / METADATA_FILE).exists() or any(self.path.glob('*.mcap')):
+            raise BagExistsError(str(self.path), 'already holds a bag (metadata.yaml or .mcap '
+                                 'files); choose a new directory')
+        self.path.mkdir(parents=True, exist_ok=True)
+        self.compression = compression
+        self.chunk_size = chunk_size
+        self.max_file_bytes = max_file_bytes
+        self.max_file_messages = max_file_messages
+        self.max_total_bytes = max_total_bytes
+        self.on_drop = on_drop
+        self.on_file_closed = on_file_closed
+        self.fsync = fsync
+        self.custom_data = dict(custom_data) if custom_data else None
+        self.msg_prefixes = msg_prefixes
+        self.topics: dict[str, TopicInfo] = {}
+        self.files: list[BagFileInfo] = []
+        self.dropped_files: list[DroppedFile] = []
+        self._next_index = 0
+        self._open: _OpenFile | None = None
+        self._closed = False
+
+    # -- topics and messages ---------------------------------------------------------------
+
+    def add_topic(self, name: str, type_name: str, offered_qos_yaml: str = '') -> TopicInfo:
+        """Declare a topic before writing to it; re-adding it with the same type is a no-op."""
+        self._check_open()
+        type_name = normalize_type_name(type_name)
+        known = self.topics.get(name)
+        if known is not None:
+            if known.type_name != type_name:
+                raise StoreConfigError(
+                    f'topic {name!r} was added as {known.type_name}, not {type_name}')
+            return known
+        profiles = _parse_qos_yaml(name, offered_qos_yaml)
+        topic = TopicInfo(
+            name=name, type_name=type_name, offered_qos_yaml=offered_qos_yaml.strip(),
+            offered_qos_profiles=tuple(profiles),
+            type_description_hash=type_description_hash(type_name, self.msg_prefixes),
+            definition=full_definition(type_name, self.msg_prefixes))
+        self.topics[name] = topic
+        if self._open is not None:
+            self._open.add_topic(topic)
+        return topic
+
+    def write(self, topic: str, serialized_cdr: bytes, log_time_ns: int,
+              publish_time_ns: int | None = None) -> None:
+        """Append one serialized message (rclpy.serialization bytes) to the bag."""
+        current = self._open
+        if current is None:
+            self._check_open()
+            if topic not in self.topics:
+                raise UnknownTopicError(str(self.path), f'topic {topic!r} was not added with '
+                                        'add_topic()')
+            current = self._open_next()
+        channel_id = current.channel_ids.get(topic)
+        if channel_id is None:
+            raise UnknownTopicError(str(self.path), f'topic {topic!r} was not added with '
+                                    'add_topic()')
+        count = current.message_count
+        # sequence: the message's index in its file, as rosbag2 numbers them per file
+        current.add_message(channel_id, log_time_ns, serialized_cdr,
+                            log_time_ns if publish_time_ns is None else publish_time_ns,
+                            count & 0xFFFFFFFF)
+        current.counts[channel_id] += 1
+        if count == 0:
+            current.start_ns = current.end_ns = log_time_ns
+        elif log_time_ns > current.end_ns:
+            current.end_ns = log_time_ns
+        elif log_time_ns < current.start_ns:
+            current.start_ns = log_time_ns
+        current.message_count = count = count + 1
+        if ((self.max_file_messages and count >= self.max_file_messages)
+                or (self.max_file_bytes and current.stream.position >= self.max_file_bytes)):
+            self._close_current()
+
+    def flush(self) -> None:
+        """Write the chunk in progress now (a smaller chunk, but nothing buffered to lose)."""
+        if self._open is not None:
+            self._open.mcap.flush()
+
+    def split(self) -> None:
+        """Close the current file now; the next write starts a new one (e.g. per N episodes)."""
+        self._check_open()
+        if self._open is not None:
+            self._close_current()
+
+    def close(self) -> None:
+        """Finish the open file and write the final metadata.yaml; idempotent."""
+        if self._closed:
+            return
+        if self._open is None and not self.files and not self.dropped_files:
+            self._open_next()  # a bag always has a file, as rosbag2 writes one
+        if self._open is not None:
+            self._close_current()
+        else:
+            self._write_metadata()
+        self._closed = True
+
+    def __enter__(self) -> BagWriter:
+        """Use as a context manager; the bag is closed on exit."""
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        """Close the bag (also after an exception: what was written is kept)."""
+        self.close()
+
+    # -- state -----------------------------------------------------------------------------
+
+    @property
+    def current_file(self) -> Path | None:
+        """Path of the file being written, if one is open."""
+        return None if self._open is None else self._open.path
+
+    @property
+    def message_count(self) -> int:
+        """Messages in the listed (closed, not dropped) files and the open file."""
+        return (sum(f.message_count for f in self.files)
+                + (self._open.message_count if self._open is not None else 0))
+
+    @property
+    def total_bytes(self) -> int:
+        """Bytes on disk of the listed files and the open file."""
+        return (sum(f.size_bytes for f in self.files)
+                + (self._open.stream.position if self._open is not None else 0))
+
+    # -- internals -------------------------------------------------------------------------
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise StoreClosedError(str(self.path), 'the writer is closed')
+
+    def _open_next(self) -> _OpenFile:
+        name = f'{self.path.name}_{self._next_index}.mcap'
+        self._next_index += 1
+        try:
+            current = _OpenFile(self.path / name, COMPRESSIONS[self.compression],
+                                self.chunk_size)
+        except FileExistsError:
+            raise BagExistsError(str(self.path / name), 'exists already; another writer '
+                                 'uses this bag directory') from None
+        for topic in self.topics.values():
+            current.add_topic(topic)
+        self._open = current
+        return current
+
+    def _close_current(self) -> None:
+        current = self._open
+        assert current is not None
+        self._open = None
+        info = BagFileInfo(
+            path=current.path.name, starting_time_ns=current.start_ns,
+            duration_ns=current.end_ns - current.start_ns,
+            message_count=current.message_count, size_bytes=0,
+            topic_counts={current.topic_names[k]: v for k, v in current.counts.items()})
+        # rosbag2 stores the bag's metadata inside each file it closes (ros2 bag info on a
+        # bare .mcap reads it); ours describes this file alone, so its size does not grow
+        # with the number of files.
+        serialized = yaml.safe_dump(self._metadata([info]), sort_keys=False)
+        current.mcap.add_metadata('rosbag2', {'serialized_metadata': serialized})
+        current.mcap.finish()
+        if self.fsync:
+            current.stream.fsync()
+        current.stream.close()
+        info.size_bytes = current.stream.position
+        self.files.append(info)
+        self._write_metadata()
+        if self.on_file_closed is not None:
+            self.on_file_closed(info)
+        if self.max_total_bytes:
+            self._apply_cap()
+
+    def _apply_cap(self) -> None:
+        while len(self.files) > 1 and self.total_bytes > self.max_total_bytes:
+            oldest = self.files.pop(0)
+            # metadata first: a crash in between leaves an unlisted file, never a listed
+            # file that is missing (which rosbag2 and rosbags refuse).
+            self._write_metadata()
+            try:
+                (self.path / oldest.path).unlink()
+            except FileNotFoundError:
+                pass
+            dropped = DroppedFile(oldest.path, oldest.message_count, oldest.size_bytes,
+                                  self.total_bytes)
+            self.dropped_files.append(dropped)
+            if self.on_drop is not None:
+                self.on_drop(dropped)
+
+    def _metadata(self, files: list[BagFileInfo]) -> dict[str, Any]:
+        """Build the version-9 BagMetadata of the given files, laid out as rosbag2 does."""
+        start = min((f.starting_time_ns for f in files if f.message_count), default=0)
+        end = max((f.starting_time_ns + f.duration_ns for f in files if f.message_count),
+                  default=0)
+        topics = []
+        for topic in self.topics.values():
+            topics.append({
+                'topic_metadata': {
+                    'name': topic.name, 'type': topic.type_name,
+                    'serialization_format': topic.serialization_format,
+                    'offered_qos_profiles': [dict(p) for p in topic.offered_qos_profiles],
+                    'type_description_hash': topic.type_description_hash,
+                },
+                'message_count': sum(f.topic_counts.get(topic.name, 0) for f in files),
+            })
+        return {
+            'version': METADATA_VERSION,
+            'storage_identifier': 'mcap',
+            'duration': {'nanoseconds': end - start},
+            'starting_time': {'nanoseconds_since_epoch': start},
+            'message_count': sum(f.message_count for f in files),
+            'topics_with_message_count': topics,
+            # MCAP chunk compression is internal to the file: for rosbag2 the bag itself is
+            # uncompressed (no file or message compression).
+            'compression_format': '',
+            'compression_mode': '',
+            'relative_file_paths': [f.path for f in files],
+            'files': [{'path': f.path,
+                       'starting_time': {'nanoseconds_since_epoch': f.starting_time_ns},
+                       'duration': {'nanoseconds': f.duration_ns},
+                       'message_count': f.message_count} for f in files],
+            'custom_data': self.custom_data,
+            'ros_distro': ROS_DISTRO,
+        }
+
+    def _write_metadata(self) -> None:
+        text = yaml.safe_dump({'rosbag2_bagfile_information': self._metadata(self.files)},
+                              sort_keys=False, default_flow_style=False)
+        target = self.path / METADATA_FILE
+        temp = self.path / f'.{METADATA_FILE}.tmp'
+        try:
+            with open(temp, 'w', encoding='utf-8') as out:
+                out.write(text)
+                out.flush()
+                if self.fsync:
+                    os.fsync(out.fileno())
+            os.replace(temp, target)
+            if self.fsync:  # make the rename itself durable
+                directory = os.open(self.path, os.O_RDONLY)
+                try:
+                    os.fsync(directory)
+                finally:
+                    os.close(directory)
+        except OSError as err:
+            raise StoreError(str(target), f'cannot write metadata: {err}') from err
