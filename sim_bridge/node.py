@@ -19,7 +19,7 @@ import time
 
 import numpy as np
 from builtin_interfaces.msg import Time
-from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor
+from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor, SetParametersResult
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 from std_srvs.srv import SetBool, Trigger
@@ -54,6 +54,7 @@ class SimBridgeNode(Node):
             'require_recorder', not self.autostart, ParameterDescriptor(
                 description='hold the first state until a `reward` subscriber (the rollout '
                             'node) is there, so no step goes unrecorded', read_only=True)).value
+        self.add_on_set_parameters_callback(self._on_set_parameters)
         cfg = self.config
         self.env = VectorEnv(cfg.env_id, cfg.slots, cfg.seed, cfg.env_kwargs())
         self.obs_dim = int(np.prod(self.env.single_observation_space.shape) or 1)
@@ -72,6 +73,7 @@ class SimBridgeNode(Node):
         self.held_action: ActionBatch | None = None
         self.sent_at = 0.0
         self.steps = 0
+        self.timeouts = 0             # times the actions for a state were overdue
         self.io = RecordIO(self)
         for name in ('state', 'reward'):
             self.io.publisher(name)
@@ -86,6 +88,13 @@ class SimBridgeNode(Node):
             self.to_start = sys.maxsize
             self.start_slots()
             self.publish_state()
+
+    def _on_set_parameters(self, parameters):
+        """Apply a new action_timeout at once (its range is checked by the descriptor)."""
+        for param in parameters:
+            if param.name == 'action_timeout':
+                self.action_timeout = float(param.value)
+        return SetParametersResult(successful=True)
 
     # --- requests ---------------------------------------------------------------------------
 
@@ -205,6 +214,7 @@ class SimBridgeNode(Node):
                 f'running in this namespace?); re-sending the state')
             self.io.publish('state', self.last_state)
             self.sent_at = time.monotonic()
+            self.timeouts += 1
 
     # --- services ---------------------------------------------------------------------------
 

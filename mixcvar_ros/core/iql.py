@@ -173,23 +173,28 @@ class IQL:
 
     def train(self, sample: Callable[[int], TransitionBatch],
               num_transitions: int | None = None) -> IQLStats:
-        """Run one IQL update: draw num_transitions transitions in minibatches and step on each.
+        """Run one IQL update: draw num_transitions transitions, then step on minibatches.
 
         The appendix says each IQL update "samples 2e5 transitions from the buffer" (1e5 for
-        InvertedPendulum) and gives no step count. We read it as the transitions one update
-        draws, batch_size at a time: ceil(2e5 / 256) = 782 gradient steps per update with the
-        default batch of 256 (IQL's reference batch size). Reading it as 2e5 gradient steps
-        would cost hundreds of times a CVaR-PG update per IQL update, which the paper's
-        training budgets do not suggest.
+        InvertedPendulum) and gives no step count. We read it literally: one update draws that
+        many transitions uniformly from everything stored so far and makes one pass over them
+        in minibatches of batch_size, i.e. ceil(2e5 / 256) = 782 gradient steps with IQL's
+        reference batch of 256. Reading it as 2e5 gradient steps would cost hundreds of times
+        a CVaR-PG update per IQL update, which the paper's training budgets do not suggest.
 
-        sample(k) must return a TransitionBatch of k transitions drawn uniformly from the buffer.
+        sample(k) must return a TransitionBatch of k transitions drawn uniformly (with
+        replacement) from the buffer or store.
         """
         total = self.config.transitions_per_update if num_transitions is None else num_transitions
         if int(total) < 1:
             raise CoreInputError(f'num_transitions must be >= 1, got {total}')
-        steps = math.ceil(int(total) / self.config.batch_size)
+        data = sample(int(total))
+        size = self.config.batch_size
+        steps = math.ceil(int(total) / size)
         sums = {'q_loss': 0.0, 'v_loss': 0.0, 'actor_loss': 0.0, 'mean_advantage': 0.0}
-        for _ in range(steps):
-            for key, value in self.gradient_step(sample(self.config.batch_size)).items():
+        for step in range(steps):
+            rows = slice(step * size, (step + 1) * size)
+            minibatch = TransitionBatch(*[t[rows] for t in data])
+            for key, value in self.gradient_step(minibatch).items():
                 sums[key] += value
         return IQLStats(steps=steps, **{k: v / steps for k, v in sums.items()})

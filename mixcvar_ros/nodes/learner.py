@@ -65,7 +65,7 @@ class LearnerNode(Node):
 
     def __init__(self, **kwargs):
         super().__init__('learner', **kwargs)
-        self.config = declare_experiment(self)
+        self.config = declare_experiment(self, live=True)
         hosted = self.declare_parameter('nodes', list(HOSTABLE), ParameterDescriptor(
             type=ParameterType.PARAMETER_STRING_ARRAY, read_only=True,
             description='nodes hosted in this process (sim_bridge, policy, rollout, iql); '
@@ -201,7 +201,7 @@ def main(args: list[str] | None = None) -> int:
                 learner = LearnerNode()
                 hosted = host(learner.hosted, learner.run_dir)
             except SETUP_ERRORS as exc:
-                sys.stderr.write(f'learner: invalid parameter: {exc}\n')
+                sys.stderr.write(f'learner: cannot start: {exc}\n')
                 return 2
             learner.start()
             spin([learner, *hosted], stop, until=lambda: learner.finished)

@@ -24,14 +24,17 @@ def field_default(name: str) -> Any:
     return f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default
 
 
-def descriptor(name: str) -> ParameterDescriptor:
-    """Return the ParameterDescriptor of a field: description, choices, range, read-only."""
+def descriptor(name: str, live: bool = True) -> ParameterDescriptor:
+    """Return the ParameterDescriptor of a field: description, choices, range, read-only.
+
+    live=False makes it read-only whatever the field says: in a node that reads it once.
+    """
     meta = FIELDS[name].metadata
     text = meta['description']
     if 'choices' in meta:
         text += f' (one of: {", ".join(repr(c) for c in meta["choices"])})'
     desc = ParameterDescriptor(name=name, description=text,
-                               read_only=bool(meta.get('read_only', False)))
+                               read_only=bool(meta.get('read_only', False)) or not live)
     if 'min' in meta:
         if FIELDS[name].type == 'int':
             desc.integer_range = [IntegerRange(from_value=int(meta['min']),
@@ -42,11 +45,14 @@ def descriptor(name: str) -> ParameterDescriptor:
     return desc
 
 
-def declare_experiment(node: Node, names: Iterable[str] | None = None) -> ExperimentConfig:
+def declare_experiment(node: Node, names: Iterable[str] | None = None,
+                       live: bool = False) -> ExperimentConfig:
     """Declare the fields as parameters and return the validated config.
 
     `experiment` is declared first: its params YAML provides the defaults of the others, so
     `-p experiment:=<domain>` selects a domain while explicit `-p`/--params-file values win.
+    Only a node that applies changes while running (the learner) passes live=True; elsewhere
+    every field is read-only.
     """
     experiment = node.declare_parameter('experiment', field_default('experiment'),
                                         descriptor('experiment')).value
@@ -59,7 +65,7 @@ def declare_experiment(node: Node, names: Iterable[str] | None = None) -> Experi
         default = defaults.get(name, field_default(name))
         if FIELDS[name].type == 'float':
             default = float(default)
-        values[name] = node.declare_parameter(name, default, descriptor(name)).value
+        values[name] = node.declare_parameter(name, default, descriptor(name, live)).value
     if 'hidden_sizes' in values:
         values['hidden_sizes'] = list(values['hidden_sizes'])
     return ExperimentConfig(**values)

@@ -3,6 +3,7 @@
 It subscribes `state`, `action` and `reward` as serialized messages, appends each one to the
 run's rosbag2-compatible MCAP store (run_dir/bag) exactly as received, pairs them by seq into
 per-slot episodes, and publishes every completed episode on `episodes` for the learner and iql.
+An existing run_dir/bag is never overwritten: the node refuses to start (BagExistsError).
 """
 
 from __future__ import annotations
@@ -30,15 +31,6 @@ def type_name(msg_type: type) -> str:
     return f'{module}/msg/{msg_type.__name__}'
 
 
-def fresh_bag_dir(run_dir: Path) -> Path:
-    """Return run_dir/bag, or bag_1, bag_2, ... if earlier bags are there (never overwritten)."""
-    candidate, n = run_dir / 'bag', 0
-    while candidate.exists():
-        n += 1
-        candidate = run_dir / f'bag_{n}'
-    return candidate
-
-
 class RolloutNode(Node):
     """Appends the step streams to the store and publishes completed episodes."""
 
@@ -60,7 +52,7 @@ class RolloutNode(Node):
         if not self.config.run_dir:
             raise ValueError('run_dir must be set for the rollout node (the store goes to '
                              'run_dir/bag)')
-        self.bag_dir = fresh_bag_dir(Path(self.config.run_dir))
+        self.bag_dir = Path(self.config.run_dir) / 'bag'
         self.writer = BagWriter(self.bag_dir, compression=compression,
                                 max_file_bytes=split_mb << 20, max_total_bytes=max_mb << 20)
         self.io = RecordIO(self)
@@ -80,6 +72,9 @@ class RolloutNode(Node):
             if name == 'collect':
                 return
             for done in self.assembler.add(name, record):
+                # Flush first: whoever reads the store after seeing this episode (iql) finds
+                # every one of its steps in complete chunks.
+                self.writer.flush()
                 episode = done.data
                 self.io.publish('episodes', EpisodeRecord(
                     slot=done.slot, episode=done.episode, version=episode.policy_version,
