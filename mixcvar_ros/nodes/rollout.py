@@ -42,6 +42,11 @@ class RolloutNode(Node):
         split_mb = self.declare_parameter('store_split_mb', 256, ParameterDescriptor(
             description='start a new .mcap file after this many MiB', read_only=True,
             integer_range=[IntegerRange(from_value=1, to_value=1 << 20, step=1)])).value
+        split_descriptor = ParameterDescriptor(
+            description='also start a new .mcap file after this many episodes; 0 = by size only',
+            read_only=True, integer_range=[IntegerRange(from_value=0, to_value=1 << 30, step=1)])
+        self.split_episodes = self.declare_parameter('store_split_episodes', 0,
+                                                     split_descriptor).value
         max_mb = self.declare_parameter('store_max_mb', 0, ParameterDescriptor(
             description='cap the store at this many MiB, dropping the oldest files; 0 = none',
             read_only=True,
@@ -54,7 +59,8 @@ class RolloutNode(Node):
                              'run_dir/bag)')
         self.bag_dir = Path(self.config.run_dir) / 'bag'
         self.writer = BagWriter(self.bag_dir, compression=compression,
-                                max_file_bytes=split_mb << 20, max_total_bytes=max_mb << 20)
+                                max_file_bytes=split_mb << 20, max_total_bytes=max_mb << 20,
+                                on_drop=self._on_drop)
         self.io = RecordIO(self)
         self.io.publisher('episodes')
         self.assembler = EpisodeAssembler(INFO_FIELDS)
@@ -85,7 +91,14 @@ class RolloutNode(Node):
                     final_observation=episode.final_observation.astype('float64'),
                     terminated=episode.terminated, info=episode.info))
                 self.episodes_published += 1
+                if self.split_episodes and self.episodes_published % self.split_episodes == 0:
+                    self.writer.split()
         return on_message
+
+    def _on_drop(self, dropped) -> None:
+        self.get_logger().warning(
+            f'store over store_max_mb: dropped the oldest file {dropped.path} '
+            f'({dropped.message_count} messages, {dropped.size_bytes} bytes)')
 
     def destroy_node(self) -> None:
         """Close the store (its last file and metadata.yaml), then the node."""
