@@ -86,7 +86,8 @@ def run_single(node_cls: type, args: list[str] | None, name: str, doc: str) -> i
             except SETUP_ERRORS as exc:
                 sys.stderr.write(f'{name}: {exc}\n')
                 return 2
-            spin([node], stop)
+            # A node that ends its own work (offline iql, replay) sets `finished`.
+            spin([node], stop, until=lambda: bool(getattr(node, 'finished', False)))
         return 0
     finally:
         if node is not None:

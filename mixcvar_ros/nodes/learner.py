@@ -19,17 +19,25 @@ from rcl_interfaces.msg import ParameterDescriptor, ParameterType
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
+from mixcvar_ros.core.episodes import Episode
 from mixcvar_ros.core.errors import CheckpointError
 from mixcvar_ros.core.experiment import LIVE_PARAMETERS
 from mixcvar_ros.core.trainer import TrainingRun
 from mixcvar_ros.nodes.common import RecordIO
-from mixcvar_ros.nodes.iql import record_to_episode
 from mixcvar_ros.nodes.params import FIELDS, declare_experiment, field_default, \
     validate_parameters
 from mixcvar_ros.nodes.policy import env_spaces
 from msg_schemas.records import CollectRequest, EpisodeRecord, IQLRequest
 
 HOSTABLE = ('sim_bridge', 'policy', 'rollout', 'iql')
+
+
+def record_to_episode(record: EpisodeRecord) -> Episode:
+    """Return the core Episode of an episodes-topic record."""
+    return Episode(observations=record.observations, actions=record.actions,
+                   rewards=record.rewards, final_observation=record.final_observation,
+                   terminated=record.terminated, policy_version=record.version,
+                   info=dict(record.info))
 
 
 def node_class(name: str) -> type:

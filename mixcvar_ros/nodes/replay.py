@@ -1,0 +1,518 @@
+"""The replay node: republishes a recorded bag's topics in log-time order, like `ros2 bag play`.
+
+`-p bag:=<dir or .mcap>` names the bag (any rosbag2 MCAP bag; damaged files are replayed as far
+as they are readable and their problems logged). Each message goes out as the CDR bytes that
+were recorded, on a publisher with the message class of its recorded type and the topic's QoS
+(the bag's offered profile; transient-local topics stay transient-local), strictly in log-time
+order across topics.
+
+- `rate`: 1.0 keeps the recorded timing, 2.0 plays twice as fast, 0 as fast as subscribers
+  keep up: the node publishes one message per executor cycle, so subscribers in this process
+  take each message before the next one goes out, and it waits for every reliable
+  subscriber's acknowledgment every `depth // 2` messages of a topic, so the keep-last queue
+  of the publisher never overwrites a message a subscriber has not received. A subscriber in
+  another process whose callbacks are slower than the replay can still overflow its own
+  keep-last queue: give it a rate > 0 there. Changes live (`ros2 param set`).
+- `topics`: recorded or relative names to replay (empty: all).
+- `remap_namespace`: the recorded namespace prefix to replace by this node's namespace
+  ('/exp1': '/exp1/state' plays on '<node ns>/state'; '/' puts every recorded name under the
+  node's namespace). Empty (default): the prefix the graph's known topic names (state,
+  action, ...) were recorded under, so `-r __ns:=/other` replays an experiment into another
+  one. Topics outside the prefix keep their recorded absolute names.
+- `wait_for_subscribers`: start once every replayed topic has this many subscribers.
+- `loop`: start again from the beginning when the bag is exhausted (changes live).
+
+Otherwise the node stops publishing when the bag is exhausted and every reliable subscriber
+has acknowledged the last messages, logs a summary (messages per topic, wall time, problems
+met in the bag) and reports `finished`.
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+import time
+from collections import Counter
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterator
+
+import yaml
+from rcl_interfaces.msg import (
+    FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType,
+)
+from rclpy.clock import Clock, ClockType
+from rclpy.duration import Duration
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.publisher import Publisher
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+from mixcvar_ros.store import BagMessage, BagReader, StoreError, StoreWarning, TopicSummary
+from msg_schemas.qos import qos_for, topic_key
+
+# The QoS of a topic whose bag entry offers none and that is not one of the graph's topics.
+DEFAULT_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
+                         reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.VOLATILE)
+ACK_SLICE_NS = 20_000_000          # longest a single acknowledgment wait blocks the executor
+DRAIN_TIMEOUT_NS = 10_000_000_000  # at the end: how long to wait for the last acknowledgments
+KEEP_ALL_ACK_EVERY = 50            # acknowledgment interval of keep-all publishers
+WAIT_PERIOD_S = 0.05               # how often subscriber counts are checked before the start
+REPORT_EVERY_NS = 10_000_000_000   # progress / waiting lines in the log
+EARLY_NS = 200_000                 # a message this close to its time is published now
+
+
+def message_class(type_name: str) -> type:
+    """Return the rclpy message class of 'pkg/msg/Type' (or 'pkg/Type'), e.g. std_msgs'."""
+    parts = type_name.split('/')
+    if len(parts) == 2:
+        parts = [parts[0], 'msg', parts[1]]
+    if len(parts) != 3 or not all(parts):
+        raise ValueError(f'not a ROS type name: {type_name!r}')
+    package, kind, name = parts
+    try:
+        cls = getattr(importlib.import_module(f'{package}.{kind}'), name)
+    except (ImportError, AttributeError) as exc:
+        raise ValueError(f'message type {type_name!r} is not installed ({exc})') from None
+    if not hasattr(type(cls), '__import_type_support__'):
+        raise ValueError(f'{type_name!r} is not a ROS message class')
+    return cls
+
+
+_POLICIES = {
+    'history': {'keep_last': HistoryPolicy.KEEP_LAST, 'keep_all': HistoryPolicy.KEEP_ALL},
+    'reliability': {'reliable': ReliabilityPolicy.RELIABLE,
+                    'best_effort': ReliabilityPolicy.BEST_EFFORT},
+    'durability': {'volatile': DurabilityPolicy.VOLATILE,
+                   'transient_local': DurabilityPolicy.TRANSIENT_LOCAL},
+}
+
+
+def offered_qos(text: str) -> QoSProfile | None:
+    """Return the QoS to replay with from a bag's offered_qos_profiles YAML (None: no offer).
+
+    As rosbag2 adapts several recorded offers: reliable only if every offer was, transient-
+    local only if every offer was, keep-all if any offer was, else the largest depth. Raises
+    ValueError on YAML that is not a list of profiles.
+    """
+    if not text.strip():
+        return None
+    try:
+        profiles = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        raise ValueError(f'offered_qos_profiles is not YAML ({exc})') from None
+    if isinstance(profiles, str):      # rosbag2 before metadata version 9: a YAML string
+        return offered_qos(profiles)
+    if not isinstance(profiles, list) or not all(isinstance(p, dict) for p in profiles):
+        raise ValueError(f'offered_qos_profiles is not a list of profiles: {text!r}')
+    if not profiles:
+        return None
+
+    def policies(kind: str) -> list[Any]:
+        table = _POLICIES[kind]
+        found = []
+        for profile in profiles:
+            value = str(profile.get(kind, '')).lower()
+            if value not in table:
+                raise ValueError(f'offered_qos_profiles: unknown {kind} {value!r}')
+            found.append(table[value])
+        return found
+
+    history = policies('history')
+    reliability = policies('reliability')
+    durability = policies('durability')
+    depth = max(int(p.get('depth', 0) or 0) for p in profiles)
+    keep_all = HistoryPolicy.KEEP_ALL in history
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_ALL if keep_all else HistoryPolicy.KEEP_LAST,
+        depth=max(depth, 1),
+        reliability=(ReliabilityPolicy.RELIABLE
+                     if all(r == ReliabilityPolicy.RELIABLE for r in reliability)
+                     else ReliabilityPolicy.BEST_EFFORT),
+        durability=(DurabilityPolicy.TRANSIENT_LOCAL
+                    if all(d == DurabilityPolicy.TRANSIENT_LOCAL for d in durability)
+                    else DurabilityPolicy.VOLATILE))
+
+
+def recorded_namespace(topics: list[str]) -> str:
+    """Return the namespace the graph's known topic names were recorded under ('/' if none).
+
+    '/exp1/state' and '/exp1/weights/policy' give '/exp1'; topics of several namespaces give
+    their common prefix ('/a/exp1', '/a/exp2' -> '/a').
+    """
+    found: list[list[str]] = []
+    for topic in topics:
+        try:
+            key = topic_key(topic)
+        except KeyError:
+            continue
+        name = topic.strip('/')
+        found.append(name[:-len(key)].strip('/').split('/') if name != key else [])
+    if not found:
+        return '/'
+    common = found[0]
+    for parts in found[1:]:
+        n = 0
+        while n < min(len(common), len(parts)) and common[n] == parts[n]:
+            n += 1
+        common = common[:n]
+    return '/' + '/'.join(p for p in common if p)
+
+
+def replay_name(topic: str, prefix: str) -> str:
+    """Return the name to publish a recorded topic on: relative if it is under the prefix."""
+    if prefix == '/':
+        return topic.lstrip('/')
+    if topic.startswith(prefix + '/'):
+        return topic[len(prefix) + 1:]
+    return topic
+
+
+@dataclass
+class ReplayTopic:
+    """One replayed topic: recorded name, where it goes, its publisher and counters."""
+
+    recorded: str
+    type_name: str
+    name: str
+    publisher: Publisher
+    qos: QoSProfile
+    ack_every: int                  # 0: best effort, no acknowledgments
+    since_ack: int = 0
+    published: int = 0
+
+
+class ReplayNode(Node):
+    """Republishes a bag's recorded messages in log-time order, timed or as fast as possible."""
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__('replay', **kwargs)
+        bag = self.declare_parameter('bag', '', ParameterDescriptor(
+            description='bag directory or .mcap file to replay (required)',
+            read_only=True)).value
+        self.rate = float(self.declare_parameter('rate', 1.0, ParameterDescriptor(
+            description='1.0 = the recorded timing, 2.0 = twice as fast, 0 = as fast as '
+                        'subscribers keep up',
+            floating_point_range=[FloatingPointRange(from_value=0.0, to_value=1e6,
+                                                     step=0.0)])).value)
+        wanted = self.declare_parameter('topics', Parameter.Type.STRING_ARRAY,
+                                        ParameterDescriptor(
+            type=ParameterType.PARAMETER_STRING_ARRAY, read_only=True,
+            description='recorded or relative topic names to replay (empty: all)')).value
+        prefix = self.declare_parameter('remap_namespace', '', ParameterDescriptor(
+            description="recorded namespace prefix replaced by this node's namespace "
+                        "('/' = all names; empty = the namespace the graph's topics were "
+                        'recorded under)', read_only=True)).value
+        self.wait_for_subscribers = self.declare_parameter(
+            'wait_for_subscribers', 1, ParameterDescriptor(
+                description='start once every replayed topic has this many subscribers',
+                read_only=True,
+                integer_range=[IntegerRange(from_value=0, to_value=1000, step=1)])).value
+        self.loop = bool(self.declare_parameter('loop', False, ParameterDescriptor(
+            description='start again from the beginning when the bag is exhausted')).value)
+        self.add_post_set_parameters_callback(self._on_parameters_set)
+
+        if not bag:
+            raise ValueError('the bag parameter is required: -p bag:=<bag directory or '
+                             '.mcap file>')
+        self.bag_path = Path(bag)
+        try:
+            self.reader = BagReader(self.bag_path, warn=False)
+        except StoreError as exc:
+            raise ValueError(f'cannot replay bag {bag!r}: {exc.problem}') from None
+        except OSError as exc:
+            raise ValueError(f'cannot replay bag {bag!r}: {exc}') from None
+        self.problems: list[StoreWarning] = list(self.reader.problems)
+        for problem in self.problems:
+            self.get_logger().warning(f'bag problem: {problem}')
+        try:
+            self.topics = self._make_topics(self.reader.topics, list(wanted or []), prefix)
+        except ValueError:
+            self.reader.close()
+            raise
+        self.total = sum(self.reader.topics[t].message_count for t in self.topics)
+        self.counts: Counter[str] = Counter()
+        self.loops = 0
+        self._iter: Iterator[BagMessage] | None = None
+        self._next: BagMessage | None = None
+        self._pending: set[str] = set()
+        self._started_ns = 0
+        self._ended_ns = 0
+        self._anchor_wall_ns = 0
+        self._anchor_log_ns = 0
+        self._finished = False
+        self._draining_since = 0
+        self._waiting_since = time.monotonic_ns()
+        self._last_report_ns = self._waiting_since
+        self._clock = Clock(clock_type=ClockType.STEADY_TIME)
+        self._timer = self.create_timer(0.0, self._tick, clock=self._clock)
+        mapping = ', '.join(f'{t.recorded} -> {t.name}' for t in self.topics.values())
+        self.get_logger().info(
+            f'replaying {self.total} messages of {self.bag_path} at '
+            f'{self._rate_text()}: {mapping}')
+
+    # -- set-up ----------------------------------------------------------------------------
+
+    def _make_topics(self, summaries: dict[str, TopicSummary], wanted: list[str],
+                     prefix: str) -> dict[str, ReplayTopic]:
+        """Select, map and create publishers for the replayed topics (by recorded name)."""
+        if prefix:
+            if not prefix.startswith('/'):
+                raise ValueError(f'remap_namespace must be absolute (start with /), got '
+                                 f'{prefix!r}')
+            prefix = '/' + prefix.strip('/')
+        else:
+            prefix = recorded_namespace(list(summaries))
+        names = {topic: replay_name(topic, prefix) for topic in summaries}
+        selected = list(summaries)
+        if wanted:
+            by_name: dict[str, str] = {}
+            for topic, name in names.items():
+                by_name[topic] = by_name[name] = by_name[name.lstrip('/')] = topic
+            unknown = [w for w in wanted if w not in by_name and w.lstrip('/') not in by_name]
+            if unknown:
+                raise ValueError(f'topics {unknown} are not in the bag {str(self.bag_path)!r}'
+                                 f'; it has {sorted(summaries) or "no readable topics"}')
+            chosen = {by_name.get(w, by_name.get(w.lstrip('/'))) for w in wanted}
+            selected = [t for t in summaries if t in chosen]
+        if prefix != '/' and selected and not any(names[t] != t for t in selected):
+            raise ValueError(f'no replayed topic is under remap_namespace {prefix!r} '
+                             f'(topics: {selected})')
+        topics: dict[str, ReplayTopic] = {}
+        resolved: dict[str, str] = {}
+        for topic in selected:
+            summary = summaries[topic]
+            try:
+                msg_type = message_class(summary.type_name)
+            except ValueError as exc:
+                if wanted:
+                    raise ValueError(f'topic {topic!r}: {exc}') from None
+                self.get_logger().warning(f'skipping topic {topic!r}: {exc}')
+                continue
+            qos = self._topic_qos(topic, summary.offered_qos_profiles)
+            name = names[topic]
+            full = self.resolve_topic_name(name)
+            if full in resolved:
+                raise ValueError(f'recorded topics {resolved[full]!r} and {topic!r} would both '
+                                 f'be replayed on {full!r}; set remap_namespace or topics')
+            resolved[full] = topic
+            publisher = self.create_publisher(msg_type, name, qos)
+            if qos.reliability != ReliabilityPolicy.RELIABLE:
+                ack_every = 0
+            elif qos.history == HistoryPolicy.KEEP_ALL:
+                ack_every = KEEP_ALL_ACK_EVERY
+            else:
+                ack_every = max(1, qos.depth // 2)
+            topics[topic] = ReplayTopic(topic, summary.type_name, publisher.topic_name,
+                                        publisher, qos, ack_every)
+        if not topics:
+            raise ValueError(f'nothing to replay in {str(self.bag_path)!r}: no readable topic '
+                             'of an installed message type')
+        return topics
+
+    def _topic_qos(self, topic: str, offered_yaml: str) -> QoSProfile:
+        """Return the bag's offered QoS of a topic, else the graph's, else DEFAULT_QOS."""
+        try:
+            profile = offered_qos(offered_yaml)
+        except ValueError as exc:
+            self.get_logger().warning(f'topic {topic!r}: {exc}; using the default QoS')
+            profile = None
+        if profile is not None:
+            return profile
+        try:
+            return qos_for(topic)
+        except KeyError:
+            return DEFAULT_QOS
+
+    def _on_parameters_set(self, parameters: list[Parameter]) -> None:
+        """Apply live changes of rate (re-anchoring the timing) and loop."""
+        for param in parameters:
+            if param.name == 'rate':
+                now = time.monotonic_ns()
+                self._anchor_log_ns = self._bag_time(now)
+                self._anchor_wall_ns = now
+                self.rate = float(param.value)
+                self.get_logger().info(f'rate := {self._rate_text()}')
+                if self._timer is not None and not self._finished:
+                    self._schedule(0)
+            elif param.name == 'loop':
+                self.loop = bool(param.value)
+
+    # -- state -----------------------------------------------------------------------------
+
+    @property
+    def finished(self) -> bool:
+        """Return True once the bag is exhausted (not looping) and the summary is logged."""
+        return self._finished
+
+    @property
+    def started(self) -> bool:
+        """Return True once the subscribers are there and publishing has begun."""
+        return self._started_ns > 0
+
+    @property
+    def published(self) -> int:
+        """Return the number of messages published so far (all loops)."""
+        return sum(self.counts.values())
+
+    def _rate_text(self) -> str:
+        return ('as fast as subscribers keep up' if self.rate == 0
+                else f'{self.rate:g}x the recorded timing')
+
+    def _bag_time(self, now_ns: int) -> int:
+        """Return the bag log time that wall time now_ns corresponds to."""
+        if self._next is None:
+            return self._anchor_log_ns
+        if self.rate == 0 or not self.started:
+            return self._next.log_time_ns
+        virtual = self._anchor_log_ns + int((now_ns - self._anchor_wall_ns) * self.rate)
+        return min(virtual, self._next.log_time_ns)
+
+    def _schedule(self, delay_ns: int) -> None:
+        """Run the next tick after delay_ns (0: in the next executor cycle)."""
+        self._timer.timer_period_ns = max(0, int(delay_ns))
+        self._timer.reset()
+
+    # -- the replay loop -------------------------------------------------------------------
+
+    def _tick(self) -> None:
+        """Publish the next message when it is due; one message per executor cycle."""
+        if self._finished:
+            return
+        now = time.monotonic_ns()
+        if not self.started:
+            if not self._subscribers_ready(now):
+                self._schedule(int(WAIT_PERIOD_S * 1e9))
+                return
+            self._start(now)
+        if self._draining_since:
+            self._drain(now)
+            return
+        if self._pending and not self._acknowledged(now):
+            return
+        if self._next is None:
+            self._end_of_bag(now)
+            return
+        msg = self._next
+        if self.rate > 0:
+            due = self._anchor_wall_ns + int((msg.log_time_ns - self._anchor_log_ns)
+                                             / self.rate)
+            if due - now > EARLY_NS:
+                self._schedule(due - now)
+                return
+        topic = self.topics[msg.topic]
+        topic.publisher.publish(msg.data)
+        topic.published += 1
+        self.counts[msg.topic] += 1
+        if topic.ack_every:
+            topic.since_ack += 1
+            if topic.since_ack >= topic.ack_every:
+                self._pending.add(msg.topic)
+        self._next = next(self._iter, None) if self._iter is not None else None
+        if self._next is None or self.rate == 0:
+            self._schedule(0)
+        else:
+            due = self._anchor_wall_ns + int((self._next.log_time_ns - self._anchor_log_ns)
+                                             / self.rate)
+            self._schedule(due - time.monotonic_ns())
+        if now - self._last_report_ns > REPORT_EVERY_NS:
+            self._last_report_ns = now
+            self.get_logger().info(f'replayed {self.published} messages'
+                                   + (f' (loop {self.loops + 1})' if self.loop else
+                                      f' of {self.total}'))
+
+    def _subscribers_ready(self, now: int) -> bool:
+        """Return True if every topic has wait_for_subscribers subscribers; log who is missing."""
+        need = self.wait_for_subscribers
+        counts = [(t.name, t.publisher.get_subscription_count()) for t in self.topics.values()]
+        missing = [(name, count) for name, count in counts if count < need]
+        if not missing:
+            return True
+        if now - self._last_report_ns > REPORT_EVERY_NS or (
+                self._last_report_ns == self._waiting_since
+                and now - self._waiting_since > 2_000_000_000):
+            self._last_report_ns = now
+            text = ', '.join(f'{name} ({count})' for name, count in missing)
+            self.get_logger().info(f'waiting for {need} subscriber(s) on {text}; '
+                                   'wait_for_subscribers:=0 starts at once')
+        return False
+
+    def _start(self, now: int) -> None:
+        """Begin publishing from the first message."""
+        self._started_ns = now
+        self._last_report_ns = now
+        self._restart(now)
+        self._schedule(0)
+
+    def _restart(self, now: int) -> None:
+        """(Re)open the message stream at the bag's first message and anchor the timing."""
+        self._iter = self.reader.messages(list(self.topics))
+        self._next = next(self._iter, None)
+        self._anchor_wall_ns = now
+        self._anchor_log_ns = self._next.log_time_ns if self._next is not None else 0
+
+    def _acknowledged(self, now: int) -> bool:
+        """Return True once every pending reliable topic's subscribers acknowledged all."""
+        for name in sorted(self._pending):
+            topic = self.topics[name]
+            if not topic.publisher.wait_for_all_acked(Duration(nanoseconds=ACK_SLICE_NS)):
+                if now - self._last_report_ns > REPORT_EVERY_NS:
+                    self._last_report_ns = now
+                    self.get_logger().warning(f'waiting for the subscribers of {topic.name} to '
+                                              'acknowledge its messages')
+                self._schedule(0)
+                return False
+            topic.since_ack = 0
+            self._pending.discard(name)
+        return True
+
+    def _end_of_bag(self, now: int) -> None:
+        """Loop, or wait for the last acknowledgments and then finish."""
+        if self.loop and self.published:
+            self.loops += 1
+            self._restart(now)
+            self._schedule(0)
+            return
+        self._ended_ns = self._draining_since = now
+        self._pending = {name for name, t in self.topics.items() if t.ack_every and t.since_ack}
+        self._drain(now)
+
+    def _drain(self, now: int) -> None:
+        """Finish once the last messages are acknowledged (or after DRAIN_TIMEOUT_NS)."""
+        if self._pending and not self._acknowledged(now):
+            if now - self._draining_since < DRAIN_TIMEOUT_NS:
+                return
+            self.get_logger().warning(
+                'finished without acknowledgments from every subscriber of '
+                + ', '.join(self.topics[t].name for t in sorted(self._pending)))
+        self._finish()
+
+    def _finish(self) -> None:
+        """Log the summary, stop the timer and report finished."""
+        self._timer.cancel()
+        wall = (self._ended_ns - self._started_ns) / 1e9
+        per_topic = ', '.join(f'{t.name} {self.counts[name]}' for name, t in self.topics.items())
+        rate = f', {self.published / wall:.0f} msg/s' if wall > 0 else ''
+        loops = f' in {self.loops + 1} loops' if self.loops else ''
+        problems = ('no problems in the bag' if not self.problems else
+                    f'{len(self.problems)} problem(s) in the bag: '
+                    + '; '.join(str(p) for p in self.problems))
+        self.get_logger().info(f'finished: replayed {self.published} messages{loops} in '
+                               f'{wall:.3f} s{rate} ({per_topic}); {problems}')
+        self._finished = True
+
+    def destroy_node(self) -> None:
+        """Release the bag, then the node."""
+        self.reader.close()
+        super().destroy_node()
+
+
+def main(args: list[str] | None = None) -> int:
+    """Run the replay node until the bag is exhausted or SIGINT / SIGTERM."""
+    from mixcvar_ros.nodes.launch import run_single
+    return run_single(ReplayNode, args, 'replay', __doc__)
+
+
+if __name__ == '__main__':
+    sys.exit(main())
