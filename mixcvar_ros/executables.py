@@ -11,4 +11,5 @@ EXECUTABLES = {
     'policy': 'mixcvar_ros.nodes.policy:main',
     'rollout': 'mixcvar_ros.nodes.rollout:main',
     'iql': 'mixcvar_ros.nodes.iql:main',
+    'replay': 'mixcvar_ros.nodes.replay:main',
 }

@@ -220,8 +220,7 @@ class SimBridgeNode(Node):
 
     def on_reset(self, request, response):
         """Abandon every episode and the current request; publish nothing until asked."""
-        self.env.reset()
-        self.env.active[:] = False
+        self.env.active[:] = False    # idle slots are reset when a request starts them
         self.to_start = 0
         self.seq = -1
         response.success, response.message = True, 'all slots idle; waiting for collect'

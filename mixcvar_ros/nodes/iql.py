@@ -21,6 +21,7 @@ from pathlib import Path
 
 import gymnasium
 import numpy as np
+import torch
 from rcl_interfaces.msg import IntegerRange, ParameterDescriptor
 from rclpy.node import Node
 
@@ -67,6 +68,9 @@ class IQLNode(Node):
             raise ValueError('iql needs `bag` or `run_dir` (the store is run_dir/bag)')
         self.bag_path = Path(bag) if bag else Path(cfg.run_dir) / 'bag'
         obs_space, self.action_space = env_spaces(cfg.env_id, cfg.env_kwargs())
+        # Seeded here, not by whoever built a network before us in this process: the actor's
+        # initial weights (pi_neutral version 0) must not depend on how nodes are hosted.
+        torch.manual_seed(cfg.seed)
         self.iql = make_iql(cfg, obs_space, self.action_space)
         self.obs_dim = int(np.prod(obs_space.shape) or 1)
         self.act_dim = int(np.prod(self.action_space.shape) or 1)

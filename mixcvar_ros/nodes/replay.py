@@ -6,13 +6,21 @@ were recorded, on a publisher with the message class of its recorded type and th
 (the bag's offered profile; transient-local topics stay transient-local), strictly in log-time
 order across topics.
 
-- `rate`: 1.0 keeps the recorded timing, 2.0 plays twice as fast, 0 as fast as subscribers
-  keep up: the node publishes one message per executor cycle, so subscribers in this process
-  take each message before the next one goes out, and it waits for every reliable
-  subscriber's acknowledgment every `depth // 2` messages of a topic, so the keep-last queue
-  of the publisher never overwrites a message a subscriber has not received. A subscriber in
-  another process whose callbacks are slower than the replay can still overflow its own
-  keep-last queue: give it a rate > 0 there. Changes live (`ros2 param set`).
+- `rate`: 1.0 keeps the recorded timing (log times), 2.0 plays twice as fast, 0 as fast as
+  subscribers keep up. Changes live (`ros2 param set`). The node publishes at most one message
+  per executor cycle, so subscribers on the same executor take each message before the next
+  one goes out. At rate 0 it also never lets a reliable keep-last topic have `depth` messages
+  that some subscriber has not acknowledged (`Publisher.wait_for_all_acked`, checked without
+  waiting from `depth // 2` unacknowledged messages on, waited for at `depth - 1`; 1 for a
+  latched depth-1 topic), so the publisher's queue never overwrites a message before every
+  subscriber has it. Timed replay does not wait for acknowledgments, like `ros2 bag play`.
+  Across processes Fast DDS (before eProsima/Fast-DDS#6098) acknowledges only at the writer's
+  periodic heartbeat, 3 s by default, so rate 0 into another process stalls up to 3 s per
+  `depth` messages of a topic (the summary says how long it waited); an XML profile with a
+  shorter data_writer `heartbeatPeriod` (FASTRTPS_DEFAULT_PROFILES_FILE) removes that. An
+  acknowledgment means a message reached the subscriber's queue, not that a callback ran: a
+  subscriber in another process whose callbacks are slower than the replay can still
+  overflow its own keep-last queue; give it a rate > 0.
 - `topics`: recorded or relative names to replay (empty: all).
 - `remap_namespace`: the recorded namespace prefix to replace by this node's namespace
   ('/exp1': '/exp1/state' plays on '<node ns>/state'; '/' puts every recorded name under the
@@ -55,16 +63,15 @@ from msg_schemas.qos import qos_for, topic_key
 DEFAULT_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
                          reliability=ReliabilityPolicy.RELIABLE,
                          durability=DurabilityPolicy.VOLATILE)
-ACK_SLICE_NS = 20_000_000          # longest a single acknowledgment wait blocks the executor
+ACK_SLICE_NS = 5_000_000           # longest one acknowledgment wait blocks the executor
 DRAIN_TIMEOUT_NS = 10_000_000_000  # at the end: how long to wait for the last acknowledgments
-KEEP_ALL_ACK_EVERY = 50            # acknowledgment interval of keep-all publishers
 WAIT_PERIOD_S = 0.05               # how often subscriber counts are checked before the start
 REPORT_EVERY_NS = 10_000_000_000   # progress / waiting lines in the log
 EARLY_NS = 200_000                 # a message this close to its time is published now
 
 
 def message_class(type_name: str) -> type:
-    """Return the rclpy message class of 'pkg/msg/Type' (or 'pkg/Type'), e.g. std_msgs'."""
+    """Return the rclpy message class of a type name: 'pkg/msg/Type' or 'pkg/Type'."""
     parts = type_name.split('/')
     if len(parts) == 2:
         parts = [parts[0], 'msg', parts[1]]
@@ -178,8 +185,9 @@ class ReplayTopic:
     name: str
     publisher: Publisher
     qos: QoSProfile
-    ack_every: int                  # 0: best effort, no acknowledgments
-    since_ack: int = 0
+    check_at: int                   # unconfirmed messages at which acks are checked (0: never)
+    limit: int                      # unconfirmed messages at which rate 0 waits for acks
+    unconfirmed: int = 0            # published since all subscribers last acknowledged
     published: int = 0
 
 
@@ -188,6 +196,15 @@ class ReplayNode(Node):
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__('replay', **kwargs)
+        self.reader: BagReader | None = None
+        try:
+            self._set_up()
+        except BaseException:
+            self.destroy_node()           # a node that cannot start leaves nothing behind
+            raise
+
+    def _set_up(self) -> None:
+        """Declare the parameters, open the bag, create the publishers and the timer."""
         bag = self.declare_parameter('bag', '', ParameterDescriptor(
             description='bag directory or .mcap file to replay (required)',
             read_only=True)).value
@@ -196,8 +213,7 @@ class ReplayNode(Node):
                         'subscribers keep up',
             floating_point_range=[FloatingPointRange(from_value=0.0, to_value=1e6,
                                                      step=0.0)])).value)
-        wanted = self.declare_parameter('topics', Parameter.Type.STRING_ARRAY,
-                                        ParameterDescriptor(
+        wanted = self.declare_parameter('topics', Parameter.Type.STRING_ARRAY, ParameterDescriptor(
             type=ParameterType.PARAMETER_STRING_ARRAY, read_only=True,
             description='recorded or relative topic names to replay (empty: all)')).value
         prefix = self.declare_parameter('remap_namespace', '', ParameterDescriptor(
@@ -211,7 +227,6 @@ class ReplayNode(Node):
                 integer_range=[IntegerRange(from_value=0, to_value=1000, step=1)])).value
         self.loop = bool(self.declare_parameter('loop', False, ParameterDescriptor(
             description='start again from the beginning when the bag is exhausted')).value)
-        self.add_post_set_parameters_callback(self._on_parameters_set)
 
         if not bag:
             raise ValueError('the bag parameter is required: -p bag:=<bag directory or '
@@ -226,17 +241,12 @@ class ReplayNode(Node):
         self.problems: list[StoreWarning] = list(self.reader.problems)
         for problem in self.problems:
             self.get_logger().warning(f'bag problem: {problem}')
-        try:
-            self.topics = self._make_topics(self.reader.topics, list(wanted or []), prefix)
-        except ValueError:
-            self.reader.close()
-            raise
+        self.topics = self._make_topics(self.reader.topics, list(wanted or []), prefix)
         self.total = sum(self.reader.topics[t].message_count for t in self.topics)
         self.counts: Counter[str] = Counter()
         self.loops = 0
         self._iter: Iterator[BagMessage] | None = None
         self._next: BagMessage | None = None
-        self._pending: set[str] = set()
         self._started_ns = 0
         self._ended_ns = 0
         self._anchor_wall_ns = 0
@@ -247,6 +257,9 @@ class ReplayNode(Node):
         self._last_report_ns = self._waiting_since
         self._clock = Clock(clock_type=ClockType.STEADY_TIME)
         self._timer = self.create_timer(0.0, self._tick, clock=self._clock)
+        self.ack_wait_ns = 0               # time spent held back by acknowledgments
+        self._held_since = 0
+        self.add_post_set_parameters_callback(self._on_parameters_set)
         mapping = ', '.join(f'{t.recorded} -> {t.name}' for t in self.topics.values())
         self.get_logger().info(
             f'replaying {self.total} messages of {self.bag_path} at '
@@ -298,14 +311,16 @@ class ReplayNode(Node):
                                  f'be replayed on {full!r}; set remap_namespace or topics')
             resolved[full] = topic
             publisher = self.create_publisher(msg_type, name, qos)
-            if qos.reliability != ReliabilityPolicy.RELIABLE:
-                ack_every = 0
-            elif qos.history == HistoryPolicy.KEEP_ALL:
-                ack_every = KEEP_ALL_ACK_EVERY
+            # A keep-last writer overwrites its oldest message once `depth` newer ones are
+            # queued, acknowledged or not: rate 0 never lets that many go unacknowledged.
+            # Best-effort topics have no acknowledgments; keep-all writers never overwrite.
+            if (qos.reliability != ReliabilityPolicy.RELIABLE
+                    or qos.history == HistoryPolicy.KEEP_ALL):
+                check_at = limit = 0
             else:
-                ack_every = max(1, qos.depth // 2)
+                check_at, limit = max(1, qos.depth // 2), max(1, qos.depth - 1)
             topics[topic] = ReplayTopic(topic, summary.type_name, publisher.topic_name,
-                                        publisher, qos, ack_every)
+                                        publisher, qos, check_at, limit)
         if not topics:
             raise ValueError(f'nothing to replay in {str(self.bag_path)!r}: no readable topic '
                              'of an installed message type')
@@ -334,7 +349,7 @@ class ReplayNode(Node):
                 self._anchor_wall_ns = now
                 self.rate = float(param.value)
                 self.get_logger().info(f'rate := {self._rate_text()}')
-                if self._timer is not None and not self._finished:
+                if not self._finished:
                     self._schedule(0)
             elif param.name == 'loop':
                 self.loop = bool(param.value)
@@ -389,8 +404,6 @@ class ReplayNode(Node):
         if self._draining_since:
             self._drain(now)
             return
-        if self._pending and not self._acknowledged(now):
-            return
         if self._next is None:
             self._end_of_bag(now)
             return
@@ -402,13 +415,17 @@ class ReplayNode(Node):
                 self._schedule(due - now)
                 return
         topic = self.topics[msg.topic]
+        if self.rate == 0 and not self._acknowledged(topic, now):
+            self._held_since = self._held_since or now
+            return
+        if self._held_since:
+            self.ack_wait_ns += now - self._held_since
+            self._held_since = 0
         topic.publisher.publish(msg.data)
         topic.published += 1
         self.counts[msg.topic] += 1
-        if topic.ack_every:
-            topic.since_ack += 1
-            if topic.since_ack >= topic.ack_every:
-                self._pending.add(msg.topic)
+        if topic.check_at:
+            topic.unconfirmed += 1
         self._next = next(self._iter, None) if self._iter is not None else None
         if self._next is None or self.rate == 0:
             self._schedule(0)
@@ -452,20 +469,26 @@ class ReplayNode(Node):
         self._anchor_wall_ns = now
         self._anchor_log_ns = self._next.log_time_ns if self._next is not None else 0
 
-    def _acknowledged(self, now: int) -> bool:
-        """Return True once every pending reliable topic's subscribers acknowledged all."""
-        for name in sorted(self._pending):
-            topic = self.topics[name]
-            if not topic.publisher.wait_for_all_acked(Duration(nanoseconds=ACK_SLICE_NS)):
-                if now - self._last_report_ns > REPORT_EVERY_NS:
-                    self._last_report_ns = now
-                    self.get_logger().warning(f'waiting for the subscribers of {topic.name} to '
-                                              'acknowledge its messages')
-                self._schedule(0)
-                return False
-            topic.since_ack = 0
-            self._pending.discard(name)
-        return True
+    def _acknowledged(self, topic: ReplayTopic, now: int) -> bool:
+        """Return False (and retry next cycle) while the topic has too many unacknowledged.
+
+        From `check_at` unconfirmed messages on, each message first checks (without waiting)
+        whether every subscriber has acknowledged everything; at `limit` it waits for that.
+        """
+        if not topic.check_at or topic.unconfirmed < topic.check_at:
+            return True
+        wait = ACK_SLICE_NS if topic.unconfirmed >= topic.limit else 0
+        if topic.publisher.wait_for_all_acked(Duration(nanoseconds=wait)):
+            topic.unconfirmed = 0
+            return True
+        if topic.unconfirmed < topic.limit:
+            return True
+        if now - self._last_report_ns > REPORT_EVERY_NS:
+            self._last_report_ns = now
+            self.get_logger().warning(f'waiting for the subscribers of {topic.name} to '
+                                      'acknowledge its messages')
+        self._schedule(0)
+        return False
 
     def _end_of_bag(self, now: int) -> None:
         """Loop, or wait for the last acknowledgments and then finish."""
@@ -475,17 +498,26 @@ class ReplayNode(Node):
             self._schedule(0)
             return
         self._ended_ns = self._draining_since = now
-        self._pending = {name for name, t in self.topics.items() if t.ack_every and t.since_ack}
         self._drain(now)
 
     def _drain(self, now: int) -> None:
-        """Finish once the last messages are acknowledged (or after DRAIN_TIMEOUT_NS)."""
-        if self._pending and not self._acknowledged(now):
+        """Finish once every subscriber acknowledged the last messages (or after a timeout).
+
+        A process that ended before that would take unacknowledged messages with it.
+        """
+        waiting = [t for t in self.topics.values() if t.unconfirmed]
+        for topic in waiting:
+            if not topic.publisher.wait_for_all_acked(Duration(nanoseconds=ACK_SLICE_NS)):
+                break
+            topic.unconfirmed = 0
+        waiting = [t for t in waiting if t.unconfirmed]
+        if waiting:
             if now - self._draining_since < DRAIN_TIMEOUT_NS:
+                self._schedule(0)
                 return
             self.get_logger().warning(
                 'finished without acknowledgments from every subscriber of '
-                + ', '.join(self.topics[t].name for t in sorted(self._pending)))
+                + ', '.join(t.name for t in waiting))
         self._finish()
 
     def _finish(self) -> None:
@@ -495,16 +527,19 @@ class ReplayNode(Node):
         per_topic = ', '.join(f'{t.name} {self.counts[name]}' for name, t in self.topics.items())
         rate = f', {self.published / wall:.0f} msg/s' if wall > 0 else ''
         loops = f' in {self.loops + 1} loops' if self.loops else ''
+        held = (f' ({self.ack_wait_ns / 1e9:.3f} s of it waiting for acknowledgments)'
+                if self.ack_wait_ns else '')
         problems = ('no problems in the bag' if not self.problems else
                     f'{len(self.problems)} problem(s) in the bag: '
                     + '; '.join(str(p) for p in self.problems))
         self.get_logger().info(f'finished: replayed {self.published} messages{loops} in '
-                               f'{wall:.3f} s{rate} ({per_topic}); {problems}')
+                               f'{wall:.3f} s{held}{rate} ({per_topic}); {problems}')
         self._finished = True
 
     def destroy_node(self) -> None:
         """Release the bag, then the node."""
-        self.reader.close()
+        if self.reader is not None:
+            self.reader.close()
         super().destroy_node()
 
 

@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from mcap.reader import make_reader
 from msg_schemas.codec import decode_reward, decode_state
@@ -79,11 +80,16 @@ def without_wall_time(rows):
     return [{k: v for k, v in r.items() if k != 'wall_time_s'} for r in rows]
 
 
-def test_same_seed_same_metrics(graph, tmp_path):
+@pytest.mark.parametrize('domain', [
+    ['-p', 'batch_size:=10', '-p', 'num_envs:=4'],
+    ['-p', 'experiment:=inverted_pendulum', '-p', 'batch_size:=6', '-p', 'iql_every:=1',
+     '-p', 'iql_batch_size:=32', '-p', 'iql_transitions:=256', '-p', 'hidden_sizes:=[32, 32]'],
+], ids=['maze', 'pendulum_with_iql'])
+def test_same_seed_same_metrics(graph, tmp_path, domain):
     runs = []
     for name in ('a', 'b'):
-        g = graph('-p', 'max_updates:=3', '-p', 'batch_size:=10', '-p', 'num_envs:=4',
-                  '-p', 'seed:=5', '-p', f'run_dir:={tmp_path / name}')
+        g = graph(*domain, '-p', 'max_updates:=3', '-p', 'seed:=5',
+                  '-p', f'run_dir:={tmp_path / name}')
         runs.append(without_wall_time(metrics(g.run())))
         g.close()   # a graph left alive in the namespace would talk to the next one
     assert runs[0] == runs[1]
