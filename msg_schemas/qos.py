@@ -37,15 +37,18 @@ TOPIC_TYPES: dict[str, type] = {
     'weights/pi_neutral': UInt8MultiArray,
 }
 
+# Transient-local on the step and episode streams too: DDS discovery is not atomic, so a
+# subscriber can be matched a few milliseconds after the first messages went out (short
+# pendulum episodes end before that); the writer's history then still reaches it.
 STEP_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
                       reliability=ReliabilityPolicy.RELIABLE,
-                      durability=DurabilityPolicy.VOLATILE)
+                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
 LATCHED_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
                          reliability=ReliabilityPolicy.RELIABLE,
                          durability=DurabilityPolicy.TRANSIENT_LOCAL)
-EPISODES_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
+EPISODES_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=256,
                           reliability=ReliabilityPolicy.RELIABLE,
-                          durability=DurabilityPolicy.VOLATILE)
+                          durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
 _QOS: dict[str, QoSProfile] = {
     'state': STEP_QOS, 'action': STEP_QOS, 'reward': STEP_QOS,

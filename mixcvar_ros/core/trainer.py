@@ -55,6 +55,20 @@ def build_policy(cfg: ExperimentConfig, obs_space: gymnasium.Space,
     return policy, (value if cfg.algorithm == 'reinforce' else None)
 
 
+def install_fixed_neutral(policy: Policy, cfg: ExperimentConfig) -> None:
+    """Put a fixed pi_neutral into a MIX policy: the maze's precomputed one or a checkpoint.
+
+    With neutral_source 'iql' (or a plain policy) nothing happens: IQL's weights arrive later.
+    """
+    if cfg.algorithm != 'mix':
+        return
+    if cfg.neutral_source == 'maze_precomputed':
+        from sim_bridge.envs import risk_neutral_policy
+        policy.set_neutral(risk_neutral_policy(cfg.neutral_temperature, cfg.gamma))
+    elif cfg.neutral_source == 'checkpoint':
+        load_checkpoint(cfg.neutral_checkpoint, policy.neutral, 'pi_neutral')
+
+
 def default_run_dir(cfg: ExperimentConfig) -> Path:
     """Return runs/<experiment>-<algorithm>-s<seed>-<timestamp> under the working directory."""
     stamp = time.strftime('%Y%m%d-%H%M%S')
@@ -88,12 +102,7 @@ class TrainingRun:
         self.learner = EpisodicPGLearner(self.policy, cfg.pg_config(), value)
         self.neutral_version = -1     # the pi_neutral version inside the policy (-1: fixed)
         self.iql_updates = 0
-        if cfg.algorithm == 'mix':
-            if cfg.neutral_source == 'maze_precomputed':
-                from sim_bridge.envs import risk_neutral_policy
-                self.policy.set_neutral(risk_neutral_policy(cfg.neutral_temperature, cfg.gamma))
-            elif cfg.neutral_source == 'checkpoint':
-                load_checkpoint(cfg.neutral_checkpoint, self.policy.neutral, 'pi_neutral')
+        install_fixed_neutral(self.policy, cfg)
         self.run_dir = Path(cfg.run_dir) if cfg.run_dir else default_run_dir(cfg)
         self.metrics = MetricsWriter(self.run_dir)
         self.updates = 0

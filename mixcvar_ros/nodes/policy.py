@@ -19,7 +19,7 @@ from rclpy.node import Node
 
 from mixcvar_ros.core.checkpoint import load_checkpoint, load_into
 from mixcvar_ros.core.errors import CheckpointError
-from mixcvar_ros.core.trainer import build_policy
+from mixcvar_ros.core.trainer import build_policy, install_fixed_neutral
 from mixcvar_ros.nodes.common import RecordIO
 from mixcvar_ros.nodes.params import declare_experiment
 from msg_schemas.records import ActionBatch, StateBatch
@@ -54,11 +54,7 @@ class PolicyNode(Node):
         self.mix = cfg.algorithm == 'mix'
         self.version = -1             # -1: no weights from the learner yet
         self.neutral_version = -1
-        if self.mix and cfg.neutral_source == 'maze_precomputed':
-            from sim_bridge.envs import risk_neutral_policy
-            self.policy.set_neutral(risk_neutral_policy(cfg.neutral_temperature, cfg.gamma))
-        elif self.mix and cfg.neutral_source == 'checkpoint':
-            load_checkpoint(cfg.neutral_checkpoint, self.policy.neutral, 'pi_neutral')
+        install_fixed_neutral(self.policy, cfg)
         self.deployed = bool(self.checkpoint)
         if self.deployed:
             info = load_checkpoint(self.checkpoint, self.policy, 'policy')
@@ -67,6 +63,7 @@ class PolicyNode(Node):
         self.generator = torch.Generator().manual_seed(cfg.seed + 1)
         self.pending: StateBatch | None = None
         self.actions_sent = 0
+        self.versions_acted: set[int] = set()   # policy versions that produced actions
         self.io = RecordIO(self)
         self.io.publisher('action')
         self.io.subscribe('state', self.on_state)
@@ -143,6 +140,7 @@ class PolicyNode(Node):
                                               neutral_version=self.neutral_version,
                                               actions=actions))
         self.actions_sent += 1
+        self.versions_acted.add(self.version)
 
 
 def main(args: list[str] | None = None) -> int:

@@ -15,7 +15,7 @@ from msg_schemas.qos import (EPISODES_QOS, LATCHED_QOS, STEP_QOS, TOPIC_TYPES, T
 STATE_YAML = """- history: keep_last
   depth: 100
   reliability: reliable
-  durability: volatile
+  durability: transient_local
   deadline:
     sec: 9223372036
     nsec: 854775807
@@ -41,8 +41,10 @@ def test_topic_names():
 
 
 @pytest.mark.parametrize('topic, depth, durability', [
-    ('state', 100, DurabilityPolicy.VOLATILE), ('action', 100, DurabilityPolicy.VOLATILE),
-    ('reward', 100, DurabilityPolicy.VOLATILE), ('episodes', 1000, DurabilityPolicy.VOLATILE),
+    ('state', 100, DurabilityPolicy.TRANSIENT_LOCAL),
+    ('action', 100, DurabilityPolicy.TRANSIENT_LOCAL),
+    ('reward', 100, DurabilityPolicy.TRANSIENT_LOCAL),
+    ('episodes', 256, DurabilityPolicy.TRANSIENT_LOCAL),
     ('collect', 1, DurabilityPolicy.TRANSIENT_LOCAL),
     ('iql_request', 1, DurabilityPolicy.TRANSIENT_LOCAL),
     ('weights/policy', 1, DurabilityPolicy.TRANSIENT_LOCAL),

@@ -37,16 +37,17 @@ def bag_steps(bag_dir):
     return states, rewards
 
 
-def test_maze_graph_in_one_process(graph, tmp_path):
+@pytest.mark.parametrize('algorithm', ['mix', 'cvar_pg', 'reinforce'])
+def test_maze_graph_in_one_process(graph, tmp_path, algorithm):
     g = graph('-p', 'max_updates:=3', '-p', 'batch_size:=20', '-p', 'num_envs:=8',
-              '-p', f'run_dir:={tmp_path}')
+              '-p', f'algorithm:={algorithm}', '-p', f'run_dir:={tmp_path}')
     run_dir = g.run()
     rows = metrics(run_dir)
     assert [int(r['update']) for r in rows] == [1, 2, 3]
     assert [int(r['episodes']) for r in rows] == [20, 40, 60]
     assert all(float(r['wasted_fraction']) == 0.0 for r in rows)
-    # The policy node acted with every version the learner published (0, 1, 2).
-    assert g.node('policy').version == 3 - 1 or g.node('policy').version == 3
+    # The policy node acted with exactly the versions the batches were collected with.
+    assert g.node('policy').versions_acted == {0, 1, 2}
     rollout = g.node('rollout')
     assert rollout.episodes_published == 60
     g.node('rollout').writer.close()

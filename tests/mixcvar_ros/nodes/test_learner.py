@@ -35,6 +35,21 @@ def test_yaml_gives_defaults_and_overrides_win(maze):
     assert maze.node('sim_bridge').config.batch_size == 50      # shared '/**' values
 
 
+def test_params_file_selects_the_domain_for_every_node(graph, tmp_path):
+    # ROS gives the file's node-specific `learner:` values precedence over a wildcard -p, so
+    # the budget is cut live instead (max_updates is a live parameter).
+    g = graph('--params-file', str(REPO / 'config' / 'inverted_pendulum.yaml'),
+              '-p', 'batch_size:=4', '-p', f'run_dir:={tmp_path}')
+    assert g.learner.config.experiment == 'inverted_pendulum'
+    assert g.learner.get_parameter('alpha').value == pytest.approx(0.2)   # the '/**' section
+    assert g.learner.get_parameter('max_updates').value == 300            # the learner: section
+    assert g.node('sim_bridge').env.env_id == 'mixcvar/RiskyInvertedPendulum-v0'
+    assert g.node('iql').config.iql_expectile == pytest.approx(0.9)       # the iql: section
+    assert g.learner.set_parameters([Parameter('max_updates', value=1)])[0].successful
+    g.spin_until(lambda: g.learner.run.updates >= 1)
+    assert len(rows(g.run())) == 1
+
+
 def test_out_of_range_wrong_type_and_read_only_sets_are_refused(maze):
     learner = maze.learner
     bad_range = learner.set_parameters([Parameter('alpha', value=1.5)])[0]

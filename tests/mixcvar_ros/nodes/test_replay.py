@@ -222,7 +222,7 @@ def test_namespace_helpers():
     assert replay_name('/exp10/state', '/exp1') == '/exp10/state'
     assert replay_name('/exp1/state', '/') == 'exp1/state'
     merged = offered_qos(offered_qos_yaml('collect') + '\n' + offered_qos_yaml('state'))
-    assert merged.depth == 100 and merged.durability == DurabilityPolicy.VOLATILE
+    assert merged.depth == 100 and merged.durability == DurabilityPolicy.TRANSIENT_LOCAL
     assert offered_qos(offered_qos_yaml('collect')).durability == \
         DurabilityPolicy.TRANSIENT_LOCAL
     assert offered_qos('') is None
