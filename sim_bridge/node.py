@@ -69,6 +69,7 @@ class SimBridgeNode(Node):
         self.request_id = 0
         self.request_version = -1
         self.deferred = False         # a state waits for its subscribers to appear
+        self.peers_seen = False
         self.paused = False
         self.held_action: ActionBatch | None = None
         self.sent_at = 0.0
@@ -120,11 +121,16 @@ class SimBridgeNode(Node):
             self.to_start -= len(chosen)
 
     def peers_ready(self) -> bool:
-        """Return True once the state (and, if required, reward) topics have subscribers."""
-        if self.count_subscribers(self.resolve_topic_name('state')) == 0:
-            return False
-        return not self.require_recorder or self.count_subscribers(
-            self.resolve_topic_name('reward')) > 0
+        """Return True once the state (and, if required, reward) topics have had subscribers.
+
+        Checked until the first success only: a graph query per step would sit on the hot
+        path, and later joiners get the streams' transient-local history anyway.
+        """
+        if not self.peers_seen:
+            self.peers_seen = self.count_subscribers(self.resolve_topic_name('state')) > 0 and (
+                not self.require_recorder
+                or self.count_subscribers(self.resolve_topic_name('reward')) > 0)
+        return self.peers_seen
 
     def publish_state(self) -> None:
         """Publish the next state if any slot is inside an episode."""

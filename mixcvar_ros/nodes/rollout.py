@@ -65,6 +65,7 @@ class RolloutNode(Node):
         self.io.publisher('episodes')
         self.assembler = EpisodeAssembler(INFO_FIELDS)
         self.episodes_published = 0
+        self.batch_left = 0           # episodes of the current collect request still to come
         self.get_logger().info(f'recording to {self.bag_dir}')
         for name in RECORDED:
             topic = self.resolve_topic_name(name)
@@ -76,11 +77,14 @@ class RolloutNode(Node):
         def on_message(record, data: bytes) -> None:
             self.writer.write(topic, data, self.get_clock().now().nanoseconds)
             if name == 'collect':
+                self.batch_left = record.episodes
                 return
             for done in self.assembler.add(name, record):
-                # Flush first: whoever reads the store after seeing this episode (iql) finds
-                # every one of its steps in complete chunks.
-                self.writer.flush()
+                self.batch_left -= 1
+                if self.batch_left == 0:
+                    # The batch's last episode: flush before publishing it, so whoever reads
+                    # the store after seeing it (iql) finds every step in complete chunks.
+                    self.writer.flush()
                 episode = done.data
                 self.io.publish('episodes', EpisodeRecord(
                     slot=done.slot, episode=done.episode, version=episode.policy_version,
