@@ -10,29 +10,8 @@ from rclpy.node import Node
 from rclpy.qos import QoSProfile
 from rclpy.serialization import deserialize_message
 
-from std_msgs.msg import Float64MultiArray, Int64MultiArray, UInt8MultiArray
-
-from msg_schemas import codec
-from msg_schemas.qos import qos_for
-
-# topic (relative name) -> (message type, encode, decode); where nodes look codecs up.
-CODECS: dict[str, tuple[type, Callable[[Any], Any], Callable[[Any], Any]]] = {
-    'state': (Float64MultiArray, codec.encode_state, codec.decode_state),
-    'action': (Float64MultiArray, codec.encode_action,
-               codec.decode_action),
-    'reward': (Float64MultiArray, codec.encode_reward,
-               codec.decode_reward),
-    'collect': (Int64MultiArray, codec.encode_collect,
-                codec.decode_collect),
-    'episodes': (UInt8MultiArray, codec.encode_episode,
-                 codec.decode_episode),
-    'iql_request': (Int64MultiArray, codec.encode_iql_request,
-                    codec.decode_iql_request),
-    'weights/policy': (UInt8MultiArray, codec.encode_weights,
-                       codec.decode_weights),
-    'weights/pi_neutral': (UInt8MultiArray, codec.encode_weights,
-                           codec.decode_weights),
-}
+from msg_schemas.codec import DECODERS, ENCODERS, SchemaError
+from msg_schemas.qos import TOPIC_TYPES, qos_for
 
 
 def subscriber_qos(name: str) -> QoSProfile:
@@ -84,13 +63,13 @@ class RecordIO:
 
     def publisher(self, name: str) -> None:
         """Create the publisher of a record topic."""
-        msg_type = CODECS[name][0]
+        msg_type = TOPIC_TYPES[name]
         self._publishers[name] = self.node.create_publisher(msg_type, name,
                                                             qos_for(name))
 
     def publish(self, name: str, record: Any) -> None:
         """Encode and publish a record."""
-        self._publishers[name].publish(CODECS[name][1](record))
+        self._publishers[name].publish(ENCODERS[name](record))
 
     def subscribe(self, name: str, callback: Callable[..., None], raw: bool = False) -> None:
         """Subscribe to a record topic; malformed messages are dropped, counted and logged.
@@ -98,7 +77,7 @@ class RecordIO:
         With raw=True the callback also gets the message's serialized CDR bytes (what a bag
         stores), so recording costs no second serialization.
         """
-        msg_type, _, decode = CODECS[name]
+        msg_type, decode = TOPIC_TYPES[name], DECODERS[name]
 
         def on_message(msg: Any) -> None:
             data = None
@@ -107,7 +86,7 @@ class RecordIO:
                     data = bytes(msg)
                     msg = deserialize_message(data, msg_type)
                 record = decode(msg)
-            except (codec.SchemaError, ValueError, TypeError) as exc:
+            except (SchemaError, ValueError, TypeError) as exc:
                 self.dropped.drop(name, str(exc) or type(exc).__name__)
                 return
             if raw:

@@ -15,20 +15,14 @@ from rcl_interfaces.msg import IntegerRange, ParameterDescriptor
 from rclpy.node import Node
 
 from mixcvar_ros.core.assembler import EpisodeAssembler
-from mixcvar_ros.nodes.common import CODECS, RecordIO
+from mixcvar_ros.nodes.common import RecordIO
 from mixcvar_ros.nodes.params import declare_experiment
 from mixcvar_ros.store.writer import BagWriter
 from msg_schemas.records import INFO_FIELDS, EpisodeRecord
-from msg_schemas.qos import offered_qos_yaml, qos_for
+from msg_schemas.qos import offered_qos_yaml, qos_for, type_name
 
 RECORDED = ('state', 'action', 'reward', 'collect')
 COMPRESSIONS = ('zstd', 'lz4', 'none')
-
-
-def type_name(msg_type: type) -> str:
-    """Return 'pkg/msg/Type' of an rclpy message class."""
-    module = msg_type.__module__.split('.')[0]
-    return f'{module}/msg/{msg_type.__name__}'
 
 
 class RolloutNode(Node):
@@ -69,7 +63,7 @@ class RolloutNode(Node):
         self.get_logger().info(f'recording to {self.bag_dir}')
         for name in RECORDED:
             topic = self.resolve_topic_name(name)
-            self.writer.add_topic(topic, type_name(CODECS[name][0]),
+            self.writer.add_topic(topic, type_name(name),
                                   offered_qos_yaml(qos_for(name)))
             self.io.subscribe(name, self._recorder(name, topic), raw=True)
 
