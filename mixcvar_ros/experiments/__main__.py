@@ -1,0 +1,92 @@
+"""`python -m mixcvar_ros.experiments <domain> --methods ... --seeds N`: reproduce a figure.
+
+Runs every (method, seed) as its own `python -m mixcvar_ros learner` process with the domain's
+params YAML (the appendix's hyperparameters) plus any `--set NAME=VALUE`, up to --jobs at a time
+(default: the number of cores), each worker slot in its own ROS domain id, then aggregates:
+<out>/<method>-seed<k>/ per run, <out>/aggregate/ with summary.md, summary.json, curves.csv
+and the figures. Finished runs are skipped when the command is run again; unfinished ones
+restart. `--aggregate-only` redraws from what is there.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from pathlib import Path
+
+from mixcvar_ros.core.errors import CoreInputError
+from mixcvar_ros.core.experiment import DOMAINS
+from mixcvar_ros.experiments.aggregate import aggregate
+from mixcvar_ros.experiments.runner import METHODS, Runner, parse_overrides, plan
+
+
+def default_domain_base() -> int:
+    """Return the first ROS domain id of the workers: one above this shell's, else 101."""
+    current = os.environ.get('ROS_DOMAIN_ID', '')
+    return int(current) + 1 if current.isdigit() else 101
+
+
+def parser() -> argparse.ArgumentParser:
+    """Return the command-line parser."""
+    p = argparse.ArgumentParser(prog='python -m mixcvar_ros.experiments',
+                                description=__doc__.split('\n\n', 1)[1],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument('domain', choices=tuple(DOMAINS), help='the paper domain')
+    p.add_argument('--methods', nargs='+', default=list(METHODS), choices=METHODS,
+                   help='episodic learners to run (default: all three)')
+    p.add_argument('--seeds', type=int, default=10, help='seeds 0..N-1 (default 10)')
+    p.add_argument('--first-seed', type=int, default=0, help='first seed (default 0)')
+    p.add_argument('--jobs', type=int, default=os.cpu_count() or 1,
+                   help='learner processes at a time (default: the number of cores)')
+    p.add_argument('--out', type=Path, default=None,
+                   help='experiment directory (default: runs/experiments/<domain>)')
+    p.add_argument('--set', dest='overrides', action='append', default=[],
+                   metavar='NAME=VALUE', help='override a parameter of every run '
+                   '(e.g. max_updates=100); recorded in each run.json')
+    p.add_argument('--domain-base', type=int, default=None,
+                   help='ROS domain id of worker slot 0; slot k uses base + k '
+                   '(default: $ROS_DOMAIN_ID + 1, or 101)')
+    p.add_argument('--progress-every', type=float, default=30.0,
+                   help='seconds between progress lines (default 30)')
+    p.add_argument('--smooth', type=int, default=10,
+                   help='moving-average window of the curves, in updates (default 10)')
+    p.add_argument('--final-window', type=int, default=10,
+                   help='updates averaged for the summary\'s final values (default 10)')
+    p.add_argument('--aggregate-only', action='store_true',
+                   help='do not start runs; aggregate the finished ones')
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the experiment, then aggregate; exit 1 if any run failed, 2 on bad arguments."""
+    args = parser().parse_args(argv)
+    out = args.out or Path('runs') / 'experiments' / args.domain
+    try:
+        if args.seeds < 1 or args.first_seed < 0:
+            raise CoreInputError('--seeds must be >= 1 and --first-seed >= 0')
+        specs = plan(args.domain, args.methods,
+                     list(range(args.first_seed, args.first_seed + args.seeds)), out,
+                     parse_overrides(args.overrides))
+        runner = Runner(specs, args.jobs, args.domain_base if args.domain_base is not None
+                        else default_domain_base(), progress_every=args.progress_every)
+    except CoreInputError as exc:
+        sys.stderr.write(f'experiments: {exc}\n')
+        return 2
+    counts = {'failed': 0, 'interrupted': 0}
+    if not args.aggregate_only:
+        print(f'{args.domain}: {len(specs)} runs ({", ".join(args.methods)} x {args.seeds} '
+              f'seeds), {runner.jobs} at a time -> {out}', flush=True)
+        counts = runner.run()
+        print(f'runs: {counts}', flush=True)
+    summaries = aggregate(specs, out / 'aggregate', args.smooth, args.final_window)
+    if summaries:
+        print((out / 'aggregate' / 'summary.md').read_text())
+        print(f'aggregate: {(out / "aggregate").resolve()}')
+    else:
+        print('no finished runs to aggregate')
+    return 1 if counts['failed'] or counts['interrupted'] else 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,200 @@
+"""An experiment's figures: learning curves (mean +- SE), gradient norms, and the maze's extras.
+
+- learning_curves.png: return and the domain's risk-averse measure vs training episodes
+  (HalfCheetah / Ant add the final X position, which is what their paper figures show).
+- grad_norm.png: the policy-gradient norm per update (appendix Fig. 6); exactly-zero gradients
+  are drawn at the bottom of the symlog axis and counted in the legend.
+- maze only: w_map.png, w(s) of the trained MIX policies averaged over seeds (Fig. 2b), and
+  quantile_function.png, the empirical quantile function of G_0 for the initial (random)
+  policy vs the initial mixture policy (Fig. 2c), sampled here without ROS.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from mixcvar_ros.core.experiment import DOMAINS
+from mixcvar_ros.experiments.runner import RunSpec, read_record
+
+COLOURS = {'mix': 'tab:red', 'cvar_pg': 'tab:blue', 'reinforce': 'tab:green'}
+LABELS = {'mix': 'MIX', 'cvar_pg': 'CVaR-PG', 'reinforce': 'REINFORCE'}
+
+
+def _pyplot():
+    import matplotlib
+    matplotlib.use('Agg')
+    from matplotlib import pyplot as plt
+    return plt
+
+
+def _band(ax, x, matrix, method: str) -> None:
+    mean = np.nanmean(matrix, axis=0)
+    n = np.sum(np.isfinite(matrix), axis=0)
+    se = np.where(n > 1, np.nanstd(matrix, axis=0, ddof=1) / np.sqrt(np.maximum(n, 1)), 0.0) \
+        if matrix.shape[0] > 1 else np.zeros_like(mean)
+    ax.plot(x, mean, color=COLOURS.get(method), lw=1.4,
+            label=f'{LABELS.get(method, method)} ({matrix.shape[0]} seeds)')
+    ax.fill_between(x, mean - se, mean + se, color=COLOURS.get(method), alpha=0.25, lw=0)
+
+
+def learning_curves(domain: str, by_method: dict[str, dict[str, np.ndarray]],
+                    path: Path) -> Path:
+    """Draw return and risk-averse measure (and final X for the locomotion domains)."""
+    plt = _pyplot()
+    panels = [('mean_return', 'return (batch mean)'),
+              ('risk_averse_rate', DOMAINS[domain].risk_averse_meaning)]
+    if domain in ('half_cheetah', 'ant'):
+        panels.append(('final_x', 'final X position'))
+    fig, axes = plt.subplots(1, len(panels), figsize=(5.2 * len(panels), 3.6))
+    for ax, (key, title) in zip(axes, panels):
+        for method, c in by_method.items():
+            _band(ax, c['episodes'], c[key], method)
+        ax.set_xlabel('training episodes')
+        ax.set_title(title, fontsize=10)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    fig.suptitle(f'{domain}: mean ± standard error over seeds', fontsize=11)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def grad_norm(domain: str, by_method: dict[str, dict[str, np.ndarray]], path: Path) -> Path:
+    """Draw the policy-gradient norm per update, mean over seeds, on a symlog axis."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(6.4, 3.8))
+    for method, c in by_method.items():
+        g = c['grad_norm']
+        zero = float(np.mean(g == 0.0))
+        ax.plot(c['episodes'], np.nanmean(g, axis=0), color=COLOURS.get(method), lw=1.0,
+                label=f'{LABELS.get(method, method)}: {zero:.0%} of updates exactly 0')
+    ax.set_yscale('symlog', linthresh=1e-3)
+    ax.set_xlabel('training episodes')
+    ax.set_ylabel('||policy gradient||, mean over seeds')
+    ax.set_title(f'{domain}: policy-gradient norm', fontsize=10)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def maze_w_map(specs: Sequence[RunSpec], path: Path) -> Path | None:
+    """Draw w(s) of the trained MIX maze policies, averaged over seeds (Fig. 2b)."""
+    import torch
+
+    from mixcvar_ros.core.checkpoint import load_checkpoint
+    from mixcvar_ros.core.policies import TabularMixturePolicy
+    from sim_bridge.envs.maze import MAZE_LAYOUT, MazeGrid
+
+    grid = MazeGrid.parse(MAZE_LAYOUT)
+    maps = []
+    for spec in specs:
+        record = read_record(spec.run_dir)
+        ckpt = spec.run_dir / 'checkpoints' / 'policy.safetensors'
+        if spec.method != 'mix' or record is None or record.status != 'done' or \
+                not ckpt.is_file():
+            continue
+        policy = TabularMixturePolicy(grid.num_cells, 4)
+        load_checkpoint(ckpt, policy, 'policy')
+        with torch.no_grad():
+            maps.append(torch.sigmoid(policy.theta2).numpy().reshape(grid.rows, grid.cols))
+    if not maps:
+        return None
+    w = np.mean(maps, axis=0)
+    masked = np.ma.masked_array(w, mask=np.zeros_like(w, dtype=bool))
+    for cell in grid.walls:
+        masked.mask[divmod(cell, grid.cols)] = True
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(4.6, 4.2))
+    cmap = plt.get_cmap('viridis').copy()
+    cmap.set_bad('0.6')
+    image = ax.imshow(masked, cmap=cmap, vmin=0.0, vmax=1.0)
+    marks = {grid.start: 'S', grid.goal: 'G', **{c: 'R' for c in grid.red}}
+    for r in range(grid.rows):
+        for c in range(grid.cols):
+            cell = r * grid.cols + c
+            if cell in grid.walls:
+                continue
+            text = f'{w[r, c]:.2f}' + (f'\n{marks[cell]}' if cell in marks else '')
+            ax.text(c, r, text, ha='center', va='center', fontsize=7,
+                    color='white' if w[r, c] < 0.5 else 'black')
+    ax.set_xticks([])
+    ax.set_yticks([])
+    fig.colorbar(image, ax=ax, label="w(s): probability of acting with pi'")
+    ax.set_title(f'maze: w(s) after training (MIX, mean of {len(maps)} seeds)', fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def maze_quantile_function(path: Path, episodes: int = 2000, seed: int = 0,
+                           temperature: float | None = None) -> Path:
+    """Draw the quantile function of G_0 at initialisation: random vs mixture policy (Fig. 2c)."""
+    import torch
+
+    from mixcvar_ros.core.collect import EpisodeCollector
+    from mixcvar_ros.core.episodes import discounted_return
+    from mixcvar_ros.core.experiment import load_experiment
+    from mixcvar_ros.core.trainer import build_policy, install_fixed_neutral
+    from sim_bridge.vector import VectorEnv
+
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(5.4, 3.8))
+    levels = None
+    for method, label in (('cvar_pg', 'random initial policy'),
+                          ('mix', 'initial mixture policy')):
+        overrides = {'algorithm': method, 'seed': seed}
+        if temperature is not None:
+            overrides['neutral_temperature'] = temperature
+        cfg = load_experiment('maze', overrides)
+        torch.manual_seed(seed)
+        env = VectorEnv(cfg.env_id, 50, seed)
+        try:
+            policy, _ = build_policy(cfg, env.single_observation_space,
+                                     env.single_action_space)
+            install_fixed_neutral(policy, cfg)
+            batch = EpisodeCollector(env, policy, seed).collect(episodes)
+        finally:
+            env.close()
+        returns = np.sort([discounted_return(e.rewards, cfg.gamma) for e in batch])
+        levels = (np.arange(len(returns)) + 0.5) / len(returns)
+        ax.step(levels, returns, where='mid', color=COLOURS[method], label=label)
+    ax.axvline(0.1, color='0.4', ls='--', lw=0.8, label='alpha = 0.1')
+    ax.set_xlabel('quantile level')
+    ax.set_ylabel('G_0 (discounted return)')
+    ax.set_title(f'maze: quantile function of the return at initialisation '
+                 f'({episodes} episodes each)', fontsize=9)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def draw_figures(specs: Sequence[RunSpec], by_method: dict[str, dict[str, np.ndarray]],
+                 out: Path) -> list[Path]:
+    """Draw every figure of the experiment under out; return their paths."""
+    if not by_method:
+        return []
+    domain = specs[0].domain
+    paths = [learning_curves(domain, by_method, out / 'learning_curves.png'),
+             grad_norm(domain, by_method, out / 'grad_norm.png')]
+    if domain == 'maze':
+        w_map = maze_w_map(specs, out / 'w_map.png')
+        if w_map is not None:
+            paths.append(w_map)
+        temperature = None
+        for name, value in specs[0].overrides:
+            if name == 'neutral_temperature':
+                temperature = float(value)
+        paths.append(maze_quantile_function(out / 'quantile_function.png',
+                                            temperature=temperature))
+    return paths

@@ -1,0 +1,265 @@
+"""Run many (method, seed) learner processes of one domain, in parallel and resumably.
+
+Each run is the user's own command, `python -m mixcvar_ros learner --ros-args -p ...`, with its
+run directory and its own ROS domain id (one per worker slot, so runs that overlap in time never
+see each other's topics; runs of one slot follow each other). A run directory holds
+`run.json` (command, overrides, domain id, status, wall time) next to what the learner writes;
+a run whose `run.json` says `done` is skipped on the next invocation, anything else is started
+again from scratch (a learner cannot resume mid-run: its optimiser state is not checkpointed).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+from mixcvar_ros.core.errors import CoreInputError
+from mixcvar_ros.core.experiment import DOMAINS, load_experiment
+
+METHODS = ('mix', 'cvar_pg', 'reinforce')
+RUN_FILE = 'run.json'
+
+
+class ExperimentError(CoreInputError):
+    """An experiment invocation that cannot run as given."""
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """One learner process of an experiment."""
+
+    domain: str
+    method: str
+    seed: int
+    run_dir: Path
+    overrides: tuple[tuple[str, str], ...] = ()   # (parameter, value as on the command line)
+
+    @property
+    def name(self) -> str:
+        """Return the run's directory name, `<method>-seed<k>`."""
+        return f'{self.method}-seed{self.seed}'
+
+    def parameters(self) -> list[tuple[str, str]]:
+        """Return every `-p name:=value` of the run, overrides last (they win)."""
+        return [('experiment', self.domain), ('algorithm', self.method),
+                ('seed', str(self.seed)), ('run_dir', str(self.run_dir)), *self.overrides]
+
+    def command(self, python: str = sys.executable) -> list[str]:
+        """Return the learner command line."""
+        args = [python, '-m', 'mixcvar_ros', 'learner', '--ros-args']
+        for name, value in self.parameters():
+            args += ['-p', f'{name}:={value}']
+        return args
+
+    def max_updates(self) -> int:
+        """Return the run's budget of updates (domain YAML, then overrides)."""
+        for name, value in reversed(self.overrides):
+            if name == 'max_updates':
+                return int(value)
+        return load_experiment(self.domain).max_updates
+
+
+@dataclass
+class RunRecord:
+    """What run.json holds."""
+
+    name: str
+    command: list[str]
+    overrides: dict[str, str]
+    ros_domain_id: int
+    status: str = 'running'          # running | done | failed
+    returncode: int | None = None
+    started: str = ''
+    wall_time_s: float = 0.0
+    updates: int = 0
+    extra: dict = field(default_factory=dict)
+
+
+def parse_overrides(items: Sequence[str]) -> tuple[tuple[str, str], ...]:
+    """Parse `NAME=VALUE` strings (the runner's --set) into override pairs."""
+    known = set(load_experiment('maze').__dataclass_fields__)
+    pairs = []
+    for item in items:
+        name, sep, value = item.partition('=')
+        if not sep or not name or not value:
+            raise ExperimentError(f'--set expects NAME=VALUE, got {item!r}')
+        if name not in known or name in ('experiment', 'algorithm', 'seed', 'run_dir'):
+            raise ExperimentError(f'--set {name}: not a parameter the runner lets you set '
+                                  f'(the runner sets experiment, algorithm, seed, run_dir)')
+        pairs.append((name, value))
+    return tuple(pairs)
+
+
+def plan(domain: str, methods: Sequence[str], seeds: Sequence[int], out: Path,
+         overrides: tuple[tuple[str, str], ...] = ()) -> list[RunSpec]:
+    """Return the runs of an experiment, seed-major so that early results cover every method."""
+    if domain not in DOMAINS:
+        raise ExperimentError(f'domain must be one of {tuple(DOMAINS)}, got {domain!r}')
+    bad = [m for m in methods if m not in METHODS]
+    if bad or not methods:
+        raise ExperimentError(f'methods must be among {METHODS}, got {list(methods)}')
+    if not seeds or any(s < 0 for s in seeds):
+        raise ExperimentError(f'seeds must be non-negative integers, got {list(seeds)}')
+    return [RunSpec(domain, m, s, out / f'{m}-seed{s}', overrides)
+            for s in seeds for m in methods]
+
+
+def read_record(run_dir: Path) -> RunRecord | None:
+    """Return a run directory's run.json, None if absent or unreadable."""
+    try:
+        data = json.loads((run_dir / RUN_FILE).read_text())
+        return RunRecord(**data)
+    except (OSError, ValueError, TypeError):
+        return None
+
+
+def is_done(spec: RunSpec) -> bool:
+    """Return True if the run finished before with the same overrides."""
+    record = read_record(spec.run_dir)
+    return (record is not None and record.status == 'done'
+            and record.overrides == dict(spec.overrides))
+
+
+def write_record(run_dir: Path, record: RunRecord) -> None:
+    """Write run.json atomically."""
+    tmp = run_dir / (RUN_FILE + '.tmp')
+    tmp.write_text(json.dumps(asdict(record), indent=1))
+    os.replace(tmp, run_dir / RUN_FILE)
+
+
+def last_update(run_dir: Path) -> int:
+    """Return the number of metric rows written so far (the run's progress)."""
+    try:
+        with (run_dir / 'metrics.csv').open() as fh:
+            return max(0, sum(1 for _ in fh) - 1)
+    except OSError:
+        return 0
+
+
+def ros_environment(domain_id: int) -> dict[str, str]:
+    """Return the environment of a learner process: loopback discovery in its own domain."""
+    env = dict(os.environ)
+    env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+    env['ROS_DOMAIN_ID'] = str(domain_id)
+    env.setdefault('PYTHONUNBUFFERED', '1')
+    return env
+
+
+@dataclass
+class _Running:
+    spec: RunSpec
+    slot: int
+    process: subprocess.Popen
+    record: RunRecord
+    started: float
+    log: object
+
+
+class Runner:
+    """Starts the planned runs, at most `jobs` at a time, and reports progress."""
+
+    def __init__(self, specs: Sequence[RunSpec], jobs: int, domain_base: int,
+                 print_fn: Callable[[str], None] | None = None, progress_every: float = 30.0,
+                 python: str = sys.executable, cwd: Path | None = None):
+        if jobs < 1:
+            raise ExperimentError(f'jobs must be >= 1, got {jobs}')
+        if not 0 <= domain_base or domain_base + jobs - 1 > 232:
+            raise ExperimentError(f'domain ids {domain_base}..{domain_base + jobs - 1} are '
+                                  f'outside 0..232')
+        self.specs = list(specs)
+        self.jobs = jobs
+        self.domain_base = domain_base
+        self.print = print_fn or (lambda line: print(line, flush=True))
+        self.progress_every = progress_every
+        self.python = python
+        self.cwd = cwd
+        self.stop_requested = False
+
+    def _start(self, spec: RunSpec, slot: int) -> _Running:
+        if spec.run_dir.exists():
+            shutil.rmtree(spec.run_dir)          # an unfinished run starts again from scratch
+        spec.run_dir.mkdir(parents=True)
+        command = spec.command(self.python)
+        record = RunRecord(spec.name, command, dict(spec.overrides), self.domain_base + slot,
+                           started=time.strftime('%Y-%m-%dT%H:%M:%S'))
+        write_record(spec.run_dir, record)
+        log = (spec.run_dir / 'learner.log').open('w')
+        process = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT,
+                                   env=ros_environment(record.ros_domain_id), cwd=self.cwd,
+                                   start_new_session=True)
+        return _Running(spec, slot, process, record, time.monotonic(), log)
+
+    def _finish(self, run: _Running, returncode: int) -> None:
+        run.log.close()
+        run.record.returncode = returncode
+        run.record.wall_time_s = round(time.monotonic() - run.started, 1)
+        run.record.updates = last_update(run.spec.run_dir)
+        complete = run.record.updates >= run.spec.max_updates()
+        run.record.status = 'done' if returncode == 0 and complete else 'failed'
+        write_record(run.spec.run_dir, run.record)
+
+    def _stop(self, signum, frame) -> None:
+        self.stop_requested = True
+
+    def run(self) -> dict[str, int]:
+        """Run everything not done yet; return counts of done, skipped and failed runs."""
+        todo = [s for s in self.specs if not is_done(s)]
+        skipped = len(self.specs) - len(todo)
+        counts = {'done': 0, 'skipped': skipped, 'failed': 0, 'interrupted': 0}
+        if skipped:
+            self.print(f'{skipped} of {len(self.specs)} runs already done: skipped')
+        previous = {sig: signal.signal(sig, self._stop) for sig in (signal.SIGINT,
+                                                                      signal.SIGTERM)}
+        running: list[_Running] = []
+        free = list(range(self.jobs))
+        last_report = time.monotonic()
+        try:
+            while (todo or running) and not self.stop_requested:
+                while todo and free:
+                    run = self._start(todo.pop(0), free.pop(0))
+                    running.append(run)
+                    self.print(f'start {run.spec.name} (ROS_DOMAIN_ID={run.record.ros_domain_id}'
+                               f') -> {run.spec.run_dir}')
+                time.sleep(0.2)
+                for run in list(running):
+                    code = run.process.poll()
+                    if code is None:
+                        continue
+                    self._finish(run, code)
+                    running.remove(run)
+                    free.append(run.slot)
+                    counts['done' if run.record.status == 'done' else 'failed'] += 1
+                    self.print(f'{run.record.status} {run.spec.name}: {run.record.updates} '
+                               f'updates in {run.record.wall_time_s:.0f} s (exit {code})'
+                               + ('' if run.record.status == 'done'
+                                  else f'; see {run.spec.run_dir / "learner.log"}'))
+                if running and time.monotonic() - last_report >= self.progress_every:
+                    last_report = time.monotonic()
+                    finished = counts['done'] + counts['failed'] + skipped
+                    states = ', '.join(f'{r.spec.name} {last_update(r.spec.run_dir)}/'
+                                       f'{r.spec.max_updates()}' for r in running)
+                    self.print(f'[{finished}/{len(self.specs)} finished] running: {states}')
+        finally:
+            for run in running:                  # interrupted: stop the learners cleanly
+                os.killpg(run.process.pid, signal.SIGTERM)
+            for run in running:
+                try:
+                    code = run.process.wait(timeout=30)
+                except subprocess.TimeoutExpired:
+                    os.killpg(run.process.pid, signal.SIGKILL)
+                    code = run.process.wait()
+                self._finish(run, code)
+                run.record.status = 'failed'
+                write_record(run.spec.run_dir, run.record)
+                counts['interrupted'] += 1
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
+        return counts
