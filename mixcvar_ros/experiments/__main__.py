@@ -1,6 +1,7 @@
 """`python -m mixcvar_ros.experiments <domain> --methods ... --seeds N`: reproduce a figure.
 
-Runs every (method, seed) as its own `python -m mixcvar_ros learner` process with the domain's
+Runs every (method, seed) as its own `python -m mixcvar_ros learner` process (or, with
+`--engine local`, the same training loop without ROS) with the domain's
 params YAML (the appendix's hyperparameters) plus any `--set NAME=VALUE`, up to --jobs at a time
 (default: the number of cores), each worker slot in its own ROS domain id, then aggregates:
 <out>/<method>-seed<k>/ per run, <out>/aggregate/ with summary.md, summary.json, curves.csv
@@ -18,7 +19,7 @@ from pathlib import Path
 from mixcvar_ros.core.errors import CoreInputError
 from mixcvar_ros.core.experiment import DOMAINS
 from mixcvar_ros.experiments.aggregate import aggregate
-from mixcvar_ros.experiments.runner import METHODS, Runner, parse_overrides, plan
+from mixcvar_ros.experiments.runner import ENGINES, METHODS, Runner, parse_overrides, plan
 
 
 def default_domain_base() -> int:
@@ -44,6 +45,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument('--set', dest='overrides', action='append', default=[],
                    metavar='NAME=VALUE', help='override a parameter of every run '
                    '(e.g. max_updates=100); recorded in each run.json')
+    p.add_argument('--engine', choices=ENGINES, default='graph',
+                   help='graph: each run is the learner node hosting the others (default); '
+                   'local: the same training loop without ROS (see docs/results.md)')
     p.add_argument('--domain-base', type=int, default=None,
                    help='ROS domain id of worker slot 0; slot k uses base + k '
                    '(default: $ROS_DOMAIN_ID + 1, or 101)')
@@ -67,7 +71,7 @@ def main(argv: list[str] | None = None) -> int:
             raise CoreInputError('--seeds must be >= 1 and --first-seed >= 0')
         specs = plan(args.domain, args.methods,
                      list(range(args.first_seed, args.first_seed + args.seeds)), out,
-                     parse_overrides(args.overrides))
+                     parse_overrides(args.overrides), args.engine)
         runner = Runner(specs, args.jobs, args.domain_base if args.domain_base is not None
                         else default_domain_base(), progress_every=args.progress_every)
     except CoreInputError as exc:
@@ -76,7 +80,7 @@ def main(argv: list[str] | None = None) -> int:
     counts = {'failed': 0, 'interrupted': 0}
     if not args.aggregate_only:
         print(f'{args.domain}: {len(specs)} runs ({", ".join(args.methods)} x {args.seeds} '
-              f'seeds), {runner.jobs} at a time -> {out}', flush=True)
+              f'seeds, engine {args.engine}), {runner.jobs} at a time -> {out}', flush=True)
         counts = runner.run()
         print(f'runs: {counts}', flush=True)
     summaries = aggregate(specs, out / 'aggregate', args.smooth, args.final_window)

@@ -1,8 +1,11 @@
 """Run many (method, seed) learner processes of one domain, in parallel and resumably.
 
-Each run is the user's own command, `python -m mixcvar_ros learner --ros-args -p ...`, with its
-run directory and its own ROS domain id (one per worker slot, so runs that overlap in time never
-see each other's topics; runs of one slot follow each other). A run directory holds
+Each run is, with the default engine `graph`, the user's own command, `python -m mixcvar_ros
+learner --ros-args -p ...` (the learner hosting sim_bridge, policy, rollout and iql), with its run
+directory and its own ROS domain id (one per worker slot, so runs that overlap in time never see
+each other's topics; runs of one slot follow each other). The engine `local` runs the same
+TrainingRun without ROS (`python -m mixcvar_ros.experiments.local`, collection and IQL in one
+process, no MCAP), for budgets the graph's throughput does not fit. A run directory holds
 `run.json` (command, overrides, domain id, status, wall time) next to what the learner writes;
 a run whose `run.json` says `done` is skipped on the next invocation, anything else is started
 again from scratch (a learner cannot resume mid-run: its optimiser state is not checkpointed).
@@ -25,6 +28,7 @@ from mixcvar_ros.core.errors import CoreInputError
 from mixcvar_ros.core.experiment import DOMAINS, load_experiment
 
 METHODS = ('mix', 'cvar_pg', 'reinforce')
+ENGINES = ('graph', 'local')
 RUN_FILE = 'run.json'
 
 
@@ -41,6 +45,7 @@ class RunSpec:
     seed: int
     run_dir: Path
     overrides: tuple[tuple[str, str], ...] = ()   # (parameter, value as on the command line)
+    engine: str = 'graph'                           # graph: the learner node; local: no ROS
 
     @property
     def name(self) -> str:
@@ -53,7 +58,10 @@ class RunSpec:
                 ('seed', str(self.seed)), ('run_dir', str(self.run_dir)), *self.overrides]
 
     def command(self, python: str = sys.executable) -> list[str]:
-        """Return the learner command line."""
+        """Return the run's command line (the learner, or the ROS-free local engine)."""
+        if self.engine == 'local':
+            return [python, '-m', 'mixcvar_ros.experiments.local',
+                    *(f'{name}:={value}' for name, value in self.parameters())]
         args = [python, '-m', 'mixcvar_ros', 'learner', '--ros-args']
         for name, value in self.parameters():
             args += ['-p', f'{name}:={value}']
@@ -75,6 +83,7 @@ class RunRecord:
     command: list[str]
     overrides: dict[str, str]
     ros_domain_id: int
+    engine: str = 'graph'
     status: str = 'running'          # running | done | failed
     returncode: int | None = None
     started: str = ''
@@ -99,7 +108,7 @@ def parse_overrides(items: Sequence[str]) -> tuple[tuple[str, str], ...]:
 
 
 def plan(domain: str, methods: Sequence[str], seeds: Sequence[int], out: Path,
-         overrides: tuple[tuple[str, str], ...] = ()) -> list[RunSpec]:
+         overrides: tuple[tuple[str, str], ...] = (), engine: str = 'graph') -> list[RunSpec]:
     """Return the runs of an experiment, seed-major so that early results cover every method."""
     if domain not in DOMAINS:
         raise ExperimentError(f'domain must be one of {tuple(DOMAINS)}, got {domain!r}')
@@ -108,7 +117,9 @@ def plan(domain: str, methods: Sequence[str], seeds: Sequence[int], out: Path,
         raise ExperimentError(f'methods must be among {METHODS}, got {list(methods)}')
     if not seeds or any(s < 0 for s in seeds):
         raise ExperimentError(f'seeds must be non-negative integers, got {list(seeds)}')
-    return [RunSpec(domain, m, s, out / f'{m}-seed{s}', overrides)
+    if engine not in ENGINES:
+        raise ExperimentError(f'engine must be one of {ENGINES}, got {engine!r}')
+    return [RunSpec(domain, m, s, out / f'{m}-seed{s}', overrides, engine)
             for s in seeds for m in methods]
 
 
@@ -122,10 +133,10 @@ def read_record(run_dir: Path) -> RunRecord | None:
 
 
 def is_done(spec: RunSpec) -> bool:
-    """Return True if the run finished before with the same overrides."""
+    """Return True if the run finished before with the same overrides and engine."""
     record = read_record(spec.run_dir)
     return (record is not None and record.status == 'done'
-            and record.overrides == dict(spec.overrides))
+            and record.overrides == dict(spec.overrides) and record.engine == spec.engine)
 
 
 def write_record(run_dir: Path, record: RunRecord) -> None:
@@ -151,6 +162,15 @@ def ros_environment(domain_id: int) -> dict[str, str]:
     env['ROS_DOMAIN_ID'] = str(domain_id)
     env.setdefault('PYTHONUNBUFFERED', '1')
     return env
+
+
+def _end_with_parent() -> None:
+    """In the child: get SIGTERM if the runner dies (even by SIGKILL), so no run is orphaned."""
+    import ctypes
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)   # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass                                # not Linux: runs then outlive a killed runner
 
 
 @dataclass
@@ -189,12 +209,12 @@ class Runner:
         spec.run_dir.mkdir(parents=True)
         command = spec.command(self.python)
         record = RunRecord(spec.name, command, dict(spec.overrides), self.domain_base + slot,
-                           started=time.strftime('%Y-%m-%dT%H:%M:%S'))
+                           engine=spec.engine, started=time.strftime('%Y-%m-%dT%H:%M:%S'))
         write_record(spec.run_dir, record)
         log = (spec.run_dir / 'learner.log').open('w')
         process = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT,
                                    env=ros_environment(record.ros_domain_id), cwd=self.cwd,
-                                   start_new_session=True)
+                                   start_new_session=True, preexec_fn=_end_with_parent)
         return _Running(spec, slot, process, record, time.monotonic(), log)
 
     def _finish(self, run: _Running, returncode: int) -> None:

@@ -1,0 +1,68 @@
+"""`python -m mixcvar_ros.experiments.local NAME:=VALUE ...`: one run without ROS.
+
+The experiment runner's `--engine local`: the same TrainingRun as the learner node (the same
+update, metrics.csv, checkpoints and plots), with episodes collected in this process by
+core.collect.EpisodeCollector and IQL trained in this process (core.trainer.LocalTrainer)
+instead of by the sim_bridge / policy / rollout / iql nodes. Nothing is recorded to MCAP.
+Values are parsed as YAML, as `-p NAME:=VALUE` is by ROS. SIGINT / SIGTERM stop after the
+current update and still write the checkpoints.
+"""
+
+from __future__ import annotations
+
+import signal
+import sys
+
+import yaml
+
+from mixcvar_ros.core.errors import CoreInputError
+from mixcvar_ros.core.experiment import load_experiment
+
+
+def parse_assignments(argv: list[str]) -> dict[str, object]:
+    """Parse NAME:=VALUE arguments into a dict of typed values."""
+    values: dict[str, object] = {}
+    for item in argv:
+        name, sep, text = item.partition(':=')
+        if not sep or not name:
+            raise CoreInputError(f'expected NAME:=VALUE, got {item!r}')
+        try:
+            values[name] = yaml.safe_load(text)
+        except yaml.YAMLError as exc:
+            raise CoreInputError(f'{name}: cannot parse {text!r}: {exc}') from None
+    return values
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Train one run to max_updates (or until a signal); 2 on bad arguments."""
+    from mixcvar_ros.core.trainer import LocalTrainer
+
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if any(a in ('-h', '--help') for a in argv):
+        sys.stdout.write(__doc__)
+        return 0
+    try:
+        values = parse_assignments(argv)
+        experiment = str(values.pop('experiment', 'maze'))
+        trainer = LocalTrainer(load_experiment(experiment, values),
+                               log=lambda line: print(line, flush=True))
+    except CoreInputError as exc:
+        sys.stderr.write(f'local: {exc}\n')
+        return 2
+    stop = []
+    previous = {s: signal.signal(s, lambda *_: stop.append(s))
+                for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        while not trainer.done and not stop:
+            print(trainer.progress_line(trainer.step()), flush=True)
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+        run_dir = trainer.finish()
+    print(f'{"stopped by signal" if stop else "budget reached"} after {trainer.updates} '
+          f'updates\nrun directory: {run_dir.resolve()}', flush=True)
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
