@@ -1,0 +1,76 @@
+"""Aggregation over seeds, on run directories with known metrics (no learner runs here)."""
+
+import csv
+import json
+import math
+
+import numpy as np
+import pytest
+
+from mixcvar_ros.core.metrics import COLUMNS
+from mixcvar_ros.experiments.aggregate import aggregate, episodes_to_pass, mean_se, smooth
+from mixcvar_ros.experiments.runner import RunRecord, plan, write_record
+
+
+def fake_run(spec, rates, returns, grads, status='done', n=50):
+    spec.run_dir.mkdir(parents=True)
+    with (spec.run_dir / 'metrics.csv').open('w', newline='') as fh:
+        writer = csv.DictWriter(fh, fieldnames=COLUMNS)
+        writer.writeheader()
+        for i, (rate, ret, grad) in enumerate(zip(rates, returns, grads)):
+            writer.writerow({'update': i + 1, 'episodes': (i + 1) * n,
+                             'env_steps': (i + 1) * n * 20, 'mean_return': ret,
+                             'cvar_return': ret - 10, 'risk_averse_rate': rate,
+                             'grad_norm': grad, 'mean_w': 0.5, 'final_x': ''})
+    write_record(spec.run_dir, RunRecord(spec.name, ['learner'], {}, 0, status=status,
+                                         wall_time_s=12.0 + spec.seed))
+
+
+def test_smooth_is_a_trailing_mean():
+    assert np.allclose(smooth(np.array([0.0, 1.0, 2.0, 3.0]), 2), [0.0, 0.5, 1.5, 2.5])
+    assert np.allclose(smooth(np.array([1.0, math.nan, 3.0]), 3), [1.0, 1.0, 2.0])
+
+
+def test_mean_se_over_seeds():
+    m, se = mean_se([1.0, 2.0, 3.0, 4.0])
+    assert m == 2.5
+    assert se == pytest.approx(np.std([1, 2, 3, 4], ddof=1) / 2)
+    assert mean_se([5.0]) == (5.0, 0.0)
+    assert all(math.isnan(v) for v in mean_se([math.nan]))
+
+
+def test_episodes_to_pass_threshold():
+    episodes = np.array([50, 100, 150, 200])
+    assert episodes_to_pass(episodes, np.array([0.1, 0.6, 0.4, 0.95]), 0.5) == 100
+    assert episodes_to_pass(episodes, np.array([0.1, 0.6, 0.4, 0.95]), 0.9) == 200
+    assert episodes_to_pass(episodes, np.array([0.1, 0.2, 0.3, 0.4]), 0.5) is None
+
+
+def test_aggregate_numbers_and_files(tmp_path):
+    specs = plan('maze', ['mix', 'cvar_pg'], [0, 1], tmp_path)
+    by = {s.name: s for s in specs}
+    fake_run(by['mix-seed0'], [0.0, 0.4, 1.0, 1.0], [1, 2, 3, 4], [1.0, 0.5, 0.2, 0.1])
+    fake_run(by['mix-seed1'], [0.0, 0.2, 0.6, 1.0], [3, 4, 5, 6], [1.0, 0.5, 0.2, 0.1])
+    fake_run(by['cvar_pg-seed0'], [0, 0, 0, 0], [-90] * 4, [0.0, 0.0, 0.0, 0.3])
+    fake_run(by['cvar_pg-seed1'], [0, 0, 0, 0], [-80] * 4, [0.0, 0.0, 0.0, 0.0],
+             status='failed')                      # unfinished runs are left out
+    summaries = {s.method: s for s in aggregate(specs, tmp_path / 'aggregate', window=1,
+                                                final_window=2)}
+    mix, cvar = summaries['mix'], summaries['cvar_pg']
+    assert mix.seeds == [0, 1] and cvar.seeds == [0]
+    # final = mean of the last 2 updates per seed, then over seeds: (3.5, 5.5) -> 4.5 +- 1.0
+    assert mix.final_return == pytest.approx((4.5, 1.0))
+    assert mix.final_risk_averse_rate == pytest.approx((0.9, 0.1))
+    assert mix.episodes_to_rate == {'0.5': [150.0, 150.0], '0.9': [150.0, 200.0]}
+    assert cvar.zero_grad_fraction == pytest.approx((0.75, 0.0))
+    assert mix.wall_time_s == [12.0, 13.0]
+    out = tmp_path / 'aggregate'
+    with (out / 'curves.csv').open() as fh:
+        rows = [r for r in csv.DictReader(fh) if r['method'] == 'mix']
+    assert [float(r['risk_averse_rate_mean']) for r in rows] == pytest.approx(
+        [0.0, 0.3, 0.8, 1.0])
+    assert float(rows[1]['risk_averse_rate_se']) == pytest.approx(0.1)
+    assert json.loads((out / 'summary.json').read_text())['methods'][0]['method'] == 'mix'
+    assert '| mix | 2 | 200 | 4.50 ± 1.00 |' in (out / 'summary.md').read_text()
+    for name in ('learning_curves.png', 'grad_norm.png', 'quantile_function.png'):
+        assert (out / name).stat().st_size > 10_000

@@ -1,0 +1,134 @@
+"""The experiment runner: real learner processes, two seeds, a few updates, then a resume."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from mixcvar_ros.core.metrics import read_metrics
+from mixcvar_ros.experiments.runner import ExperimentError, Runner, parse_overrides, plan
+
+REPO = Path(__file__).resolve().parents[3]
+
+
+def test_plan_is_seed_major_with_one_directory_per_run(tmp_path):
+    specs = plan('maze', ['mix', 'reinforce'], [0, 1], tmp_path, (('max_updates', '5'),))
+    assert [s.name for s in specs] == ['mix-seed0', 'reinforce-seed0', 'mix-seed1',
+                                       'reinforce-seed1']
+    command = specs[1].command('python')
+    assert command[:5] == ['python', '-m', 'mixcvar_ros', 'learner', '--ros-args']
+    assert 'algorithm:=reinforce' in command and 'max_updates:=5' in command
+    assert command.index('max_updates:=5') > command.index('seed:=0')   # overrides win
+    assert specs[0].max_updates() == 5
+    assert plan('maze', ['mix'], [0], tmp_path)[0].max_updates() == 600   # the domain YAML
+
+
+@pytest.mark.parametrize('args, message', [
+    (('maze', ['mix'], [0]), None),
+    (('pong', ['mix'], [0]), 'domain must be one of'),
+    (('maze', ['ppo'], [0]), 'methods must be among'),
+    (('maze', ['mix'], []), 'seeds must be'),
+    (('maze', ['mix'], [-1]), 'seeds must be'),
+])
+def test_plan_refuses_bad_arguments(tmp_path, args, message):
+    if message is None:
+        assert plan(*args, tmp_path)
+        return
+    with pytest.raises(ExperimentError, match=message):
+        plan(*args, tmp_path)
+
+
+def test_overrides_are_checked():
+    assert parse_overrides(['max_updates=3', 'lr=0.1']) == (('max_updates', '3'), ('lr', '0.1'))
+    for bad in ('max_updates', '=3', 'nonsense=1', 'seed=3', 'run_dir=/tmp'):
+        with pytest.raises(ExperimentError, match='--set'):
+            parse_overrides([bad])
+    with pytest.raises(ExperimentError, match='outside 0..232'):
+        Runner([], jobs=2, domain_base=232)
+
+
+def run_experiments(out, base, *extra):
+    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
+    return subprocess.run(
+        [sys.executable, '-m', 'mixcvar_ros.experiments', 'maze', '--methods', 'mix',
+         'cvar_pg', '--seeds', '2', '--jobs', '2', '--set', 'max_updates=3',
+         '--set', 'batch_size=10', '--out', str(out), '--domain-base', str(base), *extra],
+        cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
+
+
+def test_smoke_two_seeds_then_resume(tmp_path):
+    base = int(os.environ['ROS_DOMAIN_ID']) + 110
+    out = tmp_path / 'maze'
+    first = run_experiments(out, base)
+    assert first.returncode == 0, first.stdout + first.stderr
+    names = ['mix-seed0', 'cvar_pg-seed0', 'mix-seed1', 'cvar_pg-seed1']
+    domain_ids = set()
+    for name in names:
+        record = json.loads((out / name / 'run.json').read_text())
+        assert record['status'] == 'done' and record['returncode'] == 0, name
+        assert record['updates'] == 3
+        assert record['overrides'] == {'max_updates': '3', 'batch_size': '10'}
+        domain_ids.add(record['ros_domain_id'])
+        rows = read_metrics(out / name / 'metrics.csv')
+        assert [r['episodes'] for r in rows] == [10, 20, 30]
+        assert (out / name / 'checkpoints' / 'policy.safetensors').is_file()
+        assert (out / name / 'bag' / 'metadata.yaml').is_file()
+    assert domain_ids == {base, base + 1}      # one domain per worker slot, never the shell's
+    summary = json.loads((out / 'aggregate' / 'summary.json').read_text())
+    assert {m['method']: m['seeds'] for m in summary['methods']} == {'mix': [0, 1],
+                                                                      'cvar_pg': [0, 1]}
+    for name in ('learning_curves.png', 'grad_norm.png', 'w_map.png',
+                 'quantile_function.png'):
+        assert (out / 'aggregate' / name).stat().st_size > 10_000, name
+
+    # Resume: finished runs are skipped untouched; a failed one is started again.
+    kept = (out / 'mix-seed0' / 'metrics.csv').stat().st_mtime_ns
+    record = json.loads((out / 'cvar_pg-seed1' / 'run.json').read_text())
+    record['status'] = 'failed'
+    (out / 'cvar_pg-seed1' / 'run.json').write_text(json.dumps(record))
+    second = run_experiments(out, base)
+    assert second.returncode == 0, second.stdout + second.stderr
+    assert '3 of 4 runs already done: skipped' in second.stdout
+    assert 'start cvar_pg-seed1' in second.stdout and 'start mix-seed0' not in second.stdout
+    assert (out / 'mix-seed0' / 'metrics.csv').stat().st_mtime_ns == kept
+    assert json.loads((out / 'cvar_pg-seed1' / 'run.json').read_text())['status'] == 'done'
+
+
+def test_bad_command_line_exits_2(tmp_path):
+    result = subprocess.run([sys.executable, '-m', 'mixcvar_ros.experiments', 'maze',
+                             '--set', 'nonsense=1', '--out', str(tmp_path)],
+                            cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert result.returncode == 2
+    assert "--set nonsense: not a parameter" in result.stderr
+
+
+def test_local_engine_command_and_run(tmp_path):
+    spec = plan('maze', ['mix'], [3], tmp_path, (('max_updates', '3'), ('batch_size', '10')),
+                engine='local')[0]
+    command = spec.command(sys.executable)
+    assert command[1:3] == ['-m', 'mixcvar_ros.experiments.local']
+    assert 'seed:=3' in command and 'batch_size:=10' in command
+    result = subprocess.run(command, cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    rows = read_metrics(spec.run_dir / 'metrics.csv')
+    assert [r['episodes'] for r in rows] == [10, 20, 30]
+    assert (spec.run_dir / 'checkpoints' / 'pi_adj_w.safetensors').is_file()
+    assert not (spec.run_dir / 'bag').exists()          # the local engine records no MCAP
+    with pytest.raises(ExperimentError, match='engine must be one of'):
+        plan('maze', ['mix'], [0], tmp_path, engine='rocket')
+
+
+@pytest.mark.parametrize('argument, message', [
+    ('lr=0.1', 'expected NAME:=VALUE'),
+    ('lr:=-1.0', 'lr must be in'),
+    ('nonsense:=1', 'unknown parameters'),
+])
+def test_local_engine_refuses_bad_arguments(argument, message):
+    result = subprocess.run([sys.executable, '-m', 'mixcvar_ros.experiments.local',
+                             'experiment:=maze', argument], cwd=REPO, capture_output=True,
+                            text=True, timeout=60)
+    assert result.returncode == 2
+    assert message in result.stderr
