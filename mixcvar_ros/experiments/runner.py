@@ -156,10 +156,13 @@ def last_update(run_dir: Path) -> int:
 
 
 def ros_environment(domain_id: int) -> dict[str, str]:
-    """Return the environment of a learner process: loopback discovery in its own domain."""
+    """Return a run's environment: loopback discovery in its own domain, one torch thread."""
     env = dict(os.environ)
     env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
     env['ROS_DOMAIN_ID'] = str(domain_id)
+    # One process per core: torch's intra-op threads would oversubscribe the cores and spin
+    # (measured: a maze run 3x slower with 2 threads while another run shares the 2 cores).
+    env.setdefault('OMP_NUM_THREADS', '1')
     env.setdefault('PYTHONUNBUFFERED', '1')
     return env
 
