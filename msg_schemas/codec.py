@@ -250,6 +250,7 @@ class _TableSpec:
         self.columns = columns
         self._labels: dict[tuple[int, ...], str] = {}
         self._tables: dict[str, _Table] = {}
+        self._cdr_prefixes: dict[tuple[str, int], bytes] = {}
 
     def label(self, widths: tuple[int, ...]) -> str:
         """Return the dim[1] label for the given vector widths (cached)."""
@@ -310,18 +311,41 @@ class _TableSpec:
         return table
 
     def pack(self, header: Sequence[int], batch: int, widths: tuple[int, ...]
-             ) -> tuple[Float64MultiArray, np.ndarray, np.ndarray, _Table]:
-        """Return (message without data, flat buffer, (B, W) view of its rows, table)."""
+             ) -> tuple[np.ndarray, np.ndarray, _Table, str]:
+        """Return (flat buffer, (B, W) view of its rows, table, dim[1] label)."""
         label = self.label(widths)
         table = self.table(label)
-        width = table.width
         offset = len(self.header)
-        buf = np.empty(offset + batch * width)
+        buf = np.empty(offset + batch * table.width)
         buf[:offset] = header
+        return buf, buf[offset:].reshape(batch, table.width), table, label
+
+    def message(self, buf: np.ndarray, rows: np.ndarray, label: str) -> Float64MultiArray:
+        """Return the Float64MultiArray of a filled buffer."""
+        batch, width = rows.shape
         msg = Float64MultiArray()
         msg.layout.dim = [_dim('slot', batch, batch * width), _dim(label, width, width)]
-        msg.layout.data_offset = offset
-        return msg, buf, buf[offset:].reshape(batch, width), table
+        msg.layout.data_offset = len(self.header)
+        msg.data = array.array('d', buf.tobytes())
+        return msg
+
+    def cdr(self, buf: np.ndarray, rows: np.ndarray, label: str) -> bytes:
+        """Return the serialized CDR of the message() of a filled buffer, without rclpy.
+
+        The same bytes as rclpy.serialization.serialize_message(message()), except that the
+        alignment padding is zero here (Fast CDR leaves it uninitialised). The layout part is
+        built once per label and B; then only the values are copied.
+        """
+        batch, width = rows.shape
+        key = (label, batch)
+        prefix = self._cdr_prefixes.get(key)
+        if prefix is None:
+            prefix = _float64_cdr_prefix((('slot', batch, batch * width),
+                                          (label, width, width)), len(self.header), buf.size)
+            if len(self._cdr_prefixes) >= 256:
+                self._cdr_prefixes.clear()
+            self._cdr_prefixes[key] = prefix
+        return prefix + buf.tobytes()
 
     def unpack(self, msg: Any) -> tuple[list[float], np.ndarray, _Table]:
         """Check a message's layout and sizes; return (header values, (B, W) rows, table)."""
@@ -402,10 +426,31 @@ class _TableSpec:
         raise AssertionError('rows failed the check but no field is bad')  # pragma: no cover
 
 
-def _to_float64_msg(msg: Float64MultiArray, buf: np.ndarray) -> Float64MultiArray:
-    """Fill the message's data from the flat buffer (the fast way rclpy accepts)."""
-    msg.data = array.array('d', buf.tobytes())
-    return msg
+def _float64_cdr_prefix(dims: Sequence[tuple[str, int, int]], data_offset: int,
+                        values: int) -> bytes:
+    """Return the CDR of a Float64MultiArray up to its first value (plain CDR, little-endian).
+
+    Encapsulation 00 01 00 00; then, aligned relative to the byte after it: the dim sequence
+    (u32 count; per dim a string as u32 length with the NUL, the bytes, NUL; u32 size, u32
+    stride), u32 data_offset, u32 value count, and padding to 8 before the float64 values.
+    """
+    out = bytearray(b'\x00\x01\x00\x00')
+
+    def align(n: int) -> None:
+        out.extend(b'\x00' * ((-(len(out) - 4)) % n))
+
+    out += len(dims).to_bytes(4, 'little')
+    for label, size, stride in dims:
+        text = label.encode('utf-8') + b'\x00'
+        align(4)
+        out += len(text).to_bytes(4, 'little') + text
+        align(4)
+        out += size.to_bytes(4, 'little') + stride.to_bytes(4, 'little')
+    align(4)
+    out += data_offset.to_bytes(4, 'little') + values.to_bytes(4, 'little')
+    if values:
+        align(8)
+    return bytes(out)
 
 
 def _batch_of(value: Any, topic: str, field: str, what: str) -> tuple[np.ndarray, int, int]:
@@ -433,19 +478,29 @@ _STATE_SCALARS = ('active', 'episode', 'step', 'version')
 _REWARD_SCALARS = ('stepped', 'terminated', 'truncated', 'reward')
 
 
-def encode_state(record: StateBatch) -> Float64MultiArray:
-    """Encode a StateBatch as the 'state' Float64MultiArray."""
+def _fill_state(record: StateBatch) -> tuple[np.ndarray, np.ndarray, str]:
+    """Validate a StateBatch; return its (buffer, rows, label)."""
     topic = 'state'
     seq = _int_scalar(record.seq, topic, 'seq', 0)
     neutral = _int_scalar(record.neutral_version, topic, 'neutral_version', -1)
     obs, batch, obs_dim = _batch_of(record.obs, topic, 'obs', 'obs_dim')
     columns = [_slot_array(getattr(record, name), batch, topic, name) for name in _STATE_SCALARS]
-    msg, buf, rows, table = _STATE.pack((seq, neutral), batch, (obs_dim,))
+    buf, rows, table, label = _STATE.pack((seq, neutral), batch, (obs_dim,))
     for col, values in enumerate(columns):
         rows[:, col] = values
     rows[:, 4:] = obs
     _STATE.check([float(seq), float(neutral)], (0, -1), rows, table)
-    return _to_float64_msg(msg, buf)
+    return buf, rows, label
+
+
+def encode_state(record: StateBatch) -> Float64MultiArray:
+    """Encode a StateBatch as the 'state' Float64MultiArray."""
+    return _STATE.message(*_fill_state(record))
+
+
+def encode_state_cdr(record: StateBatch) -> bytes:
+    """Encode a StateBatch as the serialized CDR of its 'state' message (no rclpy)."""
+    return _STATE.cdr(*_fill_state(record))
 
 
 def decode_state(msg: Any) -> StateBatch:
@@ -458,18 +513,28 @@ def decode_state(msg: Any) -> StateBatch:
                       obs=rows[:, table.slices[4]].copy())
 
 
-def encode_action(record: ActionBatch) -> Float64MultiArray:
-    """Encode an ActionBatch as the 'action' Float64MultiArray."""
+def _fill_action(record: ActionBatch) -> tuple[np.ndarray, np.ndarray, str]:
+    """Validate an ActionBatch; return its (buffer, rows, label)."""
     topic = 'action'
     seq = _int_scalar(record.seq, topic, 'seq', 0)
     neutral = _int_scalar(record.neutral_version, topic, 'neutral_version', -1)
     actions, batch, act_dim = _batch_of(record.actions, topic, 'actions', 'act_dim')
     version = _slot_array(record.version, batch, topic, 'version')
-    msg, buf, rows, table = _ACTION.pack((seq, neutral), batch, (act_dim,))
+    buf, rows, table, label = _ACTION.pack((seq, neutral), batch, (act_dim,))
     rows[:, 0] = version
     rows[:, 1:] = actions
     _ACTION.check([float(seq), float(neutral)], (0, -1), rows, table)
-    return _to_float64_msg(msg, buf)
+    return buf, rows, label
+
+
+def encode_action(record: ActionBatch) -> Float64MultiArray:
+    """Encode an ActionBatch as the 'action' Float64MultiArray."""
+    return _ACTION.message(*_fill_action(record))
+
+
+def encode_action_cdr(record: ActionBatch) -> bytes:
+    """Encode an ActionBatch as the serialized CDR of its 'action' message (no rclpy)."""
+    return _ACTION.cdr(*_fill_action(record))
 
 
 def decode_action(msg: Any) -> ActionBatch:
@@ -490,8 +555,8 @@ def _check_idle_rewards(rows: np.ndarray) -> None:
                                                   f'(must be 0)')
 
 
-def encode_reward(record: RewardBatch) -> Float64MultiArray:
-    """Encode a RewardBatch as the 'reward' Float64MultiArray."""
+def _fill_reward(record: RewardBatch) -> tuple[np.ndarray, np.ndarray, str]:
+    """Validate a RewardBatch; return its (buffer, rows, label)."""
     topic = 'reward'
     seq = _int_scalar(record.seq, topic, 'seq', 0)
     next_obs, batch, obs_dim = _batch_of(record.next_obs, topic, 'next_obs', 'obs_dim')
@@ -501,14 +566,24 @@ def encode_reward(record: RewardBatch) -> Float64MultiArray:
                                                f'({batch}, {len(INFO_FIELDS)}) = (B, '
                                                f'len(INFO_FIELDS))')
     columns = [_slot_array(getattr(record, name), batch, topic, name) for name in _REWARD_SCALARS]
-    msg, buf, rows, table = _REWARD.pack((seq,), batch, (obs_dim,))
+    buf, rows, table, label = _REWARD.pack((seq,), batch, (obs_dim,))
     for col, values in enumerate(columns):
         rows[:, col] = values
     rows[:, 4:4 + obs_dim] = next_obs
     rows[:, 4 + obs_dim:] = info
     _REWARD.check([float(seq)], (0,), rows, table)
     _check_idle_rewards(rows)
-    return _to_float64_msg(msg, buf)
+    return buf, rows, label
+
+
+def encode_reward(record: RewardBatch) -> Float64MultiArray:
+    """Encode a RewardBatch as the 'reward' Float64MultiArray."""
+    return _REWARD.message(*_fill_reward(record))
+
+
+def encode_reward_cdr(record: RewardBatch) -> bytes:
+    """Encode a RewardBatch as the serialized CDR of its 'reward' message (no rclpy)."""
+    return _REWARD.cdr(*_fill_reward(record))
 
 
 def decode_reward(msg: Any) -> RewardBatch:
@@ -820,6 +895,10 @@ ENCODERS: dict[str, Callable[[Any], Any]] = {
     'state': encode_state, 'action': encode_action, 'reward': encode_reward,
     'collect': encode_collect, 'episodes': encode_episode, 'iql_request': encode_iql_request,
     'weights/policy': encode_weights, 'weights/pi_neutral': encode_weights,
+}
+# The per-step table topics, encoded straight to serialized CDR (what a publisher sends).
+CDR_ENCODERS: dict[str, Callable[[Any], bytes]] = {
+    'state': encode_state_cdr, 'action': encode_action_cdr, 'reward': encode_reward_cdr,
 }
 DECODERS: dict[str, Callable[[Any], Any]] = {
     'state': decode_state, 'action': decode_action, 'reward': decode_reward,

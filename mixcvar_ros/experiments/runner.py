@@ -239,8 +239,8 @@ class Runner:
         counts = {'done': 0, 'skipped': skipped, 'failed': 0, 'interrupted': 0}
         if skipped:
             self.print(f'{skipped} of {len(self.specs)} runs already done: skipped')
-        previous = {sig: signal.signal(sig, self._stop) for sig in (signal.SIGINT,
-                                                                      signal.SIGTERM)}
+        previous = {sig: signal.signal(sig, self._stop)
+                    for sig in (signal.SIGINT, signal.SIGTERM)}
         running: list[_Running] = []
         free = list(range(self.jobs))
         last_report = time.monotonic()

@@ -1,4 +1,10 @@
-"""What every node of the graph shares: record publishers and subscribers, dropped counts."""
+"""What every node of the graph shares: record publishers and subscribers, dropped counts.
+
+The per-step topics (state, action, reward: Float64MultiArray tables) skip rclpy's message
+objects on the hot path: records are encoded straight to CDR bytes and published raw, and
+subscriptions take the raw bytes and parse them with numpy (docs/performance.md). Every check
+of msg_schemas.codec still runs on both sides.
+"""
 
 from __future__ import annotations
 
@@ -10,7 +16,8 @@ from rclpy.node import Node
 from rclpy.qos import QoSProfile
 from rclpy.serialization import deserialize_message
 
-from msg_schemas.codec import DECODERS, ENCODERS, SchemaError
+from mixcvar_ros.store.transitions import parse_float64_multiarray
+from msg_schemas.codec import CDR_ENCODERS, DECODERS, ENCODERS, SchemaError
 from msg_schemas.qos import TOPIC_TYPES, qos_for
 
 
@@ -68,8 +75,12 @@ class RecordIO:
                                                             qos_for(name))
 
     def publish(self, name: str, record: Any) -> None:
-        """Encode and publish a record."""
-        self._publishers[name].publish(ENCODERS[name](record))
+        """Encode and publish a record (the table topics as serialized CDR)."""
+        encode = CDR_ENCODERS.get(name)
+        if encode is not None:
+            self._publishers[name].publish(encode(record))
+        else:
+            self._publishers[name].publish(ENCODERS[name](record))
 
     def subscribe(self, name: str, callback: Callable[..., None], raw: bool = False) -> None:
         """Subscribe to a record topic; malformed messages are dropped, counted and logged.
@@ -78,11 +89,15 @@ class RecordIO:
         stores), so recording costs no second serialization.
         """
         msg_type, decode = TOPIC_TYPES[name], DECODERS[name]
+        table = name in CDR_ENCODERS    # parsed from CDR by numpy, no rclpy message
 
         def on_message(msg: Any) -> None:
             data = None
             try:
-                if raw:
+                if table:
+                    data = bytes(msg)
+                    msg, _ = parse_float64_multiarray(data, 0, len(data))
+                elif raw:
                     data = bytes(msg)
                     msg = deserialize_message(data, msg_type)
                 record = decode(msg)
@@ -95,4 +110,4 @@ class RecordIO:
                 callback(record)
 
         self.node.create_subscription(msg_type, name, on_message, subscriber_qos(name),
-                                      raw=raw)
+                                      raw=raw or table)

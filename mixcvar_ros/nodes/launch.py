@@ -1,19 +1,28 @@
 """Running nodes: one per process (`ros2 run mixcvar_ros <node>`) or several on one executor.
 
-rclpy 7.1.6's MultiThreadedExecutor is unusable here (PLATFORM.md), so every process drives a
-SingleThreadedExecutor with a spin_once loop; SIGINT/SIGTERM end the loop, and nodes are then
-destroyed in order (the rollout closes its store, the learner writes checkpoints and plots).
+rclpy 7.1.6's MultiThreadedExecutor is unusable here (PLATFORM.md), so every process drives one
+executor with a spin_once loop; SIGINT/SIGTERM end the loop, and nodes are then destroyed in
+order (the rollout closes its store, the learner writes checkpoints and plots).
+
+The executor is chosen per process with the `executor` parameter: `single` (default,
+rclpy's SingleThreadedExecutor) or `events` (rclpy.experimental.EventsExecutor, driven by
+spin_once as PLATFORM.md requires). Every process also limits torch to `MIXCVAR_TORCH_THREADS`
+intra-op threads (default 1): the graph's forward passes are small, and two processes that
+each spin two torch threads on two cores slow each other down many times over
+(docs/performance.md).
 """
 
 from __future__ import annotations
 
+import os
 import signal
 import sys
 from collections.abc import Callable, Sequence
 
 import rclpy
+from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
-from rclpy.executors import SingleThreadedExecutor
+from rclpy.executors import Executor, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
 from rclpy.utilities import remove_ros_args
@@ -22,6 +31,49 @@ from mixcvar_ros.core.errors import CoreInputError
 
 SETUP_ERRORS = (CoreInputError, InvalidParameterValueException, InvalidParameterTypeException,
                 ValueError)
+EXECUTORS = ('single', 'events')
+THREADS_ENV = 'MIXCVAR_TORCH_THREADS'
+
+
+def limit_torch_threads(environ: dict[str, str] | None = None) -> int:
+    """Set torch's intra-op threads from MIXCVAR_TORCH_THREADS (default 1; 0 keeps torch's).
+
+    Return the number of threads torch uses afterwards.
+    """
+    import torch
+
+    value = (os.environ if environ is None else environ).get(THREADS_ENV, '1').strip() or '1'
+    try:
+        threads = int(value)
+    except ValueError:
+        raise ValueError(f'{THREADS_ENV} must be a whole number, got {value!r}') from None
+    if threads < 0:
+        raise ValueError(f'{THREADS_ENV} must be >= 0, got {threads}')
+    if threads:
+        torch.set_num_threads(threads)
+    return torch.get_num_threads()
+
+
+def declare_executor(node: Node) -> str:
+    """Declare (once) and return the node's read-only `executor` parameter, checked."""
+    if not node.has_parameter('executor'):
+        node.declare_parameter('executor', 'single', ParameterDescriptor(
+            description='executor of this process: single (SingleThreadedExecutor) | events '
+                        '(rclpy.experimental.EventsExecutor)', read_only=True))
+    kind = node.get_parameter('executor').value
+    if kind not in EXECUTORS:
+        raise ValueError(f'executor must be one of {EXECUTORS}, got {kind!r}')
+    return kind
+
+
+def make_executor(kind: str, context: rclpy.Context | None = None) -> Executor:
+    """Return a new executor of a kind in EXECUTORS (on the default context unless given)."""
+    if kind == 'events':
+        from rclpy.experimental import EventsExecutor
+        return EventsExecutor(context=context)
+    if kind == 'single':
+        return SingleThreadedExecutor(context=context)
+    raise ValueError(f'executor must be one of {EXECUTORS}, got {kind!r}')
 
 
 class StopFlag:
@@ -58,17 +110,23 @@ def help_text(name: str, doc: str, node_cls: type | None = None) -> str:
 
 
 def spin(nodes: Sequence[Node], stop: StopFlag,
-         until: Callable[[], bool] = lambda: False) -> None:
-    """Spin the nodes on one SingleThreadedExecutor until stopped or until() is true."""
-    executor = SingleThreadedExecutor()
+         until: Callable[[], bool] = lambda: False, executor: str | None = None) -> None:
+    """Spin the nodes on one executor until stopped or until() is true.
+
+    The executor kind is `executor`, else the first node's `executor` parameter.
+    """
+    kind = executor if executor is not None else declare_executor(nodes[0])
+    runner = make_executor(kind)
     for node in nodes:
-        executor.add_node(node)
+        runner.add_node(node)
     try:
         while not (stop.requested or until()) and rclpy.ok():
-            executor.spin_once(timeout_sec=0.1)
+            runner.spin_once(timeout_sec=0.1)
     finally:
         for node in nodes:
-            executor.remove_node(node)
+            runner.remove_node(node)
+        if kind == 'events':
+            runner.shutdown()
 
 
 def run_single(node_cls: type, args: list[str] | None, name: str, doc: str) -> int:
@@ -77,17 +135,24 @@ def run_single(node_cls: type, args: list[str] | None, name: str, doc: str) -> i
     if wants_help(argv):
         sys.stdout.write(help_text(name, doc))
         return 0
+    try:
+        limit_torch_threads()
+    except ValueError as exc:
+        sys.stderr.write(f'{name}: {exc}\n')
+        return 2
     rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
     node = None
     try:
         with StopFlag() as stop:
             try:
                 node = node_cls()
+                kind = declare_executor(node)
             except SETUP_ERRORS as exc:
                 sys.stderr.write(f'{name}: {exc}\n')
                 return 2
             # A node that ends its own work (offline iql, replay) sets `finished`.
-            spin([node], stop, until=lambda: bool(getattr(node, 'finished', False)))
+            spin([node], stop, until=lambda: bool(getattr(node, 'finished', False)),
+                 executor=kind)
         return 0
     finally:
         if node is not None:

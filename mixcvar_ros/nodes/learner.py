@@ -60,7 +60,10 @@ def usage() -> str:
     lines = ['usage: ros2 run mixcvar_ros learner [--ros-args -p NAME:=VALUE ... '
              '| --params-file FILE]', '', __doc__.strip(), '', 'parameters:',
              f'  nodes (default {list(HOSTABLE)!r}) [read-only]',
-             '      nodes hosted in this process; [] = each node runs as its own process']
+             '      nodes hosted in this process; [] = each node runs as its own process',
+             "  executor (default 'single') [read-only]",
+             '      executor of this process: single (SingleThreadedExecutor) | events '
+             '(rclpy.experimental.EventsExecutor)']
     for name, f in FIELDS.items():
         flag = '' if name in LIVE_PARAMETERS else ' [read-only]'
         lines.append(f'  {name} (default {field_default(name)!r}){flag}\n'
@@ -195,24 +198,31 @@ def main(args: list[str] | None = None) -> int:
     import rclpy
     from rclpy.signals import SignalHandlerOptions
 
-    from mixcvar_ros.nodes.launch import SETUP_ERRORS, StopFlag, spin, wants_help
+    from mixcvar_ros.nodes.launch import (SETUP_ERRORS, StopFlag, declare_executor,
+                                          limit_torch_threads, spin, wants_help)
 
     argv = list(sys.argv if args is None else args)
     if wants_help(argv):
         sys.stdout.write(usage())
         return 0
+    try:
+        limit_torch_threads()
+    except ValueError as exc:
+        sys.stderr.write(f'learner: cannot start: {exc}\n')
+        return 2
     rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
     learner, hosted = None, []
     try:
         with StopFlag() as stop:
             try:
                 learner = LearnerNode()
+                kind = declare_executor(learner)
                 hosted = host(learner.hosted, learner.run_dir)
             except SETUP_ERRORS as exc:
                 sys.stderr.write(f'learner: cannot start: {exc}\n')
                 return 2
             learner.start()
-            spin([learner, *hosted], stop, until=lambda: learner.finished)
+            spin([learner, *hosted], stop, until=lambda: learner.finished, executor=kind)
             reason = 'stopped by signal' if stop.requested else 'budget reached'
         run_dir = learner.run.finish()
         learner.get_logger().info(f'{reason} after {learner.run.updates} updates')

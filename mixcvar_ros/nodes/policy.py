@@ -131,7 +131,7 @@ class PolicyNode(Node):
     def act(self, state: StateBatch) -> None:
         """Sample actions for every slot in one forward pass and publish them."""
         obs = state.obs[:, 0] if self.policy.tabular else state.obs.astype(np.float32)
-        with torch.no_grad():
+        with torch.inference_mode():
             sampled = self.policy.sample(self.policy.obs_tensor(obs), self.generator)
         actions = sampled.numpy().astype(np.float64).reshape(len(state.obs), -1)
         actions[~state.active] = 0.0

@@ -60,7 +60,7 @@ def run_experiments(out, base, *extra):
 
 
 def test_smoke_two_seeds_then_resume(tmp_path):
-    base = int(os.environ['ROS_DOMAIN_ID']) + 110
+    base = int(os.environ['ROS_DOMAIN_ID']) % 100 + 110    # 110..210: never the suite's own
     out = tmp_path / 'maze'
     first = run_experiments(out, base)
     assert first.returncode == 0, first.stdout + first.stderr
@@ -78,8 +78,8 @@ def test_smoke_two_seeds_then_resume(tmp_path):
         assert (out / name / 'bag' / 'metadata.yaml').is_file()
     assert domain_ids == {base, base + 1}      # one domain per worker slot, never the shell's
     summary = json.loads((out / 'aggregate' / 'summary.json').read_text())
-    assert {m['method']: m['seeds'] for m in summary['methods']} == {'mix': [0, 1],
-                                                                      'cvar_pg': [0, 1]}
+    seeds = {m['method']: m['seeds'] for m in summary['methods']}
+    assert seeds == {'mix': [0, 1], 'cvar_pg': [0, 1]}
     for name in ('learning_curves.png', 'grad_norm.png', 'w_map.png',
                  'quantile_function.png'):
         assert (out / 'aggregate' / name).stat().st_size > 10_000, name

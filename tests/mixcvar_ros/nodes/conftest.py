@@ -6,18 +6,20 @@ import pytest
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
 
+from mixcvar_ros.nodes.launch import make_executor
 from mixcvar_ros.nodes.learner import LearnerNode, host
 
 
 class Graph:
     """A learner and its hosted nodes in one rclpy context, stepped by spin_once."""
 
-    def __init__(self, args, extra_nodes=()):
+    def __init__(self, args, extra_nodes=(), executor='single'):
         self.context = rclpy.Context()
         rclpy.init(args=['learner', '--ros-args', *args], context=self.context)
         self.learner = LearnerNode(context=self.context)
         self.hosted = host(self.learner.hosted, self.learner.run_dir, context=self.context)
-        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor = (SingleThreadedExecutor(context=self.context) if executor == 'single'
+                         else make_executor(executor, context=self.context))
         for node in (self.learner, *self.hosted, *extra_nodes):
             self.executor.add_node(node)
         self.learner.start()
@@ -42,6 +44,8 @@ class Graph:
         """Destroy every node (the rollout closes the store) and shut the context down."""
         if not self.context.ok():
             return
+        if not isinstance(self.executor, SingleThreadedExecutor):
+            self.executor.shutdown()
         for node in (*reversed(self.hosted), self.learner):
             node.destroy_node()
         rclpy.shutdown(context=self.context)
@@ -52,8 +56,8 @@ def graph():
     """Return a factory of in-process graphs, all closed at teardown."""
     made = []
 
-    def make(*args, extra_nodes=()):
-        made.append(Graph(list(args), extra_nodes))
+    def make(*args, extra_nodes=(), executor='single'):
+        made.append(Graph(list(args), extra_nodes, executor))
         return made[-1]
     yield make
     for g in made:
