@@ -15,7 +15,7 @@ learner:
     lr: 0.0003
     value_lr: 0.003
     hidden_sizes: [128, 128]
-    max_updates: 300
+    max_updates: 600       # 18k episodes: MIX balances (return 300) by ~13k (docs/results.md)
     neutral_source: iql
     checkpoint_every: 50
 iql:

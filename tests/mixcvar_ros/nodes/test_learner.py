@@ -42,7 +42,7 @@ def test_params_file_selects_the_domain_for_every_node(graph, tmp_path):
               '-p', 'batch_size:=4', '-p', f'run_dir:={tmp_path}')
     assert g.learner.config.experiment == 'inverted_pendulum'
     assert g.learner.get_parameter('alpha').value == pytest.approx(0.2)   # the '/**' section
-    assert g.learner.get_parameter('max_updates').value == 300            # the learner: section
+    assert g.learner.get_parameter('max_updates').value == 600            # the learner: section
     assert g.node('sim_bridge').env.env_id == 'mixcvar/RiskyInvertedPendulum-v0'
     assert g.node('iql').config.iql_expectile == pytest.approx(0.9)       # the iql: section
     assert g.learner.set_parameters([Parameter('max_updates', value=1)])[0].successful
