@@ -21,11 +21,11 @@ import subprocess
 import sys
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
 from mixcvar_ros.core.errors import CoreInputError
-from mixcvar_ros.core.experiment import DOMAINS, load_experiment
+from mixcvar_ros.core.experiment import DOMAINS, ExperimentConfig, load_experiment
 
 METHODS = ('mix', 'cvar_pg', 'reinforce')
 ENGINES = ('graph', 'local')
@@ -89,12 +89,11 @@ class RunRecord:
     started: str = ''
     wall_time_s: float = 0.0
     updates: int = 0
-    extra: dict = field(default_factory=dict)
 
 
 def parse_overrides(items: Sequence[str]) -> tuple[tuple[str, str], ...]:
     """Parse `NAME=VALUE` strings (the runner's --set) into override pairs."""
-    known = set(load_experiment('maze').__dataclass_fields__)
+    known = {f.name for f in fields(ExperimentConfig)}
     pairs = []
     for item in items:
         name, sep, value = item.partition('=')
