@@ -92,10 +92,9 @@ def episodes_to_pass(episodes: np.ndarray, rate: np.ndarray, threshold: float) -
     return float(episodes[hits[0]]) if len(hits) else None
 
 
-def summarize(method: str, runs: list[tuple[RunSpec, list[dict]]], window: int,
+def summarize(method: str, runs: list[tuple[RunSpec, list[dict]]], c: dict[str, np.ndarray],
               final_window: int) -> MethodSummary:
-    """Return a method's summary over its finished runs."""
-    c = curves(runs, window)
+    """Return a method's summary over its finished runs and their curves()."""
     episodes = c['episodes']
 
     def final(key: str) -> tuple[float, float]:
@@ -176,7 +175,7 @@ def aggregate(specs: Sequence[RunSpec], out: Path, window: int = 10,
     out.mkdir(parents=True, exist_ok=True)
     runs = finished_runs(specs)
     by_method = {m: curves(r, window) for m, r in runs.items()}
-    summaries = [summarize(m, r, window, final_window) for m, r in runs.items()]
+    summaries = [summarize(m, r, by_method[m], final_window) for m, r in runs.items()]
     write_curves(out / 'curves.csv', by_method)
     (out / 'summary.json').write_text(json.dumps(
         {'smooth_updates': window, 'final_updates': final_window,
