@@ -30,11 +30,19 @@ def _pyplot():
     return plt
 
 
+def _save(plt, fig, path: Path) -> Path:
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
 def _band(ax, x, matrix, method: str) -> None:
     mean = np.nanmean(matrix, axis=0)
-    n = np.sum(np.isfinite(matrix), axis=0)
-    se = np.where(n > 1, np.nanstd(matrix, axis=0, ddof=1) / np.sqrt(np.maximum(n, 1)), 0.0) \
-        if matrix.shape[0] > 1 else np.zeros_like(mean)
+    se = np.zeros_like(mean)
+    if matrix.shape[0] > 1:                    # one seed has no spread to draw
+        n = np.sum(np.isfinite(matrix), axis=0)
+        se = np.nanstd(matrix, axis=0, ddof=1) / np.sqrt(np.maximum(n, 1))
     ax.plot(x, mean, color=COLOURS.get(method), lw=1.4,
             label=f'{LABELS.get(method, method)} ({matrix.shape[0]} seeds)')
     ax.fill_between(x, mean - se, mean + se, color=COLOURS.get(method), alpha=0.25, lw=0)
@@ -57,10 +65,7 @@ def learning_curves(domain: str, by_method: dict[str, dict[str, np.ndarray]],
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=8)
     fig.suptitle(f'{domain}: mean ± standard error over seeds', fontsize=11)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path)
 
 
 def grad_norm(domain: str, by_method: dict[str, dict[str, np.ndarray]], path: Path) -> Path:
@@ -78,10 +83,7 @@ def grad_norm(domain: str, by_method: dict[str, dict[str, np.ndarray]], path: Pa
     ax.set_title(f'{domain}: policy-gradient norm', fontsize=10)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path)
 
 
 def maze_w_map(specs: Sequence[RunSpec], path: Path) -> Path | None:
@@ -128,10 +130,7 @@ def maze_w_map(specs: Sequence[RunSpec], path: Path) -> Path | None:
     ax.set_yticks([])
     fig.colorbar(image, ax=ax, label="w(s): probability of acting with pi'")
     ax.set_title(f'maze: w(s) after training (MIX, mean of {len(maps)} seeds)', fontsize=9)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path)
 
 
 def maze_quantile_function(path: Path, episodes: int = 2000, seed: int = 0,
@@ -147,7 +146,6 @@ def maze_quantile_function(path: Path, episodes: int = 2000, seed: int = 0,
 
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(5.4, 3.8))
-    levels = None
     for method, label in (('cvar_pg', 'random initial policy'),
                           ('mix', 'initial mixture policy')):
         overrides = {'algorithm': method, 'seed': seed}
@@ -173,10 +171,7 @@ def maze_quantile_function(path: Path, episodes: int = 2000, seed: int = 0,
                  f'({episodes} episodes each)', fontsize=9)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path)
 
 
 def draw_figures(specs: Sequence[RunSpec], by_method: dict[str, dict[str, np.ndarray]],

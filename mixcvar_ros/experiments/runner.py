@@ -183,6 +183,7 @@ class _Running:
     record: RunRecord
     started: float
     log: object
+    budget: int                                  # the run's max_updates, read once
 
 
 class Runner:
@@ -217,14 +218,14 @@ class Runner:
         process = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT,
                                    env=ros_environment(record.ros_domain_id), cwd=self.cwd,
                                    start_new_session=True, preexec_fn=_end_with_parent)
-        return _Running(spec, slot, process, record, time.monotonic(), log)
+        return _Running(spec, slot, process, record, time.monotonic(), log, spec.max_updates())
 
     def _finish(self, run: _Running, returncode: int) -> None:
         run.log.close()
         run.record.returncode = returncode
         run.record.wall_time_s = round(time.monotonic() - run.started, 1)
         run.record.updates = last_update(run.spec.run_dir)
-        complete = run.record.updates >= run.spec.max_updates()
+        complete = run.record.updates >= run.budget
         run.record.status = 'done' if returncode == 0 and complete else 'failed'
         write_record(run.spec.run_dir, run.record)
 
@@ -266,8 +267,8 @@ class Runner:
                 if running and time.monotonic() - last_report >= self.progress_every:
                     last_report = time.monotonic()
                     finished = counts['done'] + counts['failed'] + skipped
-                    states = ', '.join(f'{r.spec.name} {last_update(r.spec.run_dir)}/'
-                                       f'{r.spec.max_updates()}' for r in running)
+                    states = ', '.join(f'{r.spec.name} {last_update(r.spec.run_dir)}/{r.budget}'
+                                       for r in running)
                     self.print(f'[{finished}/{len(self.specs)} finished] running: {states}')
         finally:
             for run in running:                  # interrupted: stop the learners cleanly
