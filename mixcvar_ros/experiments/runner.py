@@ -8,14 +8,14 @@ TrainingRun without ROS (`python -m mixcvar_ros.experiments.local`, collection a
 process, no MCAP), for budgets the graph's throughput does not fit. A run directory holds
 `run.json` (command, overrides, domain id, status, wall time) next to what the learner writes;
 a run whose `run.json` says `done` is skipped on the next invocation, anything else is started
-again from scratch (a learner cannot resume mid-run: its optimiser state is not checkpointed).
+again from scratch (a learner cannot resume mid-run: its optimiser state is not checkpointed);
+the unfinished attempt's directory is kept beside it as `<name>.attempt<k>`.
 """
 
 from __future__ import annotations
 
 import json
 import os
-import shutil
 import signal
 import subprocess
 import sys
@@ -123,12 +123,32 @@ def plan(domain: str, methods: Sequence[str], seeds: Sequence[int], out: Path,
 
 
 def read_record(run_dir: Path) -> RunRecord | None:
-    """Return a run directory's run.json, None if absent or unreadable."""
+    """Return a run directory's run.json, None if absent or unreadable.
+
+    Keys this version does not know (written by an older or newer runner) are ignored, so a
+    finished run stays finished across runner versions.
+    """
     try:
         data = json.loads((run_dir / RUN_FILE).read_text())
-        return RunRecord(**data)
+        known = {f.name for f in fields(RunRecord)}
+        return RunRecord(**{k: v for k, v in data.items() if k in known})
     except (OSError, ValueError, TypeError):
         return None
+
+
+def keep_previous_attempt(run_dir: Path) -> Path | None:
+    """Move an unfinished run's directory to `<name>.attempt<k>` beside it; return where.
+
+    A run restarts from scratch, but what its last attempt wrote (logs, metrics, checkpoints)
+    is kept: a run.json the runner misjudges must never cost a finished run's data.
+    """
+    if not run_dir.exists():
+        return None
+    k = 1
+    while (kept := run_dir.with_name(f'{run_dir.name}.attempt{k}')).exists():
+        k += 1
+    run_dir.rename(kept)
+    return kept
 
 
 def is_done(spec: RunSpec) -> bool:
@@ -207,8 +227,9 @@ class Runner:
         self.stop_requested = False
 
     def _start(self, spec: RunSpec, slot: int) -> _Running:
-        if spec.run_dir.exists():
-            shutil.rmtree(spec.run_dir)          # an unfinished run starts again from scratch
+        kept = keep_previous_attempt(spec.run_dir)    # an unfinished run starts from scratch
+        if kept is not None:
+            self.print(f'{spec.name}: previous attempt kept in {kept}')
         spec.run_dir.mkdir(parents=True)
         command = spec.command(self.python)
         record = RunRecord(spec.name, command, dict(spec.overrides), self.domain_base + slot,

@@ -9,7 +9,9 @@ from pathlib import Path
 import pytest
 
 from mixcvar_ros.core.metrics import read_metrics
-from mixcvar_ros.experiments.runner import ExperimentError, Runner, parse_overrides, plan
+from mixcvar_ros.experiments.runner import (ExperimentError, Runner, RunRecord, is_done,
+                                            keep_previous_attempt, parse_overrides, plan,
+                                            read_record, write_record)
 
 REPO = Path(__file__).resolve().parents[3]
 
@@ -84,17 +86,43 @@ def test_smoke_two_seeds_then_resume(tmp_path):
                  'quantile_function.png'):
         assert (out / 'aggregate' / name).stat().st_size > 10_000, name
 
-    # Resume: finished runs are skipped untouched; a failed one is started again.
+    # Resume: finished runs are skipped untouched, also one whose run.json an older runner
+    # wrote with a field this one lacks; a failed one is started again, its attempt kept.
     kept = (out / 'mix-seed0' / 'metrics.csv').stat().st_mtime_ns
+    record = json.loads((out / 'mix-seed0' / 'run.json').read_text())
+    (out / 'mix-seed0' / 'run.json').write_text(json.dumps({**record, 'extra': {}}))
     record = json.loads((out / 'cvar_pg-seed1' / 'run.json').read_text())
     record['status'] = 'failed'
     (out / 'cvar_pg-seed1' / 'run.json').write_text(json.dumps(record))
+    failed_metrics = (out / 'cvar_pg-seed1' / 'metrics.csv').read_text()
     second = run_experiments(out, base)
     assert second.returncode == 0, second.stdout + second.stderr
     assert '3 of 4 runs already done: skipped' in second.stdout
     assert 'start cvar_pg-seed1' in second.stdout and 'start mix-seed0' not in second.stdout
     assert (out / 'mix-seed0' / 'metrics.csv').stat().st_mtime_ns == kept
     assert json.loads((out / 'cvar_pg-seed1' / 'run.json').read_text())['status'] == 'done'
+    assert (out / 'cvar_pg-seed1.attempt1' / 'metrics.csv').read_text() == failed_metrics
+    assert 'previous attempt kept in' in second.stdout
+
+
+def test_records_of_other_versions_and_kept_attempts(tmp_path):
+    spec = plan('maze', ['mix'], [0], tmp_path, (('max_updates', '5'),))[0]
+    assert read_record(spec.run_dir) is None and keep_previous_attempt(spec.run_dir) is None
+    spec.run_dir.mkdir()
+    record = RunRecord(spec.name, ['python'], {'max_updates': '5'}, 7, engine='graph',
+                       status='done')
+    write_record(spec.run_dir, record)
+    assert is_done(spec)
+    data = json.loads((spec.run_dir / 'run.json').read_text())
+    (spec.run_dir / 'run.json').write_text(json.dumps({**data, 'from_the_future': 1}))
+    assert read_record(spec.run_dir) == record and is_done(spec)
+    (spec.run_dir / 'run.json').write_text('{"name": ')          # torn write: not done
+    assert read_record(spec.run_dir) is None and not is_done(spec)
+    assert keep_previous_attempt(spec.run_dir) == tmp_path / 'mix-seed0.attempt1'
+    spec.run_dir.mkdir()
+    assert keep_previous_attempt(spec.run_dir) == tmp_path / 'mix-seed0.attempt2'
+    assert not spec.run_dir.exists()
+    assert (tmp_path / 'mix-seed0.attempt1' / 'run.json').read_text() == '{"name": '
 
 
 def test_bad_command_line_exits_2(tmp_path):
