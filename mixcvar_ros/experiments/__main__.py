@@ -6,7 +6,8 @@ params YAML (the appendix's hyperparameters) plus any `--set NAME=VALUE`, up to 
 (default: the number of cores), each worker slot in its own ROS domain id, then aggregates:
 <out>/<method>-seed<k>/ per run, <out>/aggregate/ with summary.md, summary.json, curves.csv
 and the figures. Finished runs are skipped when the command is run again; unfinished ones
-restart. `--aggregate-only` redraws from what is there.
+restart. `--aggregate-only` redraws from what is there; `--evaluate K` also rolls out each
+finished run's final policy on K fresh episodes (aggregate/evaluation.md).
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ from pathlib import Path
 from mixcvar_ros.core.errors import CoreInputError
 from mixcvar_ros.core.experiment import DOMAINS
 from mixcvar_ros.experiments.aggregate import aggregate
+from mixcvar_ros.experiments.evaluate import EVALUATION_SEED, evaluate
 from mixcvar_ros.experiments.runner import ENGINES, METHODS, Runner, parse_overrides, plan
 
 
@@ -59,6 +61,12 @@ def parser() -> argparse.ArgumentParser:
                    help='updates averaged for the summary\'s final values (default 10)')
     p.add_argument('--aggregate-only', action='store_true',
                    help='do not start runs; aggregate the finished ones')
+    p.add_argument('--evaluate', type=int, default=0, metavar='K',
+                   help='also roll out each finished run\'s final policy on K fresh '
+                   'episodes: how episodes end, e.g. LunarLander landings by side '
+                   '(aggregate/evaluation.md; default 0: off)')
+    p.add_argument('--evaluation-seed', type=int, default=EVALUATION_SEED,
+                   help=f'seed of the evaluation episodes (default {EVALUATION_SEED})')
     return p
 
 
@@ -69,6 +77,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.seeds < 1 or args.first_seed < 0:
             raise CoreInputError('--seeds must be >= 1 and --first-seed >= 0')
+        if args.evaluate < 0 or args.evaluation_seed < 0:
+            raise CoreInputError('--evaluate and --evaluation-seed must be >= 0')
         specs = plan(args.domain, args.methods,
                      list(range(args.first_seed, args.first_seed + args.seeds)), out,
                      parse_overrides(args.overrides), args.engine)
@@ -89,6 +99,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f'aggregate: {(out / "aggregate").resolve()}')
     else:
         print('no finished runs to aggregate')
+    if args.evaluate and evaluate(specs, args.evaluate, out / 'aggregate',
+                                  args.evaluation_seed):
+        print((out / 'aggregate' / 'evaluation.md').read_text())
     return 1 if counts['failed'] or counts['interrupted'] else 0
 
 

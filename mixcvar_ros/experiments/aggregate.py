@@ -12,6 +12,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import sys
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -71,8 +72,16 @@ def finished_runs(specs: Sequence[RunSpec]) -> dict[str, list[tuple[RunSpec, lis
         record = read_record(spec.run_dir)
         if record is None or record.status != 'done':
             continue
-        out.setdefault(spec.method, []).append((spec, read_metrics(spec.run_dir /
-                                                                   'metrics.csv')))
+        try:
+            rows = read_metrics(spec.run_dir / 'metrics.csv')
+        except (OSError, ValueError) as exc:
+            sys.stderr.write(f'aggregate: {spec.name} left out: cannot read its metrics.csv '
+                             f'({exc})\n')
+            continue
+        if not rows:
+            sys.stderr.write(f'aggregate: {spec.name} left out: its metrics.csv has no rows\n')
+            continue
+        out.setdefault(spec.method, []).append((spec, rows))
     return out
 
 

@@ -1,0 +1,98 @@
+"""Evaluating final policies: outcome fractions, hand-made maze checkpoints, the CLI."""
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from mixcvar_ros.core.checkpoint import save_checkpoint
+from mixcvar_ros.core.episodes import Episode
+from mixcvar_ros.core.policies import TabularSoftmaxPolicy
+from mixcvar_ros.experiments.evaluate import evaluate, evaluate_run, outcomes
+from mixcvar_ros.experiments.runner import RunRecord, plan, write_record
+from sim_bridge.envs import risk_neutral_policy
+
+REPO = Path(__file__).resolve().parents[3]
+
+
+def episode(terminated, **info):
+    return Episode(np.zeros((2, 8)), np.zeros(2, dtype=np.int64), np.ones(2), np.zeros(8),
+                   terminated, info=info)
+
+
+def test_lunar_outcomes_count_touchdowns_by_side_and_hovering():
+    batch = [episode(True, landing_side='left'), episode(True, landing_side='right'),
+             episode(True, landing_side='right'), episode(False),       # hovered to the horizon
+             episode(False, landing_side='left')]                        # touched, took off
+    got = outcomes('lunar_lander', batch)
+    assert got == pytest.approx({'terminated': 0.6, 'truncated': 0.4, 'landed': 0.8,
+                                 'landed_left': 0.4, 'landed_right': 0.4,
+                                 'left_of_landed': 0.5, 'no_touchdown': 0.2})
+    assert math.isnan(outcomes('lunar_lander', [episode(False)])['left_of_landed'])
+    cheetah = outcomes('half_cheetah', [episode(False, final_x=2.0), episode(False, final_x=-1.0)])
+    assert cheetah == {'terminated': 0.0, 'truncated': 1.0, 'final_x': 0.5}
+
+
+def finished_maze_run(tmp_path, name, probs):
+    """A finished REINFORCE maze run whose final policy is softmax(log probs)."""
+    spec = plan('maze', ['reinforce'], [0], tmp_path / name)[0]
+    spec.run_dir.mkdir(parents=True)
+    policy = TabularSoftmaxPolicy(36, 4)
+    with torch.no_grad():
+        policy.theta.copy_(torch.log(torch.as_tensor(probs, dtype=torch.float64)))
+    save_checkpoint(spec.run_dir / 'checkpoints' / 'policy.safetensors', policy, 'policy', 7)
+    write_record(spec.run_dir, RunRecord(spec.name, [], {}, 0, status='done'))
+    return spec
+
+
+def test_evaluation_rolls_out_the_checkpoint_it_finds(tmp_path):
+    neutral = finished_maze_run(tmp_path, 'neutral', risk_neutral_policy(0.01))
+    uniform = finished_maze_run(tmp_path, 'uniform', np.full((36, 4), 0.25))
+    greedy = evaluate_run(neutral, 40, seed=5)
+    assert greedy['policy_version'] == 7 and greedy['episodes'] == 40
+    # The risk-neutral policy takes the short path to G every time: never the long path.
+    assert greedy['risk_averse_rate'] == 0.0
+    assert greedy['outcomes']['terminated'] == 1.0
+    assert greedy['mean_length'] < 12
+    wandering = evaluate_run(uniform, 40, seed=5)
+    assert wandering['mean_length'] > 2 * greedy['mean_length']
+    assert wandering['mean_return'] < greedy['mean_return']
+    assert evaluate_run(neutral, 40, seed=5) == greedy            # seeded: reproducible
+
+
+def test_evaluation_is_cached_and_summarised(tmp_path):
+    spec = finished_maze_run(tmp_path, 'exp', risk_neutral_policy(0.01))
+    results = evaluate([spec], 20, tmp_path / 'agg', seed=3, print_fn=lambda _: None)
+    assert len(results) == 1
+    written = (spec.run_dir / 'evaluation.json').stat().st_mtime_ns
+    assert evaluate([spec], 20, tmp_path / 'agg', seed=3, print_fn=lambda _: None) == results
+    assert (spec.run_dir / 'evaluation.json').stat().st_mtime_ns == written   # reused
+    table = json.loads((tmp_path / 'agg' / 'evaluation.json').read_text())
+    assert table['reinforce']['seeds'] == [0]
+    assert table['reinforce']['risk_averse_rate'] == [0.0, 0.0]
+    assert '| reinforce | 1 |' in (tmp_path / 'agg' / 'evaluation.md').read_text()
+
+
+def test_cli_evaluates_finished_runs_only(tmp_path):
+    finished_maze_run(tmp_path, 'exp', risk_neutral_policy(0.01))
+    unfinished = plan('maze', ['reinforce'], [1], tmp_path / 'exp')[0]
+    unfinished.run_dir.mkdir()
+    write_record(unfinished.run_dir, RunRecord(unfinished.name, [], {}, 0, status='failed'))
+    result = subprocess.run(
+        [sys.executable, '-m', 'mixcvar_ros.experiments', 'maze', '--methods', 'reinforce',
+         '--seeds', '2', '--out', str(tmp_path / 'exp'), '--aggregate-only', '--evaluate', '10'],
+        cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    assert 'reinforce-seed0 left out: cannot read its metrics.csv' in result.stderr
+    assert 'evaluated reinforce-seed0' in result.stdout
+    assert 'reinforce-seed1' not in result.stdout
+    assert not (unfinished.run_dir / 'evaluation.json').exists()
+    bad = subprocess.run([sys.executable, '-m', 'mixcvar_ros.experiments', 'maze',
+                          '--evaluate', '-1', '--out', str(tmp_path)], cwd=REPO,
+                         capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and '--evaluate' in bad.stderr
