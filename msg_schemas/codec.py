@@ -503,14 +503,26 @@ def encode_state_cdr(record: StateBatch) -> bytes:
     return _STATE.cdr(*_fill_state(record))
 
 
-def decode_state(msg: Any) -> StateBatch:
-    """Decode and validate a 'state' Float64MultiArray."""
-    head, rows, table = _STATE.unpack(msg)
-    seq, neutral = _STATE.check(head, (0, -1), rows, table)
+def _state_record(seq: int, neutral: int, rows: np.ndarray, table: _Table) -> StateBatch:
+    """Return the StateBatch of checked rows (owning its arrays)."""
     ints = rows[:, :table.int_stop].T.astype(np.int64, order='C')
     return StateBatch(seq=seq, active=ints[0] == 1, episode=ints[1], step=ints[2],
                       version=ints[3], neutral_version=neutral,
                       obs=rows[:, table.slices[4]].copy())
+
+
+def decode_state(msg: Any) -> StateBatch:
+    """Decode and validate a 'state' Float64MultiArray."""
+    head, rows, table = _STATE.unpack(msg)
+    seq, neutral = _STATE.check(head, (0, -1), rows, table)
+    return _state_record(seq, neutral, rows, table)
+
+
+def encode_state_local(record: StateBatch) -> tuple[bytes, StateBatch]:
+    """Return the CDR of a StateBatch and the record decode_state would return from it."""
+    buf, rows, label = _fill_state(record)
+    return (_STATE.cdr(buf, rows, label),
+            _state_record(int(buf[0]), int(buf[1]), rows, _STATE.table(label)))
 
 
 def _fill_action(record: ActionBatch) -> tuple[np.ndarray, np.ndarray, str]:
@@ -537,12 +549,23 @@ def encode_action_cdr(record: ActionBatch) -> bytes:
     return _ACTION.cdr(*_fill_action(record))
 
 
+def _action_record(seq: int, neutral: int, rows: np.ndarray) -> ActionBatch:
+    """Return the ActionBatch of checked rows (owning its arrays)."""
+    return ActionBatch(seq=seq, version=rows[:, 0].astype(np.int64),
+                       neutral_version=neutral, actions=rows[:, 1:].copy())
+
+
 def decode_action(msg: Any) -> ActionBatch:
     """Decode and validate an 'action' Float64MultiArray."""
     head, rows, table = _ACTION.unpack(msg)
     seq, neutral = _ACTION.check(head, (0, -1), rows, table)
-    return ActionBatch(seq=seq, version=rows[:, 0].astype(np.int64),
-                       neutral_version=neutral, actions=rows[:, 1:].copy())
+    return _action_record(seq, neutral, rows)
+
+
+def encode_action_local(record: ActionBatch) -> tuple[bytes, ActionBatch]:
+    """Return the CDR of an ActionBatch and the record decode_action would return from it."""
+    buf, rows, label = _fill_action(record)
+    return _ACTION.cdr(buf, rows, label), _action_record(int(buf[0]), int(buf[1]), rows)
 
 
 def _check_idle_rewards(rows: np.ndarray) -> None:
@@ -591,6 +614,18 @@ def decode_reward(msg: Any) -> RewardBatch:
     head, rows, table = _REWARD.unpack(msg)
     (seq,) = _REWARD.check(head, (0,), rows, table)
     _check_idle_rewards(rows)
+    return _reward_record(seq, rows, table)
+
+
+def encode_reward_local(record: RewardBatch) -> tuple[bytes, RewardBatch]:
+    """Return the CDR of a RewardBatch and the record decode_reward would return from it."""
+    buf, rows, label = _fill_reward(record)
+    return _REWARD.cdr(buf, rows, label), _reward_record(int(buf[0]), rows,
+                                                         _REWARD.table(label))
+
+
+def _reward_record(seq: int, rows: np.ndarray, table: _Table) -> RewardBatch:
+    """Return the RewardBatch of checked rows (owning its arrays)."""
     flags = rows[:, :3].T == 1.0
     return RewardBatch(seq=seq, stepped=flags[0], reward=rows[:, 3].copy(),
                        terminated=flags[1], truncated=flags[2],
@@ -817,8 +852,9 @@ def _check_episode(scalars: list[int], arrays: dict[str, np.ndarray]) -> None:
         _check_finite(value, name, topic)
 
 
-def encode_episode(record: EpisodeRecord) -> UInt8MultiArray:
-    """Encode an EpisodeRecord as safetensors bytes in the 'episodes' UInt8MultiArray."""
+def _episode_parts(record: EpisodeRecord) -> tuple[dict[str, np.ndarray], dict[str, str],
+                                                   list[int], str]:
+    """Validate an EpisodeRecord; return its tensors, metadata, scalars and info JSON."""
     topic = 'episodes'
     scalars = [_int_scalar(getattr(record, name), topic, name, low, 2 ** 63 - 1)
                for name, low in zip(EPISODE_SCALARS, (0, 0, -1, -1))]
@@ -839,7 +875,31 @@ def encode_episode(record: EpisodeRecord) -> UInt8MultiArray:
     metadata = {'schema': EPISODE_SCHEMA, 'terminated': 'true' if record.terminated else 'false',
                 'info': info}
     metadata.update({name: str(value) for name, value in zip(EPISODE_SCALARS, scalars)})
+    return arrays, metadata, scalars, info
+
+
+def encode_episode(record: EpisodeRecord) -> UInt8MultiArray:
+    """Encode an EpisodeRecord as safetensors bytes in the 'episodes' UInt8MultiArray."""
+    arrays, metadata, _, _ = _episode_parts(record)
     return _safetensors_msg(_st_save(arrays, metadata=metadata))
+
+
+def encode_episode_local(record: EpisodeRecord) -> tuple[Callable[[], bytes], EpisodeRecord]:
+    """Validate an EpisodeRecord; return its safetensors bytes (made only when called) and the
+    record decode_episode would return from them (float64 copies, info through JSON)."""
+    arrays, metadata, scalars, info = _episode_parts(record)
+    slot, episode, version, neutral = scalars
+    decoded = EpisodeRecord(
+        slot=slot, episode=episode, version=version, neutral_version=neutral,
+        observations=arrays['observations'].copy(), actions=arrays['actions'].copy(),
+        rewards=arrays['rewards'].copy(), final_observation=arrays['final_observation'].copy(),
+        terminated=bool(record.terminated), info=json.loads(info))
+    return (lambda: _st_save(arrays, metadata=metadata)), decoded
+
+
+def episode_message(blob: bytes) -> UInt8MultiArray:
+    """Return the 'episodes' message carrying encode_episode_local's bytes."""
+    return _safetensors_msg(blob)
 
 
 _INT_TEXT = re.compile(r'-?[0-9]{1,19}')
@@ -899,6 +959,15 @@ ENCODERS: dict[str, Callable[[Any], Any]] = {
 # The per-step table topics, encoded straight to serialized CDR (what a publisher sends).
 CDR_ENCODERS: dict[str, Callable[[Any], bytes]] = {
     'state': encode_state_cdr, 'action': encode_action_cdr, 'reward': encode_reward_cdr,
+}
+# The same, also returning the record a decoder would make of those bytes (what a subscriber
+# in the same process gets without parsing them again; see mixcvar_ros.nodes.common).
+LOCAL_ENCODERS: dict[str, Callable[[Any], tuple[bytes, Any]]] = {
+    'state': encode_state_local, 'action': encode_action_local, 'reward': encode_reward_local,
+}
+# Episodes: validated, with the safetensors bytes made only if a reader outside needs them.
+LOCAL_LAZY_ENCODERS: dict[str, Callable[[Any], tuple[Callable[[], bytes], Any]]] = {
+    'episodes': encode_episode_local,
 }
 DECODERS: dict[str, Callable[[Any], Any]] = {
     'state': decode_state, 'action': decode_action, 'reward': decode_reward,

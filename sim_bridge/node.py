@@ -6,7 +6,8 @@ Protocol (one experiment = one namespace):
 - `state` (StateBatch, seq k) carries every slot's observation and the version its episode
   must be acted on with; the bridge then waits for `action` seq k, steps every active slot,
   publishes `reward` seq k, and the next `state` (k + 1) while any slot is active.
-- `/clock` advances by the env's dt per step, so nodes can run with use_sim_time.
+- `/clock` advances by the env's dt per step, so nodes can run with use_sim_time (published
+  only while it has a subscriber: the topic is volatile, so nobody misses anything).
 Nothing waits on wall-clock time: a run is a deterministic function of its seeds. If no action
 comes within action_timeout seconds the bridge says so in the log and re-sends the state.
 With autostart, slots restart forever (version -1): a deployable simulator for the policy node.
@@ -187,13 +188,14 @@ class SimBridgeNode(Node):
         except ValueError as exc:     # action outside the space: drop, keep the state pending
             self.io.dropped.drop('action', str(exc))
             return
-        self.steps += int(step.stepped.sum())
+        self.steps += int(np.count_nonzero(step.stepped))
         info = np.stack([info_to_row(INFO_FIELDS, i) for i in step.infos])
         self.io.publish('reward', RewardBatch(
             seq=self.seq, stepped=step.stepped, reward=step.reward,
             terminated=step.terminated, truncated=step.truncated,
             next_obs=step.obs.reshape(self.env.num_envs, -1).astype(np.float64), info=info))
-        self.clock_pub.publish(Clock(clock=self.sim_time()))
+        if self.clock_pub.get_subscription_count():     # nobody on use_sim_time: skip it
+            self.clock_pub.publish(Clock(clock=self.sim_time()))
         self.start_slots()
         self.publish_state()
 

@@ -72,6 +72,9 @@ class EpisodeAssembler:
         self.max_pending = max_pending
         self._parts: dict[int, dict[str, Any]] = {}
         self._traces: dict[int, _Trace] = {}
+        # The noisy-region flag is counted every step; the rest of info only at episode ends.
+        self._noisy_column = (self.info_names.index('in_noisy_region')
+                              if 'in_noisy_region' in self.info_names else None)
         self.steps = 0
         self.discarded_steps = 0   # incomplete steps pushed out by max_pending
 
@@ -90,19 +93,21 @@ class EpisodeAssembler:
 
     def _step(self, state: Any, action: Any, reward: Any) -> list[AssembledEpisode]:
         done = []
-        for i in np.flatnonzero(reward.stepped):
-            i = int(i)
+        noisy = (np.nan_to_num(reward.info[:, self._noisy_column]) != 0.0
+                 if self._noisy_column is not None else np.zeros(len(reward.stepped), bool))
+        ended = reward.terminated | reward.truncated
+        for i in np.flatnonzero(reward.stepped).tolist():
             episode = int(state.episode[i])
             trace = self._traces.get(i)
             if trace is None or trace.episode != episode:
                 trace = self._traces[i] = _Trace(episode)
-            info = info_from_row(self.info_names, reward.info[i])
             trace.observations.append(state.obs[i])
             trace.actions.append(action.actions[i])
             trace.rewards.append(float(reward.reward[i]))
-            trace.noisy_steps += int(bool(info.get('in_noisy_region', False)))
+            trace.noisy_steps += int(noisy[i])
             self.steps += 1
-            if reward.terminated[i] or reward.truncated[i]:
+            if ended[i]:
+                info = info_from_row(self.info_names, reward.info[i])
                 del self._traces[i]
                 done.append(AssembledEpisode(i, episode, int(action.neutral_version), Episode(
                     observations=np.asarray(trace.observations),

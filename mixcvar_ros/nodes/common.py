@@ -4,12 +4,22 @@ The per-step topics (state, action, reward: Float64MultiArray tables) skip rclpy
 objects on the hot path: records are encoded straight to CDR bytes and published raw, and
 subscriptions take the raw bytes and parse them with numpy (docs/performance.md). Every check
 of msg_schemas.codec still runs on both sides.
+
+In-process delivery: when one process hosts every node of the step loop (sim_bridge, policy
+and rollout: the learner's default), `enable_local_delivery(context)` makes the step topics
+skip DDS between them. A publish encodes once (with every check) and queues, for each
+subscriber in the process, the record a decoder would have made of those bytes (and the
+bytes, for the rollout's recording); a task on the nodes' executor delivers the queue, FIFO,
+one generation per task (guard conditions would do, but the EventsExecutor has none). The messages still go out on DDS whenever a reader outside
+the process is matched (`ros2 topic echo`, a recorder): the local subscribers then drop
+their DDS copy. Their DDS subscriptions stay, so messages from anyone else (another process,
+a hand-made publisher) arrive and are checked as before.
 """
 
 from __future__ import annotations
 
-from collections import Counter
-from collections.abc import Callable
+from collections import Counter, OrderedDict, deque
+from collections.abc import Callable, Sequence
 from typing import Any
 
 from rclpy.node import Node
@@ -17,7 +27,8 @@ from rclpy.qos import QoSProfile
 from rclpy.serialization import deserialize_message
 
 from mixcvar_ros.store.transitions import parse_float64_multiarray
-from msg_schemas.codec import CDR_ENCODERS, DECODERS, ENCODERS, SchemaError
+from msg_schemas.codec import (CDR_ENCODERS, DECODERS, ENCODERS, LOCAL_ENCODERS,
+                               LOCAL_LAZY_ENCODERS, SchemaError, episode_message)
 from msg_schemas.qos import TOPIC_TYPES, qos_for
 
 
@@ -60,6 +71,108 @@ class DropCounter:
         return sum(n for (t, _), n in self.counts.items() if t == topic)
 
 
+class LocalBus:
+    """The step topics' in-process delivery for the nodes of one rclpy context."""
+
+    MAX_ECHOES = 1024      # DDS copies awaited; a copy that never arrives is forgotten
+
+    def __init__(self, topics: frozenset[str] = frozenset(LOCAL_ENCODERS)) -> None:
+        self.topics = topics                 # record topics delivered in-process
+        self.readers: dict[str, list[Callable[[Any, bytes], None]]] = {}
+        self.pending: deque[tuple[Callable[[Any, bytes], None], Any, bytes]] = deque()
+        self.echoes: OrderedDict[tuple[str, bytes], int] = OrderedDict()
+        self.dds_readers: Counter[str] = Counter()    # local readers' DDS subscriptions
+        self.delivered = 0
+        self._node: Node | None = None      # whose executor runs the deliveries
+        self._scheduled = False
+
+    def add_reader(self, node: Node, topic: str, deliver: Callable[[Any, bytes], None]) -> None:
+        """Register a subscriber of the (resolved) topic in this process."""
+        self._node = self._node or node
+        self.readers.setdefault(topic, []).append(deliver)
+
+    def _schedule(self) -> None:
+        executor = self._node.executor if self._node is not None else None
+        if executor is None or self._scheduled:
+            return      # not spun yet: the first publish from a callback schedules it all
+        self._scheduled = True
+        executor.create_task(self.drain)
+
+    def publish(self, topic: str, record: Any, data: bytes, echoed: bool) -> None:
+        """Queue the record for every local reader; echoed: it also went out on DDS."""
+        readers = self.readers.get(topic, ())
+        if not readers:
+            return
+        for deliver in readers:
+            self.pending.append((deliver, record, data))
+        if echoed:
+            key = (topic, data)
+            self.echoes[key] = self.echoes.get(key, 0) + len(readers)
+            while len(self.echoes) > self.MAX_ECHOES:
+                self.echoes.popitem(last=False)
+        self._schedule()
+
+    def is_echo(self, topic: str, data: bytes) -> bool:
+        """Return True (once per local reader) for the DDS copy of a local publication."""
+        key = (topic, data)
+        left = self.echoes.get(key)
+        if left is None:
+            return False
+        if left <= 1:
+            del self.echoes[key]
+        else:
+            self.echoes[key] = left - 1
+        return True
+
+    def drain(self) -> None:
+        """Deliver what was queued before this call; schedule again for what they publish."""
+        self._scheduled = False
+        for _ in range(len(self.pending)):
+            deliver, record, data = self.pending.popleft()
+            self.delivered += 1
+            deliver(record, data)
+        if self.pending:
+            self._schedule()
+
+
+_BUSES: dict[int, tuple[Any, LocalBus]] = {}
+
+
+def enable_local_delivery(context: Any, topics: Sequence[str] = tuple(LOCAL_ENCODERS)
+                          ) -> LocalBus:
+    """Turn on in-process delivery of these record topics for nodes created in context next.
+
+    Only topics whose every publisher and subscriber of the graph lives in this process may
+    be listed: a reader elsewhere gets only what is published after it is matched.
+    """
+    unknown = set(topics) - set(LOCAL_ENCODERS) - set(LOCAL_LAZY_ENCODERS)
+    if unknown:
+        raise ValueError(f'no in-process delivery for {sorted(unknown)}')
+    _BUSES[id(context)] = (context, LocalBus(frozenset(topics)))
+    return _BUSES[id(context)][1]
+
+
+def local_bus(context: Any) -> LocalBus | None:
+    """Return the context's LocalBus, None if in-process delivery is off for it."""
+    entry = _BUSES.get(id(context))
+    return entry[1] if entry is not None and entry[0] is context else None
+
+
+def disable_local_delivery(context: Any) -> None:
+    """Forget the context's LocalBus (when its nodes are destroyed)."""
+    entry = _BUSES.get(id(context))
+    if entry is not None and entry[0] is context:
+        del _BUSES[id(context)]
+
+
+def _payload(msg: Any) -> bytes:
+    """Return a UInt8MultiArray's data as bytes (b'' for anything else: never an echo)."""
+    try:
+        return bytes(msg.data)
+    except (AttributeError, TypeError, ValueError):
+        return b''
+
+
 class RecordIO:
     """Publishes and subscribes records of msg_schemas on the graph's topics for one node."""
 
@@ -67,15 +180,43 @@ class RecordIO:
         self.node = node
         self.dropped = DropCounter(node)
         self._publishers: dict[str, Any] = {}
+        self.bus = local_bus(node.context)
+        self._local_topics: dict[str, str] = {}       # record topic -> resolved name
+
+    def _local_topic(self, name: str) -> str | None:
+        """Return the resolved topic name if the topic is delivered in-process, else None."""
+        if self.bus is None or name not in self.bus.topics:
+            return None
+        if name not in self._local_topics:
+            self._local_topics[name] = self.node.resolve_topic_name(name)
+        return self._local_topics[name]
 
     def publisher(self, name: str) -> None:
         """Create the publisher of a record topic."""
         msg_type = TOPIC_TYPES[name]
         self._publishers[name] = self.node.create_publisher(msg_type, name,
                                                             qos_for(name))
+        self._local_topic(name)
 
     def publish(self, name: str, record: Any) -> None:
         """Encode and publish a record (the table topics as serialized CDR)."""
+        topic = self._local_topic(name)
+        if topic is not None:
+            publisher = self._publishers[name]
+            # DDS only when a reader outside this process is matched (each local reader has
+            # a DDS subscription too, counted in the bus's dds_readers).
+            outside = publisher.get_subscription_count() > self.bus.dds_readers[topic]
+            if name in LOCAL_ENCODERS:
+                data, decoded = LOCAL_ENCODERS[name](record)
+                message = data
+            else:
+                make, decoded = LOCAL_LAZY_ENCODERS[name](record)
+                data = make() if outside else b''
+                message = episode_message(data) if outside else None
+            self.bus.publish(topic, decoded, data, echoed=outside)
+            if outside:
+                publisher.publish(message)
+            return
         encode = CDR_ENCODERS.get(name)
         if encode is not None:
             self._publishers[name].publish(encode(record))
@@ -90,16 +231,26 @@ class RecordIO:
         """
         msg_type, decode = TOPIC_TYPES[name], DECODERS[name]
         table = name in CDR_ENCODERS    # parsed from CDR by numpy, no rclpy message
+        topic = self._local_topic(name)
+        if topic is not None:
+            self.bus.add_reader(self.node, topic, (lambda record, data: callback(record, data))
+                                if raw else (lambda record, data: callback(record)))
+            self.bus.dds_readers[topic] += 1
+        bus = self.bus
 
         def on_message(msg: Any) -> None:
             data = None
             try:
                 if table:
                     data = bytes(msg)
+                    if topic is not None and bus.is_echo(topic, data):
+                        return          # already delivered in-process
                     msg, _ = parse_float64_multiarray(data, 0, len(data))
                 elif raw:
                     data = bytes(msg)
                     msg = deserialize_message(data, msg_type)
+                elif topic is not None and bus.echoes and bus.is_echo(topic, _payload(msg)):
+                    return              # already delivered in-process
                 record = decode(msg)
             except (SchemaError, ValueError, TypeError) as exc:
                 self.dropped.drop(name, str(exc) or type(exc).__name__)

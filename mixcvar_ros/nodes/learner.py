@@ -23,7 +23,7 @@ from mixcvar_ros.core.episodes import Episode
 from mixcvar_ros.core.errors import CheckpointError
 from mixcvar_ros.core.experiment import LIVE_PARAMETERS
 from mixcvar_ros.core.trainer import TrainingRun
-from mixcvar_ros.nodes.common import RecordIO
+from mixcvar_ros.nodes.common import RecordIO, disable_local_delivery, enable_local_delivery
 from mixcvar_ros.nodes.params import FIELDS, declare_experiment, field_default, \
     validate_parameters
 from mixcvar_ros.nodes.policy import env_spaces
@@ -61,6 +61,9 @@ def usage() -> str:
              '| --params-file FILE]', '', __doc__.strip(), '', 'parameters:',
              f'  nodes (default {list(HOSTABLE)!r}) [read-only]',
              '      nodes hosted in this process; [] = each node runs as its own process',
+             '  intra_process (default True) [read-only]',
+             '      deliver the step topics in-process when sim_bridge, policy and rollout are '
+             'all hosted here',
              "  executor (default 'single') [read-only]",
              '      executor of this process: single (SingleThreadedExecutor) | events '
              '(rclpy.experimental.EventsExecutor)']
@@ -85,6 +88,9 @@ class LearnerNode(Node):
         unknown = sorted(set(self.hosted) - set(HOSTABLE))
         if unknown:
             raise ValueError(f'nodes: unknown {unknown}; choose from {list(HOSTABLE)}')
+        self.intra_process = self.declare_parameter('intra_process', True, ParameterDescriptor(
+            read_only=True, description='deliver state, action and reward in-process (no DDS '
+            'hop) when sim_bridge, policy and rollout are all hosted here')).value
         obs_space, act_space = env_spaces(self.config.env_id, self.config.env_kwargs())
         self.run = TrainingRun(self.config, obs_space, act_space, log=self.get_logger().info)
         self._pending: dict[str, object] = {}
@@ -187,8 +193,22 @@ class LearnerNode(Node):
             self.request()
 
 
-def host(names: list[str], run_dir: str, **kwargs) -> list[Node]:
-    """Create the hosted nodes, all writing to the learner's run directory."""
+STEP_LOOP = frozenset({'sim_bridge', 'policy', 'rollout'})   # every node on the step topics
+
+
+def host(names: list[str], run_dir: str, intra_process: bool = True, **kwargs) -> list[Node]:
+    """Create the hosted nodes, all writing to the learner's run directory.
+
+    With intra_process and the whole step loop hosted, the step topics (and, with iql hosted
+    too, the episodes) are delivered in-process (mixcvar_ros.nodes.common).
+    """
+    import rclpy.utilities
+
+    if intra_process and STEP_LOOP <= set(names):
+        # Episodes go from the rollout to the learner and iql: in-process if iql is here too.
+        topics = ('state', 'action', 'reward') + (('episodes',) if 'iql' in names else ())
+        enable_local_delivery(kwargs.get('context') or rclpy.utilities.get_default_context(),
+                              topics)
     overrides = [Parameter('run_dir', value=str(run_dir))]
     return [node_class(name)(parameter_overrides=overrides, **kwargs) for name in names]
 
@@ -217,7 +237,7 @@ def main(args: list[str] | None = None) -> int:
             try:
                 learner = LearnerNode()
                 kind = declare_executor(learner)
-                hosted = host(learner.hosted, learner.run_dir)
+                hosted = host(learner.hosted, learner.run_dir, learner.intra_process)
             except SETUP_ERRORS as exc:
                 sys.stderr.write(f'learner: cannot start: {exc}\n')
                 return 2
@@ -233,6 +253,7 @@ def main(args: list[str] | None = None) -> int:
             node.destroy_node()
         if learner is not None:
             learner.destroy_node()
+            disable_local_delivery(learner.context)
         if rclpy.ok():
             rclpy.shutdown()
 

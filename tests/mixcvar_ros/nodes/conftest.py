@@ -6,6 +6,7 @@ import pytest
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
 
+from mixcvar_ros.nodes.common import disable_local_delivery
 from mixcvar_ros.nodes.launch import make_executor
 from mixcvar_ros.nodes.learner import LearnerNode, host
 
@@ -17,7 +18,8 @@ class Graph:
         self.context = rclpy.Context()
         rclpy.init(args=['learner', '--ros-args', *args], context=self.context)
         self.learner = LearnerNode(context=self.context)
-        self.hosted = host(self.learner.hosted, self.learner.run_dir, context=self.context)
+        self.hosted = host(self.learner.hosted, self.learner.run_dir, self.learner.intra_process,
+                           context=self.context)
         self.executor = (SingleThreadedExecutor(context=self.context) if executor == 'single'
                          else make_executor(executor, context=self.context))
         for node in (self.learner, *self.hosted, *extra_nodes):
@@ -48,6 +50,7 @@ class Graph:
             self.executor.shutdown()
         for node in (*reversed(self.hosted), self.learner):
             node.destroy_node()
+        disable_local_delivery(self.context)
         rclpy.shutdown(context=self.context)
 
 

@@ -1,0 +1,52 @@
+"""Episode assembly from the step streams: pairing by seq, noisy steps, episode-end info."""
+
+import numpy as np
+
+from mixcvar_ros.core.assembler import EpisodeAssembler, info_from_row, info_to_row
+from msg_schemas.records import INFO_FIELDS, ActionBatch, RewardBatch, StateBatch
+
+NAN = np.nan
+
+
+def step(seq, episode, obs, action, reward, ended, noisy, landing=NAN):
+    """Return the (state, action, reward) records of one two-slot step; slot 1 idles."""
+    info = np.full((2, len(INFO_FIELDS)), NAN)
+    info[0, 0] = noisy
+    info[0, 3] = landing
+    stepped = np.array([True, False])
+    return (StateBatch(seq, stepped.copy(), np.array([episode, -1]), np.array([seq, 0]),
+                       np.array([3, -1]), -1, np.array([[obs], [0.0]])),
+            ActionBatch(seq, np.array([3, -1]), 2, np.array([[action], [0.0]])),
+            RewardBatch(seq, stepped, np.array([reward, 0.0]), np.array([ended, False]),
+                        np.zeros(2, bool), np.array([[obs + 1.0], [0.0]]), info))
+
+
+def test_steps_pair_by_seq_in_any_order_and_episodes_carry_their_info():
+    assembler = EpisodeAssembler(INFO_FIELDS)
+    first, second = step(0, 0, 1.0, 0.5, 2.0, False, 1.0), step(1, 0, 2.0, -0.5, 3.0, True,
+                                                               NAN, landing=-1.0)
+    assert assembler.add('reward', second[2]) == []          # seq 1 before seq 0
+    assert assembler.add('state', first[0]) == []
+    assert assembler.add('action', second[1]) == []
+    assert assembler.add('reward', first[2]) == []
+    assert assembler.add('action', first[1]) == []           # seq 0 complete, not ended
+    done = assembler.add('state', second[0])
+    assert len(done) == 1 and assembler.steps == 2
+    slot, episode, neutral, data = done[0]
+    assert (slot, episode, neutral) == (0, 0, 2)
+    np.testing.assert_array_equal(data.observations, [[1.0], [2.0]])
+    np.testing.assert_array_equal(data.actions, [[0.5], [-0.5]])
+    np.testing.assert_array_equal(data.rewards, [2.0, 3.0])
+    np.testing.assert_array_equal(data.final_observation, [3.0])
+    assert data.terminated and data.policy_version == 3
+    # one of the two steps was in the noisy region; the info is the last step's
+    assert data.info == {'noisy_steps': 1, 'landing_side': 'left'}
+
+
+def test_info_rows_round_trip():
+    info = {'in_noisy_region': True, 'x_position': -3.5, 'landing_side': 'right'}
+    row = info_to_row(INFO_FIELDS, info)
+    assert np.isnan(row[2])                                  # risk_averse not reported
+    assert info_from_row(INFO_FIELDS, row) == info
+    assert info_from_row(INFO_FIELDS, info_to_row(INFO_FIELDS, {'landing_side': None})) == {
+        'landing_side': None}
