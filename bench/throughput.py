@@ -7,6 +7,8 @@ docs/performance.md for what each column means and how to read the targets):
 - plain B=1: one gymnasium env + the mixture policy + a CVaR-PG update per N episodes, no ROS;
 - plain vec: the same loop stepping B envs per policy forward pass (+ MCAP: also logging every
   step to a BagWriter, as the rollout node does);
+- graph 1 proc, recording / no recording: the one-process graph at B = N (CVaR-PG) with the
+  rollout's ``record`` on and off, for what MCAP recording costs the graph;
 - graph 1 proc: ``python -m mixcvar_ros learner`` hosting sim_bridge, policy, rollout and iql;
 - graph N proc: learner, sim_bridge, policy, rollout and iql as five processes;
 - bridges k: k independent graphs (learner hosting policy/rollout/iql + its own sim_bridge
@@ -41,6 +43,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -451,7 +454,7 @@ def graph_params(experiment: str, batch: int, n: int, run_dir: Path,
 
 def run_graphs(opts: argparse.Namespace, experiment: str, batch: int, n: int, layout: str,
                work: Path, root: Path = REPO, executor: str | None = None,
-               graphs: int = 1) -> dict[str, Any]:
+               graphs: int = 1, params: Sequence[str] = ()) -> dict[str, Any]:
     """Run `graphs` graphs side by side (one ROS domain each) and measure them.
 
     layout: 'one' (learner hosts every node), 'multi' (five processes), 'split' (learner
@@ -468,7 +471,7 @@ def run_graphs(opts: argparse.Namespace, experiment: str, batch: int, n: int, la
             run_dir = work / f'{experiment}-{layout}-B{batch}-g{g}'
             run_dirs.append(run_dir)
             env = ros_env(opts.domain + 1 + g, root)
-            args = graph_params(experiment, batch, n, run_dir, executor)
+            args = graph_params(experiment, batch, n, run_dir, executor) + list(params)
             names = {'one': ['learner'], 'multi': ['learner', *HOSTED],
                      'split': ['learner', 'rollout', 'iql'],
                      'bridge': ['learner', 'sim_bridge']}[layout]
@@ -584,7 +587,7 @@ def orchestrate(opts: argparse.Namespace) -> dict[str, Any]:
                 if opts.before:
                     row('graph 1 proc (before)', batch, n, run_graphs(
                         opts, experiment, batch, n, 'one', work / 'before',
-                        root=Path(opts.before), executor='single'))
+                        root=Path(opts.before), executor=opts.before_executor))
             if 'multi' in sections and not extra_row:
                 row('graph 5 procs', batch, n, run_graphs(opts, experiment, batch, n, 'multi',
                                                           work))
@@ -594,9 +597,19 @@ def orchestrate(opts: argparse.Namespace) -> dict[str, Any]:
                 if opts.before:
                     row('graph 5 procs (before)', batch, n, run_graphs(
                         opts, experiment, batch, n, 'multi', work / 'before',
-                        root=Path(opts.before), executor='single'))
+                        root=Path(opts.before), executor=opts.before_executor))
         if 'mcap' in sections:
             n = dom_n
+            # What recording costs the graph: the rollout with record:=false writes nothing.
+            # Both rows run CVaR-PG: MIX trains IQL on the store, so the rollout refuses to
+            # run it unrecorded (its policy's forward pass is cheaper, so the cost share shown
+            # is, if anything, larger than MIX's) ...
+            for logged in (False, True):
+                row('graph 1 proc, recording' if logged else 'graph 1 proc, no recording', n, n,
+                    run_graphs(opts, experiment, n, n, 'one', work / f'mcap-graph-{logged}',
+                               params=['-p', f'record:={str(logged).lower()}',
+                                       '-p', 'algorithm:=cvar_pg']))
+            # ... and what logging the same three records costs a hand-written loop.
             for logged in (False, True):
                 row('plain vec + MCAP' if logged else 'plain vec (no MCAP)', n, n, run_worker(
                     'plain', opts, work / f'{experiment}-mcap-{logged}', experiment=experiment,
@@ -690,12 +703,19 @@ def print_report(results: dict[str, Any], opts: argparse.Namespace) -> None:
                     r = lookup(res, name, batch) / lookup(res, 'graph 1 proc', batch)
                     print(f'- {experiment}: {name} / 1 proc at B={batch} = {r:.2f} (>= 1.0: '
                           f'{verdict(r, 1.0)})')
+        without = lookup(res, 'graph 1 proc, no recording', n)
+        logged = lookup(res, 'graph 1 proc, recording', n)
+        if without == without:
+            cost = 1 - logged / without
+            print(f'- {experiment}: MCAP recording costs {100 * cost:.1f}% of the graph\'s '
+                  f'throughput at B=N={n} (< 10%: {"met" if cost < 0.10 else "MISSED"})')
         without = lookup(res, 'plain vec (no MCAP)', n)
         logged = lookup(res, 'plain vec + MCAP', n)
         if without == without:
             cost = 1 - logged / without
-            print(f'- {experiment}: MCAP logging costs {100 * cost:.1f}% of the plain vec loop '
-                  f'(< 10%: {"met" if cost < 0.10 else "MISSED"})')
+            print(f'- {experiment}: logging to MCAP (encode + write) costs {100 * cost:.1f}% '
+                  f'of the plain vec loop (for reference: a hand-written loop pays the '
+                  f'encoding the graph already does)')
         if 'iql' in res:
             r = res['iql']['ours'] / res['iql']['reference']
             print(f'- {experiment}: IQL gradient steps/s ours / reference = {r:.2f} '
@@ -734,6 +754,9 @@ def main() -> None:
     parser.add_argument('--episode-len', type=int, default=200)
     parser.add_argument('--before', default=None,
                         help='another source tree: also run the graph rows from it')
+    parser.add_argument('--before-executor', default='events', choices=('single', 'events'),
+                        help='executor of the --before rows (single for trees without the '
+                        'executor parameter)')
     parser.add_argument('--domain', type=int, default=int(os.environ.get('ROS_DOMAIN_ID',
                                                                          '160') or 160),
                         help='first ROS domain id (up to 3 more are used)')

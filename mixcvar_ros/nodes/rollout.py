@@ -4,11 +4,15 @@ It subscribes `state`, `action` and `reward` as serialized messages, appends eac
 run's rosbag2-compatible MCAP store (run_dir/bag) exactly as received, pairs them by seq into
 per-slot episodes, and publishes every completed episode on `episodes` for the learner and iql.
 An existing run_dir/bag is never overwritten: the node refuses to start (BagExistsError).
+With `record:=false` nothing is written (episodes are still assembled and published): for runs
+that need no store, and to measure what recording costs; refused when IQL trains pi_neutral,
+since IQL samples the store.
 """
 
 from __future__ import annotations
 
 import sys
+import time
 from pathlib import Path
 
 from rcl_interfaces.msg import IntegerRange, ParameterDescriptor
@@ -30,7 +34,7 @@ class RolloutNode(Node):
 
     def __init__(self, **kwargs):
         super().__init__('rollout', **kwargs)
-        self.config = declare_experiment(self, ('run_dir',))
+        self.config = declare_experiment(self, ('run_dir', 'algorithm', 'neutral_source'))
         compression = self.declare_parameter('store_compression', 'zstd', ParameterDescriptor(
             description='MCAP chunk compression: zstd | lz4 | none', read_only=True)).value
         split_mb = self.declare_parameter('store_split_mb', 256, ParameterDescriptor(
@@ -48,37 +52,53 @@ class RolloutNode(Node):
         if compression not in COMPRESSIONS:
             raise ValueError(f'store_compression must be one of {COMPRESSIONS}, '
                              f'got {compression!r}')
-        if not self.config.run_dir:
+        self.record = self.declare_parameter('record', True, ParameterDescriptor(
+            description='write the step streams to run_dir/bag (false: assemble episodes '
+                        'only; not with IQL, which samples the store)', read_only=True)).value
+        cfg = self.config
+        if not self.record and cfg.algorithm == 'mix' and cfg.neutral_source == 'iql':
+            raise ValueError('record:=false: MIX with neutral_source iql trains pi_neutral on '
+                             'the store, which would stay empty')
+        if self.record and not cfg.run_dir:
             raise ValueError('run_dir must be set for the rollout node (the store goes to '
                              'run_dir/bag)')
-        self.bag_dir = Path(self.config.run_dir) / 'bag'
+        self.bag_dir = Path(cfg.run_dir) / 'bag' if cfg.run_dir else None
         self.writer = BagWriter(self.bag_dir, compression=compression,
                                 max_file_bytes=split_mb << 20, max_total_bytes=max_mb << 20,
-                                on_drop=self._on_drop)
+                                on_drop=self._on_drop) if self.record else None
+        # Log times from the ROS clock; without use_sim_time that is the system clock, read
+        # here without building rclpy Time objects (once per message).
+        self._now_ns = (time.time_ns if not self.get_parameter('use_sim_time').value
+                        else lambda: self.get_clock().now().nanoseconds)
         self.io = RecordIO(self)
         self.io.publisher('episodes')
         self.assembler = EpisodeAssembler(INFO_FIELDS)
         self.episodes_published = 0
         self.batch_left = 0           # episodes of the current collect request still to come
-        self.get_logger().info(f'recording to {self.bag_dir}')
+        self.get_logger().info(f'recording to {self.bag_dir}' if self.record
+                               else 'not recording (record:=false)')
         for name in RECORDED:
             topic = self.resolve_topic_name(name)
-            self.writer.add_topic(topic, type_name(name),
-                                  offered_qos_yaml(qos_for(name)))
+            if self.writer is not None:
+                self.writer.add_topic(topic, type_name(name),
+                                      offered_qos_yaml(qos_for(name)))
             self.io.subscribe(name, self._recorder(name, topic), raw=True)
 
     def _recorder(self, name: str, topic: str):
+        writer = self.writer
+
         def on_message(record, data: bytes) -> None:
-            self.writer.write(topic, data, self.get_clock().now().nanoseconds)
+            if writer is not None:
+                writer.write(topic, data, self._now_ns())
             if name == 'collect':
                 self.batch_left = record.episodes
                 return
             for done in self.assembler.add(name, record):
                 self.batch_left -= 1
-                if self.batch_left == 0:
+                if self.batch_left == 0 and writer is not None:
                     # The batch's last episode: flush before publishing it, so whoever reads
                     # the store after seeing it (iql) finds every step in complete chunks.
-                    self.writer.flush()
+                    writer.flush()
                 episode = done.data
                 self.io.publish('episodes', EpisodeRecord(
                     slot=done.slot, episode=done.episode, version=episode.policy_version,
@@ -89,8 +109,9 @@ class RolloutNode(Node):
                     final_observation=episode.final_observation.astype('float64'),
                     terminated=episode.terminated, info=episode.info))
                 self.episodes_published += 1
-                if self.split_episodes and self.episodes_published % self.split_episodes == 0:
-                    self.writer.split()
+                if (self.split_episodes and writer is not None
+                        and self.episodes_published % self.split_episodes == 0):
+                    writer.split()
         return on_message
 
     def _on_drop(self, dropped) -> None:
@@ -100,7 +121,8 @@ class RolloutNode(Node):
 
     def destroy_node(self) -> None:
         """Close the store (its last file and metadata.yaml), then the node."""
-        self.writer.close()
+        if self.writer is not None:
+            self.writer.close()
         super().destroy_node()
 
 

@@ -1,5 +1,6 @@
 """What the rollout node writes: a bag that third-party readers open, and crash safety."""
 
+import csv
 import os
 import signal
 import subprocess
@@ -93,3 +94,30 @@ def test_kill_9_mid_run_keeps_closed_files_and_the_readable_part(tmp_path):
     assert messages                                   # the readable part is kept
     assert len(messages) >= sum(e['message_count'] for e in listed)
     assert all(p.file.endswith(files[-1].name) for p in reader.problems)
+
+
+def test_record_false_writes_nothing_and_trains_the_same(graph, tmp_path):
+    runs = {}
+    for record in ('true', 'false'):
+        g = graph('-p', 'max_updates:=2', '-p', 'batch_size:=10', '-p', 'num_envs:=5',
+                  '-p', 'algorithm:=cvar_pg', '-p', 'seed:=2', '-p', f'record:={record}',
+                  '-p', f'run_dir:={tmp_path / record}')
+        run_dir = g.run()
+        assert g.node('rollout').episodes_published == 20
+        g.close()
+        with (run_dir / 'metrics.csv').open() as fh:
+            runs[record] = [{k: v for k, v in row.items() if k != 'wall_time_s'}
+                            for row in csv.DictReader(fh)]
+    assert (tmp_path / 'true' / 'bag' / 'metadata.yaml').is_file()
+    assert not (tmp_path / 'false' / 'bag').exists()
+    assert runs['true'] == runs['false']
+
+
+def test_record_false_is_refused_when_iql_needs_the_store(tmp_path):
+    result = subprocess.run(
+        [sys.executable, '-m', 'mixcvar_ros', 'learner', '--ros-args', '-p',
+         'experiment:=inverted_pendulum', '-p', 'record:=false', '-p', f'run_dir:={tmp_path}',
+         '-r', f'__ns:=/record_{os.getpid()}'],
+        cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert result.returncode == 2
+    assert 'record:=false' in result.stderr and 'neutral_source iql' in result.stderr
