@@ -25,6 +25,7 @@ from mixcvar_ros.core.errors import CoreInputError, NonFiniteUpdateError
 from mixcvar_ros.core.networks import (
     CategoricalActor, ContinuousQNet, DiscreteQNet, GaussianActor, ValueNet,
 )
+from mixcvar_ros.core.pg import make_optimizer
 
 
 class TransitionBatch(NamedTuple):
@@ -122,9 +123,9 @@ class IQL:
                                          for _ in range(2)])
         self.q_target = copy.deepcopy(self.q_nets).requires_grad_(False)
         self.value = ValueNet(obs_dim, hidden)
-        self.q_optimizer = torch.optim.Adam(self.q_nets.parameters(), lr=config.lr)
-        self.v_optimizer = torch.optim.Adam(self.value.parameters(), lr=config.lr)
-        self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=config.lr)
+        self.q_optimizer = make_optimizer('adam', list(self.q_nets.parameters()), config.lr)
+        self.v_optimizer = make_optimizer('adam', list(self.value.parameters()), config.lr)
+        self.actor_optimizer = make_optimizer('adam', list(self.actor.parameters()), config.lr)
         self.gradient_steps = 0
 
     def set_learning_rate(self, lr: float) -> None:

@@ -72,10 +72,15 @@ class PGStats:
 
 
 def make_optimizer(kind: str, params: Sequence[nn.Parameter], lr: float) -> torch.optim.Optimizer:
-    """Return an Adam or plain SGD optimizer."""
+    """Return an Adam or plain SGD optimizer.
+
+    Adam is torch's fused CPU kernel: the same update as the default implementation (to float
+    rounding), in one pass over the parameters instead of one op per tensor and moment. On
+    IQL's 256-256 networks its step took 1.3-1.6 ms against 3.5-5 ms (docs/performance.md).
+    """
     if kind == 'sgd':
         return torch.optim.SGD(params, lr=lr)
-    return torch.optim.Adam(params, lr=lr)
+    return torch.optim.Adam(params, lr=lr, fused=True)
 
 
 def grad_norm(params: Sequence[nn.Parameter]) -> float:
