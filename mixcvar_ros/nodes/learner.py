@@ -91,6 +91,9 @@ class LearnerNode(Node):
         self.intra_process = self.declare_parameter('intra_process', True, ParameterDescriptor(
             read_only=True, description='deliver state, action and reward in-process (no DDS '
             'hop) when sim_bridge, policy and rollout are all hosted here')).value
+        topics = local_topics(self.hosted) if self.intra_process else ()
+        if topics:      # before any RecordIO of this process exists, this node's included
+            enable_local_delivery(self.context, topics)
         obs_space, act_space = env_spaces(self.config.env_id, self.config.env_kwargs())
         self.run = TrainingRun(self.config, obs_space, act_space, log=self.get_logger().info)
         self._pending: dict[str, object] = {}
@@ -196,19 +199,19 @@ class LearnerNode(Node):
 STEP_LOOP = frozenset({'sim_bridge', 'policy', 'rollout'})   # every node on the step topics
 
 
-def host(names: list[str], run_dir: str, intra_process: bool = True, **kwargs) -> list[Node]:
-    """Create the hosted nodes, all writing to the learner's run directory.
+def local_topics(hosted: list[str]) -> tuple[str, ...]:
+    """Return the topics delivered in-process when the learner hosts these nodes.
 
-    With intra_process and the whole step loop hosted, the step topics (and, with iql hosted
-    too, the episodes) are delivered in-process (mixcvar_ros.nodes.common).
+    The step topics when the whole step loop is hosted; then also the episodes (rollout to
+    learner and iql) if iql is hosted too. Otherwise none: a node elsewhere must get them all.
     """
-    import rclpy.utilities
+    if not STEP_LOOP <= set(hosted):
+        return ()
+    return ('state', 'action', 'reward') + (('episodes',) if 'iql' in hosted else ())
 
-    if intra_process and STEP_LOOP <= set(names):
-        # Episodes go from the rollout to the learner and iql: in-process if iql is here too.
-        topics = ('state', 'action', 'reward') + (('episodes',) if 'iql' in names else ())
-        enable_local_delivery(kwargs.get('context') or rclpy.utilities.get_default_context(),
-                              topics)
+
+def host(names: list[str], run_dir: str, **kwargs) -> list[Node]:
+    """Create the hosted nodes, all writing to the learner's run directory."""
     overrides = [Parameter('run_dir', value=str(run_dir))]
     return [node_class(name)(parameter_overrides=overrides, **kwargs) for name in names]
 
@@ -237,7 +240,7 @@ def main(args: list[str] | None = None) -> int:
             try:
                 learner = LearnerNode()
                 kind = declare_executor(learner)
-                hosted = host(learner.hosted, learner.run_dir, learner.intra_process)
+                hosted = host(learner.hosted, learner.run_dir)
             except SETUP_ERRORS as exc:
                 sys.stderr.write(f'learner: cannot start: {exc}\n')
                 return 2

@@ -18,8 +18,7 @@ class Graph:
         self.context = rclpy.Context()
         rclpy.init(args=['learner', '--ros-args', *args], context=self.context)
         self.learner = LearnerNode(context=self.context)
-        self.hosted = host(self.learner.hosted, self.learner.run_dir, self.learner.intra_process,
-                           context=self.context)
+        self.hosted = host(self.learner.hosted, self.learner.run_dir, context=self.context)
         self.executor = (SingleThreadedExecutor(context=self.context) if executor == 'single'
                          else make_executor(executor, context=self.context))
         for node in (self.learner, *self.hosted, *extra_nodes):

@@ -41,6 +41,8 @@ def test_in_process_delivery_changes_nothing_but_the_transport(graph, tmp_path):
         runs[mode] = rows_without_wall_time(g.run())
         if bus is not None:
             assert bus.topics == {'state', 'action', 'reward', 'episodes'}
+            assert g.learner.io.bus is bus       # the learner is one of the local readers
+            assert not bus.echoes                # nobody outside: nothing went out on DDS
             # every state went to the policy and the rollout, every episode to learner + iql
             steps = int(runs[mode][-1]['env_steps'])
             assert bus.delivered >= 2 * steps // 3 + 2 * 18
