@@ -885,8 +885,11 @@ def encode_episode(record: EpisodeRecord) -> UInt8MultiArray:
 
 
 def encode_episode_local(record: EpisodeRecord) -> tuple[Callable[[], bytes], EpisodeRecord]:
-    """Validate an EpisodeRecord; return its safetensors bytes (made only when called) and the
-    record decode_episode would return from them (float64 copies, info through JSON)."""
+    """Validate an EpisodeRecord; return its lazy safetensors bytes and the decoded record.
+
+    The bytes are made only when the returned function is called; the record is what
+    decode_episode would return from them (float64 copies, info through JSON).
+    """
     arrays, metadata, scalars, info = _episode_parts(record)
     slot, episode, version, neutral = scalars
     decoded = EpisodeRecord(

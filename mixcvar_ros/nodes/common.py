@@ -10,10 +10,11 @@ and rollout: the learner's default), `enable_local_delivery(context)` makes the 
 skip DDS between them. A publish encodes once (with every check) and queues, for each
 subscriber in the process, the record a decoder would have made of those bytes (and the
 bytes, for the rollout's recording); a task on the nodes' executor delivers the queue, FIFO,
-one generation per task (guard conditions would do, but the EventsExecutor has none). The messages still go out on DDS whenever a reader outside
-the process is matched (`ros2 topic echo`, a recorder): the local subscribers then drop
-their DDS copy. Their DDS subscriptions stay, so messages from anyone else (another process,
-a hand-made publisher) arrive and are checked as before.
+one generation per task (guard conditions would do, but the EventsExecutor has none). The
+messages still go out on DDS whenever a reader outside the process is matched (`ros2 topic
+echo`, a recorder): the local subscribers then drop their DDS copy. Their DDS subscriptions
+stay, so messages from anyone else (another process, a hand-made publisher) arrive and are
+checked as before.
 """
 
 from __future__ import annotations

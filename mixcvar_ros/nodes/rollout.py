@@ -34,7 +34,8 @@ class RolloutNode(Node):
 
     def __init__(self, **kwargs):
         super().__init__('rollout', **kwargs)
-        self.config = declare_experiment(self, ('run_dir', 'algorithm', 'neutral_source'))
+        self.config = declare_experiment(
+            self, ('run_dir', 'algorithm', 'neutral_source', 'neutral_checkpoint'))
         compression = self.declare_parameter('store_compression', 'zstd', ParameterDescriptor(
             description='MCAP chunk compression: zstd | lz4 | none', read_only=True)).value
         split_mb = self.declare_parameter('store_split_mb', 256, ParameterDescriptor(

@@ -23,8 +23,8 @@ def step(seq, episode, obs, action, reward, ended, noisy, landing=NAN):
 
 def test_steps_pair_by_seq_in_any_order_and_episodes_carry_their_info():
     assembler = EpisodeAssembler(INFO_FIELDS)
-    first, second = step(0, 0, 1.0, 0.5, 2.0, False, 1.0), step(1, 0, 2.0, -0.5, 3.0, True,
-                                                               NAN, landing=-1.0)
+    first = step(0, 0, 1.0, 0.5, 2.0, False, 1.0)
+    second = step(1, 0, 2.0, -0.5, 3.0, True, NAN, landing=-1.0)
     assert assembler.add('reward', second[2]) == []          # seq 1 before seq 0
     assert assembler.add('state', first[0]) == []
     assert assembler.add('action', second[1]) == []

@@ -39,7 +39,7 @@ def test_lunar_outcomes_count_touchdowns_by_side_and_hovering():
 
 
 def finished_maze_run(tmp_path, name, probs):
-    """A finished REINFORCE maze run whose final policy is softmax(log probs)."""
+    """Return a finished REINFORCE maze run whose final policy is softmax(log probs)."""
     spec = plan('maze', ['reinforce'], [0], tmp_path / name)[0]
     spec.run_dir.mkdir(parents=True)
     policy = TabularSoftmaxPolicy(36, 4)

@@ -15,9 +15,11 @@ PENDULUM_IQL = ['-p', 'experiment:=inverted_pendulum', '-p', 'batch_size:=6', '-
                 'iql_transitions:=256', '-p', 'hidden_sizes:=[32, 32]', '-p', 'max_updates:=3',
                 '-p', 'seed:=4']
 
+
 def rows_without_wall_time(run_dir):
     with (Path(run_dir) / 'metrics.csv').open() as fh:
         return [{k: v for k, v in r.items() if k != 'wall_time_s'} for r in csv.DictReader(fh)]
+
 
 class Observer(Node):
     """A reader outside RecordIO (as `ros2 topic echo` would be) on state and episodes."""
@@ -30,6 +32,7 @@ class Observer(Node):
         self.create_subscription(UInt8MultiArray, 'episodes',
                                  lambda m: self.episodes.append(decode_episode(m)),
                                  qos_for('episodes'))
+
 
 def test_in_process_delivery_changes_nothing_but_the_transport(graph, tmp_path):
     runs = {}
@@ -53,6 +56,7 @@ def test_in_process_delivery_changes_nothing_but_the_transport(graph, tmp_path):
         g.close()
     assert runs['true'] == runs['false']
     assert len(runs['true']) == 3
+
 
 def test_readers_outside_still_get_everything_and_nodes_no_duplicates(graph, tmp_path):
     plain = graph(*PENDULUM_IQL, '-p', f'run_dir:={tmp_path / "plain"}')
