@@ -703,16 +703,13 @@ def print_report(results: dict[str, Any], opts: argparse.Namespace) -> None:
                     r = lookup(res, name, batch) / lookup(res, 'graph 1 proc', batch)
                     print(f'- {experiment}: {name} / 1 proc at B={batch} = {r:.2f} (>= 1.0: '
                           f'{verdict(r, 1.0)})')
-        without = lookup(res, 'graph 1 proc, no recording', n)
-        logged = lookup(res, 'graph 1 proc, recording', n)
-        if without == without:
-            cost = 1 - logged / without
+        cost = 1 - (lookup(res, 'graph 1 proc, recording', n)
+                    / lookup(res, 'graph 1 proc, no recording', n))
+        if cost == cost:
             print(f'- {experiment}: MCAP recording costs {100 * cost:.1f}% of the graph\'s '
                   f'throughput at B=N={n} (< 10%: {"met" if cost < 0.10 else "MISSED"})')
-        without = lookup(res, 'plain vec (no MCAP)', n)
-        logged = lookup(res, 'plain vec + MCAP', n)
-        if without == without:
-            cost = 1 - logged / without
+        cost = 1 - lookup(res, 'plain vec + MCAP', n) / lookup(res, 'plain vec (no MCAP)', n)
+        if cost == cost:
             print(f'- {experiment}: logging to MCAP (encode + write) costs {100 * cost:.1f}% '
                   f'of the plain vec loop (for reference: a hand-written loop pays the '
                   f'encoding the graph already does)')
