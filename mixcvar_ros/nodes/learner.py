@@ -62,8 +62,8 @@ def usage() -> str:
              f'  nodes (default {list(HOSTABLE)!r}) [read-only]',
              '      nodes hosted in this process; [] = each node runs as its own process',
              '  intra_process (default True) [read-only]',
-             '      deliver the step topics in-process when sim_bridge, policy and rollout are '
-             'all hosted here',
+             '      deliver the step topics (and, with iql hosted, the episodes) in-process '
+             'when sim_bridge, policy and rollout are all hosted here',
              "  executor (default 'single') [read-only]",
              '      executor of this process: single (SingleThreadedExecutor) | events '
              '(rclpy.experimental.EventsExecutor)']
@@ -89,8 +89,9 @@ class LearnerNode(Node):
         if unknown:
             raise ValueError(f'nodes: unknown {unknown}; choose from {list(HOSTABLE)}')
         self.intra_process = self.declare_parameter('intra_process', True, ParameterDescriptor(
-            read_only=True, description='deliver state, action and reward in-process (no DDS '
-            'hop) when sim_bridge, policy and rollout are all hosted here')).value
+            read_only=True, description='deliver state, action and reward (and, with iql '
+            'hosted, episodes) in-process, without the DDS hop, when sim_bridge, policy and '
+            'rollout are all hosted here')).value
         topics = local_topics(self.hosted) if self.intra_process else ()
         if topics:      # before any RecordIO of this process exists, this node's included
             enable_local_delivery(self.context, topics)
