@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from mixcvar_ros.core.metrics import read_metrics
-from mixcvar_ros.experiments.runner import RunSpec, read_record
+from mixcvar_ros.experiments.runner import RunSpec, finished, read_record
 
 CURVE_KEYS = ('mean_return', 'cvar_return', 'risk_averse_rate', 'grad_norm', 'mean_w',
               'final_x')
@@ -69,8 +69,7 @@ def finished_runs(specs: Sequence[RunSpec]) -> dict[str, list[tuple[RunSpec, lis
     """Return each method's finished runs with their metric rows (unfinished ones left out)."""
     out: dict[str, list[tuple[RunSpec, list[dict]]]] = {}
     for spec in specs:
-        record = read_record(spec.run_dir)
-        if record is None or record.status != 'done':
+        if not finished(spec):
             continue
         try:
             rows = read_metrics(spec.run_dir / 'metrics.csv')

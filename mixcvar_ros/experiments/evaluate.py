@@ -22,7 +22,7 @@ from mixcvar_ros.core.episodes import Episode
 from mixcvar_ros.core.experiment import load_experiment
 from mixcvar_ros.core.risk import cvar
 from mixcvar_ros.experiments.aggregate import mean_se
-from mixcvar_ros.experiments.runner import RunSpec, read_record
+from mixcvar_ros.experiments.runner import RunSpec, finished
 
 EVALUATION_FILE = 'evaluation.json'
 EVALUATION_SEED = 1_000_003        # far from the seeds 0..N-1 that training runs use
@@ -100,8 +100,7 @@ def evaluate(specs: Sequence[RunSpec], episodes: int, out_dir: Path,
     """Evaluate every finished run (reusing a matching evaluation.json); write the summary."""
     results = []
     for spec in specs:
-        record = read_record(spec.run_dir)
-        if record is None or record.status != 'done':
+        if not finished(spec):
             continue
         result = cached(spec, episodes, seed)
         if result is None:

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from mixcvar_ros.core.experiment import DOMAINS
-from mixcvar_ros.experiments.runner import RunSpec, read_record
+from mixcvar_ros.experiments.runner import RunSpec, finished
 
 COLOURS = {'mix': 'tab:red', 'cvar_pg': 'tab:blue', 'reinforce': 'tab:green'}
 LABELS = {'mix': 'MIX', 'cvar_pg': 'CVaR-PG', 'reinforce': 'REINFORCE'}
@@ -97,10 +97,8 @@ def maze_w_map(specs: Sequence[RunSpec], path: Path) -> Path | None:
     grid = MazeGrid.parse(MAZE_LAYOUT)
     maps = []
     for spec in specs:
-        record = read_record(spec.run_dir)
         ckpt = spec.run_dir / 'checkpoints' / 'policy.safetensors'
-        if spec.method != 'mix' or record is None or record.status != 'done' or \
-                not ckpt.is_file():
+        if spec.method != 'mix' or not finished(spec) or not ckpt.is_file():
             continue
         policy = TabularMixturePolicy(grid.num_cells, 4)
         load_checkpoint(ckpt, policy, 'policy')

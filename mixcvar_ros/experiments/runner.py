@@ -151,6 +151,12 @@ def keep_previous_attempt(run_dir: Path) -> Path | None:
     return kept
 
 
+def finished(spec: RunSpec) -> bool:
+    """Return True if the run's run.json says done (what aggregates and evaluations read)."""
+    record = read_record(spec.run_dir)
+    return record is not None and record.status == 'done'
+
+
 def is_done(spec: RunSpec) -> bool:
     """Return True if the run finished before with the same overrides and engine."""
     record = read_record(spec.run_dir)
