@@ -10,7 +10,11 @@ docs/performance.md for what each column means and how to read the targets):
 - graph 1 proc, recording / no recording: the one-process graph at B = N (CVaR-PG) with the
   rollout's ``record`` on and off, for what MCAP recording costs the graph;
 - graph 1 proc: ``python -m mixcvar_ros learner`` hosting sim_bridge, policy, rollout and iql;
-- graph N proc: learner, sim_bridge, policy, rollout and iql as five processes;
+- graph 5 procs: learner, sim_bridge, policy, rollout and iql as five processes; graph 3 procs
+  (split): learner hosting sim_bridge and policy + rollout + iql; graph 2 procs (bridge): learner
+  hosting policy, rollout and iql + sim_bridge; each with the bridge's ``lanes`` = 1 (lockstep)
+  and 2 (two states in flight: the bridge steps one half of the slots while the policy acts on
+  the other) unless ``--lanes`` says otherwise;
 - bridges k: k independent graphs (learner hosting policy/rollout/iql + its own sim_bridge
   process, one ROS domain each) side by side: total env steps/s;
 - IQL: gradient steps/s of mixcvar_ros.core.iql next to bench/iql_reference.py;
@@ -89,6 +93,20 @@ def cpu_seconds(pid: int) -> float:
     except OSError:
         return float('nan')
     return (int(fields[11]) + int(fields[12])) / os.sysconf('SC_CLK_TCK')
+
+
+def cpu_ticks() -> tuple[int, int]:
+    """Return the machine's (steal, total) CPU ticks so far from /proc/stat ((0, 0): unknown).
+
+    Steal is time a virtual machine's CPUs were ready but the host ran something else: a
+    row measured while it was high did not have the cores it seems to have had.
+    """
+    try:
+        fields = Path('/proc/stat').read_text().splitlines()[0].split()[1:9]
+    except (OSError, IndexError):
+        return 0, 0
+    ticks = [int(v) for v in fields]
+    return (ticks[7] if len(ticks) > 7 else 0), sum(ticks)
 
 
 def peak_rss_mib(pid: int | str = 'self') -> float:
@@ -536,6 +554,8 @@ def fmt(value: float) -> str:
 def summary(proc_stats: dict[str, Any]) -> str:
     """Format peak RSS and CPU% per process as one cell."""
     cells = []
+    if proc_stats.get('steal_percent', 0.0) >= 1.0:
+        cells.append(f'host steal {proc_stats["steal_percent"]:.0f}%')
     for name, rss in proc_stats.get('peak_rss_mib', {}).items():
         cpu = proc_stats.get('cpu_percent', {}).get(name)
         short = name.split('[')[0]
@@ -552,6 +572,8 @@ def orchestrate(opts: argparse.Namespace) -> dict[str, Any]:
                                'cpu_count': os.cpu_count(), 'envs': {}}
     loadavg = os.getloadavg()
     started = time.monotonic()
+    ticks = list(cpu_ticks())
+    first_ticks = tuple(ticks)
     print(f'# throughput: {opts.seconds:g} s windows x {opts.repeats}, executor '
           f'{opts.executor}, load average at start {loadavg[0]:.1f} on {os.cpu_count()} cores; '
           f'work dir {work}', flush=True)
@@ -562,6 +584,9 @@ def orchestrate(opts: argparse.Namespace) -> dict[str, Any]:
         dom_n = domain_n(experiment)
 
         def row(name: str, batch: int, n: int, data: dict[str, Any]) -> None:
+            steal, total = cpu_ticks()     # since the previous row ended: this row's run
+            data['steal_percent'] = 100 * (steal - ticks[0]) / max(total - ticks[1], 1)
+            ticks[:] = [steal, total]
             res['rows'].append({'name': name, 'B': batch, 'N': n, **data})
             print(f'  {experiment:18s} {name:26s} B={batch:<3d} N={n:<3d} '
                   f'{fmt(data["steps_per_s"]):>9s} steps/s   {summary(data)}', flush=True)
@@ -589,11 +614,14 @@ def orchestrate(opts: argparse.Namespace) -> dict[str, Any]:
                         opts, experiment, batch, n, 'one', work / 'before',
                         root=Path(opts.before), executor=opts.before_executor))
             if 'multi' in sections and not extra_row:
-                row('graph 5 procs', batch, n, run_graphs(opts, experiment, batch, n, 'multi',
-                                                          work))
-                if batch >= 16:
-                    row('graph 3 procs (split)', batch, n, run_graphs(opts, experiment, batch,
-                                                                      n, 'split', work))
+                for lanes in opts.lanes:
+                    lane_params = ['-p', f'lanes:={lanes}']
+                    for layout in ('multi', 'split', 'bridge'):
+                        if layout != 'multi' and batch < 16:
+                            continue
+                        row(multi_name(layout, lanes), batch, n, run_graphs(
+                            opts, experiment, batch, n, layout, work / f'lanes{lanes}',
+                            params=lane_params))
                 if opts.before:
                     row('graph 5 procs (before)', batch, n, run_graphs(
                         opts, experiment, batch, n, 'multi', work / 'before',
@@ -640,9 +668,20 @@ def orchestrate(opts: argparse.Namespace) -> dict[str, Any]:
                   f' +{s["rss_sampling_mib"]:.1f} MiB while sampling 256-batches '
                   f'({s["sample256_ms"]:.2f} ms each)', flush=True)
     results['load_average_end'] = os.getloadavg()
+    steal, total = cpu_ticks()
+    results['steal_percent'] = 100 * (steal - first_ticks[0]) / max(total - first_ticks[1], 1)
     results['elapsed_s'] = time.monotonic() - started
     print_report(results, opts)
     return results
+
+
+MULTI_LAYOUTS = {'multi': 'graph 5 procs', 'split': 'graph 3 procs (split)',
+                 'bridge': 'graph 2 procs (bridge)'}
+
+
+def multi_name(layout: str, lanes: int) -> str:
+    """Return the row name of a multi-process layout run with `lanes` bridge lanes."""
+    return MULTI_LAYOUTS[layout] + ('' if lanes == 1 else f', {lanes} lanes')
 
 
 def lookup(res: dict[str, Any], name: str, batch: int) -> float:
@@ -672,17 +711,19 @@ def print_report(results: dict[str, Any], opts: argparse.Namespace) -> None:
         n = domain_n(experiment)
         plain1 = lookup(res, 'plain B=1', 1)
         print(f'### {experiment} (domain N = {n}; plain B=1 = {fmt(plain1)} steps/s)\n')
-        print('| B | plain vec | graph 1 proc | graph 5 procs | graph 3 procs (split) | '
-              '1 proc / plain B=1 | 1 proc / plain vec | 5 procs / 1 proc | 3 procs / 1 proc |'
+        multis = [multi_name(layout, lanes) for lanes in opts.lanes for layout in MULTI_LAYOUTS]
+        print('| B | plain vec | graph 1 proc | 1 proc / plain B=1 | 1 proc / plain vec | '
+              + ''.join(f'{name} (/ 1 proc) | ' for name in multis)
               + (' 1 proc before |' if opts.before else ''))
-        print('|---|---|---|---|---|---|---|---|---|' + ('---|' if opts.before else ''))
+        print('|---|---|---|---|---|' + '---|' * len(multis) + ('---|' if opts.before else ''))
         for batch in sorted(set(opts.batches) | {n}):
             vec = plain1 if batch == 1 else lookup(res, 'plain vec', batch)
-            one, multi = lookup(res, 'graph 1 proc', batch), lookup(res, 'graph 5 procs', batch)
-            split = lookup(res, 'graph 3 procs (split)', batch)
-            line = (f'| {batch} | {fmt(vec)} | {fmt(one)} | {fmt(multi)} | {fmt(split)} | '
-                    f'{ratio(one, plain1)} | {ratio(one, vec)} | {ratio(multi, one)} | '
-                    f'{ratio(split, one)} |')
+            one = lookup(res, 'graph 1 proc', batch)
+            line = (f'| {batch} | {fmt(vec)} | {fmt(one)} | {ratio(one, plain1)} | '
+                    f'{ratio(one, vec)} | ')
+            for name in multis:
+                multi = lookup(res, name, batch)
+                line += f'{fmt(multi)} ({ratio(multi, one)}) | '
             if opts.before:
                 before = lookup(res, 'graph 1 proc (before)', batch)
                 line += f' {fmt(before)} (now {ratio(one, before)}) |'
@@ -699,10 +740,12 @@ def print_report(results: dict[str, Any], opts: argparse.Namespace) -> None:
               f'{verdict(r1, 1.0)}); / plain vec B={n} = {r2:.2f} (>= 0.7: {verdict(r2, 0.7)})')
         for batch in opts.batches:
             if batch >= 16:
-                for name in ('graph 5 procs', 'graph 3 procs (split)'):
+                for name in [multi_name(layout, lanes) for lanes in opts.lanes
+                             for layout in MULTI_LAYOUTS]:
                     r = lookup(res, name, batch) / lookup(res, 'graph 1 proc', batch)
-                    print(f'- {experiment}: {name} / 1 proc at B={batch} = {r:.2f} (>= 1.0: '
-                          f'{verdict(r, 1.0)})')
+                    if r == r:
+                        print(f'- {experiment}: {name} / 1 proc at B={batch} = {r:.2f} '
+                              f'(>= 1.0: {verdict(r, 1.0)})')
         cost = 1 - (lookup(res, 'graph 1 proc, recording', n)
                     / lookup(res, 'graph 1 proc, no recording', n))
         if cost == cost:
@@ -728,7 +771,8 @@ def print_report(results: dict[str, Any], opts: argparse.Namespace) -> None:
                   f'+{s["rss_sampling_mib"]:.1f} MiB | {s["sample256_ms"]:.2f} ms |')
     la = results['load_average_end']
     print(f'\n(load average at the end {la[0]:.1f}; {results["cpu_count"]} cores; '
-          f'{results["elapsed_s"]:.0f} s in all; numbers from this one run)')
+          f'{results["elapsed_s"]:.0f} s in all; CPU time stolen by the host '
+          f'{results["steal_percent"]:.0f}%; numbers from this one run)')
 
 
 def main() -> None:
@@ -745,6 +789,8 @@ def main() -> None:
                         help='1.5 s windows x 3, two store sizes (~10 min on 2 quiet cores)')
     parser.add_argument('--executor', default='events', choices=('single', 'events'),
                         help='executor of the graph processes')
+    parser.add_argument('--lanes', type=int, nargs='+', default=[1, 2],
+                        help='sim_bridge lanes (states in flight) of the multi-process rows')
     parser.add_argument('--bridge-batch', type=int, default=16)
     parser.add_argument('--store-sizes', type=int, nargs='+',
                         default=[50_000, 200_000, 800_000])

@@ -6,6 +6,13 @@ Protocol (one experiment = one namespace):
 - `state` (StateBatch, seq k) carries every slot's observation and the version its episode
   must be acted on with; the bridge then waits for `action` seq k, steps every active slot,
   publishes `reward` seq k, and the next `state` (k + 1) while any slot is active.
+- With `lanes` L > 1, up to L states are in flight at once, each for its own group of the
+  active slots (`active` marks the group): the bridge steps one group while the policy acts
+  on another, so a graph in several processes keeps two cores busy. When a group's actions
+  arrive the bridge steps that group, restarts finished slots, and publishes the slots that
+  are in no state in flight, split into as many groups as lanes are free. Every record still
+  covers all B slots; steps of different groups interleave by seq. A run stays a function of
+  its seeds (for the same lanes: the policy's random stream follows the states).
 - `/clock` advances by the env's dt per step, so nodes can run with use_sim_time (published
   only while it has a subscriber: the topic is volatile, so nobody misses anything).
 Nothing waits on wall-clock time: a run is a deterministic function of its seeds. If no action
@@ -17,10 +24,13 @@ from __future__ import annotations
 
 import sys
 import time
+from collections import deque
+from typing import NamedTuple
 
 import numpy as np
 from builtin_interfaces.msg import Time
-from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor, SetParametersResult
+from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
+                                SetParametersResult)
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 from std_srvs.srv import SetBool, Trigger
@@ -33,6 +43,13 @@ from msg_schemas.records import INFO_FIELDS, ActionBatch, CollectRequest, Reward
 from sim_bridge.vector import VectorEnv
 
 SHARED = ('env', 'noise_mode', 'seed', 'num_envs', 'batch_size')
+
+
+class InFlight(NamedTuple):
+    """A state published and not yet stepped."""
+
+    state: StateBatch
+    sent_at: float                # time.monotonic() of its latest publication
 
 
 class SimBridgeNode(Node):
@@ -55,6 +72,13 @@ class SimBridgeNode(Node):
             'require_recorder', not self.autostart, ParameterDescriptor(
                 description='hold the first state until a `reward` subscriber (the rollout '
                             'node) is there, so no step goes unrecorded', read_only=True)).value
+        self.lanes = self.declare_parameter(
+            'lanes', 1, ParameterDescriptor(
+                description='states in flight at once, each for its own group of the active '
+                            'slots: the bridge steps one group while the policy acts on '
+                            'another (1 = lockstep; 2 keeps two processes busy)',
+                read_only=True,
+                integer_range=[IntegerRange(from_value=1, to_value=64, step=1)])).value
         self.add_on_set_parameters_callback(self._on_set_parameters)
         cfg = self.config
         self.env = VectorEnv(cfg.env_id, cfg.slots, cfg.seed, cfg.env_kwargs())
@@ -64,16 +88,16 @@ class SimBridgeNode(Node):
         b = self.env.num_envs
         self.version = np.full(b, -1, dtype=np.int64)
         self.neutral_version = -1
-        self.seq = -1                 # seq of the state awaiting actions (-1: none)
+        self.in_flight: dict[int, InFlight] = {}   # states awaiting actions, by seq
         self.next_seq = 0
+        self.applied = 0              # states stepped (the clock advances by dt per lanes)
         self.to_start = 0             # episodes of the current request not yet started
         self.request_id = 0
         self.request_version = -1
         self.deferred = False         # a state waits for its subscribers to appear
         self.peers_seen = False
         self.paused = False
-        self.held_action: ActionBatch | None = None
-        self.sent_at = 0.0
+        self.held: deque[ActionBatch] = deque()   # actions received while paused
         self.steps = 0
         self.timeouts = 0             # times the actions for a state were overdue
         self.io = RecordIO(self)
@@ -89,7 +113,7 @@ class SimBridgeNode(Node):
         if self.autostart:
             self.to_start = sys.maxsize
             self.start_slots()
-            self.publish_state()
+            self.publish_states()
 
     def _on_set_parameters(self, parameters):
         """Apply a new action_timeout at once (its range is checked by the descriptor)."""
@@ -109,8 +133,8 @@ class SimBridgeNode(Node):
         self.request_version = request.version
         self.neutral_version = request.neutral_version
         self.start_slots()
-        if self.seq < 0 and not self.deferred:
-            self.publish_state()
+        if not self.deferred:
+            self.publish_states()
 
     def start_slots(self) -> None:
         """Reset idle slots while the current request has episodes left to start."""
@@ -133,96 +157,123 @@ class SimBridgeNode(Node):
                 or self.count_subscribers(self.resolve_topic_name('reward')) > 0)
         return self.peers_seen
 
-    def publish_state(self) -> None:
-        """Publish the next state if any slot is inside an episode."""
-        if not self.env.active.any():
-            self.seq = -1
+    @property
+    def seq(self) -> int:
+        """Return the oldest seq awaiting actions (-1: none)."""
+        return min(self.in_flight, default=-1)
+
+    def publish_states(self) -> None:
+        """Publish the active slots that are in no state in flight, in up to the free lanes.
+
+        With one lane this is the next lockstep state. With more, the free slots (those just
+        stepped and those just started) are split into contiguous groups, one per free lane,
+        so the policy can act on one while the bridge steps another.
+        """
+        env = self.env
+        free = env.active.copy()
+        for waiting in self.in_flight.values():
+            free &= ~waiting.state.active
+        lanes = self.lanes - len(self.in_flight)
+        if lanes < 1 or not free.any():
             return
         if not self.peers_ready():
             self.deferred = True      # check_timeout publishes it once the peers are there
             return
         self.deferred = False
-        self.seq = self.next_seq
-        self.next_seq += 1
-        env = self.env
-        self.last_state = StateBatch(
-            seq=self.seq, active=env.active.copy(), episode=env.episode_index.copy(),
-            step=env.episode_steps.copy(), version=np.where(env.active, self.version, -1),
-            neutral_version=self.neutral_version,
-            obs=env.observations.reshape(env.num_envs, -1).astype(np.float64))
-        self.io.publish('state', self.last_state)
-        self.sent_at = time.monotonic()
+        slots = np.flatnonzero(free)
+        obs = env.observations.reshape(env.num_envs, -1).astype(np.float64)
+        for group in np.array_split(slots, min(lanes, len(slots))):
+            active = np.zeros(env.num_envs, dtype=bool)
+            active[group] = True
+            state = StateBatch(
+                seq=self.next_seq, active=active, episode=env.episode_index.copy(),
+                step=env.episode_steps.copy(), version=np.where(active, self.version, -1),
+                neutral_version=self.neutral_version, obs=obs)
+            self.next_seq += 1
+            self.in_flight[state.seq] = InFlight(state, time.monotonic())
+            self.io.publish('state', state)
 
     # --- stepping ---------------------------------------------------------------------------
 
     def on_action(self, action: ActionBatch) -> None:
-        """Step the envs with the actions for the pending state."""
-        if action.seq != self.seq or self.seq < 0:
+        """Step the envs with the actions for a state in flight."""
+        waiting = self.in_flight.get(action.seq)
+        if waiting is None or any(held.seq == action.seq for held in self.held):
             self.io.dropped.drop('action', f'stale or unexpected seq {action.seq} '
-                                           f'(waiting for {self.seq})')
+                                           f'(waiting for {sorted(self.in_flight) or "none"})')
             return
         b = self.env.num_envs
         if action.actions.shape != (b, self.act_dim):
             self.io.dropped.drop('action', f'shape {action.actions.shape}, expected '
                                            f'{(b, self.act_dim)}')
             return
-        required = self.last_state.version
-        active = self.last_state.active
+        required = waiting.state.version
+        active = waiting.state.active
         if np.any(active & (required >= 0) & (action.version != required)):
             self.io.dropped.drop('action', f'seq {action.seq}: actions from policy version '
                                            f'{action.version[active]} but episodes need '
                                            f'{required[active]}')
             return
         if self.paused:
-            self.held_action = action
+            self.held.append(action)
             return
         self.apply(action)
 
     def apply(self, action: ActionBatch) -> None:
-        """Step every active slot with its action and publish reward, then the next state."""
+        """Step the state's slots with their actions; publish reward, then the next state(s)."""
         actions = action.actions.reshape((self.env.num_envs,) + self.action_space.shape)
         if self._discrete:
             actions = np.rint(actions).astype(np.int64)
         try:
-            step = self.env.step(env_action(self.action_space, actions))
+            step = self.env.step(env_action(self.action_space, actions),
+                                 self.in_flight[action.seq].state.active)
         except ValueError as exc:     # action outside the space: drop, keep the state pending
             self.io.dropped.drop('action', str(exc))
             return
+        del self.in_flight[action.seq]
+        self.applied += 1
         self.steps += int(np.count_nonzero(step.stepped))
-        info = np.stack([info_to_row(INFO_FIELDS, i) for i in step.infos])
+        info = np.full((self.env.num_envs, len(INFO_FIELDS)), np.nan)
+        for i in np.flatnonzero(step.stepped).tolist():   # idle slots report nothing
+            info[i] = info_to_row(INFO_FIELDS, step.infos[i])
         self.io.publish('reward', RewardBatch(
-            seq=self.seq, stepped=step.stepped, reward=step.reward,
+            seq=action.seq, stepped=step.stepped, reward=step.reward,
             terminated=step.terminated, truncated=step.truncated,
             next_obs=step.obs.reshape(self.env.num_envs, -1).astype(np.float64), info=info))
         if self.clock_pub.get_subscription_count():     # nobody on use_sim_time: skip it
             self.clock_pub.publish(Clock(clock=self.sim_time()))
         self.start_slots()
-        self.publish_state()
+        self.publish_states()
 
     @property
     def _discrete(self) -> bool:
         return not self.action_space.shape
 
     def sim_time(self) -> Time:
-        """Return the simulated time: steps so far times the env's dt (1 s if it has none)."""
-        nanos = int(self.next_seq * (self.env.dt or 1.0) * 1e9)
+        """Return the simulated time: rounds stepped so far times the env's dt (1 s if none).
+
+        A round is one state per lane (one lockstep state with a single lane).
+        """
+        nanos = int(self.applied * (self.env.dt or 1.0) * 1e9) // self.lanes
         return Time(sec=nanos // 10**9, nanosec=nanos % 10**9)
 
     def check_timeout(self) -> None:
-        """Publish a deferred state; say so in the log, and re-send, when actions are late."""
+        """Publish deferred states; say so in the log, and re-send, when actions are late."""
         if self.deferred:
-            self.publish_state()
+            self.publish_states()
             return
-        if self.seq < 0 or self.paused:
+        if self.paused:
             return
-        waited = time.monotonic() - self.sent_at
-        if waited > self.action_timeout:
-            self.get_logger().warning(
-                f'no actions for state seq {self.seq} after {waited:.1f} s (is a policy node '
-                f'running in this namespace?); re-sending the state')
-            self.io.publish('state', self.last_state)
-            self.sent_at = time.monotonic()
-            self.timeouts += 1
+        now = time.monotonic()
+        for seq, waiting in list(self.in_flight.items()):
+            waited = now - waiting.sent_at
+            if waited > self.action_timeout:
+                self.get_logger().warning(
+                    f'no actions for state seq {seq} after {waited:.1f} s (is a policy node '
+                    f'running in this namespace?); re-sending the state')
+                self.io.publish('state', waiting.state)
+                self.in_flight[seq] = InFlight(waiting.state, time.monotonic())
+                self.timeouts += 1
 
     # --- services ---------------------------------------------------------------------------
 
@@ -230,27 +281,26 @@ class SimBridgeNode(Node):
         """Abandon every episode and the current request; publish nothing until asked."""
         self.env.active[:] = False    # idle slots are reset when a request starts them
         self.to_start = 0
-        self.seq = -1
+        self.in_flight.clear()
+        self.held.clear()
         response.success, response.message = True, 'all slots idle; waiting for collect'
         return response
 
     def on_pause(self, request, response):
         """Pause (True) or resume (False) stepping."""
         self.paused = bool(request.data)
-        if not self.paused and self.held_action is not None:
-            held, self.held_action = self.held_action, None
-            self.apply(held)
+        while not self.paused and self.held:
+            self.apply(self.held.popleft())
         response.success, response.message = True, 'paused' if self.paused else 'running'
         return response
 
     def on_step(self, request, response):
-        """While paused, apply the actions received for the pending state (one step)."""
-        if not self.paused or self.held_action is None:
+        """While paused, apply the oldest actions received for a state in flight (one step)."""
+        if not self.paused or not self.held:
             response.success = False
             response.message = 'not paused' if not self.paused else 'no actions received yet'
             return response
-        held, self.held_action = self.held_action, None
-        self.apply(held)
+        self.apply(self.held.popleft())
         response.success, response.message = True, f'stepped; next seq {self.seq}'
         return response
 

@@ -259,11 +259,24 @@ class VectorEnv:
             self.episode_steps[i] = 0
         return self._obs.copy()
 
-    def step(self, actions: np.ndarray) -> VectorStep:
-        """Step every active slot with its action; idle slots' actions are ignored."""
+    def step(self, actions: np.ndarray, mask: np.ndarray | None = None) -> VectorStep:
+        """Step every active slot (only those in ``mask`` if given) with its action.
+
+        The actions of idle slots and of slots outside ``mask`` are ignored: those slots keep
+        their state, so a caller can step groups of slots at different times.
+        """
         self._check_open()
-        batch = self._check_actions(actions)
         active = self.active.copy()
+        if mask is not None:
+            mask = np.asarray(mask)
+            if mask.shape != (self.num_envs,) or mask.dtype != bool:
+                raise InvalidParameterError(f'mask must be a bool array of shape '
+                                            f'({self.num_envs},), got {mask.dtype} {mask.shape}')
+            if self.backend != 'loop' and np.any(active & ~mask):
+                raise InvalidParameterError(f'the {self.backend!r} backend steps every active '
+                                            f'slot; stepping some of them needs \'loop\'')
+            active &= mask
+        batch = self._check_actions(actions, active)
         reward = np.zeros(self.num_envs, dtype=np.float64)
         terminated = np.zeros(self.num_envs, dtype=bool)
         truncated = np.zeros(self.num_envs, dtype=bool)
@@ -322,8 +335,8 @@ class VectorEnv:
             chosen.append(int(slot))
         return chosen
 
-    def _check_actions(self, actions: Any) -> np.ndarray:
-        """Validate the batch of actions; bounds are checked for the active slots only."""
+    def _check_actions(self, actions: Any, active: np.ndarray) -> np.ndarray:
+        """Validate the batch of actions; bounds are checked for the slots to step only."""
         if not isinstance(actions, np.ndarray):
             raise InvalidActionError(
                 f'actions must be a numpy array, got {type(actions).__name__}')
@@ -333,7 +346,6 @@ class VectorEnv:
             raise InvalidActionError(
                 f'actions must have shape {expected} (num_envs, *action_shape), '
                 f'got {actions.shape}')
-        active = self.active
         if isinstance(space, spaces.Discrete):
             if actions.dtype.kind not in 'iu':
                 raise InvalidActionError(

@@ -3,13 +3,15 @@
 It holds the current pi_adj/w weights (`weights/policy`, from the learner) and pi_neutral
 (`weights/pi_neutral`, from iql), swaps new ones in between steps, and tags every action with
 the version that produced it. A state whose episodes need a version it does not hold yet waits
-until those weights arrive. With `-p checkpoint:=<policy.safetensors>` it runs alone as a
-deployable controller.
+until those weights arrive (a bridge with several lanes can have more than one waiting; they
+are served in the order they came). With `-p checkpoint:=<policy.safetensors>` it runs alone
+as a deployable controller.
 """
 
 from __future__ import annotations
 
 import sys
+from collections import deque
 
 import gymnasium
 import numpy as np
@@ -61,7 +63,7 @@ class PolicyNode(Node):
             self.version = info.version
             self.get_logger().info(f'deploying {self.checkpoint} (version {info.version})')
         self.generator = torch.Generator().manual_seed(cfg.seed + 1)
-        self.pending: StateBatch | None = None
+        self.pending: deque[StateBatch] = deque()   # states waiting for their weights
         self.actions_sent = 0
         self.versions_acted: set[int] = set()   # policy versions that produced actions
         self.io = RecordIO(self)
@@ -112,17 +114,28 @@ class PolicyNode(Node):
             self.io.dropped.drop('state', f'obs width {state.obs.shape[1]} does not fit the '
                                           f'policy ({self.policy_obs_shape()})')
             return
-        if self.ready_for(state):
-            self.pending = None
+        if not self.pending and self.ready_for(state):
             self.act(state)
-        else:
-            self.pending = state
+            return
+        if any(waiting.seq == state.seq for waiting in self.pending):
+            return                    # a re-sent state keeps its place
+        # A newer state for the same slots means the bridge gave the old one up.
+        self.pending = deque(waiting for waiting in self.pending
+                             if not np.any(waiting.active & state.active))
+        self.pending.append(state)
+        self.serve_pending()
 
     def serve_pending(self) -> None:
-        """Act on a held state once its weights are in."""
-        if self.pending is not None and self.ready_for(self.pending):
-            state, self.pending = self.pending, None
-            self.act(state)
+        """Act, in the order they came, on the held states whose weights are in."""
+        if not self.pending:
+            return
+        waiting = self.pending
+        self.pending = deque()
+        for state in waiting:
+            if self.ready_for(state):
+                self.act(state)
+            else:
+                self.pending.append(state)
 
     def policy_obs_shape(self) -> tuple[int, ...]:
         """Return the observation shape the policy takes (1 for tabular state indices)."""

@@ -2,6 +2,7 @@
 
 import time
 
+import numpy as np
 import pytest
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
@@ -111,5 +112,34 @@ def test_missing_actions_are_reported_and_the_state_resent(context):
         assert bridge.steps == 0 and bridge.seq == 0
     finally:
         for node in (listener, bridge):
+            executor.remove_node(node)
+            node.destroy_node()
+
+
+def test_two_lanes_step_half_the_slots_each_and_pause_holds_both(context, maze_checkpoint):
+    executor, (bridge, policy) = start(
+        context, ['-p', 'autostart:=true', '-p', 'num_envs:=4', '-p', 'lanes:=2',
+                  '-p', f'checkpoint:={maze_checkpoint}'], SimBridgeNode, PolicyNode)
+    client = Node('client', context=context)
+    executor.add_node(client)
+    try:
+        spin_until(executor, lambda: bridge.steps >= 200)
+        # Two states in flight, for disjoint groups of the slots.
+        masks = [w.state.active for w in bridge.in_flight.values()]
+        assert len(masks) == 2 and not np.any(masks[0] & masks[1])
+        assert call(executor, client, SetBool, '/sim_bridge/pause', SetBool.Request(data=True))\
+            .success
+        spin_until(executor, lambda: len(bridge.held) == 2)         # both lanes' actions
+        paused_at = bridge.steps
+        stepped = call(executor, client, Trigger, '/sim_bridge/step', Trigger.Request())
+        assert stepped.success and bridge.steps - paused_at == 2    # one group: half the slots
+        call(executor, client, SetBool, '/sim_bridge/pause', SetBool.Request(data=False))
+        resumed = bridge.steps
+        spin_until(executor, lambda: bridge.steps > resumed + 20)
+        assert bridge.io.dropped.total == 0
+        reset = call(executor, client, Trigger, '/sim_bridge/reset', Trigger.Request())
+        assert reset.success and not bridge.in_flight and bridge.seq == -1
+    finally:
+        for node in (client, policy, bridge):
             executor.remove_node(node)
             node.destroy_node()

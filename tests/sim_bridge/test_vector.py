@@ -209,3 +209,35 @@ def test_bad_construction_arguments() -> None:
             vec.reset([1, 1])
     with pytest.raises(RuntimeError, match='closed'):
         vec.step(np.zeros(2, dtype=np.int64))
+
+
+def test_mask_steps_only_the_slots_in_it() -> None:
+    with VectorEnv(envs.INVERTED_PENDULUM_ID, 4, seed=3) as grouped, \
+            VectorEnv(envs.INVERTED_PENDULUM_ID, 4, seed=3) as whole:
+        grouped.reset()
+        whole.reset()
+        actions = np.full((4, 1), 0.1)
+        first = grouped.step(actions, np.array([True, True, False, False]))
+        assert first.stepped.tolist() == [True, True, False, False]
+        assert grouped.episode_steps.tolist() == [1, 1, 0, 0]
+        second = grouped.step(actions, np.array([False, False, True, True]))
+        assert second.stepped.tolist() == [False, False, True, True]
+        # Each slot has its own stream: two half steps are one whole step.
+        expected = whole.step(actions)
+        np.testing.assert_array_equal(second.obs, expected.obs)
+        np.testing.assert_array_equal(first.reward[:2], expected.reward[:2])
+        # Slots outside the mask are not checked either: their actions are not used.
+        assert grouped.step(np.array([[0.0], [np.nan], [0.0], [0.0]]),
+                            np.array([True, False, False, False])).stepped.sum() == 1
+        with pytest.raises(envs.InvalidParameterError, match='mask'):
+            grouped.step(actions, np.array([1, 0, 0, 0]))
+        with pytest.raises(envs.InvalidParameterError, match='mask'):
+            grouped.step(actions, np.ones(3, dtype=bool))
+
+
+def test_gym_backends_refuse_to_step_part_of_the_active_slots() -> None:
+    with VectorEnv(envs.MAZE_ID, 2, seed=0, backend='gym_sync') as vec:
+        vec.reset()
+        with pytest.raises(envs.InvalidParameterError, match="needs 'loop'"):
+            vec.step(np.zeros(2, dtype=np.int64), np.array([True, False]))
+        assert vec.step(np.zeros(2, dtype=np.int64), np.ones(2, dtype=bool)).stepped.all()

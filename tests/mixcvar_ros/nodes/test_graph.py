@@ -97,19 +97,77 @@ def test_same_seed_same_metrics(graph, tmp_path, domain):
     assert len(runs[0]) == 3
 
 
-def test_two_processes_find_each_other(graph, tmp_path):
+def bag_order(bag_dir):
+    """Return (topic, seq, active or stepped) of the step messages in the order recorded."""
+    order = []
+    for path in sorted(Path(bag_dir).glob('*.mcap')):
+        with path.open('rb') as fh:
+            for _, channel, message in make_reader(fh).iter_messages(log_time_order=False):
+                msg = deserialize_message(message.data, Float64MultiArray)
+                if channel.topic.endswith('/state'):
+                    state = decode_state(msg)
+                    order.append(('state', state.seq, state.active))
+                elif channel.topic.endswith('/reward'):
+                    reward = decode_reward(msg)
+                    order.append(('reward', reward.seq, reward.stepped))
+    return order
+
+
+def test_two_lanes_pipeline_the_slots_and_keep_batches_exact(graph, tmp_path):
+    args = ['-p', 'experiment:=inverted_pendulum', '-p', 'batch_size:=12', '-p', 'num_envs:=8',
+            '-p', 'max_updates:=3', '-p', 'iql_every:=1', '-p', 'iql_batch_size:=32',
+            '-p', 'iql_transitions:=256', '-p', 'hidden_sizes:=[32, 32]', '-p', 'lanes:=2']
+    runs = []
+    for name in ('a', 'b'):
+        g = graph(*args, '-p', f'run_dir:={tmp_path / name}')
+        runs.append(metrics(g.run()))
+        assert g.node('policy').versions_acted == {0, 1, 2}
+        g.close()
+    rows = runs[0]
+    assert [int(r['episodes']) for r in rows] == [12, 24, 36]
+    assert without_wall_time(runs[0]) == without_wall_time(runs[1])     # still seeded
+    order = bag_order(tmp_path / 'a' / 'bag')
+    states = {seq: active for kind, seq, active in order if kind == 'state'}
+    rewards = [(seq, stepped) for kind, seq, stepped in order if kind == 'reward']
+    # Every state's group was stepped exactly (nothing else), once.
+    assert sorted(seq for seq, _ in rewards) == sorted(states)
+    assert all(np.array_equal(states[seq], stepped) for seq, stepped in rewards)
+    assert sum(int(stepped.sum()) for _, stepped in rewards) == int(rows[-1]['env_steps'])
+    # Two states were in flight at once (the next state went out before a reward), and
+    # the groups in flight together never shared a slot.
+    in_flight, overlapped = {}, 0
+    for kind, seq, mask in order:
+        if kind == 'state':
+            assert not any(np.any(mask & other) for other in in_flight.values())
+            in_flight[seq] = mask
+            overlapped += len(in_flight) > 1
+        else:
+            del in_flight[seq]
+    assert overlapped > len(states) // 2
+    # The bag of a lanes run reads back into the same episodes the learner trained on.
+    _, bag_rewards = bag_steps(tmp_path / 'a' / 'bag')
+    assert sum(int(np.count_nonzero(r.terminated | r.truncated)) for r in bag_rewards) == 36
+
+
+@pytest.mark.parametrize('lanes', [1, 2])
+def test_two_processes_find_each_other_and_train_as_one_does(graph, tmp_path, lanes):
+    common = ['-p', 'max_updates:=2', '-p', 'batch_size:=8', '-p', 'num_envs:=4',
+              '-p', f'lanes:={lanes}']
     env = dict(os.environ)
     bridge = subprocess.Popen(
-        [sys.executable, '-m', 'mixcvar_ros', 'sim_bridge', '--ros-args', '-p', 'batch_size:=8',
-         '-p', 'num_envs:=4', '-r', '__ns:=/two'], cwd=REPO, env=env,
+        [sys.executable, '-m', 'mixcvar_ros', 'sim_bridge', '--ros-args', *common,
+         '-r', '__ns:=/two'], cwd=REPO, env=env,
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        g = graph('-p', 'max_updates:=2', '-p', 'batch_size:=8', '-p', 'num_envs:=4',
-                  '-p', 'nodes:=[policy, rollout, iql]', '-p', f'run_dir:={tmp_path}',
-                  '-r', '__ns:=/two')
-        run_dir = g.run(timeout=180)
-        assert [int(r['episodes']) for r in metrics(run_dir)] == [8, 16]
+        g = graph(*common, '-p', 'nodes:=[policy, rollout, iql]',
+                  '-p', f'run_dir:={tmp_path / "two"}', '-r', '__ns:=/two')
+        two = metrics(g.run(timeout=180))
+        assert [int(r['episodes']) for r in two] == [8, 16]
     finally:
         bridge.terminate()
         out, err = bridge.communicate(timeout=30)
     assert bridge.returncode == 0, err
+    g.close()
+    # The bridge in its own process steps the same episodes as when the learner hosts it.
+    one = metrics(graph(*common, '-p', f'run_dir:={tmp_path / "one"}').run())
+    assert without_wall_time(two) == without_wall_time(one)
