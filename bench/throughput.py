@@ -301,7 +301,7 @@ def worker_plain(args: argparse.Namespace) -> dict[str, Any]:
         env.close()
     rates = windows(rows, args.seconds)
     return {'steps_per_s': statistics.median(rates) if rates else float('nan'),
-            'windows': rates, 'updates': len(rows),
+            'windows': rates, 'updates': len(rows), 'episode_len': steps / (len(rows) * n),
             'cpu_percent': {'loop': 100 * cpu}, 'peak_rss_mib': {'loop': peak_rss_mib()}}
 
 
@@ -527,12 +527,14 @@ def run_graphs(opts: argparse.Namespace, experiment: str, batch: int, n: int, la
         stop([p for _, p in procs])
         for log in logs:
             log.close()
-    per_graph = []
+    per_graph, lengths = [], []
     for d in run_dirs:
-        rates = windows(read_rows(d / 'metrics.csv'), opts.seconds)
+        rows = read_rows(d / 'metrics.csv')
+        rates = windows(rows, opts.seconds)
         per_graph.append(statistics.median(rates) if rates else float('nan'))
+        lengths.append(rows[-1][0] / (len(rows) * n) if rows else float('nan'))
     return {'steps_per_s': sum(per_graph), 'per_graph': per_graph, 'cpu_percent': cpu,
-            'peak_rss_mib': rss}
+            'peak_rss_mib': rss, 'episode_len': statistics.mean(lengths)}
 
 
 def domain_n(experiment: str) -> int:
@@ -554,6 +556,10 @@ def fmt(value: float) -> str:
 def summary(proc_stats: dict[str, Any]) -> str:
     """Format peak RSS and CPU% per process as one cell."""
     cells = []
+    if proc_stats.get('episode_len') is not None:
+        # Steps per episode over the run: rates of rows that learned differently (or whose
+        # episodes differ in length) are not like for like.
+        cells.append(f'episode {proc_stats["episode_len"]:.0f} steps')
     if proc_stats.get('steal_percent', 0.0) >= 1.0:
         cells.append(f'host steal {proc_stats["steal_percent"]:.0f}%')
     for name, rss in proc_stats.get('peak_rss_mib', {}).items():

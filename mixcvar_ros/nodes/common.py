@@ -76,6 +76,7 @@ class LocalBus:
     """The step topics' in-process delivery for the nodes of one rclpy context."""
 
     MAX_ECHOES = 1024      # DDS copies awaited; a copy that never arrives is forgotten
+    MAX_BATCH = 64         # deliveries per executor turn
 
     def __init__(self, topics: frozenset[str] = frozenset(LOCAL_ENCODERS)) -> None:
         self.topics = topics                 # record topics delivered in-process
@@ -126,14 +127,25 @@ class LocalBus:
         return True
 
     def drain(self) -> None:
-        """Deliver what was queued before this call; schedule again for what they publish."""
-        self._scheduled = False
-        for _ in range(len(self.pending)):
-            deliver, record, data = self.pending.popleft()
-            self.delivered += 1
-            deliver(record, data)
-        if self.pending:
-            self._schedule()
+        """Deliver the queue in order, with what the deliveries publish, then yield.
+
+        Up to MAX_BATCH deliveries per call: the step loop of one process keeps its queue
+        full, and the executor must get its turn for timers, services and DDS messages (a
+        new task per hop costs more than the deliveries of a small step).
+        """
+        pending = self.pending
+        try:
+            # Still marked scheduled: what the deliveries publish is drained here.
+            for _ in range(self.MAX_BATCH):
+                if not pending:
+                    break
+                deliver, record, data = pending.popleft()
+                self.delivered += 1
+                deliver(record, data)
+        finally:
+            self._scheduled = False
+            if pending:
+                self._schedule()
 
 
 _BUSES: dict[int, tuple[Any, LocalBus]] = {}

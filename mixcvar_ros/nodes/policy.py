@@ -1,4 +1,4 @@
-"""The policy node: one forward pass of the mixture policy per `state`, for all B slots.
+"""The policy node: one forward pass of the mixture policy per `state`, for its active slots.
 
 It holds the current pi_adj/w weights (`weights/policy`, from the learner) and pi_neutral
 (`weights/pi_neutral`, from iql), swaps new ones in between steps, and tags every action with
@@ -52,6 +52,7 @@ class PolicyNode(Node):
         cfg = self.config
         torch.manual_seed(cfg.seed)
         obs_space, self.action_space = env_spaces(cfg.env_id, cfg.env_kwargs())
+        self.act_width = int(np.prod(self.action_space.shape) or 1)   # action columns
         self.policy, _ = build_policy(cfg, obs_space, self.action_space)
         self.mix = cfg.algorithm == 'mix'
         self.version = -1             # -1: no weights from the learner yet
@@ -142,19 +143,26 @@ class PolicyNode(Node):
         return (1,) if self.policy.tabular else (self.policy.arch['obs_dim'],)
 
     def act(self, state: StateBatch) -> None:
-        """Sample actions for every slot in one forward pass and publish them."""
-        obs = state.obs[:, 0] if self.policy.tabular else state.obs.astype(np.float32)
-        with torch.inference_mode():
-            sampled = self.policy.sample(self.policy.obs_tensor(obs), self.generator)
-        actions = sampled.numpy().astype(np.float64).reshape(len(state.obs), -1)
-        actions[~state.active] = 0.0
-        version = np.where(state.active, self.version, -1).astype(np.int64)
+        """Sample actions for the state's active slots in one forward pass and publish them.
+
+        Idle slots get 0 and no sample: a state of one lane, or near the end of a batch,
+        has most of its slots idle.
+        """
+        active = state.active
+        rows = np.flatnonzero(active)
+        obs = state.obs[rows]
+        obs = obs[:, 0] if self.policy.tabular else obs.astype(np.float32)
+        actions = np.zeros((len(active), self.act_width))
+        if len(rows):
+            with torch.inference_mode():
+                sampled = self.policy.sample(self.policy.obs_tensor(obs), self.generator)
+            actions[rows] = sampled.numpy().reshape(len(rows), -1)
+        version = np.where(active, self.version, -1).astype(np.int64)
         self.io.publish('action', ActionBatch(seq=state.seq, version=version,
                                               neutral_version=self.neutral_version,
                                               actions=actions))
         self.actions_sent += 1
         self.versions_acted.add(self.version)
-
 
 def main(args: list[str] | None = None) -> int:
     """Run the policy node alone."""

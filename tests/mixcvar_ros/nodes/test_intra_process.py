@@ -72,6 +72,10 @@ def test_readers_outside_still_get_everything_and_nodes_no_duplicates(graph, tmp
         g.spin_until(lambda: g.node('sim_bridge').io._publishers['state']
                      .get_subscription_count() >= 3)
         rows = rows_without_wall_time(g.run())
+        # DDS copies (the observer's, and the local readers' echoes to recognise) may still
+        # be queued behind the in-process deliveries.
+        bus = local_bus(g.context)
+        g.spin_until(lambda: len(observer.episodes) >= 18 and not bus.echoes, timeout=30)
         for _ in range(50):
             g.executor.spin_once(timeout_sec=0.01)
     finally:
