@@ -41,6 +41,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import signal
 import statistics
 import subprocess
@@ -533,8 +534,19 @@ def run_graphs(opts: argparse.Namespace, experiment: str, batch: int, n: int, la
         rates = windows(rows, opts.seconds)
         per_graph.append(statistics.median(rates) if rates else float('nan'))
         lengths.append(rows[-1][0] / (len(rows) * n) if rows else float('nan'))
-    return {'steps_per_s': sum(per_graph), 'per_graph': per_graph, 'cpu_percent': cpu,
-            'peak_rss_mib': rss, 'episode_len': statistics.mean(lengths)}
+    result = {'steps_per_s': sum(per_graph), 'per_graph': per_graph, 'cpu_percent': cpu,
+              'peak_rss_mib': rss, 'episode_len': statistics.mean(lengths)}
+    # The rollout logs at shutdown how much of its time since the first message was spent
+    # in the store's writer: a share measured inside one run, immune to the machine's drift.
+    for log in logs:
+        found = RECORDING_RE.findall(Path(log.name).read_text(errors='replace'))
+        if found:
+            spent, elapsed = (float(v) for v in found[-1])
+            result['recording_share'] = spent / elapsed
+    return result
+
+
+RECORDING_RE = re.compile(r'recording took ([0-9.]+) s of the ([0-9.]+) s since')
 
 
 def domain_n(experiment: str) -> int:
@@ -638,11 +650,23 @@ def orchestrate(opts: argparse.Namespace) -> dict[str, Any]:
             # Both rows run CVaR-PG: MIX trains IQL on the store, so the rollout refuses to
             # run it unrecorded (its policy's forward pass is cheaper, so the cost share shown
             # is, if anything, larger than MIX's) ...
+            # The two are run in turn, --mcap-rounds times each, and each row is the median
+            # round: this machine's speed drifts by more than the cost being measured.
+            rounds: dict[bool, list[dict[str, Any]]] = {False: [], True: []}
+            for k in range(opts.mcap_rounds):
+                for logged in (False, True):
+                    rounds[logged].append(run_graphs(
+                        opts, experiment, n, n, 'one', work / f'mcap-graph-{logged}-{k}',
+                        params=['-p', f'record:={str(logged).lower()}',
+                                '-p', 'algorithm:=cvar_pg']))
             for logged in (False, True):
+                ranked = sorted(rounds[logged], key=lambda r: r['steps_per_s'])
+                middle = dict(ranked[len(ranked) // 2])
+                middle['rounds'] = [r['steps_per_s'] for r in rounds[logged]]
+                middle['round_shares'] = [r['recording_share'] for r in rounds[logged]
+                                          if 'recording_share' in r]
                 row('graph 1 proc, recording' if logged else 'graph 1 proc, no recording', n, n,
-                    run_graphs(opts, experiment, n, n, 'one', work / f'mcap-graph-{logged}',
-                               params=['-p', f'record:={str(logged).lower()}',
-                                       '-p', 'algorithm:=cvar_pg']))
+                    middle)
             # ... and what logging the same three records costs a hand-written loop.
             for logged in (False, True):
                 row('plain vec + MCAP' if logged else 'plain vec (no MCAP)', n, n, run_worker(
@@ -696,6 +720,16 @@ def lookup(res: dict[str, Any], name: str, batch: int) -> float:
         if r['name'] == name and r['B'] == batch:
             return r['steps_per_s']
     return float('nan')
+
+
+def rounds_text(res: dict[str, Any], batch: int) -> str:
+    """Return the steps/s of every recording-off and -on round, as 'a, b, c / d, e, f'."""
+    cells = []
+    for name in ('graph 1 proc, no recording', 'graph 1 proc, recording'):
+        rates = next((r.get('rounds', [r['steps_per_s']]) for r in res['rows']
+                      if r['name'] == name and r['B'] == batch), [])
+        cells.append(', '.join(fmt(v) for v in rates))
+    return ' / '.join(cells)
 
 
 def ratio(a: float, b: float) -> str:
@@ -756,7 +790,15 @@ def print_report(results: dict[str, Any], opts: argparse.Namespace) -> None:
                     / lookup(res, 'graph 1 proc, no recording', n))
         if cost == cost:
             print(f'- {experiment}: MCAP recording costs {100 * cost:.1f}% of the graph\'s '
-                  f'throughput at B=N={n} (< 10%: {"met" if cost < 0.10 else "MISSED"})')
+                  f'throughput at B=N={n} (< 10%: {"met" if cost < 0.10 else "MISSED"}; '
+                  f'rounds off / on: {rounds_text(res, n)})')
+        shares = next((r.get('round_shares') for r in res['rows']
+                       if r['name'] == 'graph 1 proc, recording' and r['B'] == n), None)
+        if shares:
+            print(f'- {experiment}: time inside the store writer, measured by the rollout in '
+                  f'the same runs: {", ".join(f"{100 * v:.1f}%" for v in shares)} of the '
+                  f'one-process graph\'s time (< 10%: '
+                  f'{"met" if max(shares) < 0.10 else "MISSED"})')
         cost = 1 - lookup(res, 'plain vec + MCAP', n) / lookup(res, 'plain vec (no MCAP)', n)
         if cost == cost:
             print(f'- {experiment}: logging to MCAP (encode + write) costs {100 * cost:.1f}% '
@@ -797,6 +839,8 @@ def main() -> None:
                         help='executor of the graph processes')
     parser.add_argument('--lanes', type=int, nargs='+', default=[1, 2],
                         help='sim_bridge lanes (states in flight) of the multi-process rows')
+    parser.add_argument('--mcap-rounds', type=int, default=3,
+                        help='graph runs with recording off and on, in turn (median round)')
     parser.add_argument('--bridge-batch', type=int, default=16)
     parser.add_argument('--store-sizes', type=int, nargs='+',
                         default=[50_000, 200_000, 800_000])

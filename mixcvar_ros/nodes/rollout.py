@@ -75,6 +75,10 @@ class RolloutNode(Node):
         self.io.publisher('episodes')
         self.assembler = EpisodeAssembler(INFO_FIELDS)
         self.episodes_published = 0
+        # What recording costs, for the log at shutdown: seconds inside the writer since
+        # the first recorded message (perf_counter pairs cost ~0.1 us a message).
+        self.writer_seconds = 0.0
+        self.first_recorded: float | None = None
         self.batch_left = 0           # episodes of the current collect request still to come
         self.get_logger().info(f'recording to {self.bag_dir}' if self.record
                                else 'not recording (record:=false)')
@@ -90,7 +94,11 @@ class RolloutNode(Node):
 
         def on_message(record, data: bytes) -> None:
             if writer is not None:
+                started = time.perf_counter()
+                if self.first_recorded is None:
+                    self.first_recorded = started
                 writer.write(topic, data, self._now_ns())
+                self.writer_seconds += time.perf_counter() - started
             if name == 'collect':
                 self.batch_left = record.episodes
                 return
@@ -99,7 +107,9 @@ class RolloutNode(Node):
                 if self.batch_left == 0 and writer is not None:
                     # The batch's last episode: flush before publishing it, so whoever reads
                     # the store after seeing it (iql) finds every step in complete chunks.
+                    started = time.perf_counter()
                     writer.flush()
+                    self.writer_seconds += time.perf_counter() - started
                 episode = done.data
                 self.io.publish('episodes', EpisodeRecord(
                     slot=done.slot, episode=done.episode, version=episode.policy_version,
@@ -123,7 +133,14 @@ class RolloutNode(Node):
     def destroy_node(self) -> None:
         """Close the store (its last file and metadata.yaml), then the node."""
         if self.writer is not None:
+            started = time.perf_counter()
             self.writer.close()
+            self.writer_seconds += time.perf_counter() - started
+            if self.first_recorded is not None:
+                elapsed = time.perf_counter() - self.first_recorded
+                self.get_logger().info(
+                    f'recording took {self.writer_seconds:.3f} s of the {elapsed:.3f} s since '
+                    f'the first message ({100 * self.writer_seconds / elapsed:.1f}%)')
         super().destroy_node()
 
 
