@@ -164,6 +164,7 @@ class PolicyNode(Node):
         self.actions_sent += 1
         self.versions_acted.add(self.version)
 
+
 def main(args: list[str] | None = None) -> int:
     """Run the policy node alone."""
     from mixcvar_ros.nodes.launch import run_single
