@@ -28,8 +28,8 @@ metrics.csv, the plain loop's own counters). N is max(domain N, B).
 Run (ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST and a free ROS_DOMAIN_ID are set for the
 children; ``--domain`` picks the first id, up to 3 more are used)::
 
-    .venv/bin/python bench/throughput.py                 # 4 s windows, ~15 min on 2 cores
-    .venv/bin/python bench/throughput.py --quick         # 1.5 s windows, ~10 min
+    .venv/bin/python bench/throughput.py                 # 4 s windows
+    .venv/bin/python bench/throughput.py --quick         # 1.5 s windows
     .venv/bin/python bench/throughput.py --envs half_cheetah --batches 16 --sections graph
 
 ``--before DIR`` adds graph rows run from another source tree (e.g. a copy of the tree before
@@ -834,7 +834,7 @@ def main() -> None:
     parser.add_argument('--repeats', type=int, default=3, help='windows per row (median)')
     parser.add_argument('--timeout', type=float, default=90.0, help='seconds per row at most')
     parser.add_argument('--quick', action='store_true',
-                        help='1.5 s windows x 3, two store sizes (~10 min on 2 quiet cores)')
+                        help='1.5 s windows x 3, two store sizes')
     parser.add_argument('--executor', default='events', choices=('single', 'events'),
                         help='executor of the graph processes')
     parser.add_argument('--lanes', type=int, nargs='+', default=[1, 2],

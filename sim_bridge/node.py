@@ -138,6 +138,8 @@ class SimBridgeNode(Node):
 
     def start_slots(self) -> None:
         """Reset idle slots while the current request has episodes left to start."""
+        if self.to_start <= 0:
+            return                    # called after every step: the common case is cheap
         idle = [int(i) for i in np.flatnonzero(~self.env.active)]
         chosen = idle[:min(len(idle), self.to_start)]
         if chosen:
