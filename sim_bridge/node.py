@@ -184,7 +184,8 @@ class SimBridgeNode(Node):
         self.deferred = False
         slots = np.flatnonzero(free)
         obs = env.observations.reshape(env.num_envs, -1).astype(np.float64)
-        for group in np.array_split(slots, min(lanes, len(slots))):
+        groups = [slots] if lanes == 1 else np.array_split(slots, min(lanes, len(slots)))
+        for group in groups:
             active = np.zeros(env.num_envs, dtype=bool)
             active[group] = True
             state = StateBatch(

@@ -2,6 +2,7 @@
 
 import csv
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -96,6 +97,10 @@ def test_a_short_run_writes_the_run_directory(tmp_path):
         assert (tmp_path / 'checkpoints' / f'{name}.safetensors').stat().st_size > 0
     assert (tmp_path / 'plots' / 'learning_curves.png').stat().st_size > 0
     assert 'update 4/4' in err   # the progress lines go to the ROS log (stderr)
+    # The rollout says what recording cost (bench/throughput.py reads this line).
+    spent, elapsed = (float(v) for v in re.search(
+        r'recording took ([0-9.]+) s of the ([0-9.]+) s since the first message', err).groups())
+    assert 0 < spent < elapsed
 
 
 def test_invalid_parameter_exits_2_with_a_reason(tmp_path):
