@@ -59,6 +59,8 @@ sys.path.insert(0, str(REPO / 'bench'))
 EXPERIMENTS = ('inverted_pendulum', 'half_cheetah')
 SECTIONS = ('raw', 'plain', 'graph', 'multi', 'bridges', 'mcap', 'iql', 'store')
 HOSTED = ('sim_bridge', 'policy', 'rollout', 'iql')
+# The rollout's shutdown line: seconds in the store writer of the seconds since its first message.
+RECORDING_RE = re.compile(r'recording took ([0-9.]+) s of the ([0-9.]+) s since')
 
 
 # ----------------------------------------------------------------------------- measuring
@@ -544,9 +546,6 @@ def run_graphs(opts: argparse.Namespace, experiment: str, batch: int, n: int, la
             spent, elapsed = (float(v) for v in found[-1])
             result['recording_share'] = spent / elapsed
     return result
-
-
-RECORDING_RE = re.compile(r'recording took ([0-9.]+) s of the ([0-9.]+) s since')
 
 
 def domain_n(experiment: str) -> int:

@@ -94,11 +94,9 @@ class RolloutNode(Node):
 
         def on_message(record, data: bytes) -> None:
             if writer is not None:
-                started = time.perf_counter()
                 if self.first_recorded is None:
-                    self.first_recorded = started
-                writer.write(topic, data, self._now_ns())
-                self.writer_seconds += time.perf_counter() - started
+                    self.first_recorded = time.perf_counter()
+                self._in_writer(writer.write, topic, data, self._now_ns())
             if name == 'collect':
                 self.batch_left = record.episodes
                 return
@@ -107,9 +105,7 @@ class RolloutNode(Node):
                 if self.batch_left == 0 and writer is not None:
                     # The batch's last episode: flush before publishing it, so whoever reads
                     # the store after seeing it (iql) finds every step in complete chunks.
-                    started = time.perf_counter()
-                    writer.flush()
-                    self.writer_seconds += time.perf_counter() - started
+                    self._in_writer(writer.flush)
                 episode = done.data
                 self.io.publish('episodes', EpisodeRecord(
                     slot=done.slot, episode=done.episode, version=episode.policy_version,
@@ -122,8 +118,14 @@ class RolloutNode(Node):
                 self.episodes_published += 1
                 if (self.split_episodes and writer is not None
                         and self.episodes_published % self.split_episodes == 0):
-                    writer.split()
+                    self._in_writer(writer.split)
         return on_message
+
+    def _in_writer(self, call, *args) -> None:
+        """Call a writer method, adding its time to writer_seconds."""
+        started = time.perf_counter()
+        call(*args)
+        self.writer_seconds += time.perf_counter() - started
 
     def _on_drop(self, dropped) -> None:
         self.get_logger().warning(
@@ -133,9 +135,7 @@ class RolloutNode(Node):
     def destroy_node(self) -> None:
         """Close the store (its last file and metadata.yaml), then the node."""
         if self.writer is not None:
-            started = time.perf_counter()
-            self.writer.close()
-            self.writer_seconds += time.perf_counter() - started
+            self._in_writer(self.writer.close)
             if self.first_recorded is not None:
                 elapsed = time.perf_counter() - self.first_recorded
                 self.get_logger().info(
