@@ -17,6 +17,9 @@ docs/performance.md for what each column means and how to read the targets):
   the other) unless ``--lanes`` says otherwise;
 - bridges k: k independent graphs (learner hosting policy/rollout/iql + its own sim_bridge
   process, one ROS domain each) side by side: total env steps/s;
+- targets: the rows the targets compare (plain B=1, plain vec and graph 1 proc at B = N;
+  graph 1 proc, 5 procs and the split at each B >= 16), all in turn, ``--target-rounds``
+  times: each ratio is taken inside one round, and its verdict is the median over rounds;
 - IQL: gradient steps/s of mixcvar_ros.core.iql next to bench/iql_reference.py;
 - store: index and sampling memory vs the number of stored episodes (bench/store_sampling.py
   writes the bags).
@@ -57,7 +60,9 @@ sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / 'bench'))
 
 EXPERIMENTS = ('inverted_pendulum', 'half_cheetah')
-SECTIONS = ('raw', 'plain', 'graph', 'multi', 'bridges', 'mcap', 'iql', 'store')
+SECTIONS = ('raw', 'plain', 'graph', 'multi', 'bridges', 'mcap', 'targets', 'iql', 'store')
+# The multi-process layouts the targets compare with one process (lockstep, the default).
+TARGET_LAYOUTS = ('multi', 'split')
 HOSTED = ('sim_bridge', 'policy', 'rollout', 'iql')
 # The rollout's shutdown line: seconds in the store writer of the seconds since its first message.
 RECORDING_RE = re.compile(r'recording took ([0-9.]+) s of the ([0-9.]+) s since')
@@ -582,6 +587,51 @@ def summary(proc_stats: dict[str, Any]) -> str:
                                if proc_stats.get('cpu_percent') else '')
 
 
+def target_rounds(opts: argparse.Namespace, experiment: str, work: Path) -> dict[str, Any]:
+    """Run the rows the targets compare, all in turn, --target-rounds times.
+
+    This machine's speed drifts by more than some of the margins between rows run minutes
+    apart, so each ratio is taken inside one round (its rows a few seconds apart) and the
+    verdict is the median over the rounds.
+    """
+    dom_n = domain_n(experiment)
+    multi_batches = [b for b in opts.batches if b >= 16]
+    pairs: dict[str, tuple[str, str, float]] = {
+        f'graph 1 proc B={dom_n} / plain B=1': (f'graph 1 proc B={dom_n}', 'plain B=1', 1.0),
+        f'graph 1 proc B={dom_n} / plain vec B={dom_n}': (
+            f'graph 1 proc B={dom_n}', f'plain vec B={dom_n}', 0.7)}
+    for batch in multi_batches:
+        for layout in TARGET_LAYOUTS:
+            name = f'{multi_name(layout, 1)} B={batch}'
+            pairs[f'{name} / graph 1 proc B={batch}'] = (name, f'graph 1 proc B={batch}', 1.0)
+    rounds: list[dict[str, float]] = []
+    for k in range(opts.target_rounds):
+        folder = work / f'targets-{experiment}-{k}'
+        rates = {'plain B=1': run_worker('plain', opts, folder / 'plain-1', experiment=experiment,
+                                         batch=1, n=dom_n)['steps_per_s'],
+                 f'plain vec B={dom_n}': run_worker(
+                     'plain', opts, folder / f'plain-{dom_n}', experiment=experiment,
+                     batch=dom_n, n=dom_n)['steps_per_s'],
+                 f'graph 1 proc B={dom_n}': run_graphs(opts, experiment, dom_n, dom_n, 'one',
+                                                       folder)['steps_per_s']}
+        for batch in multi_batches:
+            n = batch_n(experiment, batch)
+            rates[f'graph 1 proc B={batch}'] = run_graphs(opts, experiment, batch, n, 'one',
+                                                          folder)['steps_per_s']
+            for layout in TARGET_LAYOUTS:
+                rates[f'{multi_name(layout, 1)} B={batch}'] = run_graphs(
+                    opts, experiment, batch, n, layout, folder)['steps_per_s']
+        rounds.append(rates)
+        print(f'  {experiment:18s} targets, round {k + 1}: '
+              + '; '.join(f'{name} {fmt(v)}' for name, v in rates.items()), flush=True)
+    ratios = {}
+    for label, (top, bottom, target) in pairs.items():
+        per_round = [r[top] / r[bottom] for r in rounds]
+        ratios[label] = {'per_round': per_round, 'median': statistics.median(per_round),
+                         'target': target}
+    return {'rounds': rounds, 'ratios': ratios}
+
+
 def orchestrate(opts: argparse.Namespace) -> dict[str, Any]:
     """Run every selected section; print the tables; return all results."""
     work = Path(opts.work or tempfile.mkdtemp(prefix='mixcvar-throughput-'))
@@ -678,6 +728,8 @@ def orchestrate(opts: argparse.Namespace) -> dict[str, Any]:
                 row(f'{k} graph(s) x (learner + sim_bridge)', batch, n,
                     run_graphs(opts, experiment, batch, n, 'bridge', work / f'bridges{k}',
                                graphs=k))
+        if 'targets' in sections:
+            res['targets'] = target_rounds(opts, experiment, work)
         if 'iql' in sections:
             res['iql'] = run_worker('iql', opts, work / 'iql', experiment=experiment)
             i = res['iql']
@@ -770,6 +822,12 @@ def print_report(results: dict[str, Any], opts: argparse.Namespace) -> None:
         print()
     print('## targets\n')
     for experiment, res in results['envs'].items():
+        if 'targets' in res:
+            count = len(res['targets']['rounds'])
+            for label, r in res['targets']['ratios'].items():
+                print(f'- {experiment}: {label} = {r["median"]:.2f}, median of {count} rounds '
+                      f'run in turn ({", ".join(f"{v:.2f}" for v in r["per_round"])}; '
+                      f'>= {r["target"]:.1f}: {verdict(r["median"], r["target"])})')
         n = domain_n(experiment)
         plain1 = lookup(res, 'plain B=1', 1)
         one_n = lookup(res, 'graph 1 proc', n)
@@ -840,6 +898,8 @@ def main() -> None:
                         help='sim_bridge lanes (states in flight) of the multi-process rows')
     parser.add_argument('--mcap-rounds', type=int, default=3,
                         help='graph runs with recording off and on, in turn (median round)')
+    parser.add_argument('--target-rounds', type=int, default=3,
+                        help='rounds of the rows the targets compare, run in turn (median)')
     parser.add_argument('--bridge-batch', type=int, default=16)
     parser.add_argument('--store-sizes', type=int, nargs='+',
                         default=[50_000, 200_000, 800_000])

@@ -35,7 +35,7 @@ from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 from std_srvs.srv import SetBool, Trigger
 
-from mixcvar_ros.core.assembler import info_to_row
+from mixcvar_ros.core.assembler import info_rows
 from mixcvar_ros.core.collect import env_action
 from mixcvar_ros.nodes.common import RecordIO
 from mixcvar_ros.nodes.params import declare_experiment
@@ -237,8 +237,8 @@ class SimBridgeNode(Node):
         self.applied += 1
         self.steps += int(np.count_nonzero(step.stepped))
         info = np.full((self.env.num_envs, len(INFO_FIELDS)), np.nan)
-        for i in np.flatnonzero(step.stepped).tolist():   # idle slots report nothing
-            info[i] = info_to_row(INFO_FIELDS, step.infos[i])
+        stepped = np.flatnonzero(step.stepped)            # idle slots report nothing
+        info[stepped] = info_rows(INFO_FIELDS, [step.infos[i] for i in stepped.tolist()])
         self.io.publish('reward', RewardBatch(
             seq=action.seq, stepped=step.stepped, reward=step.reward,
             terminated=step.terminated, truncated=step.truncated,

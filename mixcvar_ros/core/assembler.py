@@ -34,16 +34,29 @@ def info_from_row(names: Sequence[str], row: np.ndarray) -> dict[str, Any]:
     return info
 
 
+def info_rows(names: Sequence[str], infos: Sequence[dict[str, Any]]) -> np.ndarray:
+    """Return the numeric info rows, (len(infos), len(names)), of env info dicts.
+
+    NaN where a field is absent. Built as Python lists and converted once: the bridge calls
+    this every step for the slots that stepped.
+    """
+    nan, sides = float('nan'), {'left': -1.0, 'right': 1.0}
+    rows = []
+    for info in infos:
+        row = []
+        for name in names:
+            value = info.get(name)
+            if name == 'landing_side':
+                row.append(sides.get(value, 0.0) if name in info else nan)
+            else:
+                row.append(nan if value is None else float(value))
+        rows.append(row)
+    return np.array(rows, dtype=np.float64).reshape(len(infos), len(names))
+
+
 def info_to_row(names: Sequence[str], info: dict[str, Any]) -> np.ndarray:
     """Return the numeric info row of an env info dict (NaN where a field is absent)."""
-    row = np.full(len(names), np.nan)
-    for j, name in enumerate(names):
-        value = info.get(name)
-        if name == 'landing_side':
-            row[j] = {'left': -1.0, 'right': 1.0}.get(value, 0.0) if name in info else np.nan
-        elif value is not None:
-            row[j] = float(value)
-    return row
+    return info_rows(names, [info])[0]
 
 
 class AssembledEpisode(NamedTuple):
@@ -92,23 +105,36 @@ class EpisodeAssembler:
         return self._step(parts['state'], parts['action'], parts['reward'])
 
     def _step(self, state: Any, action: Any, reward: Any) -> list[AssembledEpisode]:
+        # One numpy gather per field for the slots that stepped, then plain Python per slot:
+        # a step of a short-episode env has few slots, and per-slot numpy calls cost more
+        # than the work.
         done = []
-        noisy = (np.nan_to_num(reward.info[:, self._noisy_column]) != 0.0
-                 if self._noisy_column is not None else np.zeros(len(reward.stepped), bool))
-        ended = reward.terminated | reward.truncated
-        for i in np.flatnonzero(reward.stepped).tolist():
-            episode = int(state.episode[i])
-            trace = self._traces.get(i)
+        slots = np.flatnonzero(reward.stepped)
+        if not len(slots):
+            return done
+        self.steps += len(slots)
+        observations, actions = state.obs[slots], action.actions[slots]
+        rewards = reward.reward[slots].tolist()
+        episodes = state.episode[slots].tolist()
+        ended = (reward.terminated[slots] | reward.truncated[slots]).tolist()
+        if self._noisy_column is not None:
+            flag = reward.info[slots, self._noisy_column]
+            noisy = ((flag != 0.0) & (flag == flag)).tolist()     # NaN: not reported
+        else:
+            noisy = [False] * len(slots)
+        traces = self._traces
+        for k, i in enumerate(slots.tolist()):
+            episode = episodes[k]
+            trace = traces.get(i)
             if trace is None or trace.episode != episode:
-                trace = self._traces[i] = _Trace(episode)
-            trace.observations.append(state.obs[i])
-            trace.actions.append(action.actions[i])
-            trace.rewards.append(float(reward.reward[i]))
-            trace.noisy_steps += int(noisy[i])
-            self.steps += 1
-            if ended[i]:
+                trace = traces[i] = _Trace(episode)
+            trace.observations.append(observations[k])
+            trace.actions.append(actions[k])
+            trace.rewards.append(rewards[k])
+            trace.noisy_steps += noisy[k]
+            if ended[k]:
                 info = info_from_row(self.info_names, reward.info[i])
-                del self._traces[i]
+                del traces[i]
                 done.append(AssembledEpisode(i, episode, int(action.neutral_version), Episode(
                     observations=np.asarray(trace.observations),
                     actions=np.asarray(trace.actions),

@@ -10,6 +10,7 @@ as a deployable controller.
 
 from __future__ import annotations
 
+import math
 import sys
 from collections import deque
 
@@ -111,7 +112,7 @@ class PolicyNode(Node):
 
     def on_state(self, state: StateBatch) -> None:
         """Act on a state now, or hold it until the weights it requires arrive."""
-        if state.obs.shape[1:] != (int(np.prod(self.policy_obs_shape())),):
+        if state.obs.shape[1:] != (math.prod(self.policy_obs_shape()),):
             self.io.dropped.drop('state', f'obs width {state.obs.shape[1]} does not fit the '
                                           f'policy ({self.policy_obs_shape()})')
             return
