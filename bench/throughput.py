@@ -833,8 +833,10 @@ def print_report(results: dict[str, Any], opts: argparse.Namespace) -> None:
         one_n = lookup(res, 'graph 1 proc', n)
         vec_n = lookup(res, 'plain vec', n)
         r1, r2 = one_n / plain1, one_n / vec_n
-        print(f'- {experiment}: graph 1 proc at B=N={n} / plain B=1 = {r1:.2f} (>= 1.0: '
-              f'{verdict(r1, 1.0)}); / plain vec B={n} = {r2:.2f} (>= 0.7: {verdict(r2, 0.7)})')
+        if r1 == r1 or r2 == r2:
+            print(f'- {experiment}: graph 1 proc at B=N={n} / plain B=1 = {r1:.2f} (>= 1.0: '
+                  f'{verdict(r1, 1.0)}); / plain vec B={n} = {r2:.2f} (>= 0.7: '
+                  f'{verdict(r2, 0.7)})')
         for batch in opts.batches:
             if batch >= 16:
                 for name in [multi_name(layout, lanes) for lanes in opts.lanes
