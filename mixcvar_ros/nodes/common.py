@@ -5,16 +5,17 @@ objects on the hot path: records are encoded straight to CDR bytes and published
 subscriptions take the raw bytes and parse them with numpy (docs/performance.md). Every check
 of msg_schemas.codec still runs on both sides.
 
-In-process delivery: when one process hosts every node of the step loop (sim_bridge, policy
-and rollout: the learner's default), `enable_local_delivery(context)` makes the step topics
-skip DDS between them. A publish encodes once (with every check) and queues, for each
-subscriber in the process, the record a decoder would have made of those bytes (and the
-bytes, for the rollout's recording); a task on the nodes' executor delivers the queue, FIFO,
-one generation per task (guard conditions would do, but the EventsExecutor has none). The
-messages still go out on DDS whenever a reader outside the process is matched (`ros2 topic
-echo`, a recorder): the local subscribers then drop their DDS copy. Their DDS subscriptions
-stay, so messages from anyone else (another process, a hand-made publisher) arrive and are
-checked as before.
+In-process delivery: when one process hosts the publisher of a topic and some of its
+readers (the whole step loop, sim_bridge, policy and rollout, is the learner's default),
+`enable_local_delivery(context)` makes the topic skip DDS between them. A publish encodes
+once (with every check) and queues, for each subscriber in the process, the record a decoder
+would have made of those bytes (and the bytes, for the rollout's recording); a task on the
+nodes' executor delivers the queue, FIFO, up to MAX_BATCH deliveries per task (guard
+conditions would do, but the EventsExecutor has none). The messages still go out on DDS
+whenever a reader outside the process is matched (`ros2 topic echo`, a recorder), and always
+for a topic `shared` with nodes of the graph in other processes: the local subscribers then
+drop their DDS copy. Their DDS subscriptions stay, so messages from anyone else (another
+process, a hand-made publisher) arrive and are checked as before.
 """
 
 from __future__ import annotations
@@ -78,8 +79,12 @@ class LocalBus:
     MAX_ECHOES = 1024      # DDS copies awaited; a copy that never arrives is forgotten
     MAX_BATCH = 64         # deliveries per executor turn
 
-    def __init__(self, topics: frozenset[str] = frozenset(LOCAL_ENCODERS)) -> None:
+    def __init__(self, topics: frozenset[str] = frozenset(LOCAL_ENCODERS),
+                 shared: frozenset[str] = frozenset()) -> None:
         self.topics = topics                 # record topics delivered in-process
+        # Of those, the topics with readers in other processes by construction: every
+        # publication also goes out on DDS, so their transient-local history is complete.
+        self.shared = shared
         self.readers: dict[str, list[Callable[[Any, bytes], None]]] = {}
         self.pending: deque[tuple[Callable[[Any, bytes], None], Any, bytes]] = deque()
         self.echoes: OrderedDict[tuple[str, bytes], int] = OrderedDict()
@@ -151,17 +156,22 @@ class LocalBus:
 _BUSES: dict[int, tuple[Any, LocalBus]] = {}
 
 
-def enable_local_delivery(context: Any, topics: Sequence[str] = tuple(LOCAL_ENCODERS)
-                          ) -> LocalBus:
+def enable_local_delivery(context: Any, topics: Sequence[str] = tuple(LOCAL_ENCODERS),
+                          shared: Sequence[str] = ()) -> LocalBus:
     """Turn on in-process delivery of these record topics for nodes created in context next.
 
-    Only topics whose every publisher and subscriber of the graph lives in this process may
-    be listed: a reader elsewhere gets only what is published after it is matched.
+    Every publisher of a listed topic must live in this process. Its readers elsewhere must
+    be named in `shared`: those topics are published on DDS every time. The others go out on
+    DDS only while a reader outside is matched, which then gets only what is published
+    after that (a recorder or `ros2 topic echo` started by hand).
     """
     unknown = set(topics) - set(LOCAL_ENCODERS) - set(LOCAL_LAZY_ENCODERS)
     if unknown:
         raise ValueError(f'no in-process delivery for {sorted(unknown)}')
-    _BUSES[id(context)] = (context, LocalBus(frozenset(topics)))
+    if not set(shared) <= set(topics):
+        raise ValueError(f'shared topics {sorted(set(shared) - set(topics))} are not '
+                         f'delivered in-process')
+    _BUSES[id(context)] = (context, LocalBus(frozenset(topics), frozenset(shared)))
     return _BUSES[id(context)][1]
 
 
@@ -218,7 +228,8 @@ class RecordIO:
             publisher = self._publishers[name]
             # DDS only when a reader outside this process is matched (each local reader has
             # a DDS subscription too, counted in the bus's dds_readers).
-            outside = publisher.get_subscription_count() > self.bus.dds_readers[topic]
+            outside = (name in self.bus.shared
+                       or publisher.get_subscription_count() > self.bus.dds_readers[topic])
             if name in LOCAL_ENCODERS:
                 data, decoded = LOCAL_ENCODERS[name](record)
                 message = data

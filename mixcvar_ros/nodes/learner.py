@@ -89,12 +89,12 @@ class LearnerNode(Node):
         if unknown:
             raise ValueError(f'nodes: unknown {unknown}; choose from {list(HOSTABLE)}')
         self.intra_process = self.declare_parameter('intra_process', True, ParameterDescriptor(
-            read_only=True, description='deliver state, action and reward (and, with iql '
-            'hosted, episodes) in-process, without the DDS hop, when sim_bridge, policy and '
-            'rollout are all hosted here')).value
-        topics = local_topics(self.hosted) if self.intra_process else ()
+            read_only=True, description='deliver state, action, reward and episodes '
+            'in-process, without the DDS hop, between the nodes hosted here (each topic also '
+            'goes out on DDS for its readers in other processes)')).value
+        topics, shared = local_topics(self.hosted) if self.intra_process else ((), ())
         if topics:      # before any RecordIO of this process exists, this node's included
-            enable_local_delivery(self.context, topics)
+            enable_local_delivery(self.context, topics, shared)
         obs_space, act_space = env_spaces(self.config.env_id, self.config.env_kwargs())
         self.run = TrainingRun(self.config, obs_space, act_space, log=self.get_logger().info)
         self._pending: dict[str, object] = {}
@@ -197,18 +197,24 @@ class LearnerNode(Node):
             self.request()
 
 
-STEP_LOOP = frozenset({'sim_bridge', 'policy', 'rollout'})   # every node on the step topics
+# Who publishes and who reads each topic that can be delivered in-process.
+LOCAL_PUBLISHER = {'state': 'sim_bridge', 'action': 'policy', 'reward': 'sim_bridge',
+                   'episodes': 'rollout'}
+LOCAL_READERS = {'state': {'policy', 'rollout'}, 'action': {'sim_bridge', 'rollout'},
+                 'reward': {'rollout'}, 'episodes': {'learner', 'iql'}}
 
 
-def local_topics(hosted: list[str]) -> tuple[str, ...]:
-    """Return the topics delivered in-process when the learner hosts these nodes.
+def local_topics(hosted: list[str]) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """Return (topics delivered in-process, those of them shared with other processes).
 
-    The step topics when the whole step loop is hosted; then also the episodes (rollout to
-    learner and iql) if iql is hosted too. Otherwise none: a node elsewhere must get them all.
+    A topic is delivered in-process when its publisher and at least one of its readers are
+    in this process (the learner and the hosted nodes); it is shared when some reader is
+    not: then every publication also goes out on DDS, for that reader.
     """
-    if not STEP_LOOP <= set(hosted):
-        return ()
-    return ('state', 'action', 'reward') + (('episodes',) if 'iql' in hosted else ())
+    here = set(hosted) | {'learner'}
+    topics = tuple(t for t, publisher in LOCAL_PUBLISHER.items()
+                   if publisher in here and LOCAL_READERS[t] & here)
+    return topics, tuple(t for t in topics if LOCAL_READERS[t] - here)
 
 
 def host(names: list[str], run_dir: str, **kwargs) -> list[Node]:

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from mcap.reader import make_reader
+from mixcvar_ros.nodes.common import local_bus
 from msg_schemas.codec import decode_reward, decode_state
 from rclpy.serialization import deserialize_message
 from std_msgs.msg import Float64MultiArray
@@ -171,3 +172,38 @@ def test_two_processes_find_each_other_and_train_as_one_does(graph, tmp_path, la
     # The bridge in its own process steps the same episodes as when the learner hosts it.
     one = metrics(graph(*common, '-p', f'run_dir:={tmp_path / "one"}').run())
     assert without_wall_time(two) == without_wall_time(one)
+
+
+def test_recorder_in_its_own_process_gets_every_step_of_the_in_process_loop(graph, tmp_path):
+    """Learner hosting sim_bridge and policy (the split layout), rollout and iql outside."""
+    common = ['-p', 'max_updates:=2', '-p', 'batch_size:=8', '-p', 'num_envs:=4']
+    run_dir = tmp_path / 'split'
+    env = dict(os.environ)
+    outside = [subprocess.Popen(
+        [sys.executable, '-m', 'mixcvar_ros', name, '--ros-args', *common,
+         '-p', f'run_dir:={run_dir}', '-r', '__ns:=/split'], cwd=REPO, env=env,
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for name in ('rollout', 'iql')]
+    try:
+        g = graph(*common, '-p', 'nodes:=[sim_bridge, policy]', '-p', f'run_dir:={run_dir}',
+                  '-r', '__ns:=/split')
+        bus = local_bus(g.context)
+        # bridge -> policy and policy -> bridge in-process; both also on DDS for the rollout.
+        assert bus.topics == bus.shared == {'state', 'action'}
+        split = metrics(g.run(timeout=180))
+        assert bus.delivered > 0 and not bus.pending
+        assert sum(n.io.dropped.total for n in (g.learner, *g.hosted)) == 0
+        g.close()
+    finally:
+        for proc in outside:
+            proc.terminate()
+        for proc in outside:
+            _, err = proc.communicate(timeout=30)
+            assert proc.returncode == 0, err
+    assert [int(r['episodes']) for r in split] == [8, 16]
+    one = metrics(graph(*common, '-p', f'run_dir:={tmp_path / "one"}').run())
+    assert without_wall_time(split) == without_wall_time(one)
+    # The recorder outside got every step: the bag holds every episode the learner trained on.
+    states, rewards = bag_steps(run_dir / 'bag')
+    assert len(states) == len(rewards)
+    assert sum(int(np.count_nonzero(r.terminated | r.truncated)) for r in rewards) == 16
+    assert sum(int(np.count_nonzero(r.stepped)) for r in rewards) == int(split[-1]['env_steps'])

@@ -124,3 +124,19 @@ def test_sigterm_stops_cleanly_with_checkpoint_and_plots(tmp_path):
     assert (tmp_path / 'checkpoints' / 'policy.safetensors').exists()
     assert (tmp_path / 'plots' / 'learning_curves.png').exists()
     assert 2 <= len(rows(tmp_path)) < 100000
+
+
+@pytest.mark.parametrize('hosted, local, shared', [
+    (['sim_bridge', 'policy', 'rollout', 'iql'], ('state', 'action', 'reward', 'episodes'), ()),
+    (['sim_bridge', 'policy', 'rollout'], ('state', 'action', 'reward', 'episodes'),
+     ('episodes',)),
+    (['sim_bridge', 'policy'], ('state', 'action'), ('state', 'action')),
+    (['policy', 'rollout', 'iql'], ('action', 'episodes'), ('action',)),
+    (['rollout', 'iql'], ('episodes',), ()),
+    (['sim_bridge'], (), ()),
+    ([], (), ()),
+])
+def test_local_topics_follow_who_is_hosted(hosted, local, shared):
+    """In-process delivery needs the publisher here; readers elsewhere make a topic shared."""
+    from mixcvar_ros.nodes.learner import local_topics
+    assert local_topics(hosted) == (local, shared)
