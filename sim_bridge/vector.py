@@ -283,18 +283,16 @@ class VectorEnv:
         infos: list[dict[str, Any]] = [{} for _ in range(self.num_envs)]
         stepped = np.zeros(self.num_envs, dtype=bool)
         if active.any():
-            results = self._backend.step(batch, active)
-            slots = [i for i, result in enumerate(results) if result is not None]
-            if slots:
-                # One numpy assignment per field, not per slot.
-                obs, r, term, trunc, info = zip(*(results[i] for i in slots))
-                self._obs[slots] = np.asarray(obs).reshape((len(slots),) + self._obs.shape[1:])
-                reward[slots] = r
-                terminated[slots] = term
-                truncated[slots] = trunc
-                for i, slot_info in zip(slots, info):
-                    infos[i] = slot_info
-                stepped[slots] = True
+            for i, result in enumerate(self._backend.step(batch, active)):
+                if result is None:
+                    continue
+                obs, r, term, trunc, info = result
+                self._obs[i] = obs
+                reward[i] = r
+                terminated[i] = term
+                truncated[i] = trunc
+                infos[i] = info
+                stepped[i] = True
             self.episode_steps[stepped] += 1
             self.active[terminated | truncated] = False
         return VectorStep(self._obs.copy(), reward, terminated, truncated, stepped, infos)

@@ -14,6 +14,7 @@ namespace and find each other over DDS.
 from __future__ import annotations
 
 import sys
+import time
 
 from rcl_interfaces.msg import ParameterDescriptor, ParameterType
 from rclpy.node import Node
@@ -74,6 +75,12 @@ def usage() -> str:
     return '\n'.join(lines) + '\n'
 
 
+# Seconds between progress lines at least (the last update's is always logged); metrics.csv
+# has every update. A short-episode domain updates several times a second, and each line
+# costs a formatted log record and a /rosout message on the step loop's thread.
+PROGRESS_EVERY_S = 1.0
+
+
 class LearnerNode(Node):
     """Drives the run: collect requests, CVaR-PG updates, weights, metrics."""
 
@@ -98,6 +105,7 @@ class LearnerNode(Node):
         obs_space, act_space = env_spaces(self.config.env_id, self.config.env_kwargs())
         self.run = TrainingRun(self.config, obs_space, act_space, log=self.get_logger().info)
         self._pending: dict[str, object] = {}
+        self._progress_logged = -PROGRESS_EVERY_S     # monotonic time of the last line
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.batch = []
         self.received = 0             # every episode seen on the topic (what iql has seen)
@@ -184,7 +192,10 @@ class LearnerNode(Node):
         self._pending.clear()
         batch, self.batch = self.batch, []
         row = self.run.update(batch)
-        self.get_logger().info(self.run.progress_line(row))
+        now = time.monotonic()
+        if self.finished or now - self._progress_logged >= PROGRESS_EVERY_S:
+            self.get_logger().info(self.run.progress_line(row))
+            self._progress_logged = now
         self.io.publish('weights/policy', self.run.policy_blob())
         if self.finished:
             return
