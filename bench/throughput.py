@@ -66,6 +66,10 @@ TARGET_LAYOUTS = ('multi', 'split')
 HOSTED = ('sim_bridge', 'policy', 'rollout', 'iql')
 # The rollout's shutdown line: seconds in the store writer of the seconds since its first message.
 RECORDING_RE = re.compile(r'recording took ([0-9.]+) s of the ([0-9.]+) s since')
+# The policy learning rate of every row unless --learning: the policy stays the initial one,
+# so every row steps episodes of the same length. Learning, a faster row gets further in its
+# seconds, and the pendulum's episodes (and so its per-step cost) change with what it learned.
+FIXED_POLICY_LR = 1e-9
 
 
 # ----------------------------------------------------------------------------- measuring
@@ -141,10 +145,13 @@ def rss_mib() -> float:
 
 # ----------------------------------------------------------------------------- workers
 
-def config(experiment: str, batch: int, n: int):
-    """Return the domain's ExperimentConfig with B and N set."""
+def config(experiment: str, batch: int, n: int, lr: float | None = None):
+    """Return the domain's ExperimentConfig with B and N set (and lr, if given)."""
     from mixcvar_ros.core.experiment import load_experiment
-    return load_experiment(experiment, {'num_envs': batch, 'batch_size': n})
+    overrides: dict[str, Any] = {'num_envs': batch, 'batch_size': n}
+    if lr is not None:
+        overrides['lr'] = lr
+    return load_experiment(experiment, overrides)
 
 
 def worker_raw(args: argparse.Namespace) -> dict[str, Any]:
@@ -225,7 +232,7 @@ def worker_plain(args: argparse.Namespace) -> dict[str, Any]:
 
     limit_torch_threads()
     b, n = args.batch, args.n
-    cfg = config(args.experiment, b, n)
+    cfg = config(args.experiment, b, n, args.lr)
     torch.manual_seed(cfg.seed)
     envs = [sim_bridge.envs.make(cfg.env_id, **cfg.env_kwargs()) for _ in range(b)]
     space = envs[0].action_space
@@ -417,7 +424,7 @@ def run_worker(kind: str, opts: argparse.Namespace, work: Path, **extra: Any) ->
     work.mkdir(parents=True, exist_ok=True)
     argv = [sys.executable, __file__, '--worker', kind, '--work', str(work),
             '--seconds', str(opts.seconds), '--repeats', str(opts.repeats),
-            '--timeout', str(opts.timeout)]
+            '--timeout', str(opts.timeout)] + ([] if opts.lr is None else ['--lr', str(opts.lr)])
     for key, value in extra.items():
         flag = '--' + key.replace('_', '-')
         if value is True:
@@ -467,11 +474,13 @@ def stop(procs: list[subprocess.Popen]) -> None:
 
 
 def graph_params(experiment: str, batch: int, n: int, run_dir: Path,
-                 executor: str) -> list[str]:
+                 executor: str, lr: float | None = None) -> list[str]:
     """Return the --ros-args every node of a benchmark graph gets."""
     params = {'experiment': experiment, 'num_envs': batch, 'batch_size': n,
               'max_updates': 10**9, 'iql_every': 10**6, 'checkpoint_every': 10**9,
               'run_dir': run_dir, 'executor': executor}
+    if lr is not None:
+        params['lr'] = lr
     argv = ['--ros-args']
     for key, value in params.items():
         argv += ['-p', f'{key}:={value}']
@@ -497,7 +506,7 @@ def run_graphs(opts: argparse.Namespace, experiment: str, batch: int, n: int, la
             run_dir = work / f'{experiment}-{layout}-B{batch}-g{g}'
             run_dirs.append(run_dir)
             env = ros_env(opts.domain + 1 + g, root)
-            args = graph_params(experiment, batch, n, run_dir, executor) + list(params)
+            args = graph_params(experiment, batch, n, run_dir, executor, opts.lr) + list(params)
             names = {'one': ['learner'], 'multi': ['learner', *HOSTED],
                      'split': ['learner', 'rollout', 'iql'],
                      'bridge': ['learner', 'sim_bridge']}[layout]
@@ -605,31 +614,35 @@ def target_rounds(opts: argparse.Namespace, experiment: str, work: Path) -> dict
             name = f'{multi_name(layout, 1)} B={batch}'
             pairs[f'{name} / graph 1 proc B={batch}'] = (name, f'graph 1 proc B={batch}', 1.0)
     rounds: list[dict[str, float]] = []
+    lengths: list[dict[str, float]] = []
     for k in range(opts.target_rounds):
         folder = work / f'targets-{experiment}-{k}'
-        rates = {'plain B=1': run_worker('plain', opts, folder / 'plain-1', experiment=experiment,
-                                         batch=1, n=dom_n)['steps_per_s'],
-                 f'plain vec B={dom_n}': run_worker(
-                     'plain', opts, folder / f'plain-{dom_n}', experiment=experiment,
-                     batch=dom_n, n=dom_n)['steps_per_s'],
-                 f'graph 1 proc B={dom_n}': run_graphs(opts, experiment, dom_n, dom_n, 'one',
-                                                       folder)['steps_per_s']}
+        runs = {'plain B=1': run_worker('plain', opts, folder / 'plain-1', experiment=experiment,
+                                        batch=1, n=dom_n),
+                f'plain vec B={dom_n}': run_worker(
+                    'plain', opts, folder / f'plain-{dom_n}', experiment=experiment,
+                    batch=dom_n, n=dom_n),
+                f'graph 1 proc B={dom_n}': run_graphs(opts, experiment, dom_n, dom_n, 'one',
+                                                      folder)}
         for batch in multi_batches:
             n = batch_n(experiment, batch)
-            rates[f'graph 1 proc B={batch}'] = run_graphs(opts, experiment, batch, n, 'one',
-                                                          folder)['steps_per_s']
+            runs[f'graph 1 proc B={batch}'] = run_graphs(opts, experiment, batch, n, 'one',
+                                                         folder)
             for layout in TARGET_LAYOUTS:
-                rates[f'{multi_name(layout, 1)} B={batch}'] = run_graphs(
-                    opts, experiment, batch, n, layout, folder)['steps_per_s']
+                runs[f'{multi_name(layout, 1)} B={batch}'] = run_graphs(
+                    opts, experiment, batch, n, layout, folder)
+        rates = {name: r['steps_per_s'] for name, r in runs.items()}
         rounds.append(rates)
+        lengths.append({name: r['episode_len'] for name, r in runs.items()})
         print(f'  {experiment:18s} targets, round {k + 1}: '
-              + '; '.join(f'{name} {fmt(v)}' for name, v in rates.items()), flush=True)
+              + '; '.join(f'{name} {fmt(r["steps_per_s"])} ({r["episode_len"]:.1f} steps/ep)'
+                          for name, r in runs.items()), flush=True)
     ratios = {}
     for label, (top, bottom, target) in pairs.items():
         per_round = [r[top] / r[bottom] for r in rounds]
         ratios[label] = {'per_round': per_round, 'median': statistics.median(per_round),
                          'target': target}
-    return {'rounds': rounds, 'ratios': ratios}
+    return {'rounds': rounds, 'episode_len': lengths, 'ratios': ratios}
 
 
 def orchestrate(opts: argparse.Namespace) -> dict[str, Any]:
@@ -641,9 +654,11 @@ def orchestrate(opts: argparse.Namespace) -> dict[str, Any]:
     started = time.monotonic()
     ticks = list(cpu_ticks())
     first_ticks = tuple(ticks)
+    policy = ('learning as in training' if opts.lr is None
+              else f'fixed (lr {opts.lr:g}: every row steps the initial policy)')
     print(f'# throughput: {opts.seconds:g} s windows x {opts.repeats}, executor '
-          f'{opts.executor}, load average at start {loadavg[0]:.1f} on {os.cpu_count()} cores; '
-          f'work dir {work}', flush=True)
+          f'{opts.executor}, policy {policy}, load average at start {loadavg[0]:.1f} on '
+          f'{os.cpu_count()} cores; work dir {work}', flush=True)
     sections = set(opts.sections)
     for experiment in opts.envs:
         res: dict[str, Any] = {'rows': []}
@@ -900,6 +915,9 @@ def main() -> None:
                         help='sim_bridge lanes (states in flight) of the multi-process rows')
     parser.add_argument('--mcap-rounds', type=int, default=3,
                         help='graph runs with recording off and on, in turn (median round)')
+    parser.add_argument('--learning', action='store_true',
+                        help='let the policies learn during the rows (default: a fixed policy, '
+                        f'lr {FIXED_POLICY_LR:g}, so every row steps episodes of one length)')
     parser.add_argument('--target-rounds', type=int, default=3,
                         help='rounds of the rows the targets compare, run in turn (median)')
     parser.add_argument('--bridge-batch', type=int, default=16)
@@ -921,6 +939,7 @@ def main() -> None:
     parser.add_argument('--batch', type=int, default=1, help=argparse.SUPPRESS)
     parser.add_argument('--n', type=int, default=1, help=argparse.SUPPRESS)
     parser.add_argument('--mcap', action='store_true', help=argparse.SUPPRESS)
+    parser.add_argument('--lr', type=float, default=None, help=argparse.SUPPRESS)
     parser.add_argument('--transitions', type=int, default=0, help=argparse.SUPPRESS)
     opts = parser.parse_args()
     # Clean up the children on SIGTERM, and on SIGINT also when started in the background.
@@ -929,6 +948,7 @@ def main() -> None:
     if opts.worker:
         print(json.dumps(WORKERS[opts.worker](opts)))
         return
+    opts.lr = None if opts.learning else FIXED_POLICY_LR
     if opts.quick:
         opts.seconds, opts.repeats = 1.5, 3
         opts.store_sizes = [50_000, 200_000]

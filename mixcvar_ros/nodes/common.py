@@ -226,8 +226,8 @@ class RecordIO:
         topic = self._local_topic(name)
         if topic is not None:
             publisher = self._publishers[name]
-            # DDS only when a reader outside this process is matched (each local reader has
-            # a DDS subscription too, counted in the bus's dds_readers).
+            # DDS always for a shared topic, else only when a reader outside this process is
+            # matched (each local reader has a DDS subscription too, counted in dds_readers).
             outside = (name in self.bus.shared
                        or publisher.get_subscription_count() > self.bus.dds_readers[topic])
             if name in LOCAL_ENCODERS:
