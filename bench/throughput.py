@@ -600,8 +600,8 @@ def target_rounds(opts: argparse.Namespace, experiment: str, work: Path) -> dict
     """Run the rows the targets compare, all in turn, --target-rounds times.
 
     This machine's speed drifts by more than some of the margins between rows run minutes
-    apart, so each ratio is taken inside one round (its rows a few seconds apart) and the
-    verdict is the median over the rounds.
+    apart, so each ratio is taken inside one round (between rows run one after the other)
+    and the verdict is the median over the rounds.
     """
     dom_n = domain_n(experiment)
     multi_batches = [b for b in opts.batches if b >= 16]
@@ -626,8 +626,9 @@ def target_rounds(opts: argparse.Namespace, experiment: str, work: Path) -> dict
                                                       folder)}
         for batch in multi_batches:
             n = batch_n(experiment, batch)
-            runs[f'graph 1 proc B={batch}'] = run_graphs(opts, experiment, batch, n, 'one',
-                                                         folder)
+            if batch != dom_n:        # (B = N ran above, into the same run directory)
+                runs[f'graph 1 proc B={batch}'] = run_graphs(opts, experiment, batch, n, 'one',
+                                                             folder)
             for layout in TARGET_LAYOUTS:
                 runs[f'{multi_name(layout, 1)} B={batch}'] = run_graphs(
                     opts, experiment, batch, n, layout, folder)
