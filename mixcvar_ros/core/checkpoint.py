@@ -16,8 +16,8 @@ from typing import NamedTuple
 
 import torch
 from safetensors import SafetensorError
+from safetensors.numpy import save as save_arrays
 from safetensors.torch import load as load_bytes
-from safetensors.torch import save as save_bytes
 from torch import nn
 
 from mixcvar_ros.core.errors import CheckpointError
@@ -40,10 +40,10 @@ def architecture_of(module: nn.Module) -> dict:
 
 
 def module_tensors(module: nn.Module, skip: Iterable[str] = ()) -> dict[str, torch.Tensor]:
-    """Return the module's state as contiguous CPU tensors, without keys under skip prefixes."""
+    """Return the module's state without keys under skip prefixes (views, not copies)."""
     skip = tuple(skip)
-    return {name: tensor.detach().cpu().contiguous().clone()
-            for name, tensor in module.state_dict().items() if not name.startswith(skip)}
+    return {name: tensor for name, tensor in module.state_dict().items()
+            if not name.startswith(skip)}
 
 
 def to_bytes(module: nn.Module, component: str, version: int = 0,
@@ -51,7 +51,11 @@ def to_bytes(module: nn.Module, component: str, version: int = 0,
     """Serialise the module (minus keys under skip prefixes) as safetensors bytes."""
     metadata = {'format': FORMAT, 'component': component, 'version': str(int(version)),
                 'architecture': json.dumps(architecture_of(module), sort_keys=True)}
-    return save_bytes(module_tensors(module, skip), metadata=metadata)
+    # Through numpy: the same file as safetensors.torch.save, in half the time for a policy's
+    # small tensors (the learner publishes one per update).
+    return save_arrays({name: tensor.cpu().numpy()
+                        for name, tensor in module_tensors(module, skip).items()},
+                       metadata=metadata)
 
 
 def read_info(data: bytes) -> tuple[BlobInfo, dict[str, torch.Tensor]]:
@@ -92,9 +96,14 @@ def load_into(module: nn.Module, data: bytes, component: str,
             raise CheckpointError(f'{component!r} tensor {name!r} is {tuple(tensor.shape)} '
                                   f'{tensor.dtype}, module has {tuple(own[name].shape)} '
                                   f'{own[name].dtype}')
-        if tensor.is_floating_point() and not torch.all(torch.isfinite(tensor)):
-            raise CheckpointError(f'{component!r} tensor {name!r} contains NaN or inf')
-    module.load_state_dict(tensors, strict=False)
+    floats = [tensor.reshape(-1) for tensor in tensors.values() if tensor.is_floating_point()]
+    if floats and not torch.isfinite(torch.cat(floats)).all():     # one check for all
+        bad = next(name for name, tensor in tensors.items()
+                   if tensor.is_floating_point() and not torch.isfinite(tensor).all())
+        raise CheckpointError(f'{component!r} tensor {bad!r} contains NaN or inf')
+    with torch.no_grad():       # into the parameters and buffers themselves (own are views)
+        for name, tensor in tensors.items():
+            own[name].copy_(tensor)
     return info
 
 

@@ -1,5 +1,7 @@
 """Safetensors checkpoints: round trip, and clear refusals that leave the module untouched."""
 
+import json
+
 import pytest
 import torch
 from safetensors.torch import save as save_raw
@@ -48,7 +50,7 @@ def test_wrong_component_shape_and_garbage_are_refused():
     _, tensors = read_info(blob)
     tensors['log_std'] = torch.zeros(3)
     meta = {'format': 'mixcvar_ros/1', 'component': 'pi_neutral', 'version': '1',
-            'architecture': __import__('json').dumps(actor.architecture(), sort_keys=True)}
+            'architecture': json.dumps(actor.architecture(), sort_keys=True)}
     with pytest.raises(CheckpointError, match="'log_std' is \\(3,\\)"):
         load_into(actor, save_raw(tensors, metadata=meta), 'pi_neutral')
     tensors['log_std'] = torch.full((2,), float('nan'))
@@ -61,3 +63,30 @@ def test_wrong_component_shape_and_garbage_are_refused():
 def test_missing_file_names_the_path(tmp_path):
     with pytest.raises(CheckpointError, match='nothere.safetensors'):
         load_checkpoint(tmp_path / 'nothere.safetensors', GaussianActor(2, 1), 'pi_neutral')
+
+
+def test_blob_is_the_file_safetensors_torch_writes():
+    actor = GaussianActor(4, 2, (16, 16))
+    blob = to_bytes(actor, 'pi_neutral', 3)
+    reference = save_raw({k: v.contiguous() for k, v in actor.state_dict().items()},
+                         metadata={'format': 'mixcvar_ros/1'})
+
+    def header_and_data(data):
+        size = int.from_bytes(data[:8], 'little')
+        header = json.loads(data[8:8 + size])
+        header.pop('__metadata__')
+        return header, data[8 + size:]
+
+    assert header_and_data(blob) == header_and_data(reference)
+    info, tensors = read_info(blob)
+    assert info.version == 3
+    assert all(torch.equal(tensors[k], v) for k, v in actor.state_dict().items())
+
+
+def test_loading_writes_into_the_parameters_in_place():
+    source, target = GaussianActor(4, 2, (16,)), GaussianActor(4, 2, (16,))
+    params = {name: p for name, p in target.named_parameters()}
+    load_into(target, to_bytes(source, 'pi_neutral', 1), 'pi_neutral')
+    for name, p in target.named_parameters():
+        assert p is params[name] and p.requires_grad
+        assert torch.equal(p, source.state_dict()[name])
