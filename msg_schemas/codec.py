@@ -24,10 +24,11 @@ import numpy as np
 from safetensors import SafetensorError
 from safetensors.numpy import load as _st_load
 from safetensors.numpy import save as _st_save
-from std_msgs.msg import Float64MultiArray, Int64MultiArray, MultiArrayDimension, UInt8MultiArray
+from std_msgs.msg import (Float64MultiArray, Int64MultiArray, MultiArrayDimension, String,
+                          UInt8MultiArray)
 
 from msg_schemas.records import (ActionBatch, CollectRequest, EpisodeRecord, INFO_FIELDS,
-                                 IQLRequest, RewardBatch, StateBatch)
+                                 IQLRequest, RewardBatch, ShutdownNotice, StateBatch)
 
 # Integers carried in float64 must be exactly representable.
 MAX_EXACT_INT = 2 ** 53
@@ -636,26 +637,42 @@ def _reward_record(seq: int, rows: np.ndarray, table: _Table) -> RewardBatch:
 # ------------------------------------------------------------ Int64MultiArray requests
 
 class _RequestSpec(NamedTuple):
-    """Layout of a fixed-field Int64MultiArray: one dim labelled with the field names."""
+    """Layout of a fixed-field Int64MultiArray: one dim labelled with the field names.
+
+    Fields after the first `required` ones came in later versions: a message of an older
+    layout (its label lists only the first fields) decodes with their defaults.
+    """
 
     topic: str
     record: type
     lows: tuple[int, ...]
+    highs: tuple[int, ...]
+    required: int
 
     @property
     def label(self) -> str:
         """Return the dim[0] label: the record's field names, comma-separated."""
         return ','.join(self.record._fields)
 
+    def fields_of(self, label: str) -> int:
+        """Return how many fields a label names (a layout of this version or an older one)."""
+        names = self.record._fields
+        for count in range(len(names), self.required - 1, -1):
+            if label == ','.join(names[:count]):
+                return count
+        return 0
 
-_COLLECT = _RequestSpec('collect', CollectRequest, (0, -1, -1, 1))
-_IQL = _RequestSpec('iql_request', IQLRequest, (0, 0, 0))
+
+_MAX = 2 ** 63 - 1
+_COLLECT = _RequestSpec('collect', CollectRequest, (0, -1, -1, 1, 0, 0),
+                        (_MAX, _MAX, _MAX, _MAX, _MAX, 1), 4)
+_IQL = _RequestSpec('iql_request', IQLRequest, (0, 0, 0, 0), (_MAX,) * 4, 3)
 
 
 def _encode_request(spec: _RequestSpec, record: NamedTuple) -> Int64MultiArray:
     """Validate and encode a request record."""
-    values = [_int_scalar(value, spec.topic, name, low, 2 ** 63 - 1)
-              for value, name, low in zip(record, spec.record._fields, spec.lows)]
+    values = [_int_scalar(value, spec.topic, name, low, high) for value, name, low, high
+              in zip(record, spec.record._fields, spec.lows, spec.highs)]
     msg = Int64MultiArray()
     msg.layout.dim = [_dim(spec.label, len(values), len(values))]
     msg.layout.data_offset = 0
@@ -664,14 +681,14 @@ def _encode_request(spec: _RequestSpec, record: NamedTuple) -> Int64MultiArray:
 
 
 def _decode_request(spec: _RequestSpec, msg: Any) -> Any:
-    """Check and decode a request message."""
+    """Check and decode a request message (of this layout or an older one)."""
     topic = spec.topic
     dims, offset = _dims(msg, Int64MultiArray, topic)
-    count = len(spec.record._fields)
     if len(dims) != 1:
         raise LayoutError(topic, 'layout.dim', f'has {len(dims)} dims, expected 1 '
                                                f'({spec.label!r})')
-    if dims[0].label != spec.label:
+    count = spec.fields_of(dims[0].label)
+    if not count:
         raise LayoutError(topic, 'dim[0].label', f'{dims[0].label!r}, expected {spec.label!r}')
     if int(dims[0].size) != count or int(dims[0].stride) != count:
         raise SizeMismatchError(topic, 'dim[0].size', f'size {dims[0].size} stride '
@@ -681,8 +698,8 @@ def _decode_request(spec: _RequestSpec, msg: Any) -> Any:
     data = _msg_data(msg, np.dtype(np.int64), topic)
     if data.size != count:
         raise SizeMismatchError(topic, 'data', f'{data.size} values, expected {count}')
-    values = [_int_scalar(value, topic, name, low, 2 ** 63 - 1)
-              for value, name, low in zip(data.tolist(), spec.record._fields, spec.lows)]
+    values = [_int_scalar(value, topic, name, low, high) for value, name, low, high
+              in zip(data.tolist(), spec.record._fields, spec.lows, spec.highs)]
     return spec.record(*values)
 
 
@@ -704,6 +721,39 @@ def encode_iql_request(record: IQLRequest) -> Int64MultiArray:
 def decode_iql_request(msg: Any) -> IQLRequest:
     """Decode and validate an 'iql_request' Int64MultiArray."""
     return _decode_request(_IQL, msg)
+
+
+# ------------------------------------------------------------ the shutdown notice (String)
+
+def encode_shutdown(record: ShutdownNotice) -> String:
+    """Encode a ShutdownNotice as a std_msgs/String holding a JSON object."""
+    topic = 'shutdown'
+    if not isinstance(record.reason, str) or not record.reason:
+        raise DTypeError(topic, 'reason', f'must be a non-empty str, got {record.reason!r}')
+    update = _int_scalar(record.update, topic, 'update', 0, 2 ** 63 - 1)
+    epoch = _int_scalar(record.epoch, topic, 'epoch', 0, 2 ** 63 - 1)
+    return String(data=json.dumps({'reason': record.reason, 'update': update, 'epoch': epoch}))
+
+
+def decode_shutdown(msg: Any) -> ShutdownNotice:
+    """Decode and validate a 'shutdown' String."""
+    topic = 'shutdown'
+    data = getattr(msg, 'data', None)
+    if not isinstance(data, str):
+        raise MessageTypeError(topic, 'message', f'expected std_msgs/msg/String, got '
+                                                 f'{type(msg).__name__}')
+    try:
+        fields = json.loads(data)
+    except (TypeError, ValueError) as exc:
+        raise PayloadError(topic, 'data', f'is not JSON: {exc}') from None
+    if not isinstance(fields, dict) or sorted(fields) != ['epoch', 'reason', 'update']:
+        raise LayoutError(topic, 'data', f'{data!r}, expected a JSON object with reason, '
+                                         f'update and epoch')
+    if not isinstance(fields['reason'], str) or not fields['reason']:
+        raise DTypeError(topic, 'reason', f'must be a non-empty string, got {fields["reason"]!r}')
+    return ShutdownNotice(fields['reason'],
+                          _int_scalar(fields['update'], topic, 'update', 0, 2 ** 63 - 1),
+                          _int_scalar(fields['epoch'], topic, 'epoch', 0, 2 ** 63 - 1))
 
 
 # ------------------------------------------------------------ safetensors payloads
@@ -872,8 +922,9 @@ def _episode_parts(record: EpisodeRecord) -> tuple[dict[str, np.ndarray], dict[s
     except (TypeError, ValueError) as exc:
         raise PayloadError(topic, 'info', f'is not JSON-serialisable (no NaN/inf): '
                                           f'{exc}') from None
+    epoch = _int_scalar(record.epoch, topic, 'epoch', 0, 2 ** 63 - 1)
     metadata = {'schema': EPISODE_SCHEMA, 'terminated': 'true' if record.terminated else 'false',
-                'info': info}
+                'info': info, 'epoch': str(epoch)}
     metadata.update({name: str(value) for name, value in zip(EPISODE_SCALARS, scalars)})
     return arrays, metadata, scalars, info
 
@@ -896,7 +947,7 @@ def encode_episode_local(record: EpisodeRecord) -> tuple[Callable[[], bytes], Ep
         slot=slot, episode=episode, version=version, neutral_version=neutral,
         observations=arrays['observations'].copy(), actions=arrays['actions'].copy(),
         rewards=arrays['rewards'].copy(), final_observation=arrays['final_observation'].copy(),
-        terminated=bool(record.terminated), info=json.loads(info))
+        terminated=bool(record.terminated), info=json.loads(info), epoch=int(metadata['epoch']))
     return (lambda: _st_save(arrays, metadata=metadata)), decoded
 
 
@@ -929,6 +980,9 @@ def decode_episode(msg: Any) -> EpisodeRecord:
         if text is None or not _INT_TEXT.fullmatch(text):
             raise PayloadError(topic, f'__metadata__.{name}', f'{text!r} is not an integer')
         scalars.append(int(text))
+    epoch = meta.get('epoch', '0')       # episodes recorded before epochs existed: 0
+    if not _INT_TEXT.fullmatch(epoch) or int(epoch) < 0:
+        raise PayloadError(topic, '__metadata__.epoch', f'{epoch!r} is not an integer >= 0')
     terminated = meta.get('terminated')
     if terminated not in ('true', 'false'):
         raise PayloadError(topic, '__metadata__.terminated', f'{terminated!r}, expected '
@@ -949,7 +1003,7 @@ def decode_episode(msg: Any) -> EpisodeRecord:
                          observations=arrays['observations'], actions=arrays['actions'],
                          rewards=arrays['rewards'],
                          final_observation=arrays['final_observation'],
-                         terminated=terminated == 'true', info=info)
+                         terminated=terminated == 'true', info=info, epoch=int(epoch))
 
 
 # ------------------------------------------------------------ by topic
@@ -958,6 +1012,7 @@ ENCODERS: dict[str, Callable[[Any], Any]] = {
     'state': encode_state, 'action': encode_action, 'reward': encode_reward,
     'collect': encode_collect, 'episodes': encode_episode, 'iql_request': encode_iql_request,
     'weights/policy': encode_weights, 'weights/pi_neutral': encode_weights,
+    'shutdown': encode_shutdown,
 }
 # The per-step table topics, encoded straight to serialized CDR (what a publisher sends).
 CDR_ENCODERS: dict[str, Callable[[Any], bytes]] = {
@@ -976,6 +1031,7 @@ DECODERS: dict[str, Callable[[Any], Any]] = {
     'state': decode_state, 'action': decode_action, 'reward': decode_reward,
     'collect': decode_collect, 'episodes': decode_episode, 'iql_request': decode_iql_request,
     'weights/policy': decode_weights, 'weights/pi_neutral': decode_weights,
+    'shutdown': decode_shutdown,
 }
 
 

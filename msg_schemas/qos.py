@@ -11,7 +11,7 @@ from __future__ import annotations
 from rclpy.duration import Duration
 from rclpy.qos import (DurabilityPolicy, HistoryPolicy, LivelinessPolicy, QoSProfile,
                        ReliabilityPolicy)
-from std_msgs.msg import Float64MultiArray, Int64MultiArray, UInt8MultiArray
+from std_msgs.msg import Float64MultiArray, Int64MultiArray, String, UInt8MultiArray
 
 # Record name -> relative topic name.
 TOPICS: dict[str, str] = {
@@ -23,6 +23,7 @@ TOPICS: dict[str, str] = {
     'IQLRequest': 'iql_request',
     'PolicyWeights': 'weights/policy',
     'NeutralWeights': 'weights/pi_neutral',
+    'ShutdownNotice': 'shutdown',
 }
 
 # Relative topic name -> std_msgs message class.
@@ -35,6 +36,7 @@ TOPIC_TYPES: dict[str, type] = {
     'iql_request': Int64MultiArray,
     'weights/policy': UInt8MultiArray,
     'weights/pi_neutral': UInt8MultiArray,
+    'shutdown': String,
 }
 
 # Transient-local on the step and episode streams too: DDS discovery is not atomic, so a
@@ -54,7 +56,7 @@ _QOS: dict[str, QoSProfile] = {
     'state': STEP_QOS, 'action': STEP_QOS, 'reward': STEP_QOS,
     'collect': LATCHED_QOS, 'iql_request': LATCHED_QOS,
     'weights/policy': LATCHED_QOS, 'weights/pi_neutral': LATCHED_QOS,
-    'episodes': EPISODES_QOS,
+    'episodes': EPISODES_QOS, 'shutdown': LATCHED_QOS,
 }
 
 

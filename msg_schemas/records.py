@@ -10,6 +10,28 @@ from typing import NamedTuple
 
 import numpy as np
 
+# A step's seq: epoch * 2**40 + incarnation * 2**32 + counter (all exact in float64). The epoch is
+# the learner's (CollectRequest.epoch); the incarnation counts the bridge's starts without a
+# state to resume from; the counter counts the states it published. Seqs never repeat in a run.
+SEQ_EPOCH_SHIFT, SEQ_INCARNATION_SHIFT = 40, 32
+MAX_EPOCH, MAX_INCARNATION = 2 ** 13 - 1, 2 ** 8 - 1
+
+
+def make_seq(epoch: int, incarnation: int, counter: int) -> int:
+    """Return the seq of the counter-th state of a bridge incarnation in a learner epoch."""
+    return (epoch << SEQ_EPOCH_SHIFT) | (incarnation << SEQ_INCARNATION_SHIFT) | counter
+
+
+def seq_epoch(seq: int) -> int:
+    """Return the learner epoch a step's seq belongs to."""
+    return seq >> SEQ_EPOCH_SHIFT
+
+
+def seq_stream(seq: int) -> int:
+    """Return a seq without its epoch: the same for a step and its redo in a resumed run."""
+    return seq & ((1 << SEQ_EPOCH_SHIFT) - 1)
+
+
 # Columns of RewardBatch.info, in order. NaN means the env did not report the value.
 # landing_side: -1 left, +1 right, 0 not landed.
 INFO_FIELDS = ('in_noisy_region', 'x_position', 'risk_averse', 'landing_side')
@@ -51,10 +73,12 @@ class RewardBatch(NamedTuple):
 class CollectRequest(NamedTuple):
     """A learner's request for N new episodes (topic 'collect', Int64MultiArray)."""
 
-    request_id: int             # increases by one per request
+    request_id: int             # increases by one per request of an epoch (from 1)
     version: int                # policy version the episodes must come from
     neutral_version: int
     episodes: int               # N, episodes to start (>= 1)
+    epoch: int = 0              # the learner's incarnation: +1 each time the run is resumed
+    checkpoint: int = 0         # 1: the learner checkpointed; save your state before serving
 
 
 class EpisodeRecord(NamedTuple):
@@ -70,6 +94,7 @@ class EpisodeRecord(NamedTuple):
     final_observation: np.ndarray  # (obs_dim,) float64
     terminated: bool
     info: dict                  # JSON-serialisable episode-level facts
+    epoch: int = 0              # the learner epoch of the collect request it answers
 
 
 class IQLRequest(NamedTuple):
@@ -78,3 +103,12 @@ class IQLRequest(NamedTuple):
     update: int                 # learner update count m that triggered it
     episodes: int               # total episodes the learner had consumed by then
     neutral_version: int        # the pi_neutral version the answer must carry
+    epoch: int = 0              # the learner's incarnation (see CollectRequest)
+
+
+class ShutdownNotice(NamedTuple):
+    """The learner ended the experiment (topic 'shutdown', std_msgs/String of JSON)."""
+
+    reason: str                 # 'budget reached', 'stopped by signal', 'peer missing: ...'
+    update: int                 # the learner's update count when it ended
+    epoch: int = 0

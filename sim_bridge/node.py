@@ -16,8 +16,17 @@ Protocol (one experiment = one namespace):
 - `/clock` advances by the env's dt per step, so nodes can run with use_sim_time (published
   only while it has a subscriber: the topic is volatile, so nobody misses anything).
 Nothing waits on wall-clock time: a run is a deterministic function of its seeds. If no action
-comes within action_timeout seconds the bridge says so in the log and re-sends the state.
+comes within action_timeout seconds the bridge says so in the log and re-sends the state (at
+once when the policy node comes back after it was seen missing).
 With autostart, slots restart forever (version -1): a deployable simulator for the policy node.
+
+Restarts and resumes (docs/reliability.md): a collect with the checkpoint flag makes the bridge
+save its state (the envs' generators, counters) for that update in the run directory before it
+serves the request. The first request of a new learner epoch (a resumed learner) makes it go
+back to the state it saved for that update, so the resumed run steps exactly the episodes the
+stopped one did. A new request abandons the episodes still running (the learner no longer
+wants them). A bridge started without a state to go back to takes a new incarnation: new seqs
+(records.make_seq) and new env seed streams, so nothing it steps repeats earlier steps.
 """
 
 from __future__ import annotations
@@ -37,12 +46,20 @@ from std_srvs.srv import SetBool, Trigger
 
 from mixcvar_ros.core.assembler import info_rows
 from mixcvar_ros.core.collect import env_action
-from mixcvar_ros.nodes.common import RecordIO
+from mixcvar_ros.core.errors import CheckpointError
+from mixcvar_ros.core.runstate import (load_state, node_state_path, read_json, save_state,
+                                       state_dir, write_json)
+from mixcvar_ros.nodes.common import PeerWatch, RecordIO, declare_peer_timeout
+from mixcvar_ros.nodes.launch import EXIT_PEER_MISSING, Stop
 from mixcvar_ros.nodes.params import declare_experiment
-from msg_schemas.records import INFO_FIELDS, ActionBatch, CollectRequest, RewardBatch, StateBatch
+from msg_schemas.records import (INFO_FIELDS, MAX_INCARNATION, ActionBatch, CollectRequest,
+                                 RewardBatch, ShutdownNotice, StateBatch, make_seq)
 from sim_bridge.vector import VectorEnv
 
-SHARED = ('env', 'noise_mode', 'seed', 'num_envs', 'batch_size')
+SHARED = ('env', 'noise_mode', 'seed', 'num_envs', 'batch_size', 'run_dir')
+# The bridge's own file in the resume state: its highest incarnation and the last epoch whose
+# first request it served (a bridge restarted in that epoch must not go back again).
+BRIDGE_FILE = 'sim_bridge.json'
 
 
 class InFlight(NamedTuple):
@@ -89,7 +106,10 @@ class SimBridgeNode(Node):
         self.version = np.full(b, -1, dtype=np.int64)
         self.neutral_version = -1
         self.in_flight: dict[int, InFlight] = {}   # states awaiting actions, by seq
-        self.next_seq = 0
+        self.epoch = -1               # the learner epoch served (-1: no request yet)
+        self.incarnation = 0
+        self.counter = 0              # states published in this incarnation
+        self.abandoned = 0            # episodes given up for a newer request
         self.applied = 0              # states stepped (the clock advances by dt per lanes)
         self.to_start = 0             # episodes of the current request not yet started
         self.request_id = 0
@@ -106,14 +126,29 @@ class SimBridgeNode(Node):
         self.clock_pub = self.create_publisher(Clock, '/clock', 10)
         self.io.subscribe('action', self.on_action)
         self.io.subscribe('collect', self.on_collect)
+        self.io.subscribe('shutdown', self.on_shutdown)
+        self.stop: Stop | None = None
+        peers = {'policy': lambda: f'actions for state seqs {sorted(self.in_flight)}'}
+        if not self.autostart:
+            peers['learner'] = lambda: 'collect requests'
+        if self.require_recorder:
+            peers['rollout'] = lambda: 'a recorder of every step'
+        self.peers = PeerWatch(self, peers, declare_peer_timeout(self), self.on_peer_back,
+                               self.on_peer_timeout)
         self.create_service(Trigger, '~/reset', self.on_reset)
         self.create_service(SetBool, '~/pause', self.on_pause)
         self.create_service(Trigger, '~/step', self.on_step)
         self.create_timer(0.05, self.check_timeout)
         if self.autostart:
+            self.epoch = 0
             self.to_start = sys.maxsize
             self.start_slots()
             self.publish_states()
+
+    @property
+    def next_seq(self) -> int:
+        """Return the seq the next state gets (records.make_seq)."""
+        return make_seq(max(self.epoch, 0), self.incarnation, self.counter)
 
     def _on_set_parameters(self, parameters):
         """Apply a new action_timeout at once (its range is checked by the descriptor)."""
@@ -125,9 +160,15 @@ class SimBridgeNode(Node):
     # --- requests ---------------------------------------------------------------------------
 
     def on_collect(self, request: CollectRequest) -> None:
-        """Start the episodes of a new collect request."""
-        if request.request_id <= self.request_id:
-            return                    # transient-local redelivery of a request already served
+        """Start the episodes of a new collect request (first going back, for a resume)."""
+        if request.epoch < self.epoch or (request.epoch == self.epoch
+                                          and request.request_id <= self.request_id):
+            return                    # a redelivery, or a request of a learner gone before
+        if request.epoch > self.epoch:
+            self.begin_epoch(request)
+        self.abandon()
+        if request.checkpoint:
+            self.save_state(request.version)
         self.request_id = request.request_id
         self.to_start = request.episodes
         self.request_version = request.version
@@ -135,6 +176,94 @@ class SimBridgeNode(Node):
         self.start_slots()
         if not self.deferred:
             self.publish_states()
+
+    # --- restarts and resumes ------------------------------------------------------------
+
+    def begin_epoch(self, request: CollectRequest) -> None:
+        """Enter a learner epoch: go back to its checkpoint (a resume), or start afresh."""
+        first_of_epoch = request.request_id == 1 and request.epoch > 0
+        record = read_json(state_dir(self.config.run_dir) / BRIDGE_FILE, {}) \
+            if self.config.run_dir else {}
+        restored = False
+        if first_of_epoch and record.get('served_epoch', -1) < request.epoch:
+            restored = self.restore_state(request.version)
+        if not restored and self.epoch < 0 and record:
+            # Started again without a state to go back to: new seqs, new env streams.
+            self.incarnation = int(record.get('max_incarnation', 0)) + 1
+            if self.incarnation > MAX_INCARNATION:
+                raise CheckpointError(f'sim_bridge: more than {MAX_INCARNATION} restarts')
+            self.env.close()
+            cfg = self.config
+            self.env = VectorEnv(cfg.env_id, cfg.slots, cfg.seed, cfg.env_kwargs(),
+                                 stream=self.incarnation)
+            self.counter = 0
+            self.get_logger().info(f'started again without a state to resume from: '
+                                   f'incarnation {self.incarnation} (new seqs and env seeds)')
+        self.epoch = request.epoch
+        self.request_id = 0
+        if self.config.run_dir:
+            write_json(state_dir(self.config.run_dir) / BRIDGE_FILE, {
+                'max_incarnation': max(self.incarnation,
+                                       int(record.get('max_incarnation', 0))),
+                'served_epoch': request.epoch})
+
+    def abandon(self) -> None:
+        """Give up the episodes still running and the states in flight (a newer request)."""
+        running = int(np.count_nonzero(self.env.active))
+        if running:
+            self.abandoned += running
+            self.get_logger().info(f'a new request: {running} unfinished episodes abandoned')
+        self.env.active[:] = False
+        self.in_flight.clear()
+        self.held.clear()
+        self.to_start = 0
+
+    def snapshot(self) -> dict:
+        """Return the bridge's state between requests (every slot idle)."""
+        return {'env': self.env.snapshot(), 'incarnation': self.incarnation,
+                'counter': self.counter, 'applied': self.applied, 'steps': self.steps}
+
+    def save_state(self, update: int) -> None:
+        """Write the state the learner's checkpoint at this update goes back to."""
+        if self.config.run_dir:
+            save_state(node_state_path(self.config.run_dir, update, 'sim_bridge'),
+                       'sim_bridge', self.snapshot())
+
+    def restore_state(self, update: int) -> bool:
+        """Go back to the state saved for a checkpoint update; False if there is none."""
+        path = node_state_path(self.config.run_dir, update, 'sim_bridge')
+        if not self.config.run_dir or not path.exists():
+            self.get_logger().warning(f'no saved state for update {update} ({path}): the '
+                                      f'resumed run is not an exact continuation')
+            return False
+        state = load_state(path, 'sim_bridge')
+        if state['env']['stream'] != self.env.stream:
+            self.env.close()
+            cfg = self.config
+            self.env = VectorEnv(cfg.env_id, cfg.slots, cfg.seed, cfg.env_kwargs(),
+                                 stream=state['env']['stream'])
+        self.env.restore(state['env'])
+        self.incarnation, self.counter = state['incarnation'], state['counter']
+        self.applied, self.steps = state['applied'], state['steps']
+        self.get_logger().info(f'went back to the state of update {update}')
+        return True
+
+    def on_peer_back(self, name: str) -> None:
+        """A returning policy gets the states in flight again at once."""
+        if name == 'policy':
+            for seq, waiting in list(self.in_flight.items()):
+                self.io.publish('state', waiting.state)
+                self.in_flight[seq] = InFlight(waiting.state, time.monotonic())
+
+    def on_peer_timeout(self, name: str) -> None:
+        """Stop once a peer has stayed away longer than peer_timeout."""
+        self.stop = Stop(f'peer {name} missing for more than {self.peers.timeout:g} s',
+                         EXIT_PEER_MISSING)
+
+    def on_shutdown(self, notice: ShutdownNotice) -> None:
+        """The learner ended the experiment: stop too."""
+        if notice.epoch >= self.epoch:
+            self.stop = Stop(f'the learner ended the experiment ({notice.reason})', 0)
 
     def start_slots(self) -> None:
         """Reset idle slots while the current request has episodes left to start."""
@@ -192,7 +321,7 @@ class SimBridgeNode(Node):
                 seq=self.next_seq, active=active, episode=env.episode_index.copy(),
                 step=env.episode_steps.copy(), version=np.where(active, self.version, -1),
                 neutral_version=self.neutral_version, obs=obs)
-            self.next_seq += 1
+            self.counter += 1
             self.in_flight[state.seq] = InFlight(state, time.monotonic())
             self.io.publish('state', state)
 
@@ -282,10 +411,7 @@ class SimBridgeNode(Node):
 
     def on_reset(self, request, response):
         """Abandon every episode and the current request; publish nothing until asked."""
-        self.env.active[:] = False    # idle slots are reset when a request starts them
-        self.to_start = 0
-        self.in_flight.clear()
-        self.held.clear()
+        self.abandon()                # idle slots are reset when a request starts them
         response.success, response.message = True, 'all slots idle; waiting for collect'
         return response
 

@@ -25,7 +25,8 @@ from gymnasium import spaces
 import numpy as np
 
 from sim_bridge.envs import check_env_id
-from sim_bridge.envs.common import InvalidActionError, InvalidParameterError
+from sim_bridge.envs.common import (InvalidActionError, InvalidParameterError, rng_state,
+                                    set_rng_state)
 
 BACKENDS = ('loop', 'gym_sync', 'gym_async')
 DEFAULT_BACKEND = 'loop'
@@ -60,9 +61,14 @@ class _SlotResult(NamedTuple):
     info: dict[str, Any]
 
 
-def slot_seed(seed: int, slot: int) -> int:
-    """Return the seed of slot ``slot``'s first reset: child ``slot`` of SeedSequence(seed)."""
-    sequence = np.random.SeedSequence(seed, spawn_key=(slot,))
+def slot_seed(seed: int, slot: int, stream: int = 0) -> int:
+    """Return the seed of slot ``slot``'s first reset: child ``slot`` of SeedSequence(seed).
+
+    ``stream`` k > 0 gives independent streams (child (slot, k)): a bridge restarted without
+    a state to resume from draws new episodes, never repeats of the ones it already ran.
+    """
+    key = (slot,) if stream == 0 else (slot, stream)
+    sequence = np.random.SeedSequence(seed, spawn_key=key)
     return int(sequence.generate_state(1, dtype=np.uint64)[0])
 
 
@@ -187,8 +193,12 @@ class VectorEnv:
 
     def __init__(self, env_id: str, num_envs: int, seed: int,
                  env_kwargs: dict[str, Any] | None = None,
-                 backend: str = DEFAULT_BACKEND) -> None:
-        """Create ``num_envs`` environments of ``env_id`` (kwargs ``env_kwargs``)."""
+                 backend: str = DEFAULT_BACKEND, stream: int = 0) -> None:
+        """Create ``num_envs`` environments of ``env_id`` (kwargs ``env_kwargs``).
+
+        ``stream`` selects independent seed streams for the slots (slot_seed); 0 is the
+        default, which every earlier result used.
+        """
         check_env_id(env_id)
         if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) \
                 or num_envs < 1:
@@ -200,6 +210,7 @@ class VectorEnv:
         self.env_id = env_id
         self.num_envs = int(num_envs)
         self.seed = int(seed)
+        self.stream = int(stream)
         self.backend = backend
         self.env_kwargs = dict(env_kwargs or {})
         self._backend: _LoopBackend | _GymVectorBackend
@@ -249,7 +260,7 @@ class VectorEnv:
             return self._obs.copy()
         seeds: list[int | None] = []
         for i in chosen:
-            seeds.append(None if self._seeded[i] else slot_seed(self.seed, i))
+            seeds.append(None if self._seeded[i] else slot_seed(self.seed, i, self.stream))
             self._seeded[i] = True
         for i, (obs, info) in zip(chosen, self._backend.reset(chosen, seeds)):
             self._obs[i] = obs
@@ -296,6 +307,47 @@ class VectorEnv:
             self.episode_steps[stepped] += 1
             self.active[terminated | truncated] = False
         return VectorStep(self._obs.copy(), reward, terminated, truncated, stepped, infos)
+
+    def snapshot(self) -> dict[str, Any]:
+        """Return the state that the next episodes depend on; every slot must be idle.
+
+        Between episodes a slot is its generators and counters (a reset rebuilds the rest),
+        so ``restore`` of a snapshot makes the following episodes repeat exactly.
+        """
+        self._check_open()
+        if self.active.any():
+            raise InvalidParameterError(f'snapshot needs every slot idle; slots '
+                                        f'{np.flatnonzero(self.active).tolist()} are in an episode')
+        return {'env_id': self.env_id, 'num_envs': self.num_envs, 'seed': self.seed,
+                'stream': self.stream, 'seeded': self._seeded.copy(),
+                'episode_index': self.episode_index.copy(),
+                'episode_steps': self.episode_steps.copy(), 'obs': self._obs.copy(),
+                'slots': [rng_state(env) for env in self._slot_envs()]}
+
+    def restore(self, state: dict[str, Any]) -> None:
+        """Return to a snapshot() of a VectorEnv of the same id, size and seed."""
+        self._check_open()
+        for key in ('env_id', 'num_envs', 'seed'):
+            if state[key] != getattr(self, key):
+                raise InvalidParameterError(f'snapshot of {key} {state[key]!r} does not fit '
+                                            f'this VectorEnv ({getattr(self, key)!r})')
+        for env, slot in zip(self._slot_envs(), state['slots']):
+            set_rng_state(env, slot)
+        self.stream = int(state['stream'])
+        self._seeded[:] = state['seeded']
+        self.episode_index[:] = state['episode_index']
+        self.episode_steps[:] = state['episode_steps']
+        self._obs[:] = state['obs']
+        self.active[:] = False
+
+    def _slot_envs(self) -> list[gymnasium.Env]:
+        """Return the slots' envs in this process (snapshots need them)."""
+        if isinstance(self._backend, _LoopBackend):
+            return self._backend.envs
+        if self.backend == 'gym_sync':
+            return list(self._backend.vec.envs)
+        raise InvalidParameterError(f'snapshots need the envs in this process; the '
+                                    f'{self.backend!r} backend runs them in workers')
 
     @property
     def observations(self) -> np.ndarray:

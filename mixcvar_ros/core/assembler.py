@@ -2,7 +2,11 @@
 
 The three topics arrive independently (in order per topic, not across topics), so steps are
 buffered by sequence number until all three parts of a step are there. Each slot's trace
-becomes an Episode when its reward says terminated or truncated.
+becomes an Episode when its reward says terminated or truncated. A trace must start at the
+episode's first step and follow it step by step (the state's `step` column): an episode this
+assembler did not see from its start (a restarted rollout), or one its bridge gave up (a new
+request, a restarted or rewound bridge), is dropped and counted in `cut_episodes`, never
+completed from pieces.
 """
 
 from __future__ import annotations
@@ -66,11 +70,14 @@ class AssembledEpisode(NamedTuple):
     episode: int
     neutral_version: int
     data: Episode
+    first_seq: int              # seq of its first step (its epoch: records.seq_epoch)
 
 
 @dataclass
 class _Trace:
     episode: int
+    first_seq: int
+    first_step: int               # 0 unless seen from its middle (then dropped at its end)
     observations: list = field(default_factory=list)
     actions: list = field(default_factory=list)
     rewards: list = field(default_factory=list)
@@ -90,6 +97,7 @@ class EpisodeAssembler:
                               if 'in_noisy_region' in self.info_names else None)
         self.steps = 0
         self.discarded_steps = 0   # incomplete steps pushed out by max_pending
+        self.cut_episodes = 0      # episodes dropped: not seen whole (see the module doc)
 
     def add(self, kind: str, record: Any) -> list[AssembledEpisode]:
         """Add a 'state', 'action' or 'reward' record; return the episodes it completed."""
@@ -116,6 +124,7 @@ class EpisodeAssembler:
         observations, actions = state.obs[slots], action.actions[slots]
         rewards = reward.reward[slots].tolist()
         episodes = state.episode[slots].tolist()
+        step_numbers = state.step[slots].tolist()
         ended = (reward.terminated[slots] | reward.truncated[slots]).tolist()
         if self._noisy_column is not None:
             flag = reward.info[slots, self._noisy_column]
@@ -123,18 +132,25 @@ class EpisodeAssembler:
         else:
             noisy = [False] * len(slots)
         traces = self._traces
+        seq = int(state.seq)
         for k, i in enumerate(slots.tolist()):
             episode = episodes[k]
             trace = traces.get(i)
-            if trace is None or trace.episode != episode:
-                trace = traces[i] = _Trace(episode)
+            if trace is None or trace.episode != episode or (
+                    step_numbers[k] != trace.first_step + len(trace.rewards)):
+                if trace is not None and not trace.first_step:
+                    self.cut_episodes += 1      # given up before its end
+                trace = traces[i] = _Trace(episode, seq, step_numbers[k])
+                self.cut_episodes += trace.first_step > 0   # seen from its middle
             trace.observations.append(observations[k])
             trace.actions.append(actions[k])
             trace.rewards.append(rewards[k])
             trace.noisy_steps += noisy[k]
             if ended[k]:
-                info = info_from_row(self.info_names, reward.info[i])
                 del traces[i]
+                if trace.first_step:
+                    continue
+                info = info_from_row(self.info_names, reward.info[i])
                 done.append(AssembledEpisode(i, episode, int(action.neutral_version), Episode(
                     observations=np.asarray(trace.observations),
                     actions=np.asarray(trace.actions),
@@ -142,5 +158,5 @@ class EpisodeAssembler:
                     final_observation=np.asarray(reward.next_obs[i]),
                     terminated=bool(reward.terminated[i]),
                     policy_version=int(action.version[i]),
-                    info=summarize_info(info, trace.noisy_steps))))
+                    info=summarize_info(info, trace.noisy_steps)), trace.first_seq))
         return done

@@ -137,6 +137,23 @@ class IQL:
             for group in opt.param_groups:
                 group['lr'] = float(lr)
 
+    def state(self) -> dict:
+        """Return every network, target and optimiser state (what resuming IQL needs)."""
+        return {'actor': self.actor.state_dict(), 'q_nets': self.q_nets.state_dict(),
+                'q_target': self.q_target.state_dict(), 'value': self.value.state_dict(),
+                'q_optimizer': self.q_optimizer.state_dict(),
+                'v_optimizer': self.v_optimizer.state_dict(),
+                'actor_optimizer': self.actor_optimizer.state_dict(),
+                'gradient_steps': self.gradient_steps, 'lr': self.config.lr}
+
+    def load_state(self, state: dict) -> None:
+        """Continue from a state() of an IQL of the same architecture."""
+        for name in ('actor', 'q_nets', 'q_target', 'value', 'q_optimizer', 'v_optimizer',
+                     'actor_optimizer'):
+            getattr(self, name).load_state_dict(state[name])
+        self.gradient_steps = state['gradient_steps']
+        self.config.lr = state['lr']
+
     def gradient_step(self, batch: TransitionBatch) -> dict[str, float]:
         """Apply one V, actor and Q step on a minibatch (the IQL update order of CORL)."""
         cfg = self.config

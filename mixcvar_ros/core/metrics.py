@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 import csv
+import io
 import json
 import math
 from pathlib import Path
+
+from mixcvar_ros.core.runstate import write_atomic
 
 COLUMNS = ('update', 'episodes', 'env_steps', 'mean_return', 'cvar_return', 'risk_averse_rate',
            'grad_norm', 'mean_w', 'wall_time_s', 'q_alpha', 'n_tail', 'n_contributing',
@@ -14,17 +17,50 @@ COLUMNS = ('update', 'episodes', 'env_steps', 'mean_return', 'cvar_return', 'ris
 
 
 class MetricsWriter:
-    """Append one row per update to metrics.csv and metrics.jsonl, flushed each time."""
+    """Append one row per update to metrics.csv and metrics.jsonl, flushed each time.
 
-    def __init__(self, run_dir: str | Path):
+    A new writer creates both files. With `keep_until=u` it continues a run instead: the rows
+    of updates <= u are kept (rewritten atomically, so a crash leaves the old or the new file)
+    and later ones, written after the checkpoint it resumes from, are dropped.
+    """
+
+    def __init__(self, run_dir: str | Path, keep_until: int | None = None):
         self.run_dir = Path(run_dir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self.csv_path = self.run_dir / 'metrics.csv'
-        self._csv = self.csv_path.open('w', newline='')
-        self._jsonl = (self.run_dir / 'metrics.jsonl').open('w')
+        self.jsonl_path = self.run_dir / 'metrics.jsonl'
+        if keep_until is None:
+            self._csv = self.csv_path.open('x', newline='')
+            self._jsonl = self.jsonl_path.open('x')
+            self._writer = csv.DictWriter(self._csv, fieldnames=COLUMNS)
+            self._writer.writeheader()
+            self._csv.flush()
+            return
+        self._keep(keep_until)
+        self._csv = self.csv_path.open('a', newline='')
+        self._jsonl = self.jsonl_path.open('a')
         self._writer = csv.DictWriter(self._csv, fieldnames=COLUMNS)
-        self._writer.writeheader()
-        self._csv.flush()
+
+    def _keep(self, until: int) -> None:
+        """Rewrite both files with only the rows of updates <= until."""
+        rows: list[dict] = []
+        if self.csv_path.exists():
+            with self.csv_path.open(newline='') as fh:
+                rows = [r for r in csv.DictReader(fh) if _update_of(r) <= until]
+        lines: list[str] = []
+        if self.jsonl_path.exists():
+            for line in self.jsonl_path.read_text().splitlines():
+                try:
+                    if int(json.loads(line).get('update', 0)) <= until:
+                        lines.append(line)
+                except (ValueError, TypeError, AttributeError):
+                    continue            # a line cut by the crash
+        text = io.StringIO()
+        writer = csv.DictWriter(text, fieldnames=COLUMNS, extrasaction='ignore')
+        writer.writeheader()
+        writer.writerows(rows)
+        write_atomic(self.csv_path, text.getvalue().encode())
+        write_atomic(self.jsonl_path, ''.join(line + '\n' for line in lines).encode())
 
     def write(self, row: dict) -> None:
         """Write a row (missing columns are left empty)."""
@@ -39,6 +75,14 @@ class MetricsWriter:
         """Close both files."""
         self._csv.close()
         self._jsonl.close()
+
+
+def _update_of(row: dict) -> float:
+    """Return a CSV row's update number (inf for a row cut by a crash: never kept)."""
+    try:
+        return int(row.get('update') or '')
+    except ValueError:
+        return math.inf
 
 
 def read_metrics(path: str | Path) -> list[dict[str, float]]:

@@ -7,6 +7,7 @@ reference that the graph's throughput is measured against.
 
 from __future__ import annotations
 
+import shutil
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -26,6 +27,10 @@ from mixcvar_ros.core.metrics import MetricsWriter
 from mixcvar_ros.core.networks import TabularValue, ValueNet
 from mixcvar_ros.core.pg import EpisodicPGLearner
 from mixcvar_ros.core.plots import plot_run
+from mixcvar_ros.core.runstate import (RunDirError, check_new_run_dir, checkpoint_updates,
+                                       generator_state, load_state, node_state_path,
+                                       restore_generator, run_contents, save_state, state_dir,
+                                       update_dir)
 from mixcvar_ros.core.policies import (
     CategoricalMixturePolicy, CategoricalMLPPolicy, GaussianMixturePolicy, GaussianMLPPolicy,
     Policy, TabularMixturePolicy, TabularSoftmaxPolicy,
@@ -92,10 +97,16 @@ class TrainingRun:
     this process, the learner node receives them over topics.
     """
 
+    # The name of this run's own state file in a checkpoint folder.
+    STATE_NAME = 'learner'
+
     def __init__(self, cfg: ExperimentConfig, obs_space: gymnasium.Space,
-                 act_space: gymnasium.Space, log: Callable[[str], None] = print):
+                 act_space: gymnasium.Space, log: Callable[[str], None] = print,
+                 resume: bool = False):
         self.cfg = cfg
         self.log = log
+        self.run_dir = Path(cfg.run_dir) if cfg.run_dir else default_run_dir(cfg)
+        check_new_run_dir(self.run_dir, resume)     # before anything in it is written
         torch.manual_seed(cfg.seed)
         self.obs_space, self.act_space = obs_space, act_space
         self.policy, value = build_policy(cfg, obs_space, act_space)
@@ -103,13 +114,26 @@ class TrainingRun:
         self.neutral_version = -1     # the pi_neutral version inside the policy (-1: fixed)
         self.iql_updates = 0
         install_fixed_neutral(self.policy, cfg)
-        self.run_dir = Path(cfg.run_dir) if cfg.run_dir else default_run_dir(cfg)
-        self.metrics = MetricsWriter(self.run_dir)
         self.updates = 0
         self.episodes = 0
         self.env_steps = 0
         self.wasted = 0               # episodes that arrived from an older policy version
         self.started = time.monotonic()
+        # The resume point: the newest checkpoint whose every part is on disk.
+        self.resumed_from: int | None = None
+        self.resume_state: dict | None = None
+        self.state_saved_at: int | None = None      # update of the last run state written
+        if resume and run_contents(self.run_dir):
+            self.resumed_from = self.resume_point()
+            if self.resumed_from is None:
+                raise RunDirError(f'run_dir {self.run_dir} holds a run but no complete '
+                                  f'checkpoint to resume from; choose a new run_dir')
+            self.resume_state = load_state(
+                node_state_path(self.run_dir, self.resumed_from, self.STATE_NAME),
+                self.STATE_NAME)
+            self.load_state(self.resume_state['run'])
+            self.state_saved_at = self.resumed_from
+        self.metrics = MetricsWriter(self.run_dir, keep_until=self.resumed_from)
 
     @property
     def uses_iql(self) -> bool:
@@ -146,6 +170,82 @@ class TrainingRun:
         elif name == 'max_grad_norm':
             self.learner.config.max_grad_norm = value
         setattr(self.cfg, name, value)
+
+    # --- resume state -----------------------------------------------------------------------
+
+    def state(self) -> dict:
+        """Return everything the next updates depend on (networks, optimisers, counters)."""
+        learner = self.learner
+        return {
+            'policy': self.policy.state_dict(),
+            'optimizer': learner.optimizer.state_dict(),
+            'value_net': learner.value_net.state_dict() if learner.value_net else None,
+            'value_optimizer': (learner.value_optimizer.state_dict()
+                                if learner.value_optimizer else None),
+            'learner_updates': learner.updates,
+            'pg': {'lr': learner.config.lr, 'value_lr': learner.config.value_lr,
+                   'alpha': learner.config.alpha,
+                   'max_grad_norm': learner.config.max_grad_norm},
+            'live': {name: getattr(self.cfg, name) for name in sorted(LIVE_PARAMETERS)},
+            'counters': {'updates': self.updates, 'episodes': self.episodes,
+                         'env_steps': self.env_steps, 'wasted': self.wasted,
+                         'iql_updates': self.iql_updates,
+                         'neutral_version': self.neutral_version},
+            'wall_time_s': time.monotonic() - self.started,
+            'torch_rng': torch.get_rng_state(),
+        }
+
+    def load_state(self, state: dict) -> None:
+        """Continue from a state() of a run of the same experiment."""
+        learner = self.learner
+        self.policy.load_state_dict(state['policy'])
+        learner.optimizer.load_state_dict(state['optimizer'])
+        if learner.value_net is not None:
+            learner.value_net.load_state_dict(state['value_net'])
+            learner.value_optimizer.load_state_dict(state['value_optimizer'])
+        learner.updates = state['learner_updates']
+        for name, value in state['pg'].items():
+            setattr(learner.config, name, value)
+        for name, value in state['live'].items():
+            setattr(self.cfg, name, value)
+        for name, value in state['counters'].items():
+            setattr(self, name, value)
+        self.started = time.monotonic() - state['wall_time_s']
+        torch.set_rng_state(state['torch_rng'])
+
+    def required_states(self, update: int) -> list[str]:
+        """Return the state files a checkpoint at this update needs besides this run's own."""
+        return []
+
+    def resume_point(self, before: int | None = None) -> int | None:
+        """Return the newest checkpoint update (below `before`) whose state files all exist."""
+        for update in reversed(checkpoint_updates(self.run_dir)):
+            if before is not None and update >= before:
+                continue
+            own = node_state_path(self.run_dir, update, self.STATE_NAME)
+            if own.exists() and all(Path(p).exists() for p in self.required_states(update)):
+                return update
+        return None
+
+    def save_run_state(self, extra: dict | None = None) -> Path:
+        """Write this run's state at the current update; drop checkpoints older than the last.
+
+        The newest complete checkpoint before this one is kept: this one is complete only once
+        the other nodes have written their parts.
+        """
+        path = save_state(node_state_path(self.run_dir, self.updates, self.STATE_NAME),
+                          self.STATE_NAME, {'run': self.state(), **(extra or {})})
+        self.state_saved_at = self.updates
+        previous = self.resume_point(before=self.updates)
+        for update in checkpoint_updates(self.run_dir):
+            if previous is not None and update < previous:
+                shutil.rmtree(update_dir(self.run_dir, update), ignore_errors=True)
+        return path
+
+    @property
+    def checkpoint_due(self) -> bool:
+        """Return True at the updates whose boundary is a checkpoint (0, every C', the end)."""
+        return self.updates % self.cfg.checkpoint_every == 0 or self.done
 
     @property
     def done(self) -> bool:
@@ -220,22 +320,71 @@ class TrainingRun:
 
 
 class LocalTrainer(TrainingRun):
-    """Runs one experiment in this process: envs, episode collection and IQL on top of a run."""
+    """Runs one experiment in this process: envs, episode collection and IQL on top of a run.
 
-    def __init__(self, cfg: ExperimentConfig, log: Callable[[str], None] = print):
+    Its checkpoints hold the whole run (the envs' generators, the collector's, IQL and the
+    transition buffer, in parts written once each), so `resume=True` continues exactly.
+    """
+
+    STATE_NAME = 'local'
+
+    def __init__(self, cfg: ExperimentConfig, log: Callable[[str], None] = print,
+                 resume: bool = False):
         from sim_bridge.vector import VectorEnv
 
         self.env = VectorEnv(cfg.env_id, cfg.slots, cfg.seed, cfg.env_kwargs())
-        super().__init__(cfg, self.env.single_observation_space,
-                         self.env.single_action_space, log)
+        try:
+            super().__init__(cfg, self.env.single_observation_space,
+                             self.env.single_action_space, log, resume)
+        except BaseException:
+            self.env.close()
+            raise
         self.collector = EpisodeCollector(self.env, self.policy, cfg.seed)
         self.iql: IQL | None = None
         self.buffer: TransitionBuffer | None = None
+        # (start, stop) of the buffer's transitions in each part file written so far.
+        self.buffer_parts: list[tuple[int, int]] = []
         if self.uses_iql:
             self.iql = make_iql(cfg, self.obs_space, self.act_space)
             self.buffer = TransitionBuffer(self.iql.discrete, cfg.seed)
-            # Start the mixture from IQL's (untrained) actor so both hold the same weights.
-            self.load_neutral(to_bytes(self.iql.actor, 'pi_neutral', 0))
+            if self.resume_state is None:
+                # Start the mixture from IQL's (untrained) actor so both hold the same weights.
+                self.load_neutral(to_bytes(self.iql.actor, 'pi_neutral', 0))
+        if self.resume_state is not None:
+            self._restore_local(self.resume_state)
+            log(f'resumed from the checkpoint at update {self.updates}')
+        else:
+            self.save_run_state()       # update 0: a run can always resume from its start
+
+    def _buffer_part(self, start: int, stop: int) -> Path:
+        return state_dir(self.run_dir) / 'buffer' / f'{start:012d}-{stop:012d}.safetensors'
+
+    def _restore_local(self, state: dict) -> None:
+        self.env.restore(state['env'])
+        self.collector.generator.set_state(state['collector']['generator'])
+        self.collector.total_steps = state['collector']['total_steps']
+        if self.iql is not None:
+            self.iql.load_state(state['iql'])
+            restore_generator(self.buffer.rng, state['buffer']['rng'])
+            self.buffer_parts = [tuple(p) for p in state['buffer']['parts']]
+            for start, stop in self.buffer_parts:
+                self.buffer.extend(load_state(self._buffer_part(start, stop), 'buffer'))
+
+    def save_run_state(self, extra: dict | None = None) -> Path:
+        """Write the whole run's state; the buffer's new transitions go to a part of their own."""
+        local = {'env': self.env.snapshot(),
+                 'collector': {'generator': self.collector.generator.get_state(),
+                               'total_steps': self.collector.total_steps}}
+        if self.iql is not None:
+            stored = self.buffer_parts[-1][1] if self.buffer_parts else 0
+            if len(self.buffer) > stored:
+                save_state(self._buffer_part(stored, len(self.buffer)), 'buffer',
+                           self.buffer.rows(stored, len(self.buffer)))
+                self.buffer_parts.append((stored, len(self.buffer)))
+            local['iql'] = self.iql.state()
+            local['buffer'] = {'rng': generator_state(self.buffer.rng),
+                               'parts': list(self.buffer_parts)}
+        return super().save_run_state({**local, **(extra or {})})
 
     def apply_live(self, name: str, value: object) -> None:
         """Change a live parameter, including IQL's learning rate."""
@@ -256,9 +405,13 @@ class LocalTrainer(TrainingRun):
                 self.load_neutral(to_bytes(self.iql.actor, 'pi_neutral', self.iql_updates))
                 self.log(f'iql update {self.iql_updates}: {stats.steps} steps, '
                          f'q_loss {stats.q_loss:.3f}, v_loss {stats.v_loss:.3f}')
+        if self.checkpoint_due:
+            self.save_run_state()
         return row
 
     def finish(self) -> Path:
-        """Close the environments, then write the final checkpoints and plots."""
+        """Write the run's state (a stop between updates resumes there), close, plot."""
+        if self.state_saved_at != self.updates:
+            self.save_run_state()
         self.env.close()
         return super().finish()

@@ -5,7 +5,8 @@ update, metrics.csv, checkpoints and plots), with episodes collected in this pro
 core.collect.EpisodeCollector and IQL trained in this process (core.trainer.LocalTrainer)
 instead of by the sim_bridge / policy / rollout / iql nodes. Nothing is recorded to MCAP.
 Values are parsed as YAML, as `-p NAME:=VALUE` is by ROS. SIGINT / SIGTERM stop after the
-current update and still write the checkpoints.
+current update and still write the checkpoints. `resume:=true` continues the run in run_dir
+from its last checkpoint (a run_dir that holds a run is refused without it).
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ import sys
 
 import yaml
 
-from mixcvar_ros.core.errors import CoreInputError
+from mixcvar_ros.core.errors import CheckpointError, CoreInputError
 from mixcvar_ros.core.experiment import load_experiment
 
 
@@ -44,9 +45,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         values = parse_assignments(argv)
         experiment = str(values.pop('experiment', 'maze'))
+        resume = bool(values.pop('resume', False))
         trainer = LocalTrainer(load_experiment(experiment, values),
-                               log=lambda line: print(line, flush=True))
-    except CoreInputError as exc:
+                               log=lambda line: print(line, flush=True), resume=resume)
+    except (CoreInputError, CheckpointError) as exc:
         sys.stderr.write(f'local: {exc}\n')
         return 2
     stop = []

@@ -20,12 +20,15 @@ process, a hand-made publisher) arrive and are checked as before.
 
 from __future__ import annotations
 
+import time
+import weakref
 from collections import Counter, OrderedDict, deque
 from collections.abc import Callable, Sequence
 from typing import Any
 
+from rclpy.duration import Duration
 from rclpy.node import Node
-from rclpy.qos import QoSProfile
+from rclpy.qos import LivelinessPolicy, QoSProfile
 from rclpy.serialization import deserialize_message
 
 from mixcvar_ros.store.transitions import parse_float64_multiarray
@@ -247,6 +250,10 @@ class RecordIO:
         else:
             self._publishers[name].publish(ENCODERS[name](record))
 
+    def wait_for_acks(self, name: str, timeout: float) -> bool:
+        """Wait up to timeout seconds until every reader acknowledged the topic's messages."""
+        return self._publishers[name].wait_for_all_acked(Duration(seconds=timeout))
+
     def subscribe(self, name: str, callback: Callable[..., None], raw: bool = False) -> None:
         """Subscribe to a record topic; malformed messages are dropped, counted and logged.
 
@@ -286,3 +293,107 @@ class RecordIO:
 
         self.node.create_subscription(msg_type, name, on_message, subscriber_qos(name),
                                       raw=raw or table)
+
+
+# Liveliness: every node offers one (never published) topic `peers/<node name>` whose
+# AUTOMATIC liveliness DDS asserts for it; a peer that dies (even by SIGKILL) is noticed when
+# its lease runs out, long before DDS discovery drops its participant (20 s by default).
+LIVELINESS_LEASE_S = 1.0
+_LIVELINESS_QOS = QoSProfile(depth=1, liveliness=LivelinessPolicy.AUTOMATIC,
+                             liveliness_lease_duration=Duration(seconds=LIVELINESS_LEASE_S))
+# Seconds after start before a peer that was never seen is reported missing.
+STARTUP_GRACE_S = 3.0
+# The node names with a PeerWatch in each process (per rclpy context): hosted together, they
+# live and die together, and DDS reports no liveliness between them.
+_WATCHED: weakref.WeakKeyDictionary[Any, set[str]] = weakref.WeakKeyDictionary()
+
+
+class PeerWatch:
+    """Notices missing peers of a node through QoS liveliness and says so, once.
+
+    `peers` maps a peer's node name to what this node waits for from it (a callable, so the
+    log says what is pending now). Each change is logged once: missing (or never seen after
+    STARTUP_GRACE_S) and back. `on_back(name)` runs when a peer that was missing returns;
+    with timeout > 0, `on_timeout(name)` runs once a peer has been missing that long.
+    """
+
+    def __init__(self, node: Node, peers: dict[str, Callable[[], str]], timeout: float = 0.0,
+                 on_back: Callable[[str], None] | None = None,
+                 on_timeout: Callable[[str], None] | None = None) -> None:
+        from rclpy.event_handler import SubscriptionEventCallbacks
+        from std_msgs.msg import Empty
+
+        self.node = node
+        self.peers = dict(peers)
+        self.timeout = float(timeout)
+        self.on_back = on_back
+        self.on_timeout = on_timeout
+        self.alive: dict[str, bool] = {name: False for name in self.peers}
+        self.seen: set[str] = set()
+        self.missing_since: dict[str, float] = {name: time.monotonic() for name in self.peers}
+        self.reported: set[str] = set()
+        self.lost = Counter()            # times each peer went away (for tests and status)
+        self._local = _WATCHED.setdefault(node.context, set())
+        self._local.add(node.get_name())
+        self._token = node.create_publisher(Empty, f'peers/{node.get_name()}', _LIVELINESS_QOS)
+        for name in self.peers:
+            node.create_subscription(
+                Empty, f'peers/{name}', lambda _msg: None, _LIVELINESS_QOS,
+                event_callbacks=SubscriptionEventCallbacks(
+                    liveliness=lambda info, name=name: self._changed(name, info.alive_count)))
+        self._timer = node.create_timer(0.5, self._check)
+
+    def _changed(self, name: str, alive_count: int) -> None:
+        alive = alive_count > 0
+        if alive == self.alive[name]:
+            return
+        self.alive[name] = alive
+        log = self.node.get_logger()
+        if alive:
+            returned = name in self.seen
+            self.seen.add(name)
+            self.missing_since.pop(name, None)
+            if name in self.reported:
+                self.reported.discard(name)
+                log.info(f'peer {name} is back' if returned else f'peer {name} is up')
+                if returned and self.on_back is not None:
+                    self.on_back(name)
+        else:
+            self.lost[name] += 1
+            self.missing_since[name] = time.monotonic()
+            self.reported.add(name)
+            log.warning(f'peer {name} is gone; {self.node.get_name()} waits for '
+                        f'{self.peers[name]()} from it')
+
+    def _check(self) -> None:
+        now = time.monotonic()
+        for name in self._local & set(self.missing_since):
+            self.alive[name] = True          # in this process: alive while this node is
+            self.seen.add(name)
+            del self.missing_since[name]
+        for name, since in list(self.missing_since.items()):
+            waited = now - since
+            if name not in self.seen and name not in self.reported and waited > STARTUP_GRACE_S:
+                self.reported.add(name)
+                self.node.get_logger().warning(
+                    f'peer {name} has not appeared after {waited:.0f} s; '
+                    f'{self.node.get_name()} waits for {self.peers[name]()} from it '
+                    f'(start it in this namespace)')
+            if self.timeout > 0 and waited > self.timeout and self.on_timeout is not None:
+                self.missing_since.pop(name)
+                self.on_timeout(name)
+
+    @property
+    def missing(self) -> list[str]:
+        """Return the peers not alive now."""
+        return [name for name, alive in self.alive.items() if not alive]
+
+def declare_peer_timeout(node: Node) -> float:
+    """Declare and return a node's read-only `peer_timeout` (seconds; 0 waits forever)."""
+    from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor
+
+    return float(node.declare_parameter('peer_timeout', 0.0, ParameterDescriptor(
+        description='stop (exit code 3) when a peer node has been missing this many seconds; '
+                    '0 = wait forever', read_only=True,
+        floating_point_range=[FloatingPointRange(from_value=0.0, to_value=86400.0,
+                                                 step=0.0)])).value)

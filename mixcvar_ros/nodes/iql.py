@@ -1,12 +1,15 @@
 """The iql node: learns the risk-neutral pi_neutral off-policy from every transition stored.
 
 Online (default): when the learner's `iql_request` comes (every C policy updates) and the
-node has seen on `episodes` every episode the request counts, it brings its index of the run's
-MCAP store (run_dir/bag, written by the rollout node) up to date, samples the update's
-transitions from it (mixcvar_ros.store.transitions.TransitionIndex: the data stay on disk), runs
-one IQL update (core.iql.IQL.train) and publishes the actor on `weights/pi_neutral` with the
-requested version. At start it publishes version 0, the untrained actor, so the learner and the
-policy begin from the same weights. In the maze pi_neutral is precomputed and the node idles.
+run's MCAP store (run_dir/bag, written by the rollout node) holds the end of every episode the
+request counts, it brings its index of the store up to date, samples the update's transitions
+from it (mixcvar_ros.store.transitions.TransitionIndex: the data stay on disk), runs one IQL
+update (core.iql.IQL.train), saves its whole state for that version
+(run_dir/checkpoints/run/iql/) and publishes the actor on `weights/pi_neutral` with the
+requested version. At start it publishes its newest saved version, or version 0, the
+untrained actor, in a new run, so the learner and the policy begin from the same weights.
+A resumed learner that holds an older version (its collect says which) makes it go back to
+that version's saved state. In the maze pi_neutral is precomputed and the node idles.
 
 Offline (`-p offline:=true -p bag:=<dir>`): trains pi_neutral from any bag of ours for
 `offline_updates` IQL updates, writes it as a safetensors checkpoint (`checkpoint`, default
@@ -17,6 +20,7 @@ pre-trained pi_neutral with `-p neutral_source:=checkpoint -p neutral_checkpoint
 from __future__ import annotations
 
 import sys
+import time
 from pathlib import Path
 
 import gymnasium
@@ -27,12 +31,21 @@ from rclpy.node import Node
 
 from mixcvar_ros.core.checkpoint import save_checkpoint, to_bytes
 from mixcvar_ros.core.iql import TransitionBatch
+from mixcvar_ros.core.runstate import (generator_state, load_state, read_json,
+                                       restore_generator, save_state, state_dir)
 from mixcvar_ros.core.trainer import make_iql
-from mixcvar_ros.nodes.common import RecordIO
+from mixcvar_ros.nodes.common import PeerWatch, RecordIO, declare_peer_timeout
+from mixcvar_ros.nodes.launch import EXIT_PEER_MISSING, Stop
 from mixcvar_ros.nodes.params import declare_experiment
 from mixcvar_ros.nodes.policy import env_spaces
 from mixcvar_ros.store.transitions import TransitionIndex
-from msg_schemas.records import EpisodeRecord, IQLRequest
+from msg_schemas.records import CollectRequest, IQLRequest, ShutdownNotice
+
+# Seconds a request may wait for the store to hold its episodes; then IQL trains on what is
+# there (an episode cut by a restart can leave the count short forever).
+STORE_WAIT_S = 5.0
+# Newest saved versions kept besides those a learner checkpoint refers to.
+KEEP_VERSIONS = 3
 
 SHARED = ('env', 'noise_mode', 'seed', 'gamma', 'algorithm', 'neutral_source',
           'neutral_checkpoint', 'hidden_sizes', 'iql_every', 'iql_lr', 'iql_expectile',
@@ -68,6 +81,7 @@ class IQLNode(Node):
             raise ValueError('iql needs `bag` or `run_dir` (the store is run_dir/bag)')
         self.bag_path = Path(bag) if bag else Path(cfg.run_dir) / 'bag'
         obs_space, self.action_space = env_spaces(cfg.env_id, cfg.env_kwargs())
+        self.spaces = (obs_space, self.action_space)
         # Seeded here, not by whoever built a network before us in this process: the actor's
         # initial weights (pi_neutral version 0) must not depend on how nodes are hosted.
         torch.manual_seed(cfg.seed)
@@ -82,12 +96,67 @@ class IQLNode(Node):
             self.train_offline(Path(checkpoint) if checkpoint else
                                self.bag_path.parent / 'pi_neutral_offline.safetensors')
             return
-        self.episodes_seen = 0
         self.requests: list[IQLRequest] = []
+        self.served = (-1, 0)         # (epoch, neutral_version) of the last request served
+        self.epoch = -1               # the newest learner epoch seen in a collect
+        self.waiting_since: float | None = None
+        self.stop: Stop | None = None
+        self.versions_dir = state_dir(cfg.run_dir) / 'iql' if cfg.run_dir else None
+        saved = self.saved_versions()
+        if saved:
+            self.restore(saved[-1])
+            self.get_logger().info(f'restarted: pi_neutral version {self.version} from '
+                                   f'{self.version_path(self.version)}')
         self.io.publisher('weights/pi_neutral')
-        self.io.subscribe('episodes', self.on_episode)
         self.io.subscribe('iql_request', self.on_request)
+        self.io.subscribe('collect', self.on_collect)
+        self.io.subscribe('shutdown', self.on_shutdown)
+        self.create_timer(0.25, self.serve)
+        self.peers = PeerWatch(self, {'learner': lambda: 'IQL requests',
+                                      'rollout': lambda: 'the store\'s episodes'},
+                               declare_peer_timeout(self), on_timeout=self.on_peer_timeout)
         self.publish_actor()
+
+    # --- saved versions ---------------------------------------------------------------------
+
+    def version_path(self, version: int) -> Path:
+        """Return where the state after IQL update `version` is kept."""
+        return self.versions_dir / f'v{version:06d}.safetensors'
+
+    def saved_versions(self) -> list[int]:
+        """Return the versions with a saved state, oldest first."""
+        if self.versions_dir is None or not self.versions_dir.is_dir():
+            return []
+        return sorted(int(p.stem[1:]) for p in self.versions_dir.glob('v*.safetensors')
+                      if p.stem[1:].isdigit())
+
+    def save_version(self) -> None:
+        """Save the whole state after this update; drop versions nobody can go back to."""
+        save_state(self.version_path(self.version), 'iql',
+                   {'iql': self.iql.state(), 'rng': generator_state(self.rng),
+                    'version': self.version, 'served': list(self.served)})
+        needed = {int(read_json(manifest, {}).get('neutral_version', -1))
+                  for manifest in state_dir(self.config.run_dir).glob('u*/learner.json')}
+        for version in self.saved_versions()[:-KEEP_VERSIONS]:
+            if version not in needed:
+                self.version_path(version).unlink(missing_ok=True)
+
+    def restore(self, version: int) -> bool:
+        """Go back to the state after IQL update `version` (0: the untrained start)."""
+        if version == 0:
+            torch.manual_seed(self.config.seed)
+            self.iql = make_iql(self.config, *self.spaces)
+            self.rng = np.random.default_rng(self.config.seed)
+        else:
+            path = self.version_path(version)
+            if not path.exists():
+                return False
+            state = load_state(path, 'iql')
+            self.iql.load_state(state['iql'])
+            restore_generator(self.rng, state['rng'])
+            self.served = tuple(state['served'])
+        self.version = version
+        return True
 
     # --- sampling from the store ------------------------------------------------------------
 
@@ -133,25 +202,66 @@ class IQLNode(Node):
         self.io.publish('weights/pi_neutral', to_bytes(self.iql.actor, 'pi_neutral',
                                                        self.version))
 
-    def on_episode(self, record: EpisodeRecord) -> None:
-        """Count the episode: once the rollout has published it, its steps are in the store."""
-        self.episodes_seen += 1
-        self.serve()
+    def on_collect(self, request: CollectRequest) -> None:
+        """A new learner epoch holding another pi_neutral version: go back to that one."""
+        if request.epoch <= self.epoch:
+            return
+        self.epoch = request.epoch
+        self.requests = [r for r in self.requests if r.epoch >= request.epoch]
+        wanted = request.neutral_version
+        if wanted < 0 or wanted == self.version:
+            return
+        if self.restore(wanted):
+            self.get_logger().info(f'the learner (epoch {request.epoch}) holds pi_neutral '
+                                   f'version {wanted}: went back to it')
+            self.publish_actor()
+        else:
+            self.get_logger().warning(f'the learner holds pi_neutral version {wanted}, which '
+                                      f'has no saved state here (this node has {self.version})')
 
     def on_request(self, request: IQLRequest) -> None:
-        """Queue an IQL update; it runs once all the episodes it counts are in."""
-        if request.neutral_version <= self.version:
+        """Queue an IQL update; it runs once the store holds all the episodes it counts."""
+        if (request.epoch, request.neutral_version) <= self.served:
             return                    # transient-local redelivery of a request already served
+        if any(r[:4] == request[:4] for r in self.requests):
+            return
         self.requests.append(request)
         self.serve()
 
     def serve(self) -> None:
         """Run the queued IQL updates whose episodes have all been stored."""
-        while self.requests and self.episodes_seen >= self.requests[0].episodes:
-            request = self.requests.pop(0)
+        while self.requests:
+            request = self.requests[0]
+            self.refresh_index()
+            if self.index.episodes_ended < request.episodes:
+                now = time.monotonic()
+                self.waiting_since = self.waiting_since or now
+                if now - self.waiting_since < STORE_WAIT_S:
+                    return
+                self.get_logger().warning(
+                    f'the store holds {self.index.episodes_ended} complete episodes, the '
+                    f'request counts {request.episodes}; training on what is there')
+            self.requests.pop(0)
+            self.waiting_since = None
+            held = request.neutral_version - 1        # what the learner holds now
+            if held != self.version and not (held < self.version and self.restore(held)):
+                self.get_logger().warning(f'request for version {request.neutral_version} '
+                                          f'while holding {self.version}')
             self.train_once()
             self.version = request.neutral_version
+            self.served = (request.epoch, request.neutral_version)
+            if self.versions_dir is not None:
+                self.save_version()
             self.publish_actor()
+
+    def on_peer_timeout(self, name: str) -> None:
+        """Stop once a peer has stayed away longer than peer_timeout."""
+        self.stop = Stop(f'peer {name} missing for more than {self.peers.timeout:g} s',
+                         EXIT_PEER_MISSING)
+
+    def on_shutdown(self, notice: ShutdownNotice) -> None:
+        """The learner ended the experiment: stop too."""
+        self.stop = Stop(f'the learner ended the experiment ({notice.reason})', 0)
 
     # --- offline ----------------------------------------------------------------------------
 

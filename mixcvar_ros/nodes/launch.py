@@ -18,6 +18,7 @@ import os
 import signal
 import sys
 from collections.abc import Callable, Sequence
+from typing import NamedTuple
 
 import rclpy
 from rcl_interfaces.msg import ParameterDescriptor
@@ -27,10 +28,25 @@ from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
 from rclpy.utilities import remove_ros_args
 
-from mixcvar_ros.core.errors import CoreInputError
+from mixcvar_ros.core.errors import CheckpointError, CoreInputError
 
-SETUP_ERRORS = (CoreInputError, InvalidParameterValueException, InvalidParameterTypeException,
-                ValueError)
+SETUP_ERRORS = (CoreInputError, CheckpointError, InvalidParameterValueException,
+                InvalidParameterTypeException, ValueError, OSError)
+# Exit codes besides 0 and 2 (cannot start): a run stopped by an error it cannot get past (a
+# full disk), and one stopped because a peer node stayed away longer than peer_timeout.
+EXIT_FAILED, EXIT_PEER_MISSING = 1, 3
+
+
+class Stop(NamedTuple):
+    """Why a node asks its process to stop, and the exit code that says so."""
+
+    reason: str
+    code: int
+
+
+def stop_requested(nodes: Sequence[Node]) -> Stop | None:
+    """Return the first Stop a node has set (its `stop` attribute), None if none has."""
+    return next((n.stop for n in nodes if getattr(n, 'stop', None) is not None), None)
 EXECUTORS = ('single', 'events')
 THREADS_ENV = 'MIXCVAR_TORCH_THREADS'
 
@@ -111,7 +127,7 @@ def help_text(name: str, doc: str, node_cls: type | None = None) -> str:
 
 def spin(nodes: Sequence[Node], stop: StopFlag,
          until: Callable[[], bool] = lambda: False, executor: str | None = None) -> None:
-    """Spin the nodes on one executor until stopped or until() is true.
+    """Spin the nodes on one executor until stopped, until() is true or a node sets `stop`.
 
     The executor kind is `executor`, else the first node's `executor` parameter.
     """
@@ -120,7 +136,7 @@ def spin(nodes: Sequence[Node], stop: StopFlag,
     for node in nodes:
         runner.add_node(node)
     try:
-        while not (stop.requested or until()) and rclpy.ok():
+        while not (stop.requested or until() or stop_requested(nodes)) and rclpy.ok():
             runner.spin_once(timeout_sec=0.1)
     finally:
         for node in nodes:
@@ -140,7 +156,11 @@ def run_single(node_cls: type, args: list[str] | None, name: str, doc: str) -> i
     except ValueError as exc:
         sys.stderr.write(f'{name}: {exc}\n')
         return 2
-    rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
+    try:
+        rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
+    except Exception as exc:      # rclpy's own argument errors (a missing --params-file)
+        sys.stderr.write(f'{name}: cannot start: {exc}\n')
+        return 2
     node = None
     try:
         with StopFlag() as stop:
@@ -148,11 +168,15 @@ def run_single(node_cls: type, args: list[str] | None, name: str, doc: str) -> i
                 node = node_cls()
                 kind = declare_executor(node)
             except SETUP_ERRORS as exc:
-                sys.stderr.write(f'{name}: {exc}\n')
+                sys.stderr.write(f'{name}: cannot start: {exc}\n')
                 return 2
             # A node that ends its own work (offline iql, replay) sets `finished`.
             spin([node], stop, until=lambda: bool(getattr(node, 'finished', False)),
                  executor=kind)
+        ended = stop_requested([node])
+        if ended is not None:
+            node.get_logger().info(f'stopping: {ended.reason}')
+            return ended.code
         return 0
     finally:
         if node is not None:

@@ -9,26 +9,40 @@ store and to IQL, never into a CVaR-PG batch) -> update (pi_adj, w) -> publish
 `nodes` lists the nodes this process also hosts on its executor (default: all of them); with
 `nodes:=[]` they run as their own processes (`ros2 run mixcvar_ros sim_bridge`, ...) in the same
 namespace and find each other over DDS.
+
+A run_dir that holds a run is refused unless `resume:=true`, which continues it from its newest
+complete checkpoint (docs/reliability.md): every checkpoint_every updates the learner saves its
+state and flags the next collect, so that the bridge (and IQL, after each of its updates) save
+theirs; a resumed learner starts a new epoch whose first request sends every node back to that
+checkpoint. When the run ends the learner publishes `shutdown`, which stops the nodes running
+in their own processes.
 """
 
 from __future__ import annotations
 
 import sys
 import time
+from pathlib import Path
 
 from rcl_interfaces.msg import ParameterDescriptor, ParameterType
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
+from mixcvar_ros.core.checkpoint import read_info
 from mixcvar_ros.core.episodes import Episode
 from mixcvar_ros.core.errors import CheckpointError
 from mixcvar_ros.core.experiment import LIVE_PARAMETERS
+from mixcvar_ros.core.runstate import (node_state_path, read_json, state_dir, update_dir,
+                                       write_json)
 from mixcvar_ros.core.trainer import TrainingRun
-from mixcvar_ros.nodes.common import RecordIO, disable_local_delivery, enable_local_delivery
+from mixcvar_ros.nodes.common import (PeerWatch, RecordIO, declare_peer_timeout,
+                                      disable_local_delivery, enable_local_delivery)
+from mixcvar_ros.nodes.launch import EXIT_FAILED, EXIT_PEER_MISSING, Stop
 from mixcvar_ros.nodes.params import FIELDS, declare_experiment, field_default, \
     validate_parameters
 from mixcvar_ros.nodes.policy import env_spaces
-from msg_schemas.records import CollectRequest, EpisodeRecord, IQLRequest
+from msg_schemas.records import (MAX_EPOCH, CollectRequest, EpisodeRecord, IQLRequest,
+                                 ShutdownNotice)
 
 HOSTABLE = ('sim_bridge', 'policy', 'rollout', 'iql')
 
@@ -81,6 +95,19 @@ def usage() -> str:
 PROGRESS_EVERY_S = 1.0
 
 
+class GraphRun(TrainingRun):
+    """The learner node's run: a checkpoint is complete once the bridge (and IQL) saved theirs."""
+
+    def required_states(self, update: int) -> list[Path]:
+        """Return the bridge's state at the update and, with IQL, that of its version."""
+        manifest = update_dir(self.run_dir, update) / 'learner.json'
+        paths = [manifest, node_state_path(self.run_dir, update, 'sim_bridge')]
+        neutral = int(read_json(manifest, {}).get('neutral_version', 0))
+        if self.uses_iql and neutral > 0:
+            paths.append(state_dir(self.run_dir) / 'iql' / f'v{neutral:06d}.safetensors')
+        return paths
+
+
 class LearnerNode(Node):
     """Drives the run: collect requests, CVaR-PG updates, weights, metrics."""
 
@@ -99,23 +126,48 @@ class LearnerNode(Node):
             read_only=True, description='deliver state, action, reward and episodes '
             'in-process, without the DDS hop, between the nodes hosted here (each topic also '
             'goes out on DDS for its readers in other processes)')).value
+        resume = self.declare_parameter('resume', False, ParameterDescriptor(
+            read_only=True, description='continue the run in run_dir from its newest complete '
+            'checkpoint (a run_dir holding a run is refused without it)')).value
         topics, shared = local_topics(self.hosted) if self.intra_process else ((), ())
+        obs_space, act_space = env_spaces(self.config.env_id, self.config.env_kwargs())
+        self.run = GraphRun(self.config, obs_space, act_space, log=self.get_logger().info,
+                            resume=resume)
         if topics:      # before any RecordIO of this process exists, this node's included
             enable_local_delivery(self.context, topics, shared)
-        obs_space, act_space = env_spaces(self.config.env_id, self.config.env_kwargs())
-        self.run = TrainingRun(self.config, obs_space, act_space, log=self.get_logger().info)
         self._pending: dict[str, object] = {}
         self._progress_logged = -PROGRESS_EVERY_S     # monotonic time of the last line
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.batch = []
-        self.received = 0             # every episode seen on the topic (what iql has seen)
+        self.received = 0             # this run's episodes seen on the topic (the store's)
         self.request_id = 0
         self.awaiting_neutral: int | None = None
+        self.stale = 0                # episodes of an earlier epoch (a run resumed since)
+        self.stop: Stop | None = None
+        saved = self.run.resume_state
+        epoch_file = state_dir(self.run_dir) / 'epoch.json'
+        if saved is None:
+            self.epoch = 0
+        else:
+            self.epoch = max(int(read_json(epoch_file, {}).get('epoch', 0)),
+                             int(saved['epoch'])) + 1
+            self.received = int(saved['received'])
+            if self.epoch > MAX_EPOCH:
+                raise CheckpointError(f'{self.run_dir}: resumed more than {MAX_EPOCH} times')
+        write_json(epoch_file, {'epoch': self.epoch})
         self.io = RecordIO(self)
-        for name in ('weights/policy', 'collect', 'iql_request'):
+        for name in ('weights/policy', 'collect', 'iql_request', 'shutdown'):
             self.io.publisher(name)
         self.io.subscribe('episodes', self.on_episode)
         self.io.subscribe('weights/pi_neutral', self.on_neutral)
+        peers = {'sim_bridge': lambda: f'the episodes of version {self.run.updates}',
+                 'policy': lambda: f'actions for version {self.run.updates}',
+                 'rollout': lambda: f'the episodes of version {self.run.updates}'}
+        if self.run.uses_iql:
+            peers['iql'] = lambda: (f'pi_neutral version {self.awaiting_neutral}'
+                                    if self.awaiting_neutral is not None else 'nothing now')
+        self.peers = PeerWatch(self, peers, declare_peer_timeout(self), self.on_peer_back,
+                               self.on_peer_timeout)
         cfg = self.config
         self.get_logger().info(
             f'{cfg.experiment}: {cfg.algorithm} on {cfg.env_id}, N={cfg.batch_size}, '
@@ -135,17 +187,65 @@ class LearnerNode(Node):
     def start(self) -> None:
         """Publish the initial weights and the first collect request (or wait for pi_neutral)."""
         self.io.publish('weights/policy', self.run.policy_blob())
-        if self.run.uses_iql:
+        if self.run.resumed_from is not None:
+            self.get_logger().info(f'resumed from the checkpoint at update '
+                                   f'{self.run.resumed_from} (epoch {self.epoch})')
+            self.request()
+        elif self.run.uses_iql:
             self.awaiting_neutral = 0
         else:
             self.request()
 
-    def request(self) -> None:
-        """Ask for N episodes of the current policy version."""
+    def request(self, episodes: int | None = None) -> None:
+        """Ask for N episodes (or the rest of a batch) of the current policy version.
+
+        At a checkpoint boundary the learner first saves its state and flags the request,
+        so that the bridge saves its own before serving it.
+        """
+        checkpoint = (episodes is None and self.run.updates % self.config.checkpoint_every == 0
+                      and self.run.state_saved_at != self.run.updates)
+        if checkpoint:
+            self.save_state()
         self.request_id += 1
         self.io.publish('collect', CollectRequest(
             request_id=self.request_id, version=self.run.updates,
-            neutral_version=self.run.neutral_version, episodes=self.config.batch_size))
+            neutral_version=self.run.neutral_version,
+            episodes=episodes or self.config.batch_size, epoch=self.epoch,
+            checkpoint=int(checkpoint)))
+
+    def save_state(self) -> None:
+        """Save the learner's state for a checkpoint at the current update, then its manifest."""
+        try:
+            self.run.save_run_state({'received': self.received, 'epoch': self.epoch})
+            write_json(update_dir(self.run_dir, self.run.updates) / 'learner.json', {
+                'update': self.run.updates, 'epoch': self.epoch,
+                'neutral_version': self.run.neutral_version, 'received': self.received})
+        except OSError as exc:
+            self.fail(exc)
+
+    def fail(self, exc: OSError) -> None:
+        """Stop the run after a write error in the run directory (a full disk, say)."""
+        self.get_logger().error(f'cannot write in {self.run_dir}: {exc}; stopping the run')
+        self.stop = Stop(f'write error: {exc}', EXIT_FAILED)
+
+    def on_peer_back(self, name: str) -> None:
+        """A bridge or rollout that came back lost the batch's running episodes: ask again."""
+        if (name in ('sim_bridge', 'rollout') and not self.finished
+                and self.awaiting_neutral is None):
+            rest = self.config.batch_size - len(self.batch)
+            self.get_logger().info(f'{name} is back: asking again for the {rest} episodes of '
+                                   f'version {self.run.updates} still missing')
+            self.request(episodes=rest)
+
+    def on_peer_timeout(self, name: str) -> None:
+        """Stop once a peer has stayed away longer than peer_timeout."""
+        self.stop = Stop(f'peer {name} missing for more than {self.peers.timeout:g} s',
+                         EXIT_PEER_MISSING)
+
+    def announce_end(self, reason: str) -> None:
+        """Publish the shutdown notice and give it a moment to reach the other processes."""
+        self.io.publish('shutdown', ShutdownNotice(reason, self.run.updates, self.epoch))
+        self.io.wait_for_acks('shutdown', 2.0)
 
     def _on_set_parameters(self, parameters):
         result = validate_parameters(parameters)
@@ -156,11 +256,19 @@ class LearnerNode(Node):
         return result
 
     def on_neutral(self, blob: bytes) -> None:
-        """Install IQL's pi_neutral; collect again once the awaited version is in."""
+        """Install IQL's pi_neutral; collect again once the awaited version is in.
+
+        Only an awaited version is taken: an iql node that restarts announces the version it
+        holds, which is the learner's or older.
+        """
         if not self.run.uses_iql:
             self.io.dropped.drop('weights/pi_neutral', 'pi_neutral is not trained by IQL here')
             return
+        if self.awaiting_neutral is None:
+            return
         try:
+            if read_info(blob)[0].version < self.awaiting_neutral:
+                return
             version = self.run.load_neutral(blob)
         except CheckpointError as exc:
             self.io.dropped.drop('weights/pi_neutral', str(exc))
@@ -173,6 +281,9 @@ class LearnerNode(Node):
 
     def on_episode(self, record: EpisodeRecord) -> None:
         """Keep episodes of the current version; update once N are in."""
+        if record.epoch != self.epoch:
+            self.stale += 1             # made before this run resumed: not this run's
+            return
         self.received += 1
         current = record.version == self.run.updates and (
             not self.run.uses_iql or record.neutral_version == self.run.neutral_version)
@@ -191,7 +302,11 @@ class LearnerNode(Node):
                                    f'{self.run.updates + 1}')
         self._pending.clear()
         batch, self.batch = self.batch, []
-        row = self.run.update(batch)
+        try:
+            row = self.run.update(batch)
+        except OSError as exc:
+            self.fail(exc)
+            return
         now = time.monotonic()
         if self.finished or now - self._progress_logged >= PROGRESS_EVERY_S:
             self.get_logger().info(self.run.progress_line(row))
@@ -203,7 +318,7 @@ class LearnerNode(Node):
             self.awaiting_neutral = self.run.neutral_version + 1
             self.io.publish('iql_request', IQLRequest(
                 update=self.run.updates, episodes=self.received,
-                neutral_version=self.awaiting_neutral))
+                neutral_version=self.awaiting_neutral, epoch=self.epoch))
         else:
             self.request()
 
@@ -212,7 +327,7 @@ class LearnerNode(Node):
 LOCAL_PUBLISHER = {'state': 'sim_bridge', 'action': 'policy', 'reward': 'sim_bridge',
                    'episodes': 'rollout'}
 LOCAL_READERS = {'state': {'policy', 'rollout'}, 'action': {'sim_bridge', 'rollout'},
-                 'reward': {'rollout'}, 'episodes': {'learner', 'iql'}}
+                 'reward': {'rollout'}, 'episodes': {'learner'}}
 
 
 def local_topics(hosted: list[str]) -> tuple[tuple[str, ...], tuple[str, ...]]:
@@ -240,7 +355,8 @@ def main(args: list[str] | None = None) -> int:
     from rclpy.signals import SignalHandlerOptions
 
     from mixcvar_ros.nodes.launch import (SETUP_ERRORS, StopFlag, declare_executor,
-                                          limit_torch_threads, spin, wants_help)
+                                          limit_torch_threads, spin, stop_requested,
+                                          wants_help)
 
     argv = list(sys.argv if args is None else args)
     if wants_help(argv):
@@ -251,7 +367,11 @@ def main(args: list[str] | None = None) -> int:
     except ValueError as exc:
         sys.stderr.write(f'learner: cannot start: {exc}\n')
         return 2
-    rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
+    try:
+        rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
+    except Exception as exc:      # rclpy's own argument errors (a missing --params-file)
+        sys.stderr.write(f'learner: cannot start: {exc}\n')
+        return 2
     learner, hosted = None, []
     try:
         with StopFlag() as stop:
@@ -264,11 +384,20 @@ def main(args: list[str] | None = None) -> int:
                 return 2
             learner.start()
             spin([learner, *hosted], stop, until=lambda: learner.finished, executor=kind)
-            reason = 'stopped by signal' if stop.requested else 'budget reached'
-        run_dir = learner.run.finish()
-        learner.get_logger().info(f'{reason} after {learner.run.updates} updates')
-        sys.stdout.write(f'run directory: {run_dir.resolve()}\n')
-        return 0
+        ended = stop_requested([learner, *hosted])
+        reason = (ended.reason if ended is not None else
+                  'stopped by signal' if stop.requested else 'budget reached')
+        code = ended.code if ended is not None else 0
+        learner.announce_end(reason)
+        log = learner.get_logger()
+        try:
+            run_dir = learner.run.finish()
+        except OSError as exc:
+            log.error(f'could not write the final checkpoint and plots: {exc}')
+            run_dir, code = learner.run_dir, code or EXIT_FAILED
+        log.info(f'{reason} after {learner.run.updates} updates')
+        sys.stdout.write(f'run directory: {Path(run_dir).resolve()}\n')
+        return code
     finally:
         for node in reversed(hosted):
             node.destroy_node()

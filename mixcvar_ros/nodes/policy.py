@@ -6,6 +6,10 @@ the version that produced it. A state whose episodes need a version it does not 
 until those weights arrive (a bridge with several lanes can have more than one waiting; they
 are served in the order they came). With `-p checkpoint:=<policy.safetensors>` it runs alone
 as a deployable controller.
+
+Its random draws for a state come from a generator seeded with (seed, the state's seq without
+its epoch): actions are a function of the seed, the weights and the state, so a restarted or
+resumed policy node acts exactly as the one it replaces.
 """
 
 from __future__ import annotations
@@ -23,9 +27,18 @@ from rclpy.node import Node
 from mixcvar_ros.core.checkpoint import load_checkpoint, load_into
 from mixcvar_ros.core.errors import CheckpointError
 from mixcvar_ros.core.trainer import build_policy, install_fixed_neutral
-from mixcvar_ros.nodes.common import RecordIO
+from mixcvar_ros.nodes.common import PeerWatch, RecordIO, declare_peer_timeout
+from mixcvar_ros.nodes.launch import EXIT_PEER_MISSING, Stop
 from mixcvar_ros.nodes.params import declare_experiment
-from msg_schemas.records import ActionBatch, StateBatch
+from msg_schemas.records import ActionBatch, ShutdownNotice, StateBatch, seq_stream
+
+
+def draw_seed(seed: int, stream: int) -> int:
+    """Return the generator seed of one state: a 64-bit mix of (seed, stream) (splitmix64)."""
+    z = (seed * 0x9E3779B97F4A7C15 + stream + 1) & 0xFFFFFFFFFFFFFFFF
+    z = ((z ^ (z >> 30)) * 0xBF58476D1CE4E5B9) & 0xFFFFFFFFFFFFFFFF
+    z = ((z ^ (z >> 27)) * 0x94D049BB133111EB) & 0xFFFFFFFFFFFFFFFF
+    return (z ^ (z >> 31)) & 0x7FFFFFFFFFFFFFFF
 
 SHARED = ('env', 'noise_mode', 'seed', 'algorithm', 'hidden_sizes', 'init_log_std',
           'neutral_source', 'neutral_temperature', 'neutral_checkpoint', 'gamma')
@@ -64,16 +77,22 @@ class PolicyNode(Node):
             info = load_checkpoint(self.checkpoint, self.policy, 'policy')
             self.version = info.version
             self.get_logger().info(f'deploying {self.checkpoint} (version {info.version})')
-        self.generator = torch.Generator().manual_seed(cfg.seed + 1)
+        self.generator = torch.Generator()      # reseeded per state (see the module doc)
         self.pending: deque[StateBatch] = deque()   # states waiting for their weights
         self.actions_sent = 0
         self.versions_acted: set[int] = set()   # policy versions that produced actions
         self.io = RecordIO(self)
         self.io.publisher('action')
         self.io.subscribe('state', self.on_state)
+        self.io.subscribe('shutdown', self.on_shutdown)
+        self.stop: Stop | None = None
+        peers = {'sim_bridge': lambda: 'states'}
         if not self.deployed:
             self.io.subscribe('weights/policy', self.on_policy_weights)
             self.io.subscribe('weights/pi_neutral', self.on_neutral_weights)
+            peers['learner'] = lambda: f'weights (holds version {self.version})'
+        self.peers = PeerWatch(self, peers, declare_peer_timeout(self),
+                               on_timeout=self.on_peer_timeout)
 
     def on_policy_weights(self, blob: bytes) -> None:
         """Swap in the learner's weights (checked before anything changes)."""
@@ -155,6 +174,7 @@ class PolicyNode(Node):
         obs = obs[:, 0] if self.policy.tabular else obs.astype(np.float32)
         actions = np.zeros((len(active), self.act_width))
         if len(rows):
+            self.generator.manual_seed(draw_seed(self.config.seed, seq_stream(state.seq)))
             with torch.inference_mode():
                 sampled = self.policy.sample(self.policy.obs_tensor(obs), self.generator)
             actions[rows] = sampled.numpy().reshape(len(rows), -1)
@@ -164,6 +184,16 @@ class PolicyNode(Node):
                                               actions=actions))
         self.actions_sent += 1
         self.versions_acted.add(self.version)
+
+    def on_peer_timeout(self, name: str) -> None:
+        """Stop once a peer has stayed away longer than peer_timeout."""
+        self.stop = Stop(f'peer {name} missing for more than {self.peers.timeout:g} s',
+                         EXIT_PEER_MISSING)
+
+    def on_shutdown(self, notice: ShutdownNotice) -> None:
+        """The learner ended the experiment: stop too (a deployed policy keeps serving)."""
+        if not self.deployed:
+            self.stop = Stop(f'the learner ended the experiment ({notice.reason})', 0)
 
 
 def main(args: list[str] | None = None) -> int:

@@ -3,10 +3,14 @@
 It subscribes `state`, `action` and `reward` as serialized messages, appends each one to the
 run's rosbag2-compatible MCAP store (run_dir/bag) exactly as received, pairs them by seq into
 per-slot episodes, and publishes every completed episode on `episodes` for the learner and iql.
-An existing run_dir/bag is never overwritten: the node refuses to start (BagExistsError).
-With `record:=false` nothing is written (episodes are still assembled and published): for runs
-that need no store, and to measure what recording costs; refused when IQL trains pi_neutral,
-since IQL samples the store.
+The store is opened at the first message to record (a learner's collect request: the learner
+is the one that refuses a run_dir holding another run). An existing run_dir/bag is never
+overwritten: a rollout started again (after a crash, or in a resumed run) continues it in new
+files, repairing the file a crash left incomplete first. Episodes it did not see from their
+first step are dropped and counted, never published. With `record:=false` nothing is written
+(episodes are still assembled and published): for runs that need no store, and to measure
+what recording costs; refused when IQL trains pi_neutral, since IQL samples the store. A
+write error (a full disk) stops the node with one line, after closing what it can.
 """
 
 from __future__ import annotations
@@ -19,10 +23,12 @@ from rcl_interfaces.msg import IntegerRange, ParameterDescriptor
 from rclpy.node import Node
 
 from mixcvar_ros.core.assembler import EpisodeAssembler
-from mixcvar_ros.nodes.common import RecordIO
+from mixcvar_ros.nodes.common import PeerWatch, RecordIO, declare_peer_timeout
+from mixcvar_ros.nodes.launch import EXIT_FAILED, EXIT_PEER_MISSING, Stop
 from mixcvar_ros.nodes.params import declare_experiment
+from mixcvar_ros.store.errors import StoreError
 from mixcvar_ros.store.writer import BagWriter
-from msg_schemas.records import INFO_FIELDS, EpisodeRecord
+from msg_schemas.records import INFO_FIELDS, EpisodeRecord, ShutdownNotice, seq_epoch
 from msg_schemas.qos import offered_qos_yaml, qos_for, type_name
 
 RECORDED = ('state', 'action', 'reward', 'collect')
@@ -64,9 +70,10 @@ class RolloutNode(Node):
             raise ValueError('run_dir must be set for the rollout node (the store goes to '
                              'run_dir/bag)')
         self.bag_dir = Path(cfg.run_dir) / 'bag' if cfg.run_dir else None
-        self.writer = BagWriter(self.bag_dir, compression=compression,
-                                max_file_bytes=split_mb << 20, max_total_bytes=max_mb << 20,
-                                on_drop=self._on_drop) if self.record else None
+        self._writer_options = dict(compression=compression, max_file_bytes=split_mb << 20,
+                                    max_total_bytes=max_mb << 20, on_drop=self._on_drop)
+        self.writer: BagWriter | None = None    # opened at the first message to record
+        self.stop: Stop | None = None
         # Log times from the ROS clock; without use_sim_time that is the system clock, read
         # here without building rclpy Time objects (once per message).
         self._now_ns = (time.time_ns if not self.get_parameter('use_sim_time').value
@@ -82,17 +89,34 @@ class RolloutNode(Node):
         self.batch_left = 0           # episodes of the current collect request still to come
         self.get_logger().info(f'recording to {self.bag_dir}' if self.record
                                else 'not recording (record:=false)')
-        for name in RECORDED:
-            topic = self.resolve_topic_name(name)
-            if self.writer is not None:
-                self.writer.add_topic(topic, type_name(name),
-                                      offered_qos_yaml(qos_for(name)))
+        self.topics = {name: self.resolve_topic_name(name) for name in RECORDED}
+        for name, topic in self.topics.items():
             self.io.subscribe(name, self._recorder(name, topic), raw=True)
+        self.io.subscribe('shutdown', self.on_shutdown)
+        self.cut_logged = 0
+        self.peers = PeerWatch(self, {'sim_bridge': lambda: 'states and rewards',
+                                      'policy': lambda: 'actions',
+                                      'learner': lambda: 'collect requests'},
+                               declare_peer_timeout(self), on_timeout=self.on_peer_timeout)
+
+    def open_store(self) -> BagWriter:
+        """Open run_dir/bag for writing: a new bag, or the run's existing one continued."""
+        existing = self.bag_dir.exists() and any(self.bag_dir.iterdir())
+        writer = BagWriter(self.bag_dir, append=existing, on_repair=self._on_repair,
+                           **self._writer_options)
+        for name, topic in self.topics.items():
+            writer.add_topic(topic, type_name(name), offered_qos_yaml(qos_for(name)))
+        if existing:
+            self.get_logger().info(f'continuing the store {self.bag_dir}: {len(writer.files)} '
+                                   f'files kept, new ones from {writer.next_file_name}')
+        return writer
 
     def _recorder(self, name: str, topic: str):
-        writer = self.writer
-
         def on_message(record, data: bytes) -> None:
+            writer = self.writer
+            if self.record and writer is None and self.stop is None:
+                writer = self._in_writer(self.open_store)
+                self.writer = writer
             if writer is not None:
                 if self.first_recorded is None:
                     self.first_recorded = time.perf_counter()
@@ -114,18 +138,53 @@ class RolloutNode(Node):
                     actions=episode.actions.astype('float64').reshape(episode.length, -1),
                     rewards=episode.rewards,
                     final_observation=episode.final_observation.astype('float64'),
-                    terminated=episode.terminated, info=episode.info))
+                    terminated=episode.terminated, info=episode.info,
+                    epoch=seq_epoch(done.first_seq)))
                 self.episodes_published += 1
                 if (self.split_episodes and writer is not None
                         and self.episodes_published % self.split_episodes == 0):
                     self._in_writer(writer.split)
+            if self.assembler.cut_episodes > self.cut_logged:
+                self.cut_logged = self.assembler.cut_episodes
+                self.get_logger().warning(
+                    f'{self.cut_logged} episodes dropped so far: not seen from their first '
+                    f'step (a restart) or given up by the bridge; they never enter a batch')
         return on_message
 
-    def _in_writer(self, call, *args) -> None:
-        """Call a writer method, adding its time to writer_seconds."""
+    def _in_writer(self, call, *args):
+        """Call a writer method, adding its time to writer_seconds; a write error stops."""
         started = time.perf_counter()
-        call(*args)
-        self.writer_seconds += time.perf_counter() - started
+        try:
+            return call(*args)
+        except (OSError, StoreError) as exc:
+            self._write_failed(exc)
+        finally:
+            self.writer_seconds += time.perf_counter() - started
+
+    def _write_failed(self, exc: Exception) -> None:
+        """Stop recording for good after a write error; close what can still be closed."""
+        writer, self.writer, self.record = self.writer, None, False
+        self.get_logger().error(f'cannot write the store {self.bag_dir}: {exc}; the rollout '
+                                f'stops (the files closed before stay complete)')
+        if writer is not None:
+            try:
+                writer.close()
+            except (OSError, StoreError):
+                pass            # the open file stays as a crash leaves it: reindex repairs it
+        self.stop = Stop(f'store write error: {exc}', EXIT_FAILED)
+
+    def _on_repair(self, repaired) -> None:
+        self.get_logger().warning(f'{repaired.path}: left incomplete by a crash; repaired '
+                                  f'({repaired.info.message_count} messages kept)')
+
+    def on_peer_timeout(self, name: str) -> None:
+        """Stop once a peer has stayed away longer than peer_timeout."""
+        self.stop = Stop(f'peer {name} missing for more than {self.peers.timeout:g} s',
+                         EXIT_PEER_MISSING)
+
+    def on_shutdown(self, notice: ShutdownNotice) -> None:
+        """The learner ended the experiment: stop too (destroy_node closes the store)."""
+        self.stop = Stop(f'the learner ended the experiment ({notice.reason})', 0)
 
     def _on_drop(self, dropped) -> None:
         self.get_logger().warning(
@@ -136,6 +195,7 @@ class RolloutNode(Node):
         """Close the store (its last file and metadata.yaml), then the node."""
         if self.writer is not None:
             self._in_writer(self.writer.close)
+            self.writer = None
             if self.first_recorded is not None:
                 elapsed = time.perf_counter() - self.first_recorded
                 self.get_logger().info(

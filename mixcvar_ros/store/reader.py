@@ -78,6 +78,7 @@ class _Schema:
     id: int
     name: str
     encoding: str
+    data: bytes = b''
 
 
 @dataclass
@@ -143,7 +144,8 @@ def _parse_schema(body: bytes) -> _Schema:
         (schema_id,) = _U16.unpack_from(body, 0)
         name, pos = _string(body, 2)
         encoding, pos = _string(body, pos)
-        return _Schema(schema_id, name, encoding)
+        (size,) = _U32.unpack_from(body, pos)
+        return _Schema(schema_id, name, encoding, bytes(body[pos + 4:pos + 4 + size]))
     except (struct.error, UnicodeDecodeError) as err:
         raise _Corrupt(f'bad schema record ({err})') from None
 
@@ -536,7 +538,8 @@ class BagReader:
                 info = loaded['rosbag2_bagfile_information']
                 listed = [self.path / str(name) for name in info['relative_file_paths']]
                 self.metadata = info
-            except (OSError, yaml.YAMLError, KeyError, TypeError) as err:
+            except (OSError, ValueError, yaml.YAMLError, KeyError, TypeError) as err:
+                # ValueError: bytes that are not UTF-8 (a garbage file) are no metadata either
                 unreadable = True
                 self._note(meta_path, f'unreadable metadata.yaml ({type(err).__name__}: '
                            f'{err}); reading the .mcap files present in split order', 0)

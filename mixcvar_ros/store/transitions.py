@@ -36,6 +36,7 @@ import yaml
 
 from msg_schemas import codec
 from msg_schemas.codec import SchemaError
+from msg_schemas.records import make_seq
 
 from .errors import StoreClosedError, StoreError, StoreWarning
 from .reader import (
@@ -58,7 +59,11 @@ from .reader import (
 
 ROLES = ('state', 'action', 'reward')
 STATE, ACTION, REWARD = 0, 1, 2
+# The collect requests, read for their epochs: a resumed run's first one supersedes the steps
+# the run had made after the checkpoint it continues from (see _Supersede).
+COLLECT, COLLECT_TOPIC = 3, 'collect'
 TABLE_TYPE = 'std_msgs/msg/Float64MultiArray'
+REQUEST_TYPE = 'std_msgs/msg/Int64MultiArray'
 # Columns of the per-slot rows (msg_schemas/README.md; the codec checks every label):
 #   state:  active, episode, step, version, obs[obs_dim]
 #   action: version, actions[act_dim]
@@ -129,7 +134,7 @@ def parse_float64_multiarray(buf: bytes, start: int, end: int) -> tuple[Float64T
         raise ValueError(str(err)) from None
 
 
-def _parse_cdr(buf: bytes, start: int, end: int) -> tuple[Float64Table, int]:
+def _parse_cdr(buf: bytes, start: int, end: int, dtype: str = '<f8') -> tuple[Float64Table, int]:
     if end - start < 16:
         raise _BadMessage(f'CDR message of {end - start} bytes is too short')
     if buf[start] != 0 or buf[start + 1] != 1:
@@ -170,7 +175,7 @@ def _parse_cdr(buf: bytes, start: int, end: int) -> tuple[Float64Table, int]:
         pos += (-(pos - base)) % 8
     if pos + 8 * values > end:
         raise _BadMessage(f'data of {values} values runs past the message')
-    data = np.frombuffer(buf, dtype='<f8', count=values, offset=pos)
+    data = np.frombuffer(buf, dtype=dtype, count=values, offset=pos)
     return Float64Table(_Layout(dims, data_offset), data), pos
 
 
@@ -211,6 +216,22 @@ class _Part(NamedTuple):
     position: int
     batch: int
     stepped: np.ndarray | None   # reward only: the slots that stepped
+    ends: int = 0                # reward only: episodes that ended at this step
+    version: int = -1            # state only: the policy version its active slots need
+
+
+class _Supersede(NamedTuple):
+    """A resumed run's rule: its earlier epochs' steps of versions >= from_version are void.
+
+    A learner resumed from its checkpoint at update u publishes, in a new epoch E, a collect
+    request of version u; the bridge then numbers its steps from E * 2**40 on (msg_schemas
+    records.make_seq). Steps with a lower seq and a version >= u were made after that
+    checkpoint by the run that stopped; the resumed run makes them again. They stay in the
+    bag (nothing recorded is deleted), but an index leaves them out.
+    """
+
+    below_seq: int
+    from_version: int
 
 
 class _Skipped:
@@ -281,6 +302,11 @@ class TransitionIndex:
         self._trans_step = np.empty(0, np.int32)
         self._trans_slot = np.empty(0, np.int32)
         self._step_seq = np.empty(0, np.int64)
+        self._step_ends = np.empty(0, np.int32)
+        self._step_version = np.empty(0, np.int64)
+        self._epoch = 0
+        self._rules: list[_Supersede] = []
+        self.superseded_steps = 0     # steps a resumed run re-did (kept on disk, not indexed)
         self._step_chunk = np.empty((0, 3), np.int32)
         self._step_pos = np.empty((0, 3), np.uint32)
         self._chunk_file = np.empty(0, np.int32)
@@ -318,6 +344,11 @@ class TransitionIndex:
     def __len__(self) -> int:
         """Return the number of indexed transitions."""
         return len(self._trans_step)
+
+    @property
+    def episodes_ended(self) -> int:
+        """Return how many episode ends (terminated or truncated) the indexed steps hold."""
+        return int(self._step_ends.sum())
 
     @property
     def steps(self) -> int:
@@ -461,7 +492,7 @@ class TransitionIndex:
             loaded = yaml.safe_load(path.read_text(encoding='utf-8'))
             names = [str(n) for n in loaded['rosbag2_bagfile_information']
                      ['relative_file_paths']]
-        except (OSError, yaml.YAMLError, KeyError, TypeError) as err:
+        except (OSError, ValueError, yaml.YAMLError, KeyError, TypeError) as err:
             self._problem(str(path), 'metadata', f'unreadable metadata.yaml '
                           f'({type(err).__name__}: {err}); indexing the .mcap files present '
                           'in split order', 0)
@@ -579,7 +610,12 @@ class TransitionIndex:
         self._topics.add(channel.topic)
         schema = indexed.schemas.get(channel.schema_id)
         where = str(indexed.path)
-        if base not in ROLES:
+        if base == COLLECT_TOPIC:
+            if (schema is not None and schema.name == REQUEST_TYPE
+                    and channel.message_encoding == 'cdr'
+                    and (self._namespace is None or namespace == self._namespace)):
+                role = COLLECT
+        elif base not in ROLES:
             pass
         elif schema is None:
             self._problem(where, f'schema {channel.topic}', f'topic {channel.topic!r} has no '
@@ -628,7 +664,9 @@ class TransitionIndex:
                     role = indexed.roles.get(channel_id)
                     if role is None:
                         role = self._role(indexed, channel_id)
-                    if role >= 0:
+                    if role == COLLECT:
+                        self._add_collect(data, body + MESSAGE_HEADER.size, end, skipped)
+                    elif role >= 0:
                         self._add_message(indexed, role, data, body + MESSAGE_HEADER.size,
                                           end, chunk, skipped)
                     elif role == _NO_CHANNEL:
@@ -662,12 +700,16 @@ class TransitionIndex:
         indexed.messages += 1
         seq = record.seq
         batch = int(msg.layout.dim[0].size)
-        stepped = (np.flatnonzero(record.stepped).astype(np.int32) if role == REWARD
-                   else None)
+        stepped, ends, version = None, 0, -1
+        if role == REWARD:
+            stepped = np.flatnonzero(record.stepped).astype(np.int32)
+            ends = int(np.count_nonzero((record.terminated | record.truncated) & record.stepped))
+        elif role == STATE:
+            version = int(record.version[record.active].max(initial=-1))
         parts = self._pending.get(seq)
         if parts is None:
             parts = self._pending[seq] = [None, None, None]
-        parts[role] = _Part(chunk, position, batch, stepped)
+        parts[role] = _Part(chunk, position, batch, stepped, ends, version)
         if len(self._pending) > MAX_PENDING:
             oldest = min(self._pending)
             del self._pending[oldest]
@@ -682,11 +724,40 @@ class TransitionIndex:
             skipped.add(f'seq {seq}: state, action and reward have {state.batch}, '
                         f'{action.batch} and {reward.batch} slots')
             return
+        if any(seq < rule.below_seq and state.version >= rule.from_version
+               for rule in self._rules):
+            self.superseded_steps += 1
+            return
         new = self._new
         new.setdefault('seq', []).append(seq)
         new.setdefault('chunk', []).append((state.chunk, action.chunk, reward.chunk))
         new.setdefault('pos', []).append((state.position, action.position, reward.position))
         new.setdefault('slots', []).append(reward.stepped)
+        new.setdefault('ends', []).append(reward.ends)
+        new.setdefault('version', []).append(state.version)
+
+    def _add_collect(self, data: Any, start: int, end: int, skipped: _Skipped) -> None:
+        """Read a collect request; a new epoch's first one supersedes the steps it re-does."""
+        try:
+            msg, _ = _parse_cdr(data, start, end, '<i8')
+            request = codec.decode_collect(msg)
+        except _BadMessage as err:
+            skipped.add(f'collect: {err}')
+            return
+        except SchemaError as err:
+            skipped.add(str(err))
+            return
+        if request.epoch <= self._epoch:
+            return
+        self._epoch = request.epoch
+        rule = _Supersede(make_seq(request.epoch, 0, 0), request.version)
+        self._rules.append(rule)
+        self._commit()
+        void = (self._step_seq < rule.below_seq) & (self._step_version >= rule.from_version)
+        self.superseded_steps += int(np.count_nonzero(void))
+        self._keep_steps(~void)
+        for seq in [s for s in self._pending if s < rule.below_seq]:
+            del self._pending[seq]
 
     def _check_widths(self, role: int, record: Any, msg: Float64Table) -> None:
         """Check the vector widths and row geometry against the first message's."""
@@ -731,6 +802,8 @@ class TransitionIndex:
         self._trans_step = _grow(self._trans_step, steps, np.int32)
         self._trans_slot = _grow(self._trans_slot, np.concatenate(slots), np.int32)
         self._step_seq = _grow(self._step_seq, new['seq'], np.int64)
+        self._step_ends = _grow(self._step_ends, new['ends'], np.int32)
+        self._step_version = _grow(self._step_version, new['version'], np.int64)
         self._step_chunk = _grow(self._step_chunk, new['chunk'], np.int32, (3,))
         self._step_pos = _grow(self._step_pos, new['pos'], np.uint32, (3,))
 
@@ -738,16 +811,8 @@ class TransitionIndex:
         """Remove deleted files and every step with a part in them; return transitions lost."""
         ids = [f.id for f in gone]
         chunk_gone = np.isin(self._chunk_file, ids)
-        keep = ~chunk_gone[self._step_chunk].any(axis=1)
         before = len(self)
-        if not keep.all():
-            new_ids = (np.cumsum(keep) - 1).astype(np.int32)
-            kept = keep[self._trans_step]
-            self._trans_step = new_ids[self._trans_step[kept]]
-            self._trans_slot = self._trans_slot[kept]
-            self._step_seq = self._step_seq[keep]
-            self._step_chunk = self._step_chunk[keep]
-            self._step_pos = self._step_pos[keep]
+        self._keep_steps(~chunk_gone[self._step_chunk].any(axis=1))
         for seq in [s for s, parts in self._pending.items()
                     if any(p is not None and chunk_gone[p.chunk] for p in parts)]:
             del self._pending[seq]
@@ -757,6 +822,20 @@ class TransitionIndex:
             del self._by_id[indexed.id]
             self.dropped_files.append(str(indexed.path))
         return before - len(self)
+
+    def _keep_steps(self, keep: np.ndarray) -> None:
+        """Keep only the indexed steps where keep is True (and their transitions), in order."""
+        if keep.all():
+            return
+        new_ids = (np.cumsum(keep) - 1).astype(np.int32)
+        kept = keep[self._trans_step]
+        self._trans_step = new_ids[self._trans_step[kept]]
+        self._trans_slot = self._trans_slot[kept]
+        self._step_seq = self._step_seq[keep]
+        self._step_ends = self._step_ends[keep]
+        self._step_version = self._step_version[keep]
+        self._step_chunk = self._step_chunk[keep]
+        self._step_pos = self._step_pos[keep]
 
     # -- reading ---------------------------------------------------------------------------
 

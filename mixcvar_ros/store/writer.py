@@ -19,7 +19,7 @@ import io
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Mapping, NamedTuple, Sequence
+from typing import Any, Callable, Iterable, Mapping, NamedTuple, Sequence
 
 import yaml
 from mcap.writer import CompressionType, Writer as McapWriter, __version__ as MCAP_VERSION
@@ -218,6 +218,64 @@ class _OpenFile:
         self.counts[channel_id] = 0
 
 
+def bag_metadata(files: Sequence[BagFileInfo], topics: Iterable[TopicInfo],
+                 custom_data: Mapping[str, str] | None = None) -> dict[str, Any]:
+    """Build the version-9 BagMetadata of the given files, laid out as rosbag2 does."""
+    start = min((f.starting_time_ns for f in files if f.message_count), default=0)
+    end = max((f.starting_time_ns + f.duration_ns for f in files if f.message_count),
+              default=0)
+    listed = []
+    for topic in topics:
+        listed.append({
+            'topic_metadata': {
+                'name': topic.name, 'type': topic.type_name,
+                'serialization_format': topic.serialization_format,
+                'offered_qos_profiles': [dict(p) for p in topic.offered_qos_profiles],
+                'type_description_hash': topic.type_description_hash,
+            },
+            'message_count': sum(f.topic_counts.get(topic.name, 0) for f in files),
+        })
+    return {
+        'version': METADATA_VERSION,
+        'storage_identifier': 'mcap',
+        'duration': {'nanoseconds': end - start},
+        'starting_time': {'nanoseconds_since_epoch': start},
+        'message_count': sum(f.message_count for f in files),
+        'topics_with_message_count': listed,
+        # MCAP chunk compression is internal to the file: for rosbag2 the bag itself is
+        # uncompressed (no file or message compression).
+        'compression_format': '',
+        'compression_mode': '',
+        'relative_file_paths': [f.path for f in files],
+        'files': [{'path': f.path,
+                   'starting_time': {'nanoseconds_since_epoch': f.starting_time_ns},
+                   'duration': {'nanoseconds': f.duration_ns},
+                   'message_count': f.message_count} for f in files],
+        'custom_data': dict(custom_data) if custom_data else None,
+        'ros_distro': ROS_DISTRO,
+    }
+
+
+def finish_file(current: _OpenFile, topics: Iterable[TopicInfo], fsync: bool) -> BagFileInfo:
+    """Complete an open file (its rosbag2 metadata record, summary, footer); return its info."""
+    info = BagFileInfo(
+        path=current.path.name, starting_time_ns=current.start_ns,
+        duration_ns=current.end_ns - current.start_ns,
+        message_count=current.message_count, size_bytes=0,
+        topic_counts={current.topic_names[k]: v for k, v in current.counts.items()})
+    # rosbag2 stores the bag's metadata inside each file it closes (ros2 bag info on a bare
+    # .mcap reads it); ours describes this file alone, so its size does not grow with the
+    # number of files.
+    serialized = yaml.safe_dump(bag_metadata([info], topics), sort_keys=False)
+    current.mcap.add_metadata('rosbag2', {'serialized_metadata': serialized})
+    current.mcap.finish()
+    if fsync:
+        current.stream.fsync()
+    current.stream.close()
+    info.size_bytes = current.stream.position
+    return info
+
+
 class BagWriter:
     """Write a rosbag2-compatible bag directory of split MCAP files.
 
@@ -236,8 +294,15 @@ class BagWriter:
                  on_drop: Callable[[DroppedFile], None] | None = None,
                  on_file_closed: Callable[[BagFileInfo], None] | None = None,
                  fsync: bool = True, custom_data: Mapping[str, str] | None = None,
-                 msg_prefixes: Sequence[Path] | None = None) -> None:
-        """Create the bag directory; the first file is opened at the first write."""
+                 msg_prefixes: Sequence[Path] | None = None, append: bool = False,
+                 on_repair: Callable[[Any], None] | None = None) -> None:
+        """Create the bag directory (or continue a bag); the first file opens at the first write.
+
+        With ``append=True`` an existing bag is continued in new files: its files are kept and
+        listed (an incomplete one, left by a crash, is repaired first: see reindex, and each
+        repair is passed to ``on_repair``), their topics stay declared, and its custom_data is
+        kept under the given one.
+        """
         if compression not in COMPRESSIONS:
             raise StoreConfigError(
                 f'compression must be one of {sorted(COMPRESSIONS)}, got {compression!r}')
@@ -251,7 +316,8 @@ class BagWriter:
                 'max_total_bytes needs max_file_bytes or max_file_messages: the cap drops '
                 'whole closed files, so the bag must be split into several')
         self.path = Path(path)
-        if (self.path / METADATA_FILE).exists() or any(self.path.glob('*.mcap')):
+        existing = (self.path / METADATA_FILE).exists() or any(self.path.glob('*.mcap'))
+        if existing and not append:
             raise BagExistsError(str(self.path), 'already holds a bag (metadata.yaml or .mcap '
                                  'files); choose a new directory')
         self.path.mkdir(parents=True, exist_ok=True)
@@ -271,6 +337,29 @@ class BagWriter:
         self._next_index = 0
         self._open: _OpenFile | None = None
         self._closed = False
+        if existing:
+            self._adopt(on_repair)
+
+    def _adopt(self, on_repair: Callable[[Any], None] | None) -> None:
+        """Take over an existing bag's files (repairing crashed ones) and continue after them."""
+        from .reindex import adopt_files, split_key
+
+        try:
+            old = yaml.safe_load((self.path / METADATA_FILE).read_text(encoding='utf-8'))
+            kept = dict(old['rosbag2_bagfile_information'].get('custom_data') or {})
+        except (OSError, ValueError, yaml.YAMLError, KeyError, TypeError, AttributeError):
+            kept = {}
+        self.custom_data = {**kept, **(self.custom_data or {})} or None
+        report = adopt_files(self.path, self.compression, self.fsync)
+        for repaired in report.files:
+            self.files.append(repaired.info)
+            for topic in repaired.topics:
+                self.topics.setdefault(topic.name, topic)
+            if repaired.rewritten and on_repair is not None:
+                on_repair(repaired)
+        indices = [split_key(p)[0] for p in self.path.glob('*.mcap')]
+        self._next_index = max(indices, default=-1) + 1
+        self._write_metadata()
 
     # -- topics and messages ---------------------------------------------------------------
 
@@ -360,6 +449,11 @@ class BagWriter:
     # -- state -----------------------------------------------------------------------------
 
     @property
+    def next_file_name(self) -> str:
+        """Name of the file the next write opens (when none is open)."""
+        return f'{self.path.name}_{self._next_index}.mcap'
+
+    @property
     def current_file(self) -> Path | None:
         """Path of the file being written, if one is open."""
         return None if self._open is None else self._open.path
@@ -400,21 +494,7 @@ class BagWriter:
         current = self._open
         assert current is not None
         self._open = None
-        info = BagFileInfo(
-            path=current.path.name, starting_time_ns=current.start_ns,
-            duration_ns=current.end_ns - current.start_ns,
-            message_count=current.message_count, size_bytes=0,
-            topic_counts={current.topic_names[k]: v for k, v in current.counts.items()})
-        # rosbag2 stores the bag's metadata inside each file it closes (ros2 bag info on a
-        # bare .mcap reads it); ours describes this file alone, so its size does not grow
-        # with the number of files.
-        serialized = yaml.safe_dump(self._metadata([info]), sort_keys=False)
-        current.mcap.add_metadata('rosbag2', {'serialized_metadata': serialized})
-        current.mcap.finish()
-        if self.fsync:
-            current.stream.fsync()
-        current.stream.close()
-        info.size_bytes = current.stream.position
+        info = finish_file(current, self.topics.values(), self.fsync)
         self.files.append(info)
         self._write_metadata()
         if self.on_file_closed is not None:
@@ -439,58 +519,29 @@ class BagWriter:
                 self.on_drop(dropped)
 
     def _metadata(self, files: list[BagFileInfo]) -> dict[str, Any]:
-        """Build the version-9 BagMetadata of the given files, laid out as rosbag2 does."""
-        start = min((f.starting_time_ns for f in files if f.message_count), default=0)
-        end = max((f.starting_time_ns + f.duration_ns for f in files if f.message_count),
-                  default=0)
-        topics = []
-        for topic in self.topics.values():
-            topics.append({
-                'topic_metadata': {
-                    'name': topic.name, 'type': topic.type_name,
-                    'serialization_format': topic.serialization_format,
-                    'offered_qos_profiles': [dict(p) for p in topic.offered_qos_profiles],
-                    'type_description_hash': topic.type_description_hash,
-                },
-                'message_count': sum(f.topic_counts.get(topic.name, 0) for f in files),
-            })
-        return {
-            'version': METADATA_VERSION,
-            'storage_identifier': 'mcap',
-            'duration': {'nanoseconds': end - start},
-            'starting_time': {'nanoseconds_since_epoch': start},
-            'message_count': sum(f.message_count for f in files),
-            'topics_with_message_count': topics,
-            # MCAP chunk compression is internal to the file: for rosbag2 the bag itself is
-            # uncompressed (no file or message compression).
-            'compression_format': '',
-            'compression_mode': '',
-            'relative_file_paths': [f.path for f in files],
-            'files': [{'path': f.path,
-                       'starting_time': {'nanoseconds_since_epoch': f.starting_time_ns},
-                       'duration': {'nanoseconds': f.duration_ns},
-                       'message_count': f.message_count} for f in files],
-            'custom_data': self.custom_data,
-            'ros_distro': ROS_DISTRO,
-        }
+        return bag_metadata(files, self.topics.values(), self.custom_data)
 
     def _write_metadata(self) -> None:
-        text = yaml.safe_dump({'rosbag2_bagfile_information': self._metadata(self.files)},
-                              sort_keys=False, default_flow_style=False)
-        target = self.path / METADATA_FILE
-        temp = self.path / f'.{METADATA_FILE}.tmp'
-        try:
-            with open(temp, 'w', encoding='utf-8') as out:
-                out.write(text)
-                out.flush()
-                if self.fsync:
-                    os.fsync(out.fileno())
-            os.replace(temp, target)
-            if self.fsync:  # make the rename itself durable
-                directory = os.open(self.path, os.O_RDONLY)
-                try:
-                    os.fsync(directory)
-                finally:
-                    os.close(directory)
-        except OSError as err:
-            raise StoreError(str(target), f'cannot write metadata: {err}') from err
+        write_metadata_file(self.path / METADATA_FILE, self._metadata(self.files), self.fsync)
+
+
+def write_metadata_file(target: Path, metadata: dict[str, Any], fsync: bool = True) -> None:
+    """Write a bag's metadata.yaml atomically: temp file, fsync, rename, fsync the folder."""
+    text = yaml.safe_dump({'rosbag2_bagfile_information': metadata},
+                          sort_keys=False, default_flow_style=False)
+    temp = target.with_name(f'.{target.name}.tmp')
+    try:
+        with open(temp, 'w', encoding='utf-8') as out:
+            out.write(text)
+            out.flush()
+            if fsync:
+                os.fsync(out.fileno())
+        os.replace(temp, target)
+        if fsync:  # make the rename itself durable
+            directory = os.open(target.parent, os.O_RDONLY)
+            try:
+                os.fsync(directory)
+            finally:
+                os.close(directory)
+    except OSError as err:
+        raise StoreError(str(target), f'cannot write metadata: {err}') from err

@@ -163,6 +163,51 @@ def derive_seed(rng: np.random.Generator) -> int:
     return int(rng.integers(0, 2**63 - 1))
 
 
+
+def _generator_state(env: gymnasium.Env) -> dict[str, Any] | None:
+    """Return the bit-generator state of an env's np_random (None before its first seed)."""
+    rng = env.unwrapped._np_random
+    return None if rng is None else rng.bit_generator.state
+
+
+def _set_generator_state(env: gymnasium.Env, state: dict[str, Any] | None) -> None:
+    base = env.unwrapped
+    if state is None:
+        base._np_random = None
+        return
+    rng = np.random.Generator(getattr(np.random, state['bit_generator'])())
+    rng.bit_generator.state = state
+    base._np_random = rng
+
+
+def rng_state(env: gymnasium.Env) -> dict[str, Any]:
+    """Return what an env's next resets draw from: its generators and whether it started.
+
+    Between episodes that is all the state our envs carry (a reset rebuilds the rest), so
+    restoring it makes the following episodes repeat exactly. Inner gymnasium envs held as
+    attributes (the MuJoCo and Box2D simulators) are included.
+    """
+    base = env.unwrapped
+    inner = {name: _generator_state(value) for name, value in sorted(vars(base).items())
+             if isinstance(value, gymnasium.Env)}
+    return {'np_random': _generator_state(base), 'inner': inner,
+            'started': getattr(base, '_started', None)}
+
+
+def set_rng_state(env: gymnasium.Env, state: dict[str, Any]) -> None:
+    """Put an env back into a state from rng_state() (between episodes)."""
+    base = env.unwrapped
+    inner = {name: value for name, value in vars(base).items()
+             if isinstance(value, gymnasium.Env)}
+    if sorted(inner) != sorted(state['inner']):
+        raise InvalidParameterError(f'{type(base).__name__}: saved inner envs '
+                                    f'{sorted(state["inner"])}, this env has {sorted(inner)}')
+    _set_generator_state(base, state['np_random'])
+    for name, value in inner.items():
+        _set_generator_state(value, state['inner'][name])
+    if state['started'] is not None:
+        base._started = bool(state['started'])
+
 @dataclass
 class RegionNoise:
     """Zero-mean Gaussian reward noise paid inside a region of the state space.

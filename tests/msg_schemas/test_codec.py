@@ -10,14 +10,15 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 from safetensors.numpy import save as st_save
-from std_msgs.msg import Float64MultiArray, Int64MultiArray, MultiArrayDimension, UInt8MultiArray
+from std_msgs.msg import (Float64MultiArray, Int64MultiArray, MultiArrayDimension, String,
+                          UInt8MultiArray)
 
 from msg_schemas import codec
 from msg_schemas.codec import (DTypeError, LayoutError, MessageTypeError, NonFiniteError,
                                NotIntegralError, PayloadError, SchemaError, SizeMismatchError,
                                ValueRangeError)
 from msg_schemas.records import (ActionBatch, CollectRequest, EpisodeRecord, INFO_FIELDS,
-                                 IQLRequest, RewardBatch, StateBatch)
+                                 IQLRequest, RewardBatch, ShutdownNotice, StateBatch)
 
 BATCHES = (1, 5, 64)
 
@@ -357,8 +358,11 @@ def test_bad_rewards(rng):
 
 def test_bad_requests():
     msg = codec.encode_collect(CollectRequest(1, 2, 3, 4))
-    msg.data = array.array('q', [1, 2, 3, 0])
+    msg.data = array.array('q', [1, 2, 3, 0, 0, 0])
     with raises(ValueRangeError, 'collect: episodes:'):
+        codec.decode_collect(msg)
+    msg.data = array.array('q', [1, 2, 3, 4, 0, 2])
+    with raises(ValueRangeError, 'collect: checkpoint:'):
         codec.decode_collect(msg)
     msg.data = array.array('q', [1, 2, 3, 4, 5])
     with raises(SizeMismatchError, 'collect: data:', '5 values'):
@@ -368,13 +372,50 @@ def test_bad_requests():
     with raises(LayoutError, 'collect: dim[0].label'):
         codec.decode_collect(msg)
     msg = codec.encode_iql_request(IQLRequest(1, 2, 3))
-    msg.layout.dim[0].size = 4
+    msg.layout.dim[0].size = 3
     with raises(SizeMismatchError, 'iql_request: dim[0].size'):
         codec.decode_iql_request(msg)
     with raises(ValueRangeError, 'iql_request: neutral_version'):
         codec.encode_iql_request(IQLRequest(1, 2, -1))
     with raises(DTypeError, 'collect: episodes:', 'float'):
         codec.encode_collect(CollectRequest(1, 2, 3, 4.0))
+
+
+def test_requests_of_the_older_layout_decode_with_epoch_0():
+    """Bags recorded before epochs existed hold 4-field collects and 3-field iql requests."""
+    msg = codec.encode_collect(CollectRequest(7, 2, 1, 50, epoch=3, checkpoint=1))
+    assert msg.layout.dim[0].label == ('request_id,version,neutral_version,episodes,epoch,'
+                                       'checkpoint')
+    assert codec.decode_collect(msg) == CollectRequest(7, 2, 1, 50, 3, 1)
+    msg.layout.dim[0].label = 'request_id,version,neutral_version,episodes'
+    msg.layout.dim[0].size = msg.layout.dim[0].stride = 4
+    msg.data = array.array('q', [7, 2, 1, 50])
+    assert codec.decode_collect(msg) == CollectRequest(7, 2, 1, 50, 0, 0)
+    old = codec.encode_iql_request(IQLRequest(4, 200, 2))
+    old.layout.dim[0].label = 'update,episodes,neutral_version'
+    old.layout.dim[0].size = old.layout.dim[0].stride = 3
+    old.data = array.array('q', [4, 200, 2])
+    assert codec.decode_iql_request(old) == IQLRequest(4, 200, 2, 0)
+    msg.layout.dim[0].label = 'request_id,version'        # no layout has only two fields
+    msg.layout.dim[0].size = msg.layout.dim[0].stride = 2
+    msg.data = array.array('q', [7, 2])
+    with raises(LayoutError, 'collect: dim[0].label'):
+        codec.decode_collect(msg)
+
+
+def test_shutdown_notice_round_trip_and_bad_ones():
+    notice = ShutdownNotice('budget reached', 600, 1)
+    msg = codec.encode_shutdown(notice)
+    assert isinstance(msg, String) and json.loads(msg.data)['reason'] == 'budget reached'
+    assert codec.decode_shutdown(msg) == notice
+    with raises(PayloadError, 'shutdown: data:'):
+        codec.decode_shutdown(String(data='not json'))
+    with raises(LayoutError, 'shutdown: data:'):
+        codec.decode_shutdown(String(data='{"reason": "x"}'))
+    with raises(DTypeError, 'shutdown: reason:'):
+        codec.encode_shutdown(ShutdownNotice('', 1))
+    with raises(MessageTypeError, 'shutdown: message:'):
+        codec.decode_shutdown(UInt8MultiArray())
 
 
 # ----------------------------------------------------------------------------- safetensors

@@ -33,7 +33,8 @@ def test_topic_names():
     assert TOPICS == {
         'StateBatch': 'state', 'ActionBatch': 'action', 'RewardBatch': 'reward',
         'CollectRequest': 'collect', 'EpisodeRecord': 'episodes', 'IQLRequest': 'iql_request',
-        'PolicyWeights': 'weights/policy', 'NeutralWeights': 'weights/pi_neutral'}
+        'PolicyWeights': 'weights/policy', 'NeutralWeights': 'weights/pi_neutral',
+        'ShutdownNotice': 'shutdown'}
     assert set(TOPIC_TYPES) == set(TOPICS.values())
     assert type_name('state') == 'std_msgs/msg/Float64MultiArray'
     assert type_name('/exp/weights/pi_neutral') == 'std_msgs/msg/UInt8MultiArray'
@@ -49,6 +50,7 @@ def test_topic_names():
     ('iql_request', 1, DurabilityPolicy.TRANSIENT_LOCAL),
     ('weights/policy', 1, DurabilityPolicy.TRANSIENT_LOCAL),
     ('weights/pi_neutral', 1, DurabilityPolicy.TRANSIENT_LOCAL),
+    ('shutdown', 1, DurabilityPolicy.TRANSIENT_LOCAL),
 ])
 def test_profiles(topic, depth, durability):
     profile = qos_for(topic)

@@ -14,7 +14,7 @@ from rosbags.typesys import get_typestore, Stores
 from msg_schemas import codec
 from msg_schemas.qos import qos_for, TOPIC_TYPES, type_name
 from msg_schemas.records import (ActionBatch, CollectRequest, EpisodeRecord, INFO_FIELDS,
-                                 IQLRequest, RewardBatch, StateBatch)
+                                 IQLRequest, RewardBatch, ShutdownNotice, StateBatch)
 
 
 def samples() -> dict[str, tuple]:
@@ -31,13 +31,14 @@ def samples() -> dict[str, tuple]:
         'reward': RewardBatch(1, np.ones(batch, bool), rng.normal(size=batch),
                               np.zeros(batch, bool), np.ones(batch, bool),
                               rng.normal(size=(batch, obs_dim)), info),
-        'collect': CollectRequest(5, 2, 1, 8),
-        'iql_request': IQLRequest(10, 160, 3),
+        'collect': CollectRequest(5, 2, 1, 8, epoch=2, checkpoint=1),
+        'iql_request': IQLRequest(10, 160, 3, epoch=2),
         'episodes': EpisodeRecord(2, 7, 2, 1, rng.normal(size=(9, obs_dim)),
                                   rng.normal(size=(9, 2)), rng.normal(size=9),
-                                  rng.normal(size=obs_dim), False, {'final_x': 1.0}),
+                                  rng.normal(size=obs_dim), False, {'final_x': 1.0}, epoch=1),
         'weights/policy': save({'w': rng.normal(size=(3, 3))}, metadata={'format': 'x'}),
         'weights/pi_neutral': save({'b': np.zeros(2, np.float32)}),
+        'shutdown': ShutdownNotice('budget reached', 12, 1),
     }
 
 

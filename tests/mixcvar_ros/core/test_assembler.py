@@ -32,8 +32,8 @@ def test_steps_pair_by_seq_in_any_order_and_episodes_carry_their_info():
     assert assembler.add('action', first[1]) == []           # seq 0 complete, not ended
     done = assembler.add('state', second[0])
     assert len(done) == 1 and assembler.steps == 2
-    slot, episode, neutral, data = done[0]
-    assert (slot, episode, neutral) == (0, 0, 2)
+    slot, episode, neutral, data, first_seq = done[0]
+    assert (slot, episode, neutral, first_seq) == (0, 0, 2, 0)
     np.testing.assert_array_equal(data.observations, [[1.0], [2.0]])
     np.testing.assert_array_equal(data.actions, [[0.5], [-0.5]])
     np.testing.assert_array_equal(data.rewards, [2.0, 3.0])
@@ -41,6 +41,42 @@ def test_steps_pair_by_seq_in_any_order_and_episodes_carry_their_info():
     assert data.terminated and data.policy_version == 3
     # one of the two steps was in the noisy region; the info is the last step's
     assert data.info == {'noisy_steps': 1, 'landing_side': 'left'}
+
+
+def feed(assembler, records):
+    """Add each record of each step in order; return the episodes completed."""
+    done = []
+    for parts in records:
+        for kind, record in zip(('state', 'action', 'reward'), parts):
+            done += assembler.add(kind, record)
+    return done
+
+
+def test_an_episode_seen_from_its_middle_is_dropped_and_counted():
+    """A rollout restarted mid-episode gets its later steps only: never an episode."""
+    assembler = EpisodeAssembler(INFO_FIELDS)
+    done = feed(assembler, [step(3, 0, 1.0, 0.5, 2.0, False, 0.0),
+                            step(4, 0, 2.0, 0.5, 2.0, True, 0.0)])
+    assert done == [] and assembler.cut_episodes == 1
+    # The slot's next episode starts at step 0 and is assembled as usual.
+    first = step(5, 1, 1.0, 0.5, 2.0, True, 0.0)
+    first[0].step[0] = 0
+    assert len(feed(assembler, [first])) == 1 and assembler.cut_episodes == 1
+
+
+def test_an_episode_restarted_by_its_bridge_replaces_the_unfinished_one():
+    """A rewound bridge runs an episode of the same index again from step 0."""
+    assembler = EpisodeAssembler(INFO_FIELDS)
+    old = step(0, 7, 1.0, 0.5, 2.0, False, 0.0)
+    assert feed(assembler, [old, step(1, 7, 2.0, 0.5, 2.0, False, 0.0)]) == []
+    again = step(10, 7, 1.0, 0.5, 5.0, False, 0.0)
+    again[0].step[0] = 0
+    end = step(11, 7, 2.0, 0.5, 6.0, True, 0.0)
+    end[0].step[0] = 1
+    done = feed(assembler, [again, end])
+    assert assembler.cut_episodes == 1 and len(done) == 1
+    np.testing.assert_array_equal(done[0].data.rewards, [5.0, 6.0])   # only the new run
+    assert done[0].first_seq == 10
 
 
 def test_info_rows_round_trip():

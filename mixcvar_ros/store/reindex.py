@@ -1,0 +1,162 @@
+"""Make a crashed bag a normal bag again: what `ros2 bag reindex` does, for our MCAP stores.
+
+A writer killed mid-file leaves that file without its summary and footer, and the bag without
+the metadata.yaml entry of it (or without metadata.yaml at all): our reader keeps what is
+readable, but rosbags and mcap's seeking reader need the summary. `repair_file` rewrites such a
+file with every message of its complete chunks, in file order, and a full summary; `reindex`
+repairs every file of a bag directory and writes metadata.yaml listing them all. Complete files
+are left as they are. A rewrite goes to a temporary file that replaces the original only once
+it is complete and fsynced, so an interrupted reindex loses nothing.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+from pathlib import Path
+from typing import NamedTuple
+
+from .errors import StoreError, StoreWarning
+from .reader import _McapFile
+from .writer import (COMPRESSIONS, METADATA_FILE, BagFileInfo, TopicInfo, _OpenFile,
+                     _parse_qos_yaml, bag_metadata, finish_file, write_metadata_file)
+
+_SPLIT_INDEX = re.compile(r'_(\d+)\.mcap$')
+
+
+class RepairedFile(NamedTuple):
+    """One file of a bag after reindexing: its listing, topics, and what was done."""
+
+    path: Path
+    info: BagFileInfo
+    topics: list[TopicInfo]
+    rewritten: bool                 # False: it was complete already
+    problems: list[StoreWarning]    # what the reader found in it before
+
+
+class ReindexReport(NamedTuple):
+    """What reindex did to a bag directory."""
+
+    bag: Path
+    files: list[RepairedFile]
+    skipped: list[StoreWarning]     # files with nothing readable (left as they are, unlisted)
+
+    @property
+    def messages(self) -> int:
+        """Return the messages the listed files hold."""
+        return sum(f.info.message_count for f in self.files)
+
+
+def split_key(path: Path) -> tuple[int, str]:
+    """Return the sort key of a split file name (<bag>_<index>.mcap)."""
+    match = _SPLIT_INDEX.search(path.name)
+    return (int(match.group(1)) if match else -1, path.name)
+
+
+def _topics(source: _McapFile) -> dict[int, TopicInfo]:
+    """Return the usable channels of a file as TopicInfo, keyed by channel id."""
+    topics = {}
+    for channel_id, (topic, type_name) in source.usable.items():
+        channel = source.channels[channel_id]
+        schema = source.schemas[channel.schema_id]
+        qos = channel.metadata.get('offered_qos_profiles', '')
+        topics[channel_id] = TopicInfo(
+            name=topic, type_name=type_name, offered_qos_yaml=qos,
+            offered_qos_profiles=tuple(_parse_qos_yaml(topic, qos)),
+            type_description_hash=channel.metadata.get('topic_type_hash', ''),
+            definition=schema.data.decode('utf-8', errors='replace'))
+    return topics
+
+
+def _complete_info(path: Path, source: _McapFile, topics: dict[int, TopicInfo]) -> BagFileInfo:
+    """Return the listing of a complete file from what the reader counted in it."""
+    units = [u for u in source.units if not u.bad and u.messages]
+    counts: dict[str, int] = {}
+    for unit in source.units:
+        if unit.bad:
+            continue
+        for channel_id, n in unit.counts.items():
+            if channel_id in topics:
+                name = topics[channel_id].name
+                counts[name] = counts.get(name, 0) + n
+    start = min((u.start_ns for u in units), default=0)
+    end = max((u.end_ns for u in units), default=0)
+    return BagFileInfo(path.name, start, end - start, sum(counts.values()),
+                       path.stat().st_size, counts)
+
+
+def repair_file(path: str | os.PathLike, compression: str = 'zstd',
+                chunk_size: int = 1024 * 1024, fsync: bool = True) -> RepairedFile:
+    """Give an incomplete .mcap its summary by rewriting its readable messages (else no-op).
+
+    Raises StoreError if nothing in the file is readable.
+    """
+    path = Path(path)
+    source = _McapFile(path)
+    try:
+        problems = list(source.report.problems)
+        if not source.report.opened:
+            raise StoreError(str(path), '; '.join(p.problem for p in problems) or 'unreadable')
+        topics = _topics(source)
+        if source.report.complete:
+            return RepairedFile(path, _complete_info(path, source, topics),
+                                list(topics.values()), False, problems)
+        tmp = path.with_name(f'.{path.name}.reindex')
+        tmp.unlink(missing_ok=True)
+        out = _OpenFile(tmp, COMPRESSIONS[compression], chunk_size)
+        by_name = {t.name: t for t in topics.values()}
+        for topic in by_name.values():
+            out.add_topic(topic)
+        for message in source.messages():
+            channel_id = out.channel_ids[message.topic]
+            out.add_message(channel_id, message.log_time_ns, message.data, message.log_time_ns,
+                            out.message_count & 0xFFFFFFFF)
+            out.counts[channel_id] += 1
+            if out.message_count == 0:
+                out.start_ns = out.end_ns = message.log_time_ns
+            out.start_ns = min(out.start_ns, message.log_time_ns)
+            out.end_ns = max(out.end_ns, message.log_time_ns)
+            out.message_count += 1
+        info = finish_file(out, by_name.values(), fsync)
+        info.path = path.name
+    finally:
+        source.close()
+    os.replace(tmp, path)
+    if fsync:
+        folder = os.open(path.parent, os.O_RDONLY)
+        try:
+            os.fsync(folder)
+        finally:
+            os.close(folder)
+    return RepairedFile(path, info, list(by_name.values()), True, problems)
+
+
+def adopt_files(bag: Path, compression: str = 'zstd', fsync: bool = True
+                ) -> ReindexReport:
+    """Repair every .mcap of a bag directory, in split order; return what each holds."""
+    files, skipped = [], []
+    for path in sorted(bag.glob('*.mcap'), key=split_key):
+        try:
+            files.append(repair_file(path, compression, fsync=fsync))
+        except StoreError as err:
+            skipped.append(StoreWarning(str(path), err.problem, 0))
+    return ReindexReport(bag, files, skipped)
+
+
+def reindex(bag: str | os.PathLike, compression: str = 'zstd',
+            fsync: bool = True) -> ReindexReport:
+    """Repair every file of a bag directory and (re)write its metadata.yaml listing them."""
+    bag = Path(bag)
+    if not bag.is_dir():
+        raise StoreError(str(bag), 'not a bag directory')
+    report = adopt_files(bag, compression, fsync)
+    if not report.files:
+        raise StoreError(str(bag), 'no readable .mcap file to index'
+                         + ''.join(f'; {Path(w.file).name}: {w.problem}' for w in report.skipped))
+    topics: dict[str, TopicInfo] = {}
+    for repaired in report.files:
+        for topic in repaired.topics:
+            topics.setdefault(topic.name, topic)
+    write_metadata_file(bag / METADATA_FILE,
+                        bag_metadata([f.info for f in report.files], topics.values()), fsync)
+    return report
