@@ -249,7 +249,7 @@ class SimBridgeNode(Node):
         return True
 
     def on_peer_back(self, name: str) -> None:
-        """A returning policy gets the states in flight again at once."""
+        """Send the states in flight again at once to a policy node that came back."""
         if name == 'policy':
             for seq, waiting in list(self.in_flight.items()):
                 self.io.publish('state', waiting.state)
@@ -261,7 +261,7 @@ class SimBridgeNode(Node):
                          EXIT_PEER_MISSING)
 
     def on_shutdown(self, notice: ShutdownNotice) -> None:
-        """The learner ended the experiment: stop too."""
+        """Stop: the learner ended the experiment."""
         if notice.epoch >= self.epoch:
             self.stop = Stop(f'the learner ended the experiment ({notice.reason})', 0)
 
@@ -331,7 +331,7 @@ class SimBridgeNode(Node):
         """Step the envs with the actions for a state in flight."""
         waiting = self.in_flight.get(action.seq)
         if waiting is None or any(held.seq == action.seq for held in self.held):
-            self.io.dropped.drop('action', f'stale or unexpected seq {action.seq} '
+            self.io.dropped.drop('action', f'stale or unexpected seq: {action.seq} '
                                            f'(waiting for {sorted(self.in_flight) or "none"})')
             return
         b = self.env.num_envs

@@ -316,8 +316,9 @@ class VectorEnv:
         """
         self._check_open()
         if self.active.any():
-            raise InvalidParameterError(f'snapshot needs every slot idle; slots '
-                                        f'{np.flatnonzero(self.active).tolist()} are in an episode')
+            busy = np.flatnonzero(self.active).tolist()
+            raise InvalidParameterError(f'snapshot needs every slot idle; slots {busy} are in '
+                                        f'an episode')
         return {'env_id': self.env_id, 'num_envs': self.num_envs, 'seed': self.seed,
                 'stream': self.stream, 'seeded': self._seeded.copy(),
                 'episode_index': self.episode_index.copy(),

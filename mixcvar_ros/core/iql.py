@@ -138,7 +138,7 @@ class IQL:
                 group['lr'] = float(lr)
 
     def state(self) -> dict:
-        """Return every network, target and optimiser state (what resuming IQL needs)."""
+        """Return every network, target and optimiser state, for resuming."""
         return {'actor': self.actor.state_dict(), 'q_nets': self.q_nets.state_dict(),
                 'q_target': self.q_target.state_dict(), 'value': self.value.state_dict(),
                 'q_optimizer': self.q_optimizer.state_dict(),

@@ -186,9 +186,10 @@ def generator_state(rng: np.random.Generator) -> dict:
 
 def restore_generator(rng: np.random.Generator, state: dict) -> None:
     """Put a numpy Generator back into a state from generator_state()."""
-    if state.get('bit_generator') != type(rng.bit_generator).__name__:
+    kind = type(rng.bit_generator).__name__
+    if state.get('bit_generator') != kind:
         raise CheckpointError(f'generator state is of {state.get("bit_generator")}, '
-                              f'the generator is {type(rng.bit_generator).__name__}')
+                              f'the generator is {kind}')
     rng.bit_generator.state = state
 
 

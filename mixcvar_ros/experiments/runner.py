@@ -7,9 +7,11 @@ each other's topics; runs of one slot follow each other). The engine `local` run
 TrainingRun without ROS (`python -m mixcvar_ros.experiments.local`, collection and IQL in one
 process, no MCAP), for budgets the graph's throughput does not fit. A run directory holds
 `run.json` (command, overrides, domain id, status, wall time) next to what the learner writes;
-a run whose `run.json` says `done` is skipped on the next invocation, anything else is started
-again from scratch (a learner cannot resume mid-run: its optimiser state is not checkpointed);
-the unfinished attempt's directory is kept beside it as `<name>.attempt<k>`.
+a run whose `run.json` says `done` is skipped on the next invocation; an unfinished one with
+the same overrides and engine resumes from its newest checkpoint (`resume:=true`: the learner
+continues exactly where that checkpoint was); anything else (other overrides, no checkpoint,
+a resume the learner refuses) starts again from scratch, the unfinished attempt's directory
+kept beside it as `<name>.attempt<k>`.
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ from pathlib import Path
 
 from mixcvar_ros.core.errors import CoreInputError
 from mixcvar_ros.core.experiment import DOMAINS, ExperimentConfig, load_experiment
+from mixcvar_ros.core.runstate import checkpoint_updates, node_state_path
 
 METHODS = ('mix', 'cvar_pg', 'reinforce')
 ENGINES = ('graph', 'local')
@@ -57,15 +60,22 @@ class RunSpec:
         return [('experiment', self.domain), ('algorithm', self.method),
                 ('seed', str(self.seed)), ('run_dir', str(self.run_dir)), *self.overrides]
 
-    def command(self, python: str = sys.executable) -> list[str]:
+    def command(self, python: str = sys.executable, resume: bool = False) -> list[str]:
         """Return the run's command line (the learner, or the ROS-free local engine)."""
+        parameters = self.parameters() + ([('resume', 'true')] if resume else [])
         if self.engine == 'local':
             return [python, '-m', 'mixcvar_ros.experiments.local',
-                    *(f'{name}:={value}' for name, value in self.parameters())]
+                    *(f'{name}:={value}' for name, value in parameters)]
         args = [python, '-m', 'mixcvar_ros', 'learner', '--ros-args']
-        for name, value in self.parameters():
+        for name, value in parameters:
             args += ['-p', f'{name}:={value}']
         return args
+
+    def resumable(self) -> bool:
+        """Return True if the run directory holds a checkpoint of this engine's learner."""
+        name = 'local' if self.engine == 'local' else 'learner'
+        return any(node_state_path(self.run_dir, u, name).exists()
+                   for u in checkpoint_updates(self.run_dir))
 
     def max_updates(self) -> int:
         """Return the run's budget of updates (domain YAML, then overrides)."""
@@ -87,8 +97,9 @@ class RunRecord:
     status: str = 'running'          # running | done | failed
     returncode: int | None = None
     started: str = ''
-    wall_time_s: float = 0.0
+    wall_time_s: float = 0.0         # over every attempt that this directory holds
     updates: int = 0
+    resumed: int = 0                 # times the run was resumed from a checkpoint
 
 
 def parse_overrides(items: Sequence[str]) -> tuple[tuple[str, str], ...]:
@@ -210,6 +221,8 @@ class _Running:
     started: float
     log: object
     budget: int                                  # the run's max_updates, read once
+    resuming: bool = False
+    earlier_s: float = 0.0                       # wall time of the attempts it continues
 
 
 class Runner:
@@ -232,25 +245,33 @@ class Runner:
         self.cwd = cwd
         self.stop_requested = False
 
-    def _start(self, spec: RunSpec, slot: int) -> _Running:
-        kept = keep_previous_attempt(spec.run_dir)    # an unfinished run starts from scratch
-        if kept is not None:
-            self.print(f'{spec.name}: previous attempt kept in {kept}')
-        spec.run_dir.mkdir(parents=True)
-        command = spec.command(self.python)
+    def _start(self, spec: RunSpec, slot: int, fresh: bool = False) -> _Running:
+        previous = read_record(spec.run_dir)
+        resume = (not fresh and previous is not None and previous.engine == spec.engine
+                  and previous.overrides == dict(spec.overrides) and spec.resumable())
+        if resume:
+            self.print(f'{spec.name}: resuming from its newest checkpoint')
+        else:
+            kept = keep_previous_attempt(spec.run_dir)    # start from scratch, keep the rest
+            if kept is not None:
+                self.print(f'{spec.name}: previous attempt kept in {kept}')
+            spec.run_dir.mkdir(parents=True)
+        command = spec.command(self.python, resume=resume)
         record = RunRecord(spec.name, command, dict(spec.overrides), self.domain_base + slot,
-                           engine=spec.engine, started=time.strftime('%Y-%m-%dT%H:%M:%S'))
+                           engine=spec.engine, started=time.strftime('%Y-%m-%dT%H:%M:%S'),
+                           resumed=previous.resumed + 1 if resume else 0)
         write_record(spec.run_dir, record)
-        log = (spec.run_dir / 'learner.log').open('w')
+        log = (spec.run_dir / 'learner.log').open('a' if resume else 'w')
         process = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT,
                                    env=ros_environment(record.ros_domain_id), cwd=self.cwd,
                                    start_new_session=True, preexec_fn=_end_with_parent)
-        return _Running(spec, slot, process, record, time.monotonic(), log, spec.max_updates())
+        return _Running(spec, slot, process, record, time.monotonic(), log, spec.max_updates(),
+                        resume, previous.wall_time_s if resume else 0.0)
 
     def _finish(self, run: _Running, returncode: int) -> None:
         run.log.close()
         run.record.returncode = returncode
-        run.record.wall_time_s = round(time.monotonic() - run.started, 1)
+        run.record.wall_time_s = round(run.earlier_s + time.monotonic() - run.started, 1)
         run.record.updates = last_update(run.spec.run_dir)
         complete = run.record.updates >= run.budget
         run.record.status = 'done' if returncode == 0 and complete else 'failed'
@@ -285,6 +306,11 @@ class Runner:
                         continue
                     self._finish(run, code)
                     running.remove(run)
+                    if run.resuming and code == 2:     # the learner refused to resume it
+                        self.print(f'{run.spec.name}: cannot resume (see its learner.log); '
+                                   f'starting it again from scratch')
+                        running.append(self._start(run.spec, run.slot, fresh=True))
+                        continue
                     free.append(run.slot)
                     counts['done' if run.record.status == 'done' else 'failed'] += 1
                     self.print(f'{run.record.status} {run.spec.name}: {run.record.updates} '

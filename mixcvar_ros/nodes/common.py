@@ -388,6 +388,7 @@ class PeerWatch:
         """Return the peers not alive now."""
         return [name for name, alive in self.alive.items() if not alive]
 
+
 def declare_peer_timeout(node: Node) -> float:
     """Declare and return a node's read-only `peer_timeout` (seconds; 0 waits forever)."""
     from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor

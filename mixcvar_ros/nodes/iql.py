@@ -203,13 +203,18 @@ class IQLNode(Node):
                                                        self.version))
 
     def on_collect(self, request: CollectRequest) -> None:
-        """A new learner epoch holding another pi_neutral version: go back to that one."""
+        """Go back to the pi_neutral version a resumed learner holds, if it is another.
+
+        Only the first request of a learner epoch after the first (a resumed learner) does
+        this, and only if no request of that epoch was served here already.
+        """
         if request.epoch <= self.epoch:
             return
         self.epoch = request.epoch
         self.requests = [r for r in self.requests if r.epoch >= request.epoch]
         wanted = request.neutral_version
-        if wanted < 0 or wanted == self.version:
+        if (request.request_id != 1 or request.epoch == 0 or self.served[0] >= request.epoch
+                or wanted < 0 or wanted == self.version):
             return
         if self.restore(wanted):
             self.get_logger().info(f'the learner (epoch {request.epoch}) holds pi_neutral '
@@ -260,7 +265,7 @@ class IQLNode(Node):
                          EXIT_PEER_MISSING)
 
     def on_shutdown(self, notice: ShutdownNotice) -> None:
-        """The learner ended the experiment: stop too."""
+        """Stop: the learner ended the experiment."""
         self.stop = Stop(f'the learner ended the experiment ({notice.reason})', 0)
 
     # --- offline ----------------------------------------------------------------------------

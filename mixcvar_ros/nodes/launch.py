@@ -47,6 +47,8 @@ class Stop(NamedTuple):
 def stop_requested(nodes: Sequence[Node]) -> Stop | None:
     """Return the first Stop a node has set (its `stop` attribute), None if none has."""
     return next((n.stop for n in nodes if getattr(n, 'stop', None) is not None), None)
+
+
 EXECUTORS = ('single', 'events')
 THREADS_ENV = 'MIXCVAR_TORCH_THREADS'
 

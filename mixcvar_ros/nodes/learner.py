@@ -229,9 +229,11 @@ class LearnerNode(Node):
         self.stop = Stop(f'write error: {exc}', EXIT_FAILED)
 
     def on_peer_back(self, name: str) -> None:
-        """A bridge or rollout that came back lost the batch's running episodes: ask again."""
-        if (name in ('sim_bridge', 'rollout') and not self.finished
-                and self.awaiting_neutral is None):
+        """Ask again for the rest of the batch: a restarted rollout missed its running episodes.
+
+        (A restarted bridge serves the latest request again by itself.)
+        """
+        if name == 'rollout' and not self.finished and self.awaiting_neutral is None:
             rest = self.config.batch_size - len(self.batch)
             self.get_logger().info(f'{name} is back: asking again for the {rest} episodes of '
                                    f'version {self.run.updates} still missing')

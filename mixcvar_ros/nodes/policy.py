@@ -40,6 +40,7 @@ def draw_seed(seed: int, stream: int) -> int:
     z = ((z ^ (z >> 27)) * 0x94D049BB133111EB) & 0xFFFFFFFFFFFFFFFF
     return (z ^ (z >> 31)) & 0x7FFFFFFFFFFFFFFF
 
+
 SHARED = ('env', 'noise_mode', 'seed', 'algorithm', 'hidden_sizes', 'init_log_std',
           'neutral_source', 'neutral_temperature', 'neutral_checkpoint', 'gamma')
 
@@ -191,7 +192,7 @@ class PolicyNode(Node):
                          EXIT_PEER_MISSING)
 
     def on_shutdown(self, notice: ShutdownNotice) -> None:
-        """The learner ended the experiment: stop too (a deployed policy keeps serving)."""
+        """Stop: the learner ended the experiment (a deployed policy keeps serving)."""
         if not self.deployed:
             self.stop = Stop(f'the learner ended the experiment ({notice.reason})', 0)
 

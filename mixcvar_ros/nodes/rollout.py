@@ -183,7 +183,7 @@ class RolloutNode(Node):
                          EXIT_PEER_MISSING)
 
     def on_shutdown(self, notice: ShutdownNotice) -> None:
-        """The learner ended the experiment: stop too (destroy_node closes the store)."""
+        """Stop: the learner ended the experiment (destroy_node closes the store)."""
         self.stop = Stop(f'the learner ended the experiment ({notice.reason})', 0)
 
     def _on_drop(self, dropped) -> None:

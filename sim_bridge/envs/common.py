@@ -163,7 +163,6 @@ def derive_seed(rng: np.random.Generator) -> int:
     return int(rng.integers(0, 2**63 - 1))
 
 
-
 def _generator_state(env: gymnasium.Env) -> dict[str, Any] | None:
     """Return the bit-generator state of an env's np_random (None before its first seed)."""
     rng = env.unwrapped._np_random
@@ -207,6 +206,7 @@ def set_rng_state(env: gymnasium.Env, state: dict[str, Any]) -> None:
         _set_generator_state(value, state['inner'][name])
     if state['started'] is not None:
         base._started = bool(state['started'])
+
 
 @dataclass
 class RegionNoise:

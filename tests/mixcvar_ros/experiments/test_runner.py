@@ -1,7 +1,10 @@
 """The experiment runner: real learner processes, two seeds, a few updates, then a resume."""
 
+import csv
+import io
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -14,6 +17,12 @@ from mixcvar_ros.experiments.runner import (ExperimentError, Runner, RunRecord, 
                                             read_record, write_record)
 
 REPO = Path(__file__).resolve().parents[3]
+
+
+def without_wall_time(text):
+    """Return metrics.csv text as rows of strings, without the wall-clock column."""
+    return [{k: v for k, v in row.items() if k != 'wall_time_s'}
+            for row in csv.DictReader(io.StringIO(text))]
 
 
 def test_plan_is_seed_major_with_one_directory_per_run(tmp_path):
@@ -86,23 +95,35 @@ def test_smoke_two_seeds_then_resume(tmp_path):
                  'quantile_function.png'):
         assert (out / 'aggregate' / name).stat().st_size > 10_000, name
 
-    # Resume: finished runs are skipped untouched, also one whose run.json an older runner
-    # wrote with a field this one lacks; a failed one is started again, its attempt kept.
+    # Again: finished runs are skipped untouched, also one whose run.json an older runner
+    # wrote with a field this one lacks. An unfinished run with a checkpoint resumes from it
+    # (here update 0: the same updates again, the same rows); one without starts again from
+    # scratch, its attempt kept.
     kept = (out / 'mix-seed0' / 'metrics.csv').stat().st_mtime_ns
     record = json.loads((out / 'mix-seed0' / 'run.json').read_text())
     (out / 'mix-seed0' / 'run.json').write_text(json.dumps({**record, 'extra': {}}))
-    record = json.loads((out / 'cvar_pg-seed1' / 'run.json').read_text())
-    record['status'] = 'failed'
-    (out / 'cvar_pg-seed1' / 'run.json').write_text(json.dumps(record))
+    for name in ('cvar_pg-seed1', 'mix-seed1'):
+        record = json.loads((out / name / 'run.json').read_text())
+        record['status'] = 'failed'
+        (out / name / 'run.json').write_text(json.dumps(record))
     failed_metrics = (out / 'cvar_pg-seed1' / 'metrics.csv').read_text()
+    shutil.rmtree(out / 'mix-seed1' / 'checkpoints')
+    lost_metrics = (out / 'mix-seed1' / 'metrics.csv').read_text()
     second = run_experiments(out, base)
     assert second.returncode == 0, second.stdout + second.stderr
-    assert '3 of 4 runs already done: skipped' in second.stdout
-    assert 'start cvar_pg-seed1' in second.stdout and 'start mix-seed0' not in second.stdout
+    assert '2 of 4 runs already done: skipped' in second.stdout
+    assert 'start mix-seed0' not in second.stdout
     assert (out / 'mix-seed0' / 'metrics.csv').stat().st_mtime_ns == kept
-    assert json.loads((out / 'cvar_pg-seed1' / 'run.json').read_text())['status'] == 'done'
-    assert (out / 'cvar_pg-seed1.attempt1' / 'metrics.csv').read_text() == failed_metrics
-    assert 'previous attempt kept in' in second.stdout
+    assert 'cvar_pg-seed1: resuming from its newest checkpoint' in second.stdout
+    resumed = json.loads((out / 'cvar_pg-seed1' / 'run.json').read_text())
+    assert resumed['status'] == 'done' and resumed['resumed'] == 1
+    assert 'resume:=true' in resumed['command']
+    assert not (out / 'cvar_pg-seed1.attempt1').exists()
+    assert without_wall_time((out / 'cvar_pg-seed1' / 'metrics.csv').read_text()) == \
+        without_wall_time(failed_metrics)
+    assert json.loads((out / 'mix-seed1' / 'run.json').read_text())['status'] == 'done'
+    assert (out / 'mix-seed1.attempt1' / 'metrics.csv').read_text() == lost_metrics
+    assert 'mix-seed1: previous attempt kept in' in second.stdout
 
 
 def test_records_of_other_versions_and_kept_attempts(tmp_path):

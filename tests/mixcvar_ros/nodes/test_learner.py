@@ -128,8 +128,7 @@ def test_sigterm_stops_cleanly_with_checkpoint_and_plots(tmp_path):
 
 @pytest.mark.parametrize('hosted, local, shared', [
     (['sim_bridge', 'policy', 'rollout', 'iql'], ('state', 'action', 'reward', 'episodes'), ()),
-    (['sim_bridge', 'policy', 'rollout'], ('state', 'action', 'reward', 'episodes'),
-     ('episodes',)),
+    (['sim_bridge', 'policy', 'rollout'], ('state', 'action', 'reward', 'episodes'), ()),
     (['sim_bridge', 'policy'], ('state', 'action'), ('state', 'action')),
     (['policy', 'rollout', 'iql'], ('action', 'episodes'), ('action',)),
     (['rollout', 'iql'], ('episodes',), ()),

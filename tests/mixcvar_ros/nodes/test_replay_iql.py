@@ -39,7 +39,7 @@ def test_replayed_bag_gives_the_online_iql_the_offline_transitions(graph, tmp_pa
         executor.add_node(node)
     try:
         deadline = time.monotonic() + 120
-        while not (replay.finished and iql.episodes_seen == episodes):
+        while not (replay.finished and rollout.episodes_published == episodes):
             assert time.monotonic() < deadline, 'replay did not finish'
             executor.spin_once(timeout_sec=0.05)
         online = iql.refresh_index()
