@@ -12,4 +12,5 @@ EXECUTABLES = {
     'rollout': 'mixcvar_ros.nodes.rollout:main',
     'iql': 'mixcvar_ros.nodes.iql:main',
     'replay': 'mixcvar_ros.nodes.replay:main',
+    'reindex': 'mixcvar_ros.store.reindex:main',
 }

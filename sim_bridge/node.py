@@ -50,7 +50,7 @@ from mixcvar_ros.core.errors import CheckpointError
 from mixcvar_ros.core.runstate import (load_state, node_state_path, read_json, save_state,
                                        state_dir, write_json)
 from mixcvar_ros.nodes.common import PeerWatch, RecordIO, declare_peer_timeout
-from mixcvar_ros.nodes.launch import EXIT_PEER_MISSING, Stop
+from mixcvar_ros.nodes.launch import EXIT_FAILED, EXIT_PEER_MISSING, Stop
 from mixcvar_ros.nodes.params import declare_experiment
 from msg_schemas.records import (INFO_FIELDS, MAX_INCARNATION, ActionBatch, CollectRequest,
                                  RewardBatch, ShutdownNotice, StateBatch, make_seq)
@@ -168,7 +168,12 @@ class SimBridgeNode(Node):
             self.begin_epoch(request)
         self.abandon()
         if request.checkpoint:
-            self.save_state(request.version)
+            try:
+                self.save_state(request.version)
+            except OSError as exc:
+                self.get_logger().error(f'cannot save the bridge\'s state: {exc}; it stops')
+                self.stop = Stop(f'write error: {exc}', EXIT_FAILED)
+                return
         self.request_id = request.request_id
         self.to_start = request.episodes
         self.request_version = request.version
@@ -202,10 +207,13 @@ class SimBridgeNode(Node):
         self.epoch = request.epoch
         self.request_id = 0
         if self.config.run_dir:
-            write_json(state_dir(self.config.run_dir) / BRIDGE_FILE, {
-                'max_incarnation': max(self.incarnation,
-                                       int(record.get('max_incarnation', 0))),
-                'served_epoch': request.epoch})
+            try:
+                write_json(state_dir(self.config.run_dir) / BRIDGE_FILE, {
+                    'max_incarnation': max(self.incarnation,
+                                           int(record.get('max_incarnation', 0))),
+                    'served_epoch': request.epoch})
+            except OSError as exc:
+                self.get_logger().error(f'cannot write {BRIDGE_FILE}: {exc}')
 
     def abandon(self) -> None:
         """Give up the episodes still running and the states in flight (a newer request)."""
@@ -257,8 +265,10 @@ class SimBridgeNode(Node):
 
     def on_peer_timeout(self, name: str) -> None:
         """Stop once a peer has stayed away longer than peer_timeout."""
-        self.stop = Stop(f'peer {name} missing for more than {self.peers.timeout:g} s',
-                         EXIT_PEER_MISSING)
+        if self.stop is None:
+            self.stop = Stop(f'peer {name} missing for more than {self.peers.timeout:g} s '
+                             f'(missing now: {", ".join(self.peers.missing)})',
+                             EXIT_PEER_MISSING)
 
     def on_shutdown(self, notice: ShutdownNotice) -> None:
         """Stop: the learner ended the experiment."""

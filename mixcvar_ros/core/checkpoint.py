@@ -21,6 +21,7 @@ from safetensors.torch import load as load_bytes
 from torch import nn
 
 from mixcvar_ros.core.errors import CheckpointError
+from mixcvar_ros.core.runstate import write_atomic
 
 FORMAT = 'mixcvar_ros/1'
 
@@ -109,13 +110,8 @@ def load_into(module: nn.Module, data: bytes, component: str,
 
 def save_checkpoint(path: str | os.PathLike, module: nn.Module, component: str,
                     version: int = 0, skip: Iterable[str] = ()) -> Path:
-    """Write the module to path atomically (write a temporary file, then rename)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + '.tmp')
-    tmp.write_bytes(to_bytes(module, component, version, skip))
-    os.replace(tmp, path)
-    return path
+    """Write the module to path atomically (temporary file, fsync, rename)."""
+    return write_atomic(path, to_bytes(module, component, version, skip))
 
 
 def load_checkpoint(path: str | os.PathLike, module: nn.Module, component: str,

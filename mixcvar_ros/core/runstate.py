@@ -97,11 +97,15 @@ def write_atomic(path: str | os.PathLike, data: bytes) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f'.{path.name}.tmp')
-    with open(tmp, 'wb') as out:
-        out.write(data)
-        out.flush()
-        os.fsync(out.fileno())
-    os.replace(tmp, path)
+    try:
+        with open(tmp, 'wb') as out:
+            out.write(data)
+            out.flush()
+            os.fsync(out.fileno())
+        os.replace(tmp, path)
+    except OSError:
+        tmp.unlink(missing_ok=True)     # a full disk: give its space back, keep the old file
+        raise
     folder = os.open(path.parent, os.O_RDONLY)
     try:
         os.fsync(folder)
@@ -224,5 +228,12 @@ def check_new_run_dir(run_dir: str | os.PathLike, resume: bool) -> None:
                           f'continue it with -p resume:=true or choose a new run_dir')
     parent = folder if folder.exists() else next(
         (p for p in folder.absolute().parents if p.exists()), Path('/'))
-    if not os.access(parent, os.W_OK | os.X_OK):
-        raise RunDirError(f'run_dir {folder}: {parent} is not writable')
+    if not parent.is_dir():
+        raise RunDirError(f'run_dir {folder}: {parent} is not a directory')
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        probe = folder / f'.write-test-{os.getpid()}'
+        probe.touch()
+        probe.unlink()
+    except OSError as exc:
+        raise RunDirError(f'run_dir {folder} is not writable: {exc.strerror}') from None

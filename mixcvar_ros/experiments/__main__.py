@@ -6,8 +6,9 @@ params YAML (the appendix's hyperparameters) plus any `--set NAME=VALUE`, up to 
 (default: the number of cores), each worker slot in its own ROS domain id, then aggregates:
 <out>/<method>-seed<k>/ per run, <out>/aggregate/ with summary.md, summary.json, curves.csv
 and the figures. Finished runs are skipped when the command is run again; unfinished ones
-resume from their newest checkpoint (or restart, their attempt kept, when they have none). `--aggregate-only` redraws from what is there; `--evaluate K` also rolls out each
-finished run's final policy on K fresh episodes (aggregate/evaluation.md).
+resume from their newest checkpoint (or restart, their attempt kept, when they have none).
+`--aggregate-only` redraws from what is there; `--evaluate K` also rolls out each finished
+run's final policy on K fresh episodes (aggregate/evaluation.md).
 """
 
 from __future__ import annotations

@@ -35,9 +35,10 @@ from mixcvar_ros.core.runstate import (generator_state, load_state, read_json,
                                        restore_generator, save_state, state_dir)
 from mixcvar_ros.core.trainer import make_iql
 from mixcvar_ros.nodes.common import PeerWatch, RecordIO, declare_peer_timeout
-from mixcvar_ros.nodes.launch import EXIT_PEER_MISSING, Stop
+from mixcvar_ros.nodes.launch import EXIT_FAILED, EXIT_PEER_MISSING, Stop
 from mixcvar_ros.nodes.params import declare_experiment
 from mixcvar_ros.nodes.policy import env_spaces
+from mixcvar_ros.store.reindex import reindex_hint
 from mixcvar_ros.store.transitions import TransitionIndex
 from msg_schemas.records import CollectRequest, IQLRequest, ShutdownNotice
 
@@ -171,6 +172,10 @@ class IQLNode(Node):
         self.index.refresh()
         for problem in self.index.problems[self.problems_logged:]:
             self.get_logger().warning(f'store: {problem}')
+        if self.offline and len(self.index.problems) > self.problems_logged:
+            hint = reindex_hint(self.bag_path, self.index.problems)
+            if hint:
+                self.get_logger().warning(hint)
         self.problems_logged = len(self.index.problems)
         return len(self.index)
 
@@ -256,13 +261,20 @@ class IQLNode(Node):
             self.version = request.neutral_version
             self.served = (request.epoch, request.neutral_version)
             if self.versions_dir is not None:
-                self.save_version()
+                try:
+                    self.save_version()
+                except OSError as exc:
+                    self.get_logger().error(f'cannot save IQL\'s state: {exc}; iql stops')
+                    self.stop = Stop(f'write error: {exc}', EXIT_FAILED)
+                    return
             self.publish_actor()
 
     def on_peer_timeout(self, name: str) -> None:
         """Stop once a peer has stayed away longer than peer_timeout."""
-        self.stop = Stop(f'peer {name} missing for more than {self.peers.timeout:g} s',
-                         EXIT_PEER_MISSING)
+        if self.stop is None:
+            self.stop = Stop(f'peer {name} missing for more than {self.peers.timeout:g} s '
+                             f'(missing now: {", ".join(self.peers.missing)})',
+                             EXIT_PEER_MISSING)
 
     def on_shutdown(self, notice: ShutdownNotice) -> None:
         """Stop: the learner ended the experiment."""

@@ -18,9 +18,11 @@ import os
 import signal
 import sys
 from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import NamedTuple
 
 import rclpy
+import yaml
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
 from rclpy.executors import Executor, SingleThreadedExecutor
@@ -117,8 +119,42 @@ class StopFlag:
 
 
 def wants_help(argv: Sequence[str]) -> bool:
-    """Return True if -h/--help is among the non-ROS arguments."""
-    return any(a in ('-h', '--help') for a in remove_ros_args(list(argv))[1:])
+    """Return True if -h/--help is among the non-ROS arguments (False if they do not parse)."""
+    try:
+        return any(a in ('-h', '--help') for a in remove_ros_args(list(argv))[1:])
+    except Exception:       # rclpy's RCLInvalidROSArgsError: reported by check_arguments
+        return False
+
+
+def check_arguments(argv: Sequence[str]) -> None:
+    """Refuse ROS arguments rclpy cannot parse and params files that are not node sections.
+
+    rcl accepts a params file that parses as YAML but holds no node sections, and ignores
+    it; ours must be a mapping of node names (or /**) to {ros__parameters: {...}}.
+    """
+    args = list(argv)
+    for i, arg in enumerate(args):
+        if arg != '--params-file':
+            continue
+        if i + 1 >= len(args):
+            raise ValueError('--params-file needs a file name')
+        path = args[i + 1]
+        try:
+            document = yaml.safe_load(Path(path).read_text())
+        except OSError as exc:
+            raise ValueError(f'cannot read the params file {path}: {exc.strerror}') from None
+        except (yaml.YAMLError, ValueError) as exc:
+            detail = ' '.join(str(exc).split())      # one line
+            raise ValueError(f'the params file {path} is not YAML: {detail}') from None
+        if not isinstance(document, dict) or not document or not all(
+                isinstance(section, dict) and isinstance(section.get('ros__parameters'), dict)
+                for section in document.values()):
+            raise ValueError(f'the params file {path} must map node names (or /**) to '
+                             f'{{ros__parameters: {{...}}}} sections, as config/*.yaml do')
+    try:
+        remove_ros_args(args)
+    except Exception as exc:    # rclpy's RCLInvalidROSArgsError
+        raise ValueError(f'invalid ROS arguments: {exc}') from None
 
 
 def help_text(name: str, doc: str, node_cls: type | None = None) -> str:
@@ -139,12 +175,58 @@ def spin(nodes: Sequence[Node], stop: StopFlag,
         runner.add_node(node)
     try:
         while not (stop.requested or until() or stop_requested(nodes)) and rclpy.ok():
-            runner.spin_once(timeout_sec=0.1)
+            try:
+                runner.spin_once(timeout_sec=0.1)
+            except OSError as exc:      # a write error that no node handled: stop cleanly
+                nodes[0].get_logger().error(f'stopping: {exc}')
+                nodes[0].stop = Stop(f'error: {exc}', EXIT_FAILED)
     finally:
         for node in nodes:
             runner.remove_node(node)
         if kind == 'events':
             runner.shutdown()
+
+
+class MemoryTrace:
+    """With MIXCVAR_TRACEMALLOC=<file>: what grew between a warm-up snapshot and the end.
+
+    A diagnosis aid for soaks (bench/soak.py --tracemalloc): tracemalloc runs from the start,
+    a first snapshot is taken after MIXCVAR_TRACEMALLOC_WARMUP seconds (default 60), and at
+    the end the 25 allocation sites that grew most since then are written to the file.
+    """
+
+    def __init__(self) -> None:
+        self.path = os.environ.get('MIXCVAR_TRACEMALLOC', '')
+        self.first = None
+        if not self.path:
+            return
+        import threading
+        import tracemalloc
+
+        tracemalloc.start(8)
+        warmup = float(os.environ.get('MIXCVAR_TRACEMALLOC_WARMUP', '60'))
+        self._timer = threading.Timer(warmup, self._baseline)
+        self._timer.daemon = True
+        self._timer.start()
+
+    def _baseline(self) -> None:
+        import tracemalloc
+        self.first = tracemalloc.take_snapshot()
+
+    def finish(self) -> None:
+        """Write the allocation sites that grew since the warm-up snapshot."""
+        if not self.path:
+            return
+        import tracemalloc
+        self._timer.cancel()
+        last = tracemalloc.take_snapshot()
+        lines = []
+        if self.first is not None:
+            for stat in last.compare_to(self.first, 'traceback')[:25]:
+                lines.append(f'{stat.size_diff / 2**20:+.2f} MiB ({stat.count_diff:+d} '
+                             f'blocks), now {stat.size / 2**20:.2f} MiB')
+                lines += [f'    {frame}' for frame in stat.traceback.format()]
+        Path(self.path).write_text('\n'.join(lines) + '\n')
 
 
 def run_single(node_cls: type, args: list[str] | None, name: str, doc: str) -> int:
@@ -155,14 +237,11 @@ def run_single(node_cls: type, args: list[str] | None, name: str, doc: str) -> i
         return 0
     try:
         limit_torch_threads()
+        check_arguments(argv)
     except ValueError as exc:
-        sys.stderr.write(f'{name}: {exc}\n')
-        return 2
-    try:
-        rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
-    except Exception as exc:      # rclpy's own argument errors (a missing --params-file)
         sys.stderr.write(f'{name}: cannot start: {exc}\n')
         return 2
+    rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
     node = None
     try:
         with StopFlag() as stop:

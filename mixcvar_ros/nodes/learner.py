@@ -241,8 +241,10 @@ class LearnerNode(Node):
 
     def on_peer_timeout(self, name: str) -> None:
         """Stop once a peer has stayed away longer than peer_timeout."""
-        self.stop = Stop(f'peer {name} missing for more than {self.peers.timeout:g} s',
-                         EXIT_PEER_MISSING)
+        if self.stop is None:
+            self.stop = Stop(f'peer {name} missing for more than {self.peers.timeout:g} s '
+                             f'(missing now: {", ".join(self.peers.missing)})',
+                             EXIT_PEER_MISSING)
 
     def announce_end(self, reason: str) -> None:
         """Publish the shutdown notice and give it a moment to reach the other processes."""
@@ -356,7 +358,8 @@ def main(args: list[str] | None = None) -> int:
     import rclpy
     from rclpy.signals import SignalHandlerOptions
 
-    from mixcvar_ros.nodes.launch import (SETUP_ERRORS, StopFlag, declare_executor,
+    from mixcvar_ros.nodes.launch import (SETUP_ERRORS, MemoryTrace, StopFlag,
+                                          check_arguments, declare_executor,
                                           limit_torch_threads, spin, stop_requested,
                                           wants_help)
 
@@ -366,15 +369,13 @@ def main(args: list[str] | None = None) -> int:
         return 0
     try:
         limit_torch_threads()
+        check_arguments(argv)
     except ValueError as exc:
         sys.stderr.write(f'learner: cannot start: {exc}\n')
         return 2
-    try:
-        rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
-    except Exception as exc:      # rclpy's own argument errors (a missing --params-file)
-        sys.stderr.write(f'learner: cannot start: {exc}\n')
-        return 2
+    rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
     learner, hosted = None, []
+    memory = MemoryTrace()
     try:
         with StopFlag() as stop:
             try:
@@ -399,6 +400,7 @@ def main(args: list[str] | None = None) -> int:
             run_dir, code = learner.run_dir, code or EXIT_FAILED
         log.info(f'{reason} after {learner.run.updates} updates')
         sys.stdout.write(f'run directory: {Path(run_dir).resolve()}\n')
+        memory.finish()
         return code
     finally:
         for node in reversed(hosted):

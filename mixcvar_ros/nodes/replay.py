@@ -57,6 +57,7 @@ from rclpy.publisher import Publisher
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from mixcvar_ros.store import BagMessage, BagReader, StoreError, StoreWarning, TopicSummary
+from mixcvar_ros.store.reindex import reindex_hint
 from msg_schemas.qos import qos_for, topic_key
 
 # The QoS of a topic whose bag entry offers none and that is not one of the graph's topics.
@@ -241,6 +242,9 @@ class ReplayNode(Node):
         self.problems: list[StoreWarning] = list(self.reader.problems)
         for problem in self.problems:
             self.get_logger().warning(f'bag problem: {problem}')
+        hint = reindex_hint(self.bag_path, self.problems)
+        if hint:
+            self.get_logger().warning(hint)
         self.topics = self._make_topics(self.reader.topics, list(wanted or []), prefix)
         self.total = sum(self.reader.topics[t].message_count for t in self.topics)
         self.counts: Counter[str] = Counter()

@@ -179,8 +179,10 @@ class RolloutNode(Node):
 
     def on_peer_timeout(self, name: str) -> None:
         """Stop once a peer has stayed away longer than peer_timeout."""
-        self.stop = Stop(f'peer {name} missing for more than {self.peers.timeout:g} s',
-                         EXIT_PEER_MISSING)
+        if self.stop is None:
+            self.stop = Stop(f'peer {name} missing for more than {self.peers.timeout:g} s '
+                             f'(missing now: {", ".join(self.peers.missing)})',
+                             EXIT_PEER_MISSING)
 
     def on_shutdown(self, notice: ShutdownNotice) -> None:
         """Stop: the learner ended the experiment (destroy_node closes the store)."""

@@ -24,6 +24,17 @@ from .writer import (COMPRESSIONS, METADATA_FILE, BagFileInfo, TopicInfo, _OpenF
 _SPLIT_INDEX = re.compile(r'_(\d+)\.mcap$')
 
 
+def reindex_hint(bag: str | os.PathLike, problems: list[StoreWarning]) -> str:
+    """Return the advice to run reindex when problems show a crash, else ''."""
+    crashed = any(key in p.problem for p in problems
+                  for key in ('truncated', 'no valid summary', 'not listed', 'metadata.yaml',
+                              'missing'))
+    if not crashed:
+        return ''
+    return (f'the bag looks left by a crash; `python -m mixcvar_ros reindex {bag}` makes it a '
+            f'normal bag for every reader (nothing readable is lost)')
+
+
 class RepairedFile(NamedTuple):
     """One file of a bag after reindexing: its listing, topics, and what was done."""
 
@@ -160,3 +171,51 @@ def reindex(bag: str | os.PathLike, compression: str = 'zstd',
     write_metadata_file(bag / METADATA_FILE,
                         bag_metadata([f.info for f in report.files], topics.values()), fsync)
     return report
+
+
+USAGE = '''usage: python -m mixcvar_ros reindex BAG [--compression zstd|lz4|none]
+
+Make a bag left by a crash (a killed rollout, a full disk) readable by every tool: each .mcap
+without its summary is rewritten with every message of its complete chunks and a full summary,
+and metadata.yaml is written listing every file (what `ros2 bag reindex` does). Files that are
+complete already are left as they are; the original of a rewritten file is replaced only once
+its rewrite is complete.
+'''
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Reindex the bag named on the command line; 2 on bad arguments or an unusable bag."""
+    import sys
+
+    args = list(sys.argv[1:] if argv is None else argv)
+    if not args or args[0] in ('-h', '--help'):
+        sys.stdout.write(USAGE)
+        return 0 if args else 2
+    compression = 'zstd'
+    if '--compression' in args:
+        at = args.index('--compression')
+        if at + 1 >= len(args) or args[at + 1] not in COMPRESSIONS:
+            sys.stderr.write(f'reindex: --compression takes one of {sorted(COMPRESSIONS)}\n')
+            return 2
+        compression = args[at + 1]
+        del args[at:at + 2]
+    if len(args) != 1:
+        sys.stderr.write(USAGE)
+        return 2
+    try:
+        report = reindex(args[0], compression)
+    except StoreError as exc:
+        sys.stderr.write(f'reindex: {exc}\n')
+        return 2
+    for repaired in report.files:
+        what = 'repaired' if repaired.rewritten else 'complete'
+        sys.stdout.write(f'{repaired.path.name}: {what}, {repaired.info.message_count} '
+                         f'messages\n')
+        if repaired.rewritten:
+            for problem in repaired.problems:
+                sys.stdout.write(f'    was: {problem.problem}\n')
+    for skipped in report.skipped:
+        sys.stdout.write(f'{Path(skipped.file).name}: unreadable, left out ({skipped.problem})\n')
+    sys.stdout.write(f'{report.bag / METADATA_FILE}: written, {len(report.files)} files, '
+                     f'{report.messages} messages\n')
+    return 0

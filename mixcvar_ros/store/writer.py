@@ -427,16 +427,34 @@ class BagWriter:
             self._close_current()
 
     def close(self) -> None:
-        """Finish the open file and write the final metadata.yaml; idempotent."""
+        """Finish the open file and write the final metadata.yaml; idempotent.
+
+        If the open file cannot be finished (a full disk), it stays as a crash leaves it
+        (its complete chunks readable; reindex repairs it), metadata.yaml still lists the
+        closed files, and the error is raised.
+        """
         if self._closed:
             return
+        self._closed = True
         if self._open is None and not self.files and not self.dropped_files:
             self._open_next()  # a bag always has a file, as rosbag2 writes one
-        if self._open is not None:
-            self._close_current()
-        else:
+        if self._open is None:
             self._write_metadata()
-        self._closed = True
+            return
+        try:
+            self._close_current()
+        except OSError:
+            broken, self._open = self._open, None
+            if broken is not None:
+                try:
+                    broken.stream.close()
+                except OSError:
+                    pass
+            try:
+                self._write_metadata()
+            except StoreError:
+                pass
+            raise
 
     def __enter__(self) -> BagWriter:
         """Use as a context manager; the bag is closed on exit."""
@@ -493,8 +511,8 @@ class BagWriter:
     def _close_current(self) -> None:
         current = self._open
         assert current is not None
-        self._open = None
         info = finish_file(current, self.topics.values(), self.fsync)
+        self._open = None
         self.files.append(info)
         self._write_metadata()
         if self.on_file_closed is not None:

@@ -5,10 +5,12 @@ from __future__ import annotations
 from typing import Any
 
 import gymnasium
+from gymnasium import spaces
 import numpy as np
 import pytest
 
 import sim_bridge.envs as envs
+from sim_bridge.envs.common import InvalidParameterError
 from sim_bridge.envs.maze import DOWN, LEFT, LONG_PATH, RIGHT, SHORT_PATH, UP
 from sim_bridge.vector import BACKENDS, DEFAULT_BACKEND, slot_seed, VectorEnv, VectorStep
 
@@ -241,3 +243,48 @@ def test_gym_backends_refuse_to_step_part_of_the_active_slots() -> None:
         with pytest.raises(envs.InvalidParameterError, match="needs 'loop'"):
             vec.step(np.zeros(2, dtype=np.int64), np.array([True, False]))
         assert vec.step(np.zeros(2, dtype=np.int64), np.ones(2, dtype=bool)).stepped.all()
+
+
+@pytest.mark.parametrize('env_id', ['mixcvar/RiskyMaze-v0', 'mixcvar/RiskyLunarLander-v0',
+                                    'mixcvar/RiskyInvertedPendulum-v0'])
+def test_a_snapshot_between_episodes_repeats_them_exactly(env_id):
+    def episodes(vec, seed):
+        rng = np.random.default_rng(seed)
+        space, out = vec.single_action_space, []
+        for _ in range(3):
+            vec.reset()
+            while vec.active.any():
+                if isinstance(space, spaces.Discrete):
+                    actions = rng.integers(0, space.n, vec.num_envs)
+                else:
+                    actions = rng.uniform(space.low, space.high, (vec.num_envs, *space.shape))
+                step = vec.step(actions)
+                out.append((step.obs.copy(), step.reward.copy()))
+        return out
+
+    vec = VectorEnv(env_id, 3, 11)
+    episodes(vec, 0)
+    snapshot = vec.snapshot()
+    first = episodes(vec, 1)
+    vec.restore(snapshot)
+    again = episodes(vec, 1)
+    other = VectorEnv(env_id, 3, 11)            # a new process's env, as a restart has
+    other.restore(snapshot)
+    elsewhere = episodes(other, 1)
+    for (obs, rew), (obs2, rew2), (obs3, rew3) in zip(first, again, elsewhere):
+        assert np.array_equal(obs, obs2) and np.array_equal(rew, rew2)
+        assert np.array_equal(obs, obs3) and np.array_equal(rew, rew3)
+    vec.reset([0])
+    with pytest.raises(InvalidParameterError, match='every slot idle'):
+        vec.snapshot()
+    with pytest.raises(InvalidParameterError, match='does not fit'):
+        VectorEnv(env_id, 2, 11).restore(snapshot)
+    vec.close()
+    other.close()
+
+
+def test_other_streams_give_other_episodes():
+    first = VectorEnv('mixcvar/RiskyInvertedPendulum-v0', 2, 5).reset()
+    again = VectorEnv('mixcvar/RiskyInvertedPendulum-v0', 2, 5).reset()
+    other = VectorEnv('mixcvar/RiskyInvertedPendulum-v0', 2, 5, stream=1).reset()
+    assert np.array_equal(first, again) and not np.array_equal(first, other)

@@ -478,3 +478,59 @@ def test_damaged_framing_recovers_later_chunks_through_the_summary(tmp_path):
         assert 'damaged record framing' in problem.problem
         assert 'indexed 4 later chunks found through the summary index' in problem.problem
         assert set(index.all()['seq'].tolist()) == set(range(40)) - set(range(20, 24))
+
+
+def test_a_resumed_epoch_supersedes_the_steps_made_after_its_checkpoint(tmp_path):
+    """Epoch 0 ran versions 0..2, epoch 1 resumed from version 1: epoch 0's 1 and 2 are void."""
+    from msg_schemas.records import make_seq
+
+    def versioned(first_seq, versions, seq_of):
+        steps = make_steps(len(versions), idle_slot_every=0, start=first_seq)
+        out = []
+        for step, version in zip(steps, versions):
+            state = codec.decode_state(deserialize_message(step.state, Float64MultiArray))
+            action = codec.decode_action(deserialize_message(step.action, Float64MultiArray))
+            reward = codec.decode_reward(deserialize_message(step.reward, Float64MultiArray))
+            seq = seq_of(step.seq)
+            out.append(Step(seq, serialize_message(codec.encode_state(state._replace(
+                seq=seq, version=np.full(3, version)))), serialize_message(
+                codec.encode_action(action._replace(seq=seq, version=np.full(3, version)))),
+                serialize_message(codec.encode_reward(reward._replace(seq=seq))),
+                [dict(r, seq=seq, version=version) for r in step.transitions]))
+        return out
+
+    old = versioned(0, [0] * 5 + [1] * 5 + [2] * 3, lambda s: s)
+    new = versioned(5, [1] * 5 + [2] * 5, lambda s: make_seq(1, 0, s))
+    path = tmp_path / 'bag'
+    with open_writer(path) as writer:
+        for step in old:
+            write_step(writer, step)
+        writer.write('/exp/collect', serialize_message(codec.encode_collect(
+            CollectRequest(1, 1, -1, 4, epoch=1))), 10 ** 9)
+        late = versioned(13, [2], lambda s: s)       # the stopped run's bridge, still stepping
+        write_step(writer, late[0])
+        for step in new:
+            write_step(writer, step)
+    with index_of(path) as index:
+        assert index.superseded_steps == 8 + 1
+        assert_transitions(index.all(), expected(old[:5] + new))
+        ended = sum(int(np.count_nonzero(codec.decode_reward(deserialize_message(
+            s.reward, Float64MultiArray)).terminated | codec.decode_reward(deserialize_message(
+                s.reward, Float64MultiArray)).truncated)) for s in old[:5] + new)
+        assert index.episodes_ended == ended
+    # The same rule while the bag is being written: the old steps leave the live index.
+    live = tmp_path / 'live'
+    writer = open_writer(live)
+    for step in old:
+        write_step(writer, step)
+    writer.flush()
+    with index_of(live, live=True) as index:
+        assert len(index) == len(expected(old))
+        writer.write('/exp/collect', serialize_message(codec.encode_collect(
+            CollectRequest(1, 1, -1, 4, epoch=1))), 10 ** 9)
+        for step in new:
+            write_step(writer, step)
+        writer.flush()
+        index.refresh()
+        assert_transitions(index.all(), expected(old[:5] + new))
+    writer.close()

@@ -1,0 +1,301 @@
+"""Fault injection: SIGKILL nodes at seeded random points, restart them, check what survived.
+
+    python bench/faults.py [--scenarios all] [--seed 0] [--out runs/faults]
+
+Scenarios (each in its own ROS domain on loopback, InvertedPendulum with IQL, small budget):
+- kill-<node> for each node of the five-process layout: SIGKILL it after a random update,
+  start it again with its same command after a pause (the learner with resume:=true), let
+  the run finish;
+- kill-learner-one-process: the default one-process layout, killed and resumed;
+- kills-during-checkpoints: checkpoint_every 1 (a state write at every update) and 8
+  SIGKILLs at random moments, each followed by a resume;
+- full-disk: the run directory on a 3 MB tmpfs (needs mount, i.e. root).
+
+For each it reports what happened (exit codes, whether the run finished), what was lost (the
+episodes the learner trained on that the store does not hold: must be 0; episodes cut by a
+kill are dropped and counted by the rollout, never trained on), whether the metrics equal
+those of the same run never killed (an exact continuation: asked of the learner scenarios),
+and the time from the kill to the first 'peer ... is gone' line of another node. Writes
+<out>/faults.json and <out>/faults.md (the table in docs/reliability.md).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import random
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from mixcvar_ros.store.transitions import TransitionIndex  # noqa: E402
+
+ARGS = ['-p', 'experiment:=inverted_pendulum', '-p', 'batch_size:=6', '-p', 'max_updates:=40',
+        '-p', 'iql_every:=4', '-p', 'iql_transitions:=1024', '-p', 'iql_batch_size:=64',
+        '-p', 'hidden_sizes:=[64, 64]', '-p', 'checkpoint_every:=5']
+NODES = ('sim_bridge', 'policy', 'rollout', 'iql', 'learner')
+GONE = re.compile(r'\[(\d+\.\d+)\] \[[^]]*\]: peer (\w+) is gone')
+CUT = re.compile(r'(\d+) episodes dropped so far')
+
+
+def rows(run_dir: Path) -> list[dict]:
+    """Return metrics.csv without wall time ([] if absent)."""
+    try:
+        with (run_dir / 'metrics.csv').open() as fh:
+            return [{k: v for k, v in r.items() if k != 'wall_time_s'}
+                    for r in csv.DictReader(fh)]
+    except OSError:
+        return []
+
+
+class Scenario:
+    """One scenario's processes, logs and result."""
+
+    def __init__(self, out: Path, name: str, domain: int):
+        self.folder = out / name
+        shutil.rmtree(self.folder, ignore_errors=True)
+        self.folder.mkdir(parents=True)
+        self.name = name
+        self.run_dir = self.folder / 'run'
+        self.env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST',
+                        ROS_DOMAIN_ID=str(domain))
+        self.procs: dict[str, list[subprocess.Popen]] = {}
+        self.result: dict = {'scenario': name}
+
+    def start(self, node: str, *extra: str, layout: str = 'five') -> subprocess.Popen:
+        """Start a node of the run (its nth start logs to <node>.<n>.log)."""
+        runs = self.procs.setdefault(node, [])
+        args = [*ARGS, '-r', '__ns:=/faults', '-p', f'run_dir:={self.run_dir}', *extra]
+        if node == 'learner' and layout == 'five':
+            args += ['-p', 'nodes:=[]']
+        log = (self.folder / f'{node}.{len(runs)}.log').open('w')
+        process = subprocess.Popen(
+            [sys.executable, '-m', 'mixcvar_ros', node, '--ros-args', *args], cwd=REPO,
+            env=self.env, stdout=log, stderr=subprocess.STDOUT)
+        runs.append(process)
+        return process
+
+    def wait_update(self, update: int, timeout: float = 300) -> None:
+        """Wait until metrics.csv has that many rows."""
+        deadline = time.monotonic() + timeout
+        while len(rows(self.run_dir)) < update:
+            if time.monotonic() > deadline:
+                raise TimeoutError(f'{self.name}: no update {update}')
+            time.sleep(0.02)
+
+    def wait_learner(self, timeout: float = 300) -> int | None:
+        """Wait for the (last) learner to end; None on timeout."""
+        try:
+            return self.procs['learner'][-1].wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            return None
+
+    def kill(self, node: str) -> float:
+        """SIGKILL the node's last process; return the time."""
+        process = self.procs[node][-1]
+        process.send_signal(signal.SIGKILL)
+        process.wait()
+        return time.time()
+
+    def close(self) -> dict[str, int | None]:
+        """Let the helpers stop on the shutdown notice; kill what is left; return exit codes."""
+        codes = {}
+        for node, runs in self.procs.items():
+            try:
+                codes[node] = runs[-1].wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                codes[node] = None
+        for runs in self.procs.values():
+            for process in runs:
+                if process.poll() is None:
+                    process.kill()
+                    process.wait()
+        return codes
+
+    def logs(self) -> str:
+        """Return every log of the scenario."""
+        return ''.join(p.read_text(errors='replace') for p in sorted(self.folder.glob('*.log')))
+
+    def check_store(self) -> None:
+        """Record trained episodes against the store's, and the episodes the rollout cut."""
+        table = rows(self.run_dir)
+        trained = int(table[-1]['episodes']) if table else 0
+        try:
+            with TransitionIndex(self.run_dir / 'bag', warn=False) as index:
+                stored = index.episodes_ended
+                self.result['superseded_steps'] = index.superseded_steps
+        except Exception as exc:            # a bag that cannot be read is the finding
+            stored, self.result['store_error'] = 0, str(exc)
+        self.result.update(trained_episodes=trained, stored_episodes=stored,
+                           lost_closed_episodes=max(0, trained - stored),
+                           cut_episodes=max([int(n) for n in CUT.findall(self.logs())],
+                                            default=0))
+
+
+def reference(out: Path, domain: int) -> list[dict]:
+    """Return the metrics of the run never killed (one process)."""
+    scenario = Scenario(out, 'reference', domain)
+    scenario.start('learner', layout='one')
+    assert scenario.wait_learner() == 0, 'the reference run failed'
+    scenario.close()
+    return rows(scenario.run_dir)
+
+
+def kill_in_five(out: Path, victim: str, at: int, domain: int, expected: list[dict]) -> dict:
+    """Kill one node of the five-process layout after update `at`; restart it."""
+    scenario = Scenario(out, f'kill-{victim}', domain)
+    for node in NODES:
+        scenario.start(node)
+    scenario.wait_update(at)
+    killed = scenario.kill(victim)
+    time.sleep(3.0)
+    scenario.start(victim, *(('-p', 'resume:=true') if victim == 'learner' else ()))
+    code = scenario.wait_learner()
+    codes = scenario.close()
+    noticed = [float(t) - killed for t, name in GONE.findall(scenario.logs()) if name == victim]
+    scenario.result.update(killed_after_update=at, learner_exit=code, exit_codes=codes,
+                           finished=len(rows(scenario.run_dir)) == len(expected),
+                           exact=rows(scenario.run_dir) == expected,
+                           time_to_notice_s=round(min(noticed), 2) if noticed else None)
+    scenario.check_store()
+    return scenario.result
+
+
+def kill_one_process(out: Path, name: str, kills: list[float], domain: int,
+                     expected: list[dict], extra: tuple[str, ...] = ()) -> dict:
+    """Kill the one-process learner at each of the given times (s after start); resume."""
+    scenario = Scenario(out, name, domain)
+    scenario.start('learner', *extra, layout='one')
+    done = []
+    for delay in kills:
+        time.sleep(delay)
+        if scenario.procs['learner'][-1].poll() is not None:
+            break
+        scenario.kill('learner')
+        done.append(len(rows(scenario.run_dir)))
+        scenario.start('learner', *extra, '-p', 'resume:=true', layout='one')
+    code = scenario.wait_learner()
+    scenario.close()
+    scenario.result.update(killed_at_rows=done, learner_exit=code,
+                           finished=len(rows(scenario.run_dir)) == len(expected),
+                           exact=rows(scenario.run_dir) == expected,
+                           resumes_refused=scenario.logs().count('cannot start'))
+    scenario.check_store()
+    return scenario.result
+
+
+def full_disk(out: Path, domain: int) -> dict:
+    """Run on a 3 MB tmpfs until it fills."""
+    scenario = Scenario(out, 'full-disk', domain)
+    disk = scenario.folder / 'disk'
+    disk.mkdir()
+    mounted = subprocess.run(['mount', '-t', 'tmpfs', '-o', 'size=3m', 'tmpfs', str(disk)],
+                             capture_output=True, text=True)
+    if mounted.returncode:
+        return {'scenario': 'full-disk', 'skipped': mounted.stderr.strip()}
+    try:
+        scenario.run_dir = disk / 'run'
+        scenario.start('learner', '-p', 'max_updates:=100000', '-p', 'batch_size:=16',
+                       layout='one')
+        code = scenario.wait_learner(timeout=120)
+        scenario.close()
+        logs = scenario.logs()
+        scenario.result.update(
+            learner_exit=code, tracebacks=logs.count('Traceback'),
+            error_lines=[line for line in logs.splitlines() if '[ERROR]' in line][:3],
+            metadata_written=(scenario.run_dir / 'bag' / 'metadata.yaml').is_file(),
+            updates=len(rows(scenario.run_dir)))
+        scenario.check_store()
+        shutil.copytree(scenario.run_dir, scenario.folder / 'run-copy')
+    finally:
+        subprocess.run(['umount', str(disk)], capture_output=True)
+    return scenario.result
+
+
+def table(results: list[dict]) -> str:
+    """Return the markdown table of docs/reliability.md."""
+    lines = ['| scenario | what happened | lost (closed episodes) | time to notice |',
+             '|---|---|---|---|']
+    for r in results:
+        if 'skipped' in r:
+            lines.append(f'| {r["scenario"]} | skipped: {r["skipped"]} | | |')
+            continue
+        what = []
+        if 'killed_after_update' in r:
+            what.append(f'killed after update {r["killed_after_update"]}')
+        if 'killed_at_rows' in r:
+            what.append(f'{len(r["killed_at_rows"])} kills at rows {r["killed_at_rows"]}')
+        if r.get('exit_codes'):
+            what.append('exits ' + ', '.join(f'{k} {v}' for k, v in r['exit_codes'].items()))
+        elif 'learner_exit' in r:
+            what.append(f'learner exit {r["learner_exit"]}')
+        if 'finished' in r:
+            what.append('finished' if r['finished'] else 'NOT finished')
+        if 'exact' in r:
+            what.append('metrics identical to the run never killed' if r['exact']
+                        else 'metrics differ from the run never killed')
+        if r.get('cut_episodes'):
+            what.append(f'{r["cut_episodes"]} cut episodes dropped')
+        if r.get('error_lines'):
+            what.append(f'{len(r["error_lines"])} error line(s), {r["tracebacks"]} tracebacks, '
+                        f'metadata.yaml {"written" if r["metadata_written"] else "MISSING"}, '
+                        f'{r["updates"]} updates kept')
+        lost = (f'{r["lost_closed_episodes"]} of {r["trained_episodes"]}'
+                if 'lost_closed_episodes' in r else '')
+        notice = f'{r["time_to_notice_s"]} s' if r.get('time_to_notice_s') is not None else ''
+        lines.append(f'| {r["scenario"]} | {"; ".join(what)} | {lost} | {notice} |')
+    return '\n'.join(lines) + '\n'
+
+
+def main() -> int:
+    """Run the scenarios and write the results."""
+    parser = argparse.ArgumentParser(description=__doc__.split('\n')[0])
+    parser.add_argument('--seed', type=int, default=0)
+    parser.add_argument('--out', type=Path, default=REPO / 'runs' / 'faults')
+    parser.add_argument('--scenarios', nargs='*', default=['all'])
+    args = parser.parse_args()
+    out = args.out.resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    rng = random.Random(args.seed)
+    domain = 160 + args.seed % 20
+    wanted = set(args.scenarios)
+    everything = 'all' in wanted
+    started = time.monotonic()
+    expected = reference(out, domain)
+    results = []
+    for victim in NODES:
+        if everything or f'kill-{victim}' in wanted:
+            results.append(kill_in_five(out, victim, rng.randint(5, 30), domain + 1, expected))
+            print(json.dumps(results[-1]), flush=True)
+    if everything or 'kill-learner-one-process' in wanted:
+        results.append(kill_one_process(out, 'kill-learner-one-process',
+                                        [rng.uniform(4.0, 10.0)], domain + 2, expected))
+        print(json.dumps(results[-1]), flush=True)
+    if everything or 'kills-during-checkpoints' in wanted:
+        # Checkpoints change nothing the run learns: the same reference holds.
+        results.append(kill_one_process(out, 'kills-during-checkpoints',
+                                        [rng.uniform(3.0, 6.0) for _ in range(8)],
+                                        domain + 4, expected, ('-p', 'checkpoint_every:=1')))
+        print(json.dumps(results[-1]), flush=True)
+    if everything or 'full-disk' in wanted:
+        results.append(full_disk(out, domain + 5))
+        print(json.dumps(results[-1]), flush=True)
+    (out / 'faults.json').write_text(json.dumps({'seed': args.seed, 'args': ARGS,
+                                                 'seconds': round(time.monotonic() - started),
+                                                 'results': results}, indent=1))
+    (out / 'faults.md').write_text(table(results))
+    sys.stdout.write(table(results))
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

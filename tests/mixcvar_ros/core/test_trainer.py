@@ -1,0 +1,46 @@
+"""The local engine resumes exactly: a run stopped after a checkpoint ends as one that was not."""
+
+from __future__ import annotations
+
+import csv
+
+import pytest
+
+from mixcvar_ros.core.experiment import load_experiment
+from mixcvar_ros.core.runstate import RunDirError
+from mixcvar_ros.core.trainer import LocalTrainer
+
+PENDULUM = {'batch_size': 6, 'iql_every': 2, 'iql_transitions': 512, 'iql_batch_size': 32,
+            'hidden_sizes': [32, 32], 'checkpoint_every': 3, 'max_updates': 8}
+MAZE = {'batch_size': 10, 'num_envs': 4, 'checkpoint_every': 3, 'max_updates': 8}
+
+
+def rows(run_dir):
+    """Return metrics.csv without the wall-clock column."""
+    with (run_dir / 'metrics.csv').open() as fh:
+        return [{k: v for k, v in r.items() if k != 'wall_time_s'} for r in csv.DictReader(fh)]
+
+
+@pytest.mark.parametrize('domain, values', [('maze', MAZE), ('inverted_pendulum', PENDULUM)])
+def test_a_stopped_run_resumes_exactly(tmp_path, domain, values):
+    whole = LocalTrainer(load_experiment(domain, {**values, 'run_dir': str(tmp_path / 'a')}),
+                         log=lambda line: None)
+    while not whole.done:
+        whole.step()
+    whole.finish()
+    stopped = LocalTrainer(load_experiment(domain, {**values, 'run_dir': str(tmp_path / 'b')}),
+                           log=lambda line: None)
+    for _ in range(5):                 # past the checkpoint at 3, then gone without finishing
+        stopped.step()
+    stopped.env.close()
+    with pytest.raises(RunDirError, match='already holds a run'):
+        LocalTrainer(load_experiment(domain, {**values, 'run_dir': str(tmp_path / 'b')}))
+    resumed = LocalTrainer(load_experiment(domain, {**values, 'run_dir': str(tmp_path / 'b')}),
+                           log=lambda line: None, resume=True)
+    assert resumed.updates == 3 and len(rows(tmp_path / 'b')) == 3
+    while not resumed.done:
+        resumed.step()
+    resumed.finish()
+    assert rows(tmp_path / 'b') == rows(tmp_path / 'a')
+    if domain == 'inverted_pendulum':
+        assert int(rows(tmp_path / 'b')[-1]['iql_updates']) == 3    # IQL ran past the stop
