@@ -170,13 +170,22 @@ def kill_in_five(out: Path, victim: str, at: int, domain: int, expected: list[di
     return scenario.result
 
 
-def kill_one_process(out: Path, name: str, kills: list[float], domain: int,
+def kill_one_process(out: Path, name: str, kills: list[tuple[int, float]], domain: int,
                      expected: list[dict], extra: tuple[str, ...] = ()) -> dict:
-    """Kill the one-process learner at each of the given times (s after start); resume."""
+    """Kill the one-process learner and resume it, once per (updates, seconds) in kills.
+
+    Each kill comes `seconds` after the run (resumed or not) has made `updates` more rows
+    than it had when it started.
+    """
     scenario = Scenario(out, name, domain)
     scenario.start('learner', *extra, layout='one')
     done = []
-    for delay in kills:
+    for more, delay in kills:
+        start_rows = len(rows(scenario.run_dir))
+        try:
+            scenario.wait_update(min(start_rows + more, len(expected) - 1))
+        except TimeoutError:
+            break
         time.sleep(delay)
         if scenario.procs['learner'][-1].poll() is not None:
             break
@@ -278,12 +287,13 @@ def main() -> int:
             print(json.dumps(results[-1]), flush=True)
     if everything or 'kill-learner-one-process' in wanted:
         results.append(kill_one_process(out, 'kill-learner-one-process',
-                                        [rng.uniform(4.0, 10.0)], domain + 2, expected))
+                                        [(rng.randint(5, 30), 0.0)], domain + 2, expected))
         print(json.dumps(results[-1]), flush=True)
     if everything or 'kills-during-checkpoints' in wanted:
         # Checkpoints change nothing the run learns: the same reference holds.
+        # A state write at every update, and kills at random moments between two rows.
         results.append(kill_one_process(out, 'kills-during-checkpoints',
-                                        [rng.uniform(3.0, 6.0) for _ in range(8)],
+                                        [(1, rng.uniform(0.0, 0.3)) for _ in range(8)],
                                         domain + 4, expected, ('-p', 'checkpoint_every:=1')))
         print(json.dumps(results[-1]), flush=True)
     if everything or 'full-disk' in wanted:

@@ -135,6 +135,11 @@ class SimBridgeNode(Node):
             peers['rollout'] = lambda: 'a recorder of every step'
         self.peers = PeerWatch(self, peers, declare_peer_timeout(self), self.on_peer_back,
                                self.on_peer_timeout)
+        if not cfg.run_dir and not self.autostart:
+            self.get_logger().warning(
+                'no run_dir: this bridge saves no state, so a resumed learner cannot send it '
+                'back to a checkpoint and a restart of it reuses seqs; give it the learner\'s '
+                'run_dir')
         self.create_service(Trigger, '~/reset', self.on_reset)
         self.create_service(SetBool, '~/pause', self.on_pause)
         self.create_service(Trigger, '~/step', self.on_step)

@@ -7,6 +7,7 @@ reference that the graph's throughput is measured against.
 
 from __future__ import annotations
 
+import dataclasses
 import shutil
 import time
 from collections.abc import Callable
@@ -21,7 +22,7 @@ from mixcvar_ros.core.checkpoint import load_checkpoint, load_into, save_checkpo
 from mixcvar_ros.core.collect import EpisodeCollector
 from mixcvar_ros.core.episodes import Episode
 from mixcvar_ros.core.experiment import LIVE_PARAMETERS, ExperimentConfig, check_value
-from mixcvar_ros.core.errors import CoreInputError
+from mixcvar_ros.core.errors import CheckpointError, CoreInputError
 from mixcvar_ros.core.iql import IQL
 from mixcvar_ros.core.metrics import MetricsWriter
 from mixcvar_ros.core.networks import TabularValue, ValueNet
@@ -187,6 +188,7 @@ class TrainingRun:
                    'alpha': learner.config.alpha,
                    'max_grad_norm': learner.config.max_grad_norm},
             'live': {name: getattr(self.cfg, name) for name in sorted(LIVE_PARAMETERS)},
+            'config': dataclasses.asdict(self.cfg),
             'counters': {'updates': self.updates, 'episodes': self.episodes,
                          'env_steps': self.env_steps, 'wasted': self.wasted,
                          'iql_updates': self.iql_updates,
@@ -196,7 +198,19 @@ class TrainingRun:
         }
 
     def load_state(self, state: dict) -> None:
-        """Continue from a state() of a run of the same experiment."""
+        """Continue from a state() of a run of the same experiment.
+
+        The values changed live during that run are restored (they shaped it), except the
+        budget and the checkpoint interval, which are this invocation's: a run can be resumed
+        to go on longer. A read-only value that differs from the run's is refused.
+        """
+        saved = state.get('config', {})
+        differ = [f'{name} is {getattr(self.cfg, name)!r} here, {saved[name]!r} in the run'
+                  for name in sorted(saved) if name not in LIVE_PARAMETERS | {'run_dir'}
+                  and getattr(self.cfg, name, None) != saved[name]]
+        if differ:
+            raise CheckpointError(f'cannot resume {self.run_dir} with other settings: '
+                                  + '; '.join(differ))
         learner = self.learner
         self.policy.load_state_dict(state['policy'])
         learner.optimizer.load_state_dict(state['optimizer'])
@@ -207,7 +221,8 @@ class TrainingRun:
         for name, value in state['pg'].items():
             setattr(learner.config, name, value)
         for name, value in state['live'].items():
-            setattr(self.cfg, name, value)
+            if name not in ('max_updates', 'checkpoint_every'):
+                setattr(self.cfg, name, value)
         for name, value in state['counters'].items():
             setattr(self, name, value)
         self.started = time.monotonic() - state['wall_time_s']

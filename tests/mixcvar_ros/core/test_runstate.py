@@ -102,3 +102,32 @@ def test_metrics_continue_after_the_checkpoint_and_never_truncate_by_opening(tmp
     assert [r['update'] for r in rows] == [1, 2, 3, 4] and rows[-1]['episodes'] == 41
     lines = (tmp_path / 'metrics.jsonl').read_text().splitlines()
     assert [line.count('"update"') for line in lines] == [1, 1, 1, 1]
+
+
+SAVER = '''
+import sys, numpy as np
+from mixcvar_ros.core.runstate import save_state
+for i in range(10 ** 9):
+    save_state(sys.argv[1], 'test', {'i': i, 'big': np.full(500_000, float(i))})
+    if i == 0:
+        print('saved', flush=True)
+'''
+
+
+def test_a_state_file_killed_while_written_is_the_old_or_the_new_one(tmp_path):
+    import random
+    import signal
+    import subprocess
+    import sys
+    import time
+    path = tmp_path / 'state.safetensors'
+    rng = random.Random(0)
+    for _ in range(4):
+        process = subprocess.Popen([sys.executable, '-c', SAVER, str(path)],
+                                   stdout=subprocess.PIPE, text=True)
+        assert process.stdout.readline().strip() == 'saved'
+        time.sleep(rng.uniform(0.0, 0.2))            # somewhere inside a write, or between
+        process.send_signal(signal.SIGKILL)
+        process.wait()
+        state = load_state(path, 'test')             # never torn: a whole earlier version
+        assert state['big'].shape == (500_000,) and np.all(state['big'] == state['i'])

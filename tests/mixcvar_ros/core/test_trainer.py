@@ -6,6 +6,7 @@ import csv
 
 import pytest
 
+from mixcvar_ros.core.errors import CheckpointError
 from mixcvar_ros.core.experiment import load_experiment
 from mixcvar_ros.core.runstate import RunDirError
 from mixcvar_ros.core.trainer import LocalTrainer
@@ -44,3 +45,20 @@ def test_a_stopped_run_resumes_exactly(tmp_path, domain, values):
     assert rows(tmp_path / 'b') == rows(tmp_path / 'a')
     if domain == 'inverted_pendulum':
         assert int(rows(tmp_path / 'b')[-1]['iql_updates']) == 3    # IQL ran past the stop
+
+
+def test_a_resume_may_extend_the_budget_but_not_change_the_run(tmp_path):
+    values = {**MAZE, 'run_dir': str(tmp_path), 'max_updates': 3}
+    first = LocalTrainer(load_experiment('maze', values), log=lambda line: None)
+    while not first.done:
+        first.step()
+    first.finish()
+    with pytest.raises(CheckpointError, match=r'seed is 1 here, 0 in the run'):
+        LocalTrainer(load_experiment('maze', {**values, 'seed': 1}), resume=True)
+    longer = LocalTrainer(load_experiment('maze', {**values, 'max_updates': 5}),
+                          log=lambda line: None, resume=True)
+    assert longer.updates == 3 and not longer.done
+    while not longer.done:
+        longer.step()
+    longer.finish()
+    assert [int(r['update']) for r in rows(tmp_path)] == [1, 2, 3, 4, 5]

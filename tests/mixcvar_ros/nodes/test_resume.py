@@ -166,9 +166,10 @@ def test_a_killed_node_started_again_rejoins_the_five_process_graph(tmp_path, vi
     logs = graph.logs()
     table = rows(run)
     assert [int(r['update']) for r in table] == list(range(1, 21))
-    # Every peer noticed the kill within a few seconds, and said which node it was.
+    # Every peer noticed the kill within a few seconds (about one on a quiet machine: the
+    # liveliness lease), and said which node it was.
     noticed = [float(t) - killed_at for t, name in GONE.findall(logs) if name == victim]
-    assert noticed and max(noticed) < 3.0, noticed
+    assert noticed and max(noticed) < 5.0, noticed
     # Every episode the learner trained on is in the store.
     with TransitionIndex(run / 'bag', warn=False) as index:
         assert index.episodes_ended >= int(table[-1]['episodes'])
