@@ -155,7 +155,12 @@ def kill_in_five(out: Path, victim: str, at: int, domain: int, expected: list[di
     scenario = Scenario(out, f'kill-{victim}', domain)
     for node in NODES:
         scenario.start(node)
+    started = time.monotonic()
     scenario.wait_update(at)
+    # Peers see each other about a second after they start: a kill before that is a
+    # node that never appeared, not one that went away.
+    time.sleep(max(0.0, 5.0 - (time.monotonic() - started)))
+    at = len(rows(scenario.run_dir))
     killed = scenario.kill(victim)
     time.sleep(3.0)
     scenario.start(victim, *(('-p', 'resume:=true') if victim == 'learner' else ()))

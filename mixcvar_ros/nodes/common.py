@@ -315,6 +315,11 @@ class PeerWatch:
     log says what is pending now). Each change is logged once: missing (or never seen after
     STARTUP_GRACE_S) and back. `on_back(name)` runs when a peer that was missing returns;
     with timeout > 0, `on_timeout(name)` runs once a peer has been missing that long.
+
+    A peer's first liveliness report can take seconds after discovery, so a peer also counts
+    as up once the ROS graph shows its `peers/<name>` publisher. One that dies before
+    liveliness reported it is noticed through the graph: when a new instance of it appears
+    while the dead one is still listed (a restart), or when DDS drops the dead participant.
     """
 
     def __init__(self, node: Node, peers: dict[str, Callable[[], str]], timeout: float = 0.0,
@@ -333,15 +338,24 @@ class PeerWatch:
         self.missing_since: dict[str, float] = {name: time.monotonic() for name in self.peers}
         self.reported: set[str] = set()
         self.lost = Counter()            # times each peer went away (for tests and status)
+        self.reported_by_liveliness: set[str] = set()
+        self.instances: dict[str, set[tuple[int, ...]]] = {name: set() for name in self.peers}
         self._local = _WATCHED.setdefault(node.context, set())
         self._local.add(node.get_name())
         self._token = node.create_publisher(Empty, f'peers/{node.get_name()}', _LIVELINESS_QOS)
+        self._topics = {name: node.resolve_topic_name(f'peers/{name}') for name in self.peers}
         for name in self.peers:
             node.create_subscription(
                 Empty, f'peers/{name}', lambda _msg: None, _LIVELINESS_QOS,
                 event_callbacks=SubscriptionEventCallbacks(
-                    liveliness=lambda info, name=name: self._changed(name, info.alive_count)))
+                    liveliness=lambda info, name=name: self._liveliness(name, info.alive_count)))
         self._timer = node.create_timer(0.5, self._check)
+
+    def _liveliness(self, name: str, alive_count: int) -> None:
+        self.node.get_logger().debug(f'liveliness of {name}: {alive_count} alive')
+        if alive_count > 0:
+            self.reported_by_liveliness.add(name)
+        self._changed(name, alive_count)
 
     def _changed(self, name: str, alive_count: int) -> None:
         alive = alive_count > 0
@@ -371,6 +385,19 @@ class PeerWatch:
             self.alive[name] = True          # in this process: alive while this node is
             self.seen.add(name)
             del self.missing_since[name]
+        for name in self.peers:
+            if name in self._local:
+                continue
+            found = {tuple(info.endpoint_gid) for info in
+                     self.node.get_publishers_info_by_topic(self._topics[name])}
+            known, self.instances[name] = self.instances[name], found
+            if name in self.reported_by_liveliness:
+                continue
+            if self.alive[name] and known and found - known:
+                self._changed(name, 0)           # a new instance: the one we knew died
+                self._changed(name, 1)
+            elif bool(found) != self.alive[name]:
+                self._changed(name, len(found))
         for name, since in list(self.missing_since.items()):
             waited = now - since
             if name not in self.seen and name not in self.reported and waited > STARTUP_GRACE_S:
