@@ -38,8 +38,7 @@ from typing import NamedTuple
 
 import numpy as np
 from builtin_interfaces.msg import Time
-from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
-                                SetParametersResult)
+from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 from std_srvs.srv import SetBool, Trigger
@@ -51,12 +50,23 @@ from mixcvar_ros.core.runstate import (load_state, node_state_path, read_json, s
                                        state_dir, write_json)
 from mixcvar_ros.nodes.common import PeerWatch, RecordIO, declare_peer_timeout
 from mixcvar_ros.nodes.launch import EXIT_FAILED, EXIT_PEER_MISSING, Stop
-from mixcvar_ros.nodes.params import declare_experiment
+from mixcvar_ros.nodes.params import NodeParam, declare_experiment, declare_node_params
 from msg_schemas.records import (INFO_FIELDS, MAX_INCARNATION, ActionBatch, CollectRequest,
                                  RewardBatch, ShutdownNotice, StateBatch, make_seq)
 from sim_bridge.vector import VectorEnv
 
 SHARED = ('env', 'noise_mode', 'seed', 'num_envs', 'batch_size', 'run_dir')
+PARAMETERS = (
+    NodeParam('action_timeout', 10.0, 'seconds to wait for a step\'s actions before saying so '
+              'and re-sending the state', read_only=False, low=0.01, high=3600.0),
+    NodeParam('autostart', False, 'run episodes continuously (version -1) without collect '
+              'requests'),
+    NodeParam('require_recorder', True, 'hold the first state until a `reward` subscriber (the '
+              'rollout node) is there, so no step goes unrecorded (default: not autostart)'),
+    NodeParam('lanes', 1, 'states in flight at once, each for its own group of the active '
+              'slots: the bridge steps one group while the policy acts on another (1 = '
+              'lockstep; 2 keeps two processes busy)', low=1, high=64),
+)
 # The bridge's own file in the resume state: its highest incarnation and the last epoch whose
 # first request it served (a bridge restarted in that epoch must not go back again).
 BRIDGE_FILE = 'sim_bridge.json'
@@ -75,27 +85,11 @@ class SimBridgeNode(Node):
     def __init__(self, **kwargs):
         super().__init__('sim_bridge', **kwargs)
         self.config = declare_experiment(self, SHARED)
-        self.action_timeout = self.declare_parameter(
-            'action_timeout', 10.0, ParameterDescriptor(
-                description='seconds to wait for a step\'s actions before saying so and '
-                            're-sending the state',
-                floating_point_range=[FloatingPointRange(from_value=0.01, to_value=3600.0,
-                                                         step=0.0)])).value
-        self.autostart = self.declare_parameter(
-            'autostart', False, ParameterDescriptor(
-                description='run episodes continuously (version -1) without collect requests',
-                read_only=True)).value
-        self.require_recorder = self.declare_parameter(
-            'require_recorder', not self.autostart, ParameterDescriptor(
-                description='hold the first state until a `reward` subscriber (the rollout '
-                            'node) is there, so no step goes unrecorded', read_only=True)).value
-        self.lanes = self.declare_parameter(
-            'lanes', 1, ParameterDescriptor(
-                description='states in flight at once, each for its own group of the active '
-                            'slots: the bridge steps one group while the policy acts on '
-                            'another (1 = lockstep; 2 keeps two processes busy)',
-                read_only=True,
-                integer_range=[IntegerRange(from_value=1, to_value=64, step=1)])).value
+        autostart = declare_node_params(self, PARAMETERS[1:2])['autostart']
+        own = declare_node_params(self, PARAMETERS[:1] + PARAMETERS[2:],
+                                  defaults={'require_recorder': not autostart})
+        self.action_timeout, self.autostart = own['action_timeout'], autostart
+        self.require_recorder, self.lanes = own['require_recorder'], own['lanes']
         self.add_on_set_parameters_callback(self._on_set_parameters)
         cfg = self.config
         self.env = VectorEnv(cfg.env_id, cfg.slots, cfg.seed, cfg.env_kwargs())

@@ -9,6 +9,7 @@ explicit overrides win.
 from __future__ import annotations
 
 import dataclasses
+import sys
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -219,16 +220,32 @@ def check_fields(config: ExperimentConfig) -> None:
 
 
 def config_dir() -> Path:
-    """Return the params YAML folder: a source checkout's config/, else the installed share/."""
-    source = Path(__file__).resolve().parents[2] / 'config'
-    if (source / 'maze.yaml').is_file():
-        return source
+    """Return the params YAML folder: a source checkout's, else the installed share/ one.
+
+    Looked for in order: config/ beside the package (a source checkout), the data files the
+    installed distribution lists (pip puts them under <prefix>/share/mixcvar_ros/config),
+    <sys.prefix>/share/mixcvar_ros/config, then the ament index (a colcon install), so the
+    Python API works from any directory without AMENT_PREFIX_PATH.
+    """
+    candidates = [Path(__file__).resolve().parents[2] / 'config']
+    try:
+        from importlib.metadata import PackageNotFoundError, distribution
+        dist = distribution('mixcvar_ros')
+        candidates += [Path(dist.locate_file(f)).resolve().parent for f in dist.files or ()
+                       if str(f).replace('\\', '/').endswith('share/mixcvar_ros/config/maze.yaml')]
+    except (ImportError, PackageNotFoundError):
+        pass
+    candidates.append(Path(sys.prefix) / 'share' / 'mixcvar_ros' / 'config')
     try:
         from ament_index_python.packages import get_package_share_directory
-        return Path(get_package_share_directory('mixcvar_ros')) / 'config'
-    except (ImportError, LookupError, OSError) as exc:
-        raise CoreInputError(f'cannot find the params YAML folder: not in a source checkout '
-                             f'and mixcvar_ros is not in the ament index ({exc})') from None
+        candidates.append(Path(get_package_share_directory('mixcvar_ros')) / 'config')
+    except (ImportError, LookupError, OSError):
+        pass
+    for folder in candidates:
+        if (folder / 'maze.yaml').is_file():
+            return folder
+    raise CoreInputError('cannot find the params YAML folder (config/*.yaml); looked in '
+                         + ', '.join(str(c) for c in candidates))
 
 
 def domain_parameters(experiment: str,

@@ -73,8 +73,13 @@ def parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     """Run the experiment, then aggregate; exit 1 if any run failed, 2 on bad arguments."""
-    args = parser().parse_args(argv)
+    cli = parser()
+    args = cli.parse_args(argv)
     out = args.out or Path('runs') / 'experiments' / args.domain
+    try:
+        overrides = parse_overrides(args.overrides)
+    except CoreInputError as exc:
+        cli.error(str(exc))             # usage and the reason, exit 2, before any run
     try:
         if args.seeds < 1 or args.first_seed < 0:
             raise CoreInputError('--seeds must be >= 1 and --first-seed >= 0')
@@ -82,7 +87,7 @@ def main(argv: list[str] | None = None) -> int:
             raise CoreInputError('--evaluate and --evaluation-seed must be >= 0')
         specs = plan(args.domain, args.methods,
                      list(range(args.first_seed, args.first_seed + args.seeds)), out,
-                     parse_overrides(args.overrides), args.engine)
+                     overrides, args.engine)
         runner = Runner(specs, args.jobs, args.domain_base if args.domain_base is not None
                         else default_domain_base(), progress_every=args.progress_every)
     except CoreInputError as exc:

@@ -58,11 +58,22 @@ def smooth(values: np.ndarray, window: int) -> np.ndarray:
 
 
 def mean_se(values: Sequence[float]) -> tuple[float, float]:
-    """Return the mean and standard error of the finite values (SE 0 for one value)."""
+    """Return the mean and standard error of the finite values (SE nan for one value)."""
     v = np.asarray([x for x in values if x is not None and np.isfinite(x)], dtype=float)
     if len(v) == 0:
         return math.nan, math.nan
-    return float(v.mean()), float(v.std(ddof=1) / math.sqrt(len(v))) if len(v) > 1 else 0.0
+    return float(v.mean()), float(v.std(ddof=1) / math.sqrt(len(v))) if len(v) > 1 else math.nan
+
+
+def strict_json(value):
+    """Return value with every NaN or infinity replaced by None (JSON has no NaN)."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: strict_json(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [strict_json(v) for v in value]
+    return value
 
 
 def finished_runs(specs: Sequence[RunSpec]) -> dict[str, list[tuple[RunSpec, list[dict]]]]:
@@ -143,9 +154,12 @@ def write_curves(path: Path, by_method: dict[str, dict[str, np.ndarray]]) -> Non
                 writer.writerow(row)
 
 
-def _fmt(pair: tuple[float, float], digits: int = 2) -> str:
+def mean_se_text(pair: tuple[float, float], digits: int = 2) -> str:
+    """Return 'mean ± SE', or the mean alone where there is no SE (one seed)."""
     m, se = pair
-    return 'n/a' if not np.isfinite(m) else f'{m:.{digits}f} ± {se:.{digits}f}'
+    if not np.isfinite(m):
+        return 'n/a'
+    return f'{m:.{digits}f}' if not np.isfinite(se) else f'{m:.{digits}f} ± {se:.{digits}f}'
 
 
 def _fmt_episodes(values: list[float | None]) -> str:
@@ -167,9 +181,9 @@ def summary_table(summaries: Sequence[MethodSummary], risk_meaning: str) -> str:
         wall = (f'{np.median(s.wall_time_s):,.0f} median '
                 f'({min(s.wall_time_s):,.0f}–{max(s.wall_time_s):,.0f})')
         lines.append(
-            f'| {s.method} | {len(s.seeds)} | {s.episodes:,} | {_fmt(s.final_return)} '
-            f'| {_fmt(s.final_cvar)} | {_fmt(s.final_risk_averse_rate, 3)} '
-            f'| {_fmt(s.final_x)} | {_fmt(s.zero_grad_fraction, 3)} '
+            f'| {s.method} | {len(s.seeds)} | {s.episodes:,} | {mean_se_text(s.final_return)} '
+            f'| {mean_se_text(s.final_cvar)} | {mean_se_text(s.final_risk_averse_rate, 3)} '
+            f'| {mean_se_text(s.final_x)} | {mean_se_text(s.zero_grad_fraction, 3)} '
             f'| {_fmt_episodes(s.episodes_to_rate["0.5"])} '
             f'| {_fmt_episodes(s.episodes_to_rate["0.9"])} | {wall} |')
     return '\n'.join(lines) + '\n'
@@ -185,14 +199,15 @@ def aggregate(specs: Sequence[RunSpec], out: Path, window: int = 10,
     by_method = {m: curves(r, window) for m, r in runs.items()}
     summaries = [summarize(m, r, by_method[m], final_window) for m, r in runs.items()]
     write_curves(out / 'curves.csv', by_method)
-    (out / 'summary.json').write_text(json.dumps(
+    (out / 'summary.json').write_text(json.dumps(strict_json(
         {'smooth_updates': window, 'final_updates': final_window,
-         'methods': [asdict(s) for s in summaries]}, indent=1))
+         'methods': [asdict(s) for s in summaries]}), indent=1, allow_nan=False))
     meaning = DOMAINS[specs[0].domain].risk_averse_meaning if specs else ''
     (out / 'summary.md').write_text(summary_table(summaries, 'risk-averse rate') +
                                     f'\nrisk-averse rate: {meaning}; curves smoothed over '
                                     f'{window} updates; final = last {final_window} updates, '
-                                    'mean ± SE over seeds.\n')
+                                    'mean ± SE over seeds (the mean alone for one '
+                                    'seed).\n')
     from mixcvar_ros.experiments.figures import draw_figures
     draw_figures(specs, by_method, out)
     return summaries

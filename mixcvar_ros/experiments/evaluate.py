@@ -21,7 +21,7 @@ import yaml
 from mixcvar_ros.core.episodes import Episode
 from mixcvar_ros.core.experiment import load_experiment
 from mixcvar_ros.core.risk import cvar
-from mixcvar_ros.experiments.aggregate import mean_se
+from mixcvar_ros.experiments.aggregate import mean_se, mean_se_text, strict_json
 from mixcvar_ros.experiments.runner import RunSpec, finished
 
 EVALUATION_FILE = 'evaluation.json'
@@ -105,14 +105,16 @@ def evaluate(specs: Sequence[RunSpec], episodes: int, out_dir: Path,
         result = cached(spec, episodes, seed)
         if result is None:
             result = evaluate_run(spec, episodes, seed)
-            (spec.run_dir / EVALUATION_FILE).write_text(json.dumps(result, indent=1))
+            (spec.run_dir / EVALUATION_FILE).write_text(json.dumps(strict_json(result), indent=1,
+                                                                   allow_nan=False))
         print_fn(f'evaluated {spec.name}: return {result["mean_return"]:.2f}, '
                  f'risk-averse rate {result["risk_averse_rate"]:.3f}')
         results.append(result)
     if results:
         out_dir.mkdir(parents=True, exist_ok=True)
         table = summary_by_method(results)
-        (out_dir / 'evaluation.json').write_text(json.dumps(table, indent=1))
+        (out_dir / 'evaluation.json').write_text(json.dumps(strict_json(table), indent=1,
+                                                            allow_nan=False))
         (out_dir / 'evaluation.md').write_text(render(table, episodes, seed))
     return results
 
@@ -142,8 +144,7 @@ def render(table: dict[str, dict], episodes: int, seed: int) -> str:
     for method, row in table.items():
         cells = []
         for key in keys:
-            m, se = row.get(key, (math.nan, math.nan))
             digits = 1 if key in ('mean_return', 'cvar_return', 'mean_length') else 3
-            cells.append('n/a' if not np.isfinite(m) else f'{m:.{digits}f} ± {se:.{digits}f}')
+            cells.append(mean_se_text(row.get(key, (math.nan, math.nan)), digits))
         lines.append(f'| {method} | {len(row["seeds"])} | ' + ' | '.join(cells) + ' |')
     return '\n'.join(lines) + '\n'

@@ -16,6 +16,7 @@ kept beside it as `<name>.attempt<k>`.
 
 from __future__ import annotations
 
+import difflib
 import json
 import os
 import signal
@@ -26,8 +27,10 @@ from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
+import yaml
+
 from mixcvar_ros.core.errors import CoreInputError
-from mixcvar_ros.core.experiment import DOMAINS, ExperimentConfig, load_experiment
+from mixcvar_ros.core.experiment import DOMAINS, ExperimentConfig, check_value, load_experiment
 from mixcvar_ros.core.runstate import checkpoint_updates, node_state_path
 
 METHODS = ('mix', 'cvar_pg', 'reinforce')
@@ -102,18 +105,36 @@ class RunRecord:
     resumed: int = 0                 # times the run was resumed from a checkpoint
 
 
+RUNNER_SETS = ('experiment', 'algorithm', 'seed', 'run_dir', 'resume')
+
+
 def parse_overrides(items: Sequence[str]) -> tuple[tuple[str, str], ...]:
-    """Parse `NAME=VALUE` strings (the runner's --set) into override pairs."""
+    """Parse and check `NAME=VALUE` strings (the runner's --set) into override pairs.
+
+    Each value is read as YAML (as ROS reads `-p NAME:=VALUE`) and checked against the
+    parameter's type, range and choices, so a bad one is refused before any run starts; the
+    pairs hold the values as both engines then receive them (an integer given for a
+    floating-point parameter becomes 1.0).
+    """
     known = {f.name for f in fields(ExperimentConfig)}
     pairs = []
     for item in items:
-        name, sep, value = item.partition('=')
-        if not sep or not name or not value:
+        name, sep, text = item.partition('=')
+        if not sep or not name or not text:
             raise ExperimentError(f'--set expects NAME=VALUE, got {item!r}')
-        if name not in known or name in ('experiment', 'algorithm', 'seed', 'run_dir'):
-            raise ExperimentError(f'--set {name}: not a parameter the runner lets you set '
-                                  f'(the runner sets experiment, algorithm, seed, run_dir)')
-        pairs.append((name, value))
+        if name in RUNNER_SETS:
+            raise ExperimentError(f'--set {name}: the runner sets {", ".join(RUNNER_SETS)} '
+                                  f'itself (use --methods, --seeds, --out)')
+        if name not in known:
+            close = difflib.get_close_matches(name, sorted(known), n=1)
+            hint = f'; did you mean {close[0]}?' if close else ''
+            raise ExperimentError(f'--set {name}: no such parameter{hint}')
+        try:
+            value = check_value(name, yaml.safe_load(text))
+        except (yaml.YAMLError, CoreInputError) as exc:
+            raise ExperimentError(f'--set {item}: {exc}') from None
+        pairs.append((name, yaml.safe_dump(value, default_flow_style=True).strip()
+                      .removesuffix('...').strip() if not isinstance(value, str) else text))
     return tuple(pairs)
 
 

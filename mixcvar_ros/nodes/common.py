@@ -418,10 +418,6 @@ class PeerWatch:
 
 def declare_peer_timeout(node: Node) -> float:
     """Declare and return a node's read-only `peer_timeout` (seconds; 0 waits forever)."""
-    from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor
+    from mixcvar_ros.nodes.params import PEER_TIMEOUT, declare_node_params
 
-    return float(node.declare_parameter('peer_timeout', 0.0, ParameterDescriptor(
-        description='stop (exit code 3) when a peer node has been missing this many seconds; '
-                    '0 = wait forever', read_only=True,
-        floating_point_range=[FloatingPointRange(from_value=0.0, to_value=86400.0,
-                                                 step=0.0)])).value)
+    return float(declare_node_params(node, [PEER_TIMEOUT])['peer_timeout'])

@@ -26,7 +26,6 @@ from pathlib import Path
 import gymnasium
 import numpy as np
 import torch
-from rcl_interfaces.msg import IntegerRange, ParameterDescriptor
 from rclpy.node import Node
 
 from mixcvar_ros.core.checkpoint import save_checkpoint, to_bytes
@@ -36,12 +35,19 @@ from mixcvar_ros.core.runstate import (generator_state, load_state, read_json,
 from mixcvar_ros.core.trainer import make_iql
 from mixcvar_ros.nodes.common import PeerWatch, RecordIO, declare_peer_timeout
 from mixcvar_ros.nodes.launch import EXIT_FAILED, EXIT_PEER_MISSING, Stop
-from mixcvar_ros.nodes.params import declare_experiment
+from mixcvar_ros.nodes.params import NodeParam, declare_experiment, declare_node_params
 from mixcvar_ros.nodes.policy import env_spaces
 from mixcvar_ros.store.reindex import reindex_hint
 from mixcvar_ros.store.transitions import TransitionIndex
 from msg_schemas.records import CollectRequest, IQLRequest, ShutdownNotice
 
+PARAMETERS = (
+    NodeParam('offline', False, 'train from `bag` once, write `checkpoint` and exit'),
+    NodeParam('bag', '', 'bag directory to train from (default: run_dir/bag)'),
+    NodeParam('offline_updates', 10, 'IQL updates of an offline run', low=1, high=10**6),
+    NodeParam('checkpoint', '', 'where an offline run writes pi_neutral (default: '
+              '<bag>/../pi_neutral_offline.safetensors)'),
+)
 # Seconds a request may wait for the store to hold its episodes; then IQL trains on what is
 # there (an episode cut by a restart can leave the count short forever).
 STORE_WAIT_S = 5.0
@@ -59,18 +65,9 @@ class IQLNode(Node):
     def __init__(self, **kwargs):
         super().__init__('iql', **kwargs)
         self.config = cfg = declare_experiment(self, SHARED)
-        self.offline = self.declare_parameter('offline', False, ParameterDescriptor(
-            description='train from `bag` once, write `checkpoint` and exit',
-            read_only=True)).value
-        bag = self.declare_parameter('bag', '', ParameterDescriptor(
-            description='bag directory to train from (default: run_dir/bag)',
-            read_only=True)).value
-        self.offline_updates = self.declare_parameter('offline_updates', 10, ParameterDescriptor(
-            description='IQL updates of an offline run', read_only=True,
-            integer_range=[IntegerRange(from_value=1, to_value=10**6, step=1)])).value
-        checkpoint = self.declare_parameter('checkpoint', '', ParameterDescriptor(
-            description='where an offline run writes pi_neutral (default: '
-                        '<bag>/../pi_neutral_offline.safetensors)', read_only=True)).value
+        own = declare_node_params(self, PARAMETERS)
+        self.offline, bag = own['offline'], own['bag']
+        self.offline_updates, checkpoint = own['offline_updates'], own['checkpoint']
         self.finished = False
         self.io = RecordIO(self)
         self.active = self.offline or (cfg.algorithm == 'mix' and cfg.neutral_source == 'iql')

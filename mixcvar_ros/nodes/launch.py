@@ -22,15 +22,13 @@ from pathlib import Path
 from typing import NamedTuple
 
 import rclpy
-import yaml
-from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
 from rclpy.executors import Executor, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
-from rclpy.utilities import remove_ros_args
 
 from mixcvar_ros.core.errors import CheckpointError, CoreInputError
+from mixcvar_ros.nodes.params import EXECUTOR, declare_node_params
 
 SETUP_ERRORS = (CoreInputError, CheckpointError, InvalidParameterValueException,
                 InvalidParameterTypeException, ValueError, OSError)
@@ -77,9 +75,7 @@ def limit_torch_threads(environ: dict[str, str] | None = None) -> int:
 def declare_executor(node: Node) -> str:
     """Declare (once) and return the node's read-only `executor` parameter, checked."""
     if not node.has_parameter('executor'):
-        node.declare_parameter('executor', 'single', ParameterDescriptor(
-            description='executor of this process: single (SingleThreadedExecutor) | events '
-                        '(rclpy.experimental.EventsExecutor)', read_only=True))
+        declare_node_params(node, [EXECUTOR])
     kind = node.get_parameter('executor').value
     if kind not in EXECUTORS:
         raise ValueError(f'executor must be one of {EXECUTORS}, got {kind!r}')
@@ -119,48 +115,8 @@ class StopFlag:
 
 
 def wants_help(argv: Sequence[str]) -> bool:
-    """Return True if -h/--help is among the non-ROS arguments (False if they do not parse)."""
-    try:
-        return any(a in ('-h', '--help') for a in remove_ros_args(list(argv))[1:])
-    except Exception:       # rclpy's RCLInvalidROSArgsError: reported by check_arguments
-        return False
-
-
-def check_arguments(argv: Sequence[str]) -> None:
-    """Refuse ROS arguments rclpy cannot parse and params files that are not node sections.
-
-    rcl accepts a params file that parses as YAML but holds no node sections, and ignores
-    it; ours must be a mapping of node names (or /**) to {ros__parameters: {...}}.
-    """
-    args = list(argv)
-    for i, arg in enumerate(args):
-        if arg != '--params-file':
-            continue
-        if i + 1 >= len(args):
-            raise ValueError('--params-file needs a file name')
-        path = args[i + 1]
-        try:
-            document = yaml.safe_load(Path(path).read_text())
-        except OSError as exc:
-            raise ValueError(f'cannot read the params file {path}: {exc.strerror}') from None
-        except (yaml.YAMLError, ValueError) as exc:
-            detail = ' '.join(str(exc).split())      # one line
-            raise ValueError(f'the params file {path} is not YAML: {detail}') from None
-        if not isinstance(document, dict) or not document or not all(
-                isinstance(section, dict) and isinstance(section.get('ros__parameters'), dict)
-                for section in document.values()):
-            raise ValueError(f'the params file {path} must map node names (or /**) to '
-                             f'{{ros__parameters: {{...}}}} sections, as config/*.yaml do')
-    try:
-        remove_ros_args(args)
-    except Exception as exc:    # rclpy's RCLInvalidROSArgsError
-        raise ValueError(f'invalid ROS arguments: {exc}') from None
-
-
-def help_text(name: str, doc: str, node_cls: type | None = None) -> str:
-    """Return the --help text of an executable."""
-    return (f'usage: ros2 run mixcvar_ros {name} [--ros-args -p NAME:=VALUE ... '
-            f'| --params-file FILE]\n\n{doc.strip()}\n')
+    """Return True if -h/--help is among the arguments (also after --ros-args)."""
+    return any(a in ('-h', '--help') for a in list(argv)[1:])
 
 
 def spin(nodes: Sequence[Node], stop: StopFlag,
@@ -231,13 +187,15 @@ class MemoryTrace:
 
 def run_single(node_cls: type, args: list[str] | None, name: str, doc: str) -> int:
     """Run one node in this process until SIGINT / SIGTERM; 2 on invalid parameters."""
+    from mixcvar_ros.nodes.cli import check_command_line, help_text
+
     argv = list(sys.argv if args is None else args)
     if wants_help(argv):
-        sys.stdout.write(help_text(name, doc))
+        sys.stdout.write(help_text(name, doc, argv))
         return 0
     try:
         limit_torch_threads()
-        check_arguments(argv)
+        argv = check_command_line(name, argv)
     except ValueError as exc:
         sys.stderr.write(f'{name}: cannot start: {exc}\n')
         return 2

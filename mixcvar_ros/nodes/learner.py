@@ -24,7 +24,6 @@ import sys
 import time
 from pathlib import Path
 
-from rcl_interfaces.msg import ParameterDescriptor, ParameterType
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
@@ -38,13 +37,22 @@ from mixcvar_ros.core.trainer import TrainingRun
 from mixcvar_ros.nodes.common import (PeerWatch, RecordIO, declare_peer_timeout,
                                       disable_local_delivery, enable_local_delivery)
 from mixcvar_ros.nodes.launch import EXIT_FAILED, EXIT_PEER_MISSING, Stop
-from mixcvar_ros.nodes.params import FIELDS, declare_experiment, field_default, \
-    validate_parameters
+from mixcvar_ros.nodes.params import (NodeParam, declare_experiment, declare_node_params,
+                                      validate_parameters)
 from mixcvar_ros.nodes.policy import env_spaces
 from msg_schemas.records import (MAX_EPOCH, CollectRequest, EpisodeRecord, IQLRequest,
                                  ShutdownNotice)
 
 HOSTABLE = ('sim_bridge', 'policy', 'rollout', 'iql')
+PARAMETERS = (
+    NodeParam('nodes', list(HOSTABLE), 'nodes hosted in this process (sim_bridge, policy, '
+              'rollout, iql); [] = each runs as its own process'),
+    NodeParam('intra_process', True, 'deliver state, action, reward and episodes in-process, '
+              'without the DDS hop, between the nodes hosted here (each topic also goes out '
+              'on DDS for its readers in other processes)'),
+    NodeParam('resume', False, 'continue the run in run_dir from its newest complete '
+              'checkpoint (a run_dir holding a run is refused without it)'),
+)
 
 
 def record_to_episode(record: EpisodeRecord) -> Episode:
@@ -68,25 +76,6 @@ def node_class(name: str) -> type:
         return RolloutNode
     from mixcvar_ros.nodes.iql import IQLNode
     return IQLNode
-
-
-def usage() -> str:
-    """Return the --help text: what the learner does and every parameter."""
-    lines = ['usage: ros2 run mixcvar_ros learner [--ros-args -p NAME:=VALUE ... '
-             '| --params-file FILE]', '', __doc__.strip(), '', 'parameters:',
-             f'  nodes (default {list(HOSTABLE)!r}) [read-only]',
-             '      nodes hosted in this process; [] = each node runs as its own process',
-             '  intra_process (default True) [read-only]',
-             '      deliver the step topics (and, with iql hosted, the episodes) in-process '
-             'when sim_bridge, policy and rollout are all hosted here',
-             "  executor (default 'single') [read-only]",
-             '      executor of this process: single (SingleThreadedExecutor) | events '
-             '(rclpy.experimental.EventsExecutor)']
-    for name, f in FIELDS.items():
-        flag = '' if name in LIVE_PARAMETERS else ' [read-only]'
-        lines.append(f'  {name} (default {field_default(name)!r}){flag}\n'
-                     f'      {f.metadata["description"]}')
-    return '\n'.join(lines) + '\n'
 
 
 # Seconds between progress lines at least (the last update's is always logged); metrics.csv
@@ -114,21 +103,12 @@ class LearnerNode(Node):
     def __init__(self, **kwargs):
         super().__init__('learner', **kwargs)
         self.config = declare_experiment(self, live=True)
-        hosted = self.declare_parameter('nodes', list(HOSTABLE), ParameterDescriptor(
-            type=ParameterType.PARAMETER_STRING_ARRAY, read_only=True,
-            description='nodes hosted in this process (sim_bridge, policy, rollout, iql); '
-                        '[] = each runs as its own process')).value
-        self.hosted = list(hosted or [])
+        own = declare_node_params(self, PARAMETERS)
+        self.hosted = list(own['nodes'])
         unknown = sorted(set(self.hosted) - set(HOSTABLE))
         if unknown:
             raise ValueError(f'nodes: unknown {unknown}; choose from {list(HOSTABLE)}')
-        self.intra_process = self.declare_parameter('intra_process', True, ParameterDescriptor(
-            read_only=True, description='deliver state, action, reward and episodes '
-            'in-process, without the DDS hop, between the nodes hosted here (each topic also '
-            'goes out on DDS for its readers in other processes)')).value
-        resume = self.declare_parameter('resume', False, ParameterDescriptor(
-            read_only=True, description='continue the run in run_dir from its newest complete '
-            'checkpoint (a run_dir holding a run is refused without it)')).value
+        self.intra_process, resume = own['intra_process'], own['resume']
         topics, shared = local_topics(self.hosted) if self.intra_process else ((), ())
         obs_space, act_space = env_spaces(self.config.env_id, self.config.env_kwargs())
         self.run = GraphRun(self.config, obs_space, act_space, log=self.get_logger().info,
@@ -359,17 +339,18 @@ def main(args: list[str] | None = None) -> int:
     from rclpy.signals import SignalHandlerOptions
 
     from mixcvar_ros.nodes.launch import (SETUP_ERRORS, MemoryTrace, StopFlag,
-                                          check_arguments, declare_executor,
-                                          limit_torch_threads, spin, stop_requested,
-                                          wants_help)
+                                          declare_executor, limit_torch_threads, spin,
+                                          stop_requested, wants_help)
+
+    from mixcvar_ros.nodes.cli import check_command_line, help_text
 
     argv = list(sys.argv if args is None else args)
     if wants_help(argv):
-        sys.stdout.write(usage())
+        sys.stdout.write(help_text('learner', __doc__, argv))
         return 0
     try:
         limit_torch_threads()
-        check_arguments(argv)
+        argv = check_command_line('learner', argv)
     except ValueError as exc:
         sys.stderr.write(f'learner: cannot start: {exc}\n')
         return 2

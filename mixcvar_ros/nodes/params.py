@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Iterable
-from typing import Any
+from typing import Any, NamedTuple
 
 from rcl_interfaces.msg import (
-    FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult,
+    FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType, SetParametersResult,
 )
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -84,3 +84,60 @@ def validate_parameters(parameters: list[Parameter]) -> SetParametersResult:
         except CoreInputError as exc:
             return SetParametersResult(successful=False, reason=str(exc))
     return SetParametersResult(successful=True)
+
+
+class NodeParam(NamedTuple):
+    """A node's own parameter (not an experiment field): what declaring it and --help need."""
+
+    name: str
+    default: Any                   # its type is the parameter's; [] for a list of strings
+    description: str
+    read_only: bool = True
+    low: float | None = None       # the range of a number
+    high: float | None = None
+
+    def descriptor(self) -> ParameterDescriptor:
+        """Return the parameter's descriptor: description, read-only, range."""
+        desc = ParameterDescriptor(name=self.name, description=self.description,
+                                   read_only=self.read_only)
+        if isinstance(self.default, list):
+            desc.type = ParameterType.PARAMETER_STRING_ARRAY
+        elif self.low is not None and isinstance(self.default, int) \
+                and not isinstance(self.default, bool):
+            desc.integer_range = [IntegerRange(from_value=int(self.low),
+                                               to_value=int(self.high), step=1)]
+        elif self.low is not None:
+            desc.floating_point_range = [FloatingPointRange(
+                from_value=float(self.low), to_value=float(self.high), step=0.0)]
+        return desc
+
+    def range_text(self) -> str:
+        """Return the range as --help shows it ('' if none)."""
+        return '' if self.low is None else range_text(self.low, self.high)
+
+
+def range_text(low: float, high: float) -> str:
+    """Return ' [low, high]' with whole numbers written whole."""
+    def number(value: float) -> str:
+        return f'{int(value)}' if float(value).is_integer() else f'{value:g}'
+    return f' [{number(low)}, {number(high)}]'
+
+
+def declare_node_params(node: Node, params: Iterable[NodeParam],
+                        defaults: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Declare a node's own parameters (defaults may replace some); return their values."""
+    values = {}
+    for param in params:
+        default = (defaults or {}).get(param.name, param.default)
+        if isinstance(default, list) and not default:
+            default = Parameter.Type.STRING_ARRAY     # typed, with no value yet
+        value = node.declare_parameter(param.name, default, param.descriptor()).value
+        values[param.name] = list(value or []) if isinstance(param.default, list) else value
+    return values
+
+
+# Parameters of every graph node (executor: of the process, declared by its first node).
+EXECUTOR = NodeParam('executor', 'single', 'executor of this process: single '
+                     '(SingleThreadedExecutor) | events (rclpy.experimental.EventsExecutor)')
+PEER_TIMEOUT = NodeParam('peer_timeout', 0.0, 'stop (exit code 3) when a peer node has been '
+                         'missing this many seconds; 0 = wait forever', low=0.0, high=86400.0)

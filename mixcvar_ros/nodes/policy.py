@@ -21,7 +21,6 @@ from collections import deque
 import gymnasium
 import numpy as np
 import torch
-from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.node import Node
 
 from mixcvar_ros.core.checkpoint import load_checkpoint, load_into
@@ -29,7 +28,7 @@ from mixcvar_ros.core.errors import CheckpointError
 from mixcvar_ros.core.trainer import build_policy, install_fixed_neutral
 from mixcvar_ros.nodes.common import PeerWatch, RecordIO, declare_peer_timeout
 from mixcvar_ros.nodes.launch import EXIT_PEER_MISSING, Stop
-from mixcvar_ros.nodes.params import declare_experiment
+from mixcvar_ros.nodes.params import NodeParam, declare_experiment, declare_node_params
 from msg_schemas.records import ActionBatch, ShutdownNotice, StateBatch, seq_stream
 
 
@@ -43,6 +42,9 @@ def draw_seed(seed: int, stream: int) -> int:
 
 SHARED = ('env', 'noise_mode', 'seed', 'algorithm', 'hidden_sizes', 'init_log_std',
           'neutral_source', 'neutral_temperature', 'neutral_checkpoint', 'gamma')
+PARAMETERS = (
+    NodeParam('checkpoint', '', 'policy.safetensors to deploy without a learner (empty: learn)'),
+)
 
 
 def env_spaces(env_id: str, env_kwargs: dict) -> tuple[gymnasium.Space, gymnasium.Space]:
@@ -61,9 +63,7 @@ class PolicyNode(Node):
     def __init__(self, **kwargs):
         super().__init__('policy', **kwargs)
         self.config = declare_experiment(self, SHARED)
-        self.checkpoint = self.declare_parameter('checkpoint', '', ParameterDescriptor(
-            description='policy.safetensors to deploy without a learner (empty: learn)',
-            read_only=True)).value
+        self.checkpoint = declare_node_params(self, PARAMETERS)['checkpoint']
         cfg = self.config
         torch.manual_seed(cfg.seed)
         obs_space, self.action_space = env_spaces(cfg.env_id, cfg.env_kwargs())

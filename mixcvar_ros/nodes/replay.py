@@ -46,9 +46,6 @@ from pathlib import Path
 from typing import Any, Iterator
 
 import yaml
-from rcl_interfaces.msg import (
-    FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType,
-)
 from rclpy.clock import Clock, ClockType
 from rclpy.duration import Duration
 from rclpy.node import Node
@@ -56,6 +53,7 @@ from rclpy.parameter import Parameter
 from rclpy.publisher import Publisher
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
+from mixcvar_ros.nodes.params import NodeParam, declare_node_params
 from mixcvar_ros.store import BagMessage, BagReader, StoreError, StoreWarning, TopicSummary
 from mixcvar_ros.store.reindex import reindex_hint
 from msg_schemas.qos import qos_for, topic_key
@@ -177,6 +175,21 @@ def replay_name(topic: str, prefix: str) -> str:
     return topic
 
 
+PARAMETERS = (
+    NodeParam('bag', '', 'bag directory or .mcap file to replay (required)'),
+    NodeParam('rate', 1.0, '1.0 = the recorded timing, 2.0 = twice as fast, 0 = as fast as '
+              'subscribers keep up', read_only=False, low=0.0, high=1e6),
+    NodeParam('topics', [], 'recorded or relative topic names to replay (empty: all)'),
+    NodeParam('remap_namespace', '', "recorded namespace prefix replaced by this node's "
+              "namespace ('/' = all names; empty = the namespace the graph's topics were "
+              'recorded under)'),
+    NodeParam('wait_for_subscribers', 1, 'start once every replayed topic has this many '
+              'subscribers (0 = at once)', low=0, high=1000),
+    NodeParam('loop', False, 'start again from the beginning when the bag is exhausted',
+              read_only=False),
+)
+
+
 @dataclass
 class ReplayTopic:
     """One replayed topic: recorded name, where it goes, its publisher and counters."""
@@ -206,28 +219,10 @@ class ReplayNode(Node):
 
     def _set_up(self) -> None:
         """Declare the parameters, open the bag, create the publishers and the timer."""
-        bag = self.declare_parameter('bag', '', ParameterDescriptor(
-            description='bag directory or .mcap file to replay (required)',
-            read_only=True)).value
-        self.rate = float(self.declare_parameter('rate', 1.0, ParameterDescriptor(
-            description='1.0 = the recorded timing, 2.0 = twice as fast, 0 = as fast as '
-                        'subscribers keep up',
-            floating_point_range=[FloatingPointRange(from_value=0.0, to_value=1e6,
-                                                     step=0.0)])).value)
-        wanted = self.declare_parameter('topics', Parameter.Type.STRING_ARRAY, ParameterDescriptor(
-            type=ParameterType.PARAMETER_STRING_ARRAY, read_only=True,
-            description='recorded or relative topic names to replay (empty: all)')).value
-        prefix = self.declare_parameter('remap_namespace', '', ParameterDescriptor(
-            description="recorded namespace prefix replaced by this node's namespace "
-                        "('/' = all names; empty = the namespace the graph's topics were "
-                        'recorded under)', read_only=True)).value
-        self.wait_for_subscribers = self.declare_parameter(
-            'wait_for_subscribers', 1, ParameterDescriptor(
-                description='start once every replayed topic has this many subscribers',
-                read_only=True,
-                integer_range=[IntegerRange(from_value=0, to_value=1000, step=1)])).value
-        self.loop = bool(self.declare_parameter('loop', False, ParameterDescriptor(
-            description='start again from the beginning when the bag is exhausted')).value)
+        own = declare_node_params(self, PARAMETERS)
+        bag, self.rate, wanted = own['bag'], float(own['rate']), own['topics']
+        prefix, self.loop = own['remap_namespace'], bool(own['loop'])
+        self.wait_for_subscribers = own['wait_for_subscribers']
 
         if not bag:
             raise ValueError('the bag parameter is required: -p bag:=<bag directory or '
@@ -455,8 +450,10 @@ class ReplayNode(Node):
                 and now - self._waiting_since > 2_000_000_000):
             self._last_report_ns = now
             text = ', '.join(f'{name} ({count})' for name, count in missing)
-            self.get_logger().info(f'waiting for {need} subscriber(s) on {text}; '
-                                   'wait_for_subscribers:=0 starts at once')
+            nobody = 'nobody subscribes yet; ' if all(c == 0 for _, c in missing) else ''
+            self.get_logger().warning(f'waiting for {need} subscriber(s) on {text}: {nobody}'
+                                      'start the consumer, or pass -p wait_for_subscribers:=0 '
+                                      'to start at once')
         return False
 
     def _start(self, now: int) -> None:

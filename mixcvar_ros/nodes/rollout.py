@@ -19,13 +19,12 @@ import sys
 import time
 from pathlib import Path
 
-from rcl_interfaces.msg import IntegerRange, ParameterDescriptor
 from rclpy.node import Node
 
 from mixcvar_ros.core.assembler import EpisodeAssembler
 from mixcvar_ros.nodes.common import PeerWatch, RecordIO, declare_peer_timeout
 from mixcvar_ros.nodes.launch import EXIT_FAILED, EXIT_PEER_MISSING, Stop
-from mixcvar_ros.nodes.params import declare_experiment
+from mixcvar_ros.nodes.params import NodeParam, declare_experiment, declare_node_params
 from mixcvar_ros.store.errors import StoreError
 from mixcvar_ros.store.writer import BagWriter
 from msg_schemas.records import INFO_FIELDS, EpisodeRecord, ShutdownNotice, seq_epoch
@@ -33,6 +32,18 @@ from msg_schemas.qos import offered_qos_yaml, qos_for, type_name
 
 RECORDED = ('state', 'action', 'reward', 'collect')
 COMPRESSIONS = ('zstd', 'lz4', 'none')
+SHARED = ('run_dir', 'algorithm', 'neutral_source', 'neutral_checkpoint')
+PARAMETERS = (
+    NodeParam('store_compression', 'zstd', 'MCAP chunk compression: zstd | lz4 | none'),
+    NodeParam('store_split_mb', 256, 'start a new .mcap file after this many MiB', low=1,
+              high=1 << 20),
+    NodeParam('store_split_episodes', 0, 'also start a new .mcap file after this many '
+              'episodes; 0 = by size only', low=0, high=1 << 30),
+    NodeParam('store_max_mb', 0, 'cap the store at this many MiB, dropping the oldest files; '
+              '0 = none', low=0, high=1 << 30),
+    NodeParam('record', True, 'write the step streams to run_dir/bag (false: assemble episodes '
+              'only; not with IQL, which samples the store)'),
+)
 
 
 class RolloutNode(Node):
@@ -40,28 +51,14 @@ class RolloutNode(Node):
 
     def __init__(self, **kwargs):
         super().__init__('rollout', **kwargs)
-        self.config = declare_experiment(
-            self, ('run_dir', 'algorithm', 'neutral_source', 'neutral_checkpoint'))
-        compression = self.declare_parameter('store_compression', 'zstd', ParameterDescriptor(
-            description='MCAP chunk compression: zstd | lz4 | none', read_only=True)).value
-        split_mb = self.declare_parameter('store_split_mb', 256, ParameterDescriptor(
-            description='start a new .mcap file after this many MiB', read_only=True,
-            integer_range=[IntegerRange(from_value=1, to_value=1 << 20, step=1)])).value
-        split_descriptor = ParameterDescriptor(
-            description='also start a new .mcap file after this many episodes; 0 = by size only',
-            read_only=True, integer_range=[IntegerRange(from_value=0, to_value=1 << 30, step=1)])
-        self.split_episodes = self.declare_parameter('store_split_episodes', 0,
-                                                     split_descriptor).value
-        max_mb = self.declare_parameter('store_max_mb', 0, ParameterDescriptor(
-            description='cap the store at this many MiB, dropping the oldest files; 0 = none',
-            read_only=True,
-            integer_range=[IntegerRange(from_value=0, to_value=1 << 30, step=1)])).value
+        self.config = declare_experiment(self, SHARED)
+        own = declare_node_params(self, PARAMETERS)
+        compression, split_mb = own['store_compression'], own['store_split_mb']
+        self.split_episodes, max_mb = own['store_split_episodes'], own['store_max_mb']
         if compression not in COMPRESSIONS:
             raise ValueError(f'store_compression must be one of {COMPRESSIONS}, '
                              f'got {compression!r}')
-        self.record = self.declare_parameter('record', True, ParameterDescriptor(
-            description='write the step streams to run_dir/bag (false: assemble episodes '
-                        'only; not with IQL, which samples the store)', read_only=True)).value
+        self.record = own['record']
         cfg = self.config
         if not self.record and cfg.algorithm == 'mix' and cfg.neutral_source == 'iql':
             raise ValueError('record:=false: MIX with neutral_source iql trains pi_neutral on '

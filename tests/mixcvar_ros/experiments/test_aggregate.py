@@ -35,7 +35,8 @@ def test_mean_se_over_seeds():
     m, se = mean_se([1.0, 2.0, 3.0, 4.0])
     assert m == 2.5
     assert se == pytest.approx(np.std([1, 2, 3, 4], ddof=1) / 2)
-    assert mean_se([5.0]) == (5.0, 0.0)
+    m, se = mean_se([5.0])
+    assert m == 5.0 and math.isnan(se)                      # no SE from one seed
     assert all(math.isnan(v) for v in mean_se([math.nan]))
 
 
