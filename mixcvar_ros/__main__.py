@@ -9,21 +9,24 @@ from __future__ import annotations
 import importlib
 import sys
 
-from mixcvar_ros.executables import EXECUTABLES
+from mixcvar_ros.executables import EXECUTABLES, TOOLS
 
 
 def main() -> int:
-    """Dispatch to the executable named by the first argument."""
+    """Dispatch to the executable (or tool) named by the first argument."""
+    known = {**EXECUTABLES, **TOOLS}
     if len(sys.argv) < 2 or sys.argv[1] in ('-h', '--help'):
         sys.stdout.write('usage: python -m mixcvar_ros <executable> [args]\n'
-                         f'executables: {", ".join(EXECUTABLES)}\n')
+                         f'executables: {", ".join(EXECUTABLES)}\n'
+                         f'tools (ros2 node/param/topic without a ROS install): '
+                         f'{", ".join(TOOLS)}\n')
         return 0 if len(sys.argv) >= 2 else 2
     name = sys.argv[1]
-    if name not in EXECUTABLES:
+    if name not in known:
         sys.stderr.write(f'python -m mixcvar_ros: no executable {name!r}; '
-                         f'executables: {", ".join(EXECUTABLES)}\n')
+                         f'executables: {", ".join(known)}\n')
         return 2
-    module_name, function = EXECUTABLES[name].split(':')
+    module_name, function = known[name].split(':')
     # ros2 run starts the console script with argv[0] = the executable's path.
     sys.argv = [name, *sys.argv[2:]]
     return getattr(importlib.import_module(module_name), function)() or 0

@@ -13,4 +13,13 @@ EXECUTABLES = {
     'iql': 'mixcvar_ros.nodes.iql:main',
     'replay': 'mixcvar_ros.nodes.replay:main',
     'reindex': 'mixcvar_ros.store.reindex:main',
+    'evaluate': 'mixcvar_ros.experiments.evaluate:main',
+}
+
+# What `python -m mixcvar_ros` also runs, for the pip route that has no ros2 CLI: stand-ins for
+# `ros2 node/param/topic`. Not console scripts (names like `echo` must not land on PATH).
+TOOLS = {
+    'status': 'mixcvar_ros.nodes.tools:main',
+    'param': 'mixcvar_ros.nodes.tools:main',
+    'echo': 'mixcvar_ros.nodes.tools:main',
 }

@@ -48,7 +48,8 @@ from mixcvar_ros.core.collect import env_action
 from mixcvar_ros.core.errors import CheckpointError
 from mixcvar_ros.core.runstate import (load_state, node_state_path, read_json, save_state,
                                        state_dir, write_json)
-from mixcvar_ros.nodes.common import PeerWatch, RecordIO, declare_peer_timeout
+from mixcvar_ros.nodes.common import (PeerWatch, RecordIO, add_status_service,
+                                      declare_peer_timeout)
 from mixcvar_ros.nodes.launch import EXIT_FAILED, EXIT_PEER_MISSING, Stop
 from mixcvar_ros.nodes.params import NodeParam, declare_experiment, declare_node_params
 from msg_schemas.records import (INFO_FIELDS, MAX_INCARNATION, ActionBatch, CollectRequest,
@@ -129,6 +130,11 @@ class SimBridgeNode(Node):
             peers['rollout'] = lambda: 'a recorder of every step'
         self.peers = PeerWatch(self, peers, declare_peer_timeout(self), self.on_peer_back,
                                self.on_peer_timeout)
+        add_status_service(self, lambda: {
+            'epoch': self.epoch, 'request': self.request_id, 'version': self.request_version,
+            'next_seq': self.next_seq, 'in_flight': sorted(self.in_flight),
+            'active_slots': int(np.count_nonzero(self.env.active)), 'steps': self.steps,
+            'abandoned_episodes': self.abandoned, 'missing_peers': self.peers.missing})
         if not cfg.run_dir and not self.autostart:
             self.get_logger().warning(
                 'no run_dir: this bridge saves no state, so a resumed learner cannot send it '

@@ -39,9 +39,10 @@ class _SlotTrace:
 class EpisodeCollector:
     """Collects complete episodes of one policy from a sim_bridge VectorEnv."""
 
-    def __init__(self, vec_env, policy: Policy, seed: int = 0):
+    def __init__(self, vec_env, policy: Policy, seed: int = 0, deterministic: bool = False):
         self.env = vec_env
         self.policy = policy
+        self.deterministic = deterministic      # act by the policy's mode, not a sample
         self.generator = torch.Generator().manual_seed(int(seed))
         self.action_space = vec_env.single_action_space
         self.total_steps = 0
@@ -55,7 +56,8 @@ class EpisodeCollector:
         started, done = len(first), []
         while len(done) < n:
             with torch.no_grad():
-                sampled = self.policy.sample(self.policy.obs_tensor(obs), self.generator).numpy()
+                sampled = self.policy.act(self.policy.obs_tensor(obs), self.deterministic,
+                                          self.generator).numpy()
             if not self.policy.discrete:
                 sampled = sampled.reshape((env.num_envs,) + self.action_space.shape)
             step = env.step(env_action(self.action_space, sampled))

@@ -2,17 +2,41 @@
 
 from __future__ import annotations
 
+import math
+import textwrap
 from pathlib import Path
+
+import numpy as np
 
 from mixcvar_ros.core.metrics import read_metrics
 
-PANELS = (('mean_return', 'mean return'), ('cvar_return', 'CVaR_alpha of returns'),
-          ('risk_averse_rate', 'risk-averse rate'), ('grad_norm', 'policy-gradient norm'),
-          ('mean_w', 'mean w(s)'))
+# (metrics column, panel title, y label); steps/s comes from env_steps and wall_time_s.
+PANELS = (('mean_return', 'return', 'mean return of the batch'),
+          ('cvar_return', 'CVaR of the return', 'CVaR_alpha of the batch returns'),
+          ('risk_averse_rate', 'risk measure', 'risk-averse rate'),
+          ('mean_w', 'mixture weight', 'mean w(s) over the batch states'),
+          ('grad_norm', 'policy-gradient norm', '||gradient|| (symlog)'),
+          ('steps_per_s', 'throughput', 'env steps per second'))
+SMOOTH_FRACTION = 0.02      # the smoothing window: 2% of the updates, at least 5 (or a 5th)
 
 
-def plot_run(run_dir: str | Path, title: str = '') -> Path:
-    """Draw plots/learning_curves.png from metrics.csv; return its path."""
+def smoothed(values: np.ndarray, window: int) -> np.ndarray:
+    """Return the trailing moving average of the finite values (NaN where none)."""
+    out = np.full(len(values), math.nan)
+    for i in range(len(values)):
+        chunk = values[max(0, i - window + 1):i + 1]
+        finite = chunk[np.isfinite(chunk)]
+        if len(finite):
+            out[i] = finite.mean()
+    return out
+
+
+def plot_run(run_dir: str | Path, title: str = '', risk_meaning: str = '') -> Path:
+    """Draw plots/learning_curves.png from metrics.csv: 2x3 labelled panels; return its path.
+
+    Each panel has the raw per-update curve, faint, and its moving average. A panel with no
+    values for this run (w for a plain policy) says so instead of drawing an empty axis.
+    """
     import matplotlib
     matplotlib.use('Agg')
     from matplotlib import pyplot as plt
@@ -21,16 +45,39 @@ def plot_run(run_dir: str | Path, title: str = '') -> Path:
     rows = read_metrics(run_dir / 'metrics.csv')
     out = run_dir / 'plots' / 'learning_curves.png'
     out.parent.mkdir(parents=True, exist_ok=True)
-    fig, axes = plt.subplots(1, len(PANELS), figsize=(4 * len(PANELS), 3.2))
-    x = [r['episodes'] for r in rows]
-    for ax, (key, label) in zip(axes, PANELS):
-        ax.plot(x, [r[key] for r in rows], lw=1.2)
+    x = np.array([r['episodes'] for r in rows])
+    columns = {key: np.array([r.get(key, math.nan) for r in rows], dtype=float)
+               for key, _, _ in PANELS if key != 'steps_per_s'}
+    wall = np.array([r['wall_time_s'] for r in rows], dtype=float)
+    steps = np.array([r['env_steps'] for r in rows], dtype=float)
+    rate = np.full(len(rows), math.nan)
+    if len(rows) > 1:
+        rate[1:] = np.diff(steps) / np.maximum(np.diff(wall), 1e-9)
+    columns['steps_per_s'] = rate
+    window = max(min(5, len(rows) // 5), int(SMOOTH_FRACTION * len(rows)), 1)
+    fig, axes = plt.subplots(2, 3, figsize=(13, 7))
+    for ax, (key, name, label) in zip(axes.flat, PANELS):
+        values = columns[key]
+        ax.set_title(name, fontsize=10)
         ax.set_xlabel('training episodes')
-        ax.set_title(label, fontsize=10)
+        ax.set_ylabel(textwrap.fill(risk_meaning, 40) if key == 'risk_averse_rate'
+                      and risk_meaning else label, fontsize=8)
         ax.grid(alpha=0.3)
+        if not np.isfinite(values).any():
+            ax.text(0.5, 0.5, 'not recorded for this run' if key != 'mean_w'
+                    else 'no mixture weight\n(not a MIX run)', ha='center', va='center',
+                    transform=ax.transAxes, color='0.4')
+            continue
+        if window > 1:
+            ax.plot(x, values, color='tab:blue', lw=0.6, alpha=0.3, label='per update')
+        ax.plot(x, smoothed(values, window), color='tab:blue', lw=1.5,
+                label=f'moving average of {window}' if window > 1 else 'per update')
+        if key == 'grad_norm':
+            ax.set_yscale('symlog', linthresh=1e-3)
+    axes.flat[0].legend(fontsize=7)
     if title:
         fig.suptitle(title, fontsize=11)
     fig.tight_layout()
-    fig.savefig(out, dpi=110)
+    fig.savefig(out, dpi=100)
     plt.close(fig)
     return out

@@ -57,6 +57,15 @@ class Policy(ArchModule):
         """Draw one action per row of obs."""
         raise NotImplementedError
 
+    def mode(self, obs: torch.Tensor) -> torch.Tensor:
+        """Return the deterministic action per row (see each class for its rule)."""
+        raise NotImplementedError
+
+    def act(self, obs: torch.Tensor, deterministic: bool = False,
+            generator: torch.Generator | None = None) -> torch.Tensor:
+        """Return mode(obs) when deterministic, else a sample (SB3's `deterministic=`)."""
+        return self.mode(obs) if deterministic else self.sample(obs, generator)
+
     def mixture_weight(self, obs: torch.Tensor) -> torch.Tensor | None:
         """Return w(s) per row for mixture policies, None for plain ones."""
         return None
@@ -89,6 +98,10 @@ class TabularSoftmaxPolicy(Policy):
     def sample(self, obs: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
         """Draw one action per state."""
         return torch.multinomial(self.log_probs(obs).exp(), 1, generator=generator).squeeze(-1)
+
+    def mode(self, obs: torch.Tensor) -> torch.Tensor:
+        """Return the most probable action per state."""
+        return self.log_probs(obs).argmax(-1)
 
 
 class TabularMixturePolicy(Policy):
@@ -143,6 +156,10 @@ class TabularMixturePolicy(Policy):
         """Draw one action per state."""
         return torch.multinomial(self.probs(obs), 1, generator=generator).squeeze(-1)
 
+    def mode(self, obs: torch.Tensor) -> torch.Tensor:
+        """Return the action the mixture makes most probable per state."""
+        return self.probs(obs).argmax(-1)
+
     def mixture_weight(self, obs: torch.Tensor) -> torch.Tensor:
         """Return w(s), shape (B,)."""
         return torch.sigmoid(self.theta2[obs.long()])
@@ -187,6 +204,10 @@ class CategoricalMLPPolicy(Policy):
         probs = self.actor.log_probs(obs).exp()
         return torch.multinomial(probs, 1, generator=generator).squeeze(-1)
 
+    def mode(self, obs: torch.Tensor) -> torch.Tensor:
+        """Return the most probable action per row."""
+        return self.actor.log_probs(obs).argmax(-1)
+
 
 class CategoricalMixturePolicy(Policy):
     """MIX on discrete actions: pi_adj and w are two heads of one net; pi_neutral is separate."""
@@ -210,6 +231,10 @@ class CategoricalMixturePolicy(Policy):
     def sample(self, obs: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
         """Draw one action per row from the mixed categorical distribution."""
         return torch.multinomial(self._log_probs(obs).exp(), 1, generator=generator).squeeze(-1)
+
+    def mode(self, obs: torch.Tensor) -> torch.Tensor:
+        """Return the action the mixture makes most probable per row."""
+        return self._log_probs(obs).argmax(-1)
 
     def mixture_weight(self, obs: torch.Tensor) -> torch.Tensor:
         """Return w(s), shape (B,)."""
@@ -238,6 +263,10 @@ class GaussianMLPPolicy(Policy):
         mean = self.actor.mean(obs)
         noise = torch.randn(mean.shape, generator=generator, dtype=mean.dtype)
         return mean + noise * self.actor.clamped_log_std().exp()
+
+    def mode(self, obs: torch.Tensor) -> torch.Tensor:
+        """Return the Gaussian's mean per row (unclipped)."""
+        return self.actor.mean(obs)
 
 
 class GaussianMixturePolicy(Policy):
@@ -284,6 +313,15 @@ class GaussianMixturePolicy(Policy):
                               self.neutral.clamped_log_std())
         noise = torch.randn(mean.shape, generator=generator, dtype=mean.dtype)
         return mean + noise * log_std.exp()
+
+    def mode(self, obs: torch.Tensor) -> torch.Tensor:
+        """Return the mean of the heavier component per row: pi_adj's where w(s) >= 0.5.
+
+        A mixture of two Gaussians has no closed-form mode; the heavier component's mean is
+        its mode when the components lie apart, and a point of high density otherwise.
+        """
+        mean, w_logit = self._adjustable(obs)
+        return torch.where((w_logit >= 0).unsqueeze(-1), mean, self.neutral.mean(obs))
 
     def mixture_weight(self, obs: torch.Tensor) -> torch.Tensor:
         """Return w(s), shape (B,)."""

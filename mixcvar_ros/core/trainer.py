@@ -322,7 +322,7 @@ class TrainingRun:
         self.metrics.close()
         if self.updates:
             plot_run(self.run_dir, f'{self.cfg.experiment} / {self.cfg.algorithm} / '
-                                   f'seed {self.cfg.seed}')
+                                   f'seed {self.cfg.seed}', self.cfg.domain.risk_averse_meaning)
         return self.run_dir
 
     def progress_line(self, row: dict) -> str:

@@ -19,6 +19,7 @@ import numpy as np
 import yaml
 
 from mixcvar_ros.core.episodes import Episode
+from mixcvar_ros.core.errors import CoreInputError
 from mixcvar_ros.core.experiment import load_experiment
 from mixcvar_ros.core.risk import cvar
 from mixcvar_ros.experiments.aggregate import mean_se, mean_se_text, strict_json
@@ -148,3 +149,186 @@ def render(table: dict[str, dict], episodes: int, seed: int) -> str:
             cells.append(mean_se_text(row.get(key, (math.nan, math.nan)), digits))
         lines.append(f'| {method} | {len(row["seeds"])} | ' + ' | '.join(cells) + ' |')
     return '\n'.join(lines) + '\n'
+
+
+# --- `python -m mixcvar_ros evaluate`: one checkpoint, from the command line ------------------
+
+USAGE = '''usage: python -m mixcvar_ros evaluate --checkpoint DIR [--episodes K] [--deterministic]
+                                    [--video FILE.gif|.mp4] [--video-episodes M] [--seed S]
+                                    [--experiment X --algorithm A] [--set NAME=VALUE ...]
+                                    [--json FILE]
+
+Roll out a saved policy on K fresh seeded episodes (default 100, from the evaluation seed)
+and report the mean return, CVaR_alpha of the returns, the domain's risk-averse rate and how
+the episodes ended. DIR is a run directory (or its checkpoints/, or a policy.safetensors);
+the run's settings come from its checkpoints (a learner's or the local engine's run state),
+else give --experiment and --algorithm. --deterministic acts by each policy's mode (the
+mixture's: its most probable action, or the mean of its heavier Gaussian component) instead
+of sampling. --video draws the first M episodes (default 3) to a GIF (or an MP4 where
+imageio-ffmpeg is installed); without a display, MuJoCo renders through EGL (MUJOCO_GL=egl).
+'''
+
+
+def find_policy(path: Path) -> tuple[Path, Path]:
+    """Return (policy.safetensors, run directory) for a run dir, its checkpoints/ or the file."""
+    path = Path(path)
+    if path.is_file():
+        return path, path.parent.parent if path.parent.name == 'checkpoints' else path.parent
+    for folder in (path / 'checkpoints', path):
+        if (folder / 'policy.safetensors').is_file():
+            run_dir = folder.parent if folder.name == 'checkpoints' else folder
+            return folder / 'policy.safetensors', run_dir
+    raise CoreInputError(f'{path}: no policy.safetensors there or in its checkpoints/')
+
+
+def run_settings(run_dir: Path) -> dict | None:
+    """Return the settings a run's newest run state was made with (None if it has none)."""
+    from mixcvar_ros.core.runstate import checkpoint_updates, load_state, node_state_path
+    for update in reversed(checkpoint_updates(run_dir)):
+        for name in ('learner', 'local'):
+            path = node_state_path(run_dir, update, name)
+            if path.exists():
+                return load_state(path, name)['run'].get('config')
+    return None
+
+
+def episode_frames(cfg, policy, episodes: int, seed: int, deterministic: bool) -> list:
+    """Return the RGB frames of `episodes` episodes of the policy in a rendering env."""
+    import gymnasium
+    import torch
+
+    import sim_bridge.envs  # noqa: F401  (registers the ids)
+    from mixcvar_ros.core.collect import env_action
+
+    env = gymnasium.make(cfg.env_id, render_mode='rgb_array', **cfg.env_kwargs())
+    generator = torch.Generator().manual_seed(seed)
+    frames = []
+    try:
+        for k in range(episodes):
+            obs, _ = env.reset(seed=seed + k)
+            frames.append(env.render())
+            done = False
+            while not done:
+                with torch.no_grad():
+                    action = policy.act(policy.obs_tensor([obs]), deterministic,
+                                        generator).numpy()[0]
+                obs, _, terminated, truncated, _ = env.step(
+                    env_action(env.action_space, np.asarray(action)))
+                frames.append(env.render())
+                done = terminated or truncated
+    finally:
+        env.close()
+    return frames
+
+
+def write_video(frames: list, path: Path, fps: int) -> None:
+    """Write frames as a GIF, or an MP4 where imageio's ffmpeg plugin is installed."""
+    import imageio.v2 as imageio
+    if path.suffix.lower() == '.mp4':
+        try:
+            import imageio_ffmpeg  # noqa: F401
+        except ImportError:
+            raise CoreInputError('writing .mp4 needs imageio-ffmpeg (pip install '
+                                 'imageio-ffmpeg); or write a .gif') from None
+        imageio.mimwrite(path, frames, fps=fps)
+    else:
+        imageio.mimwrite(path, frames, duration=1000 / fps, loop=0)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Evaluate one checkpoint from the command line; 2 on bad arguments."""
+    import argparse
+    import os
+    import sys
+
+    parser = argparse.ArgumentParser(prog='python -m mixcvar_ros evaluate', usage=USAGE,
+                                     add_help=True)
+    parser.add_argument('--checkpoint', required=True, type=Path)
+    parser.add_argument('--episodes', type=int, default=100)
+    parser.add_argument('--deterministic', action='store_true')
+    parser.add_argument('--video', type=Path)
+    parser.add_argument('--video-episodes', type=int, default=3)
+    parser.add_argument('--seed', type=int, default=EVALUATION_SEED)
+    parser.add_argument('--experiment')
+    parser.add_argument('--algorithm')
+    parser.add_argument('--set', dest='overrides', action='append', default=[])
+    parser.add_argument('--json', type=Path)
+    args = parser.parse_args(sys.argv[1:] if argv is None else argv)
+    if args.video is not None and 'DISPLAY' not in os.environ:
+        os.environ.setdefault('MUJOCO_GL', 'egl')       # before MuJoCo is imported
+    from mixcvar_ros.core.checkpoint import load_checkpoint
+    from mixcvar_ros.core.collect import EpisodeCollector
+    from mixcvar_ros.core.errors import CheckpointError
+    from mixcvar_ros.core.experiment import ExperimentConfig
+    from mixcvar_ros.core.trainer import build_policy, install_fixed_neutral
+    from mixcvar_ros.experiments.runner import parse_overrides
+    from sim_bridge.vector import VectorEnv
+
+    try:
+        if args.episodes < 1 or args.video_episodes < 1:
+            raise CoreInputError('--episodes and --video-episodes must be >= 1')
+        policy_file, run_dir = find_policy(args.checkpoint)
+        settings = run_settings(run_dir) or {}
+        if args.experiment:
+            settings = {**load_experiment(args.experiment).__dict__, **(
+                {} if settings.get('experiment') != args.experiment else settings)}
+        if not settings:
+            raise CoreInputError(f'{run_dir} holds no run state to take the settings from: '
+                                 f'give --experiment and --algorithm')
+        if args.algorithm:
+            settings['algorithm'] = args.algorithm
+        settings.update({name: yaml.safe_load(value)
+                         for name, value in parse_overrides(args.overrides)})
+        settings['run_dir'] = ''
+        cfg = ExperimentConfig(**settings)
+        env = VectorEnv(cfg.env_id, min(cfg.slots, args.episodes), args.seed, cfg.env_kwargs())
+        try:
+            policy, _ = build_policy(cfg, env.single_observation_space,
+                                     env.single_action_space)
+            install_fixed_neutral(policy, cfg)
+            info = load_checkpoint(policy_file, policy, 'policy')
+            batch = EpisodeCollector(env, policy, args.seed, args.deterministic).collect(
+                args.episodes)
+        finally:
+            env.close()
+        frames = (episode_frames(cfg, policy, args.video_episodes, args.seed,
+                                 args.deterministic) if args.video is not None else [])
+    except (CoreInputError, CheckpointError) as exc:
+        sys.stderr.write(f'evaluate: {exc}\n')
+        return 2
+    except Exception as exc:       # a renderer that cannot start says what is missing
+        if args.video is None or 'gl' not in str(exc).lower():
+            raise
+        sys.stderr.write(f'evaluate: cannot render ({exc}); MuJoCo needs EGL without a '
+                         f'display (Debian: apt install libegl1 libgl1-mesa-dri) or a '
+                         f'display (DISPLAY)\n')
+        return 2
+    returns = [e.total_reward for e in batch]
+    result = {'checkpoint': str(policy_file), 'policy_version': info.version,
+              'experiment': cfg.experiment, 'algorithm': cfg.algorithm,
+              'episodes': args.episodes, 'seed': args.seed,
+              'deterministic': args.deterministic, 'alpha': cfg.alpha,
+              'mean_return': float(np.mean(returns)),
+              'se_return': float(np.std(returns, ddof=1) / math.sqrt(len(returns)))
+              if len(returns) > 1 else None,
+              'cvar_return': cvar(returns, cfg.alpha),
+              'risk_averse_rate': cfg.domain.risk_averse_rate(batch),
+              'mean_length': float(np.mean([e.length for e in batch])),
+              'outcomes': outcomes(cfg.experiment, batch)}
+    mode = 'deterministic' if args.deterministic else 'sampled'
+    se = f' ± {result["se_return"]:.2f}' if result['se_return'] is not None else ''
+    lines = [f'{policy_file} (version {info.version}), {cfg.experiment} / {cfg.algorithm}, '
+             f'{args.episodes} episodes from seed {args.seed}, {mode} actions:',
+             f'  return {result["mean_return"]:.2f}{se} (mean ± SE), '
+             f'CVaR_{cfg.alpha:g} {result["cvar_return"]:.2f}',
+             f'  {cfg.domain.risk_averse_meaning}: {result["risk_averse_rate"]:.3f}',
+             f'  mean length {result["mean_length"]:.1f} steps; '
+             + ', '.join(f'{k} {v:.3f}' for k, v in result['outcomes'].items())]
+    if frames:
+        write_video(frames, args.video, 30 if cfg.experiment != 'maze' else 4)
+        lines.append(f'  video: {args.video} ({len(frames)} frames, {args.video_episodes} '
+                     f'episodes)')
+    sys.stdout.write('\n'.join(lines) + '\n')
+    if args.json is not None:
+        args.json.write_text(json.dumps(strict_json(result), indent=1, allow_nan=False))
+    return 0

@@ -1,7 +1,8 @@
 """An experiment's figures: learning curves (mean +- SE), gradient norms, and the maze's extras.
 
-- learning_curves.png: return and the domain's risk-averse measure vs training episodes
-  (HalfCheetah / Ant add the final X position, which is what their paper figures show).
+- learning_curves.png: return, its CVaR (the objective) and the domain's risk-averse measure
+  vs training episodes (HalfCheetah / Ant add the final X position, which is what their paper
+  figures show); each method has its colour and its line style.
 - grad_norm.png: the policy-gradient norm per update (appendix Fig. 6); exactly-zero gradients
   are drawn at the bottom of the symlog axis and counted in the legend.
 - maze only: w_map.png, w(s) of the trained MIX policies averaged over seeds (Fig. 2b), and
@@ -20,6 +21,8 @@ from mixcvar_ros.core.experiment import DOMAINS
 from mixcvar_ros.experiments.runner import RunSpec, finished
 
 COLOURS = {'mix': 'tab:red', 'cvar_pg': 'tab:blue', 'reinforce': 'tab:green'}
+# Line styles too: curves that overlap (two methods at 0) stay told apart.
+STYLES = {'mix': '-', 'cvar_pg': '--', 'reinforce': ':'}
 LABELS = {'mix': 'MIX', 'cvar_pg': 'CVaR-PG', 'reinforce': 'REINFORCE'}
 
 
@@ -43,16 +46,17 @@ def _band(ax, x, matrix, method: str) -> None:
     if matrix.shape[0] > 1:                    # one seed has no spread to draw
         n = np.sum(np.isfinite(matrix), axis=0)
         se = np.nanstd(matrix, axis=0, ddof=1) / np.sqrt(np.maximum(n, 1))
-    ax.plot(x, mean, color=COLOURS.get(method), lw=1.4,
+    ax.plot(x, mean, color=COLOURS.get(method), ls=STYLES.get(method, '-'), lw=1.6,
             label=f'{LABELS.get(method, method)} ({matrix.shape[0]} seeds)')
     ax.fill_between(x, mean - se, mean + se, color=COLOURS.get(method), alpha=0.25, lw=0)
 
 
 def learning_curves(domain: str, by_method: dict[str, dict[str, np.ndarray]],
                     path: Path) -> Path:
-    """Draw return and risk-averse measure (and final X for the locomotion domains)."""
+    """Draw return, its CVaR (the objective) and the risk-averse measure (and final X)."""
     plt = _pyplot()
     panels = [('mean_return', 'return (batch mean)'),
+              ('cvar_return', 'CVaR_alpha of the batch returns (the objective)'),
               ('risk_averse_rate', DOMAINS[domain].risk_averse_meaning)]
     if domain in ('half_cheetah', 'ant'):
         panels.append(('final_x', 'final X position'))
@@ -75,7 +79,8 @@ def grad_norm(domain: str, by_method: dict[str, dict[str, np.ndarray]], path: Pa
     for method, c in by_method.items():
         g = c['grad_norm']
         zero = float(np.mean(g == 0.0))
-        ax.plot(c['episodes'], np.nanmean(g, axis=0), color=COLOURS.get(method), lw=1.0,
+        ax.plot(c['episodes'], np.nanmean(g, axis=0), color=COLOURS.get(method),
+                ls=STYLES.get(method, '-'), lw=1.0,
                 label=f'{LABELS.get(method, method)}: {zero:.0%} of updates exactly 0')
     ax.set_yscale('symlog', linthresh=1e-3)
     ax.set_xlabel('training episodes')

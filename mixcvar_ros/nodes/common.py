@@ -421,3 +421,23 @@ def declare_peer_timeout(node: Node) -> float:
     from mixcvar_ros.nodes.params import PEER_TIMEOUT, declare_node_params
 
     return float(declare_node_params(node, [PEER_TIMEOUT])['peer_timeout'])
+
+
+def add_status_service(node: Node, report: Callable[[], dict]) -> None:
+    """Offer `~/status` (std_srvs/Trigger): JSON of report() plus the node's drop counts.
+
+    What `python -m mixcvar_ros status` shows for each node of an experiment.
+    """
+    import json
+
+    from std_srvs.srv import Trigger
+
+    def answer(request: Any, response: Any) -> Any:
+        io = getattr(node, 'io', None)
+        dropped = {} if io is None else {f'{topic}: {why}': n
+                                         for (topic, why), n in io.dropped.counts.items()}
+        response.success = True
+        response.message = json.dumps({**report(), 'dropped': dropped}, default=str)
+        return response
+
+    node.create_service(Trigger, '~/status', answer)

@@ -33,7 +33,8 @@ from mixcvar_ros.core.iql import TransitionBatch
 from mixcvar_ros.core.runstate import (generator_state, load_state, read_json,
                                        restore_generator, save_state, state_dir)
 from mixcvar_ros.core.trainer import make_iql
-from mixcvar_ros.nodes.common import PeerWatch, RecordIO, declare_peer_timeout
+from mixcvar_ros.nodes.common import (PeerWatch, RecordIO, add_status_service,
+                                      declare_peer_timeout)
 from mixcvar_ros.nodes.launch import EXIT_FAILED, EXIT_PEER_MISSING, Stop
 from mixcvar_ros.nodes.params import NodeParam, declare_experiment, declare_node_params
 from mixcvar_ros.nodes.policy import env_spaces
@@ -113,6 +114,11 @@ class IQLNode(Node):
         self.peers = PeerWatch(self, {'learner': lambda: 'IQL requests',
                                       'rollout': lambda: 'the store\'s episodes'},
                                declare_peer_timeout(self), on_timeout=self.on_peer_timeout)
+        add_status_service(self, lambda: {
+            'version': self.version, 'epoch': self.epoch,
+            'pending_requests': [r.neutral_version for r in self.requests],
+            'stored_transitions': len(self.index) if self.index is not None else None,
+            'missing_peers': self.peers.missing})
         self.publish_actor()
 
     # --- saved versions ---------------------------------------------------------------------

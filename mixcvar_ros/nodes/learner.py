@@ -34,8 +34,9 @@ from mixcvar_ros.core.experiment import LIVE_PARAMETERS
 from mixcvar_ros.core.runstate import (node_state_path, read_json, state_dir, update_dir,
                                        write_json)
 from mixcvar_ros.core.trainer import TrainingRun
-from mixcvar_ros.nodes.common import (PeerWatch, RecordIO, declare_peer_timeout,
-                                      disable_local_delivery, enable_local_delivery)
+from mixcvar_ros.nodes.common import (PeerWatch, RecordIO, add_status_service,
+                                      declare_peer_timeout, disable_local_delivery,
+                                      enable_local_delivery)
 from mixcvar_ros.nodes.launch import EXIT_FAILED, EXIT_PEER_MISSING, Stop
 from mixcvar_ros.nodes.params import (NodeParam, declare_experiment, declare_node_params,
                                       validate_parameters)
@@ -148,6 +149,12 @@ class LearnerNode(Node):
                                     if self.awaiting_neutral is not None else 'nothing now')
         self.peers = PeerWatch(self, peers, declare_peer_timeout(self), self.on_peer_back,
                                self.on_peer_timeout)
+        add_status_service(self, lambda: {
+            'update': self.run.updates, 'max_updates': self.config.max_updates,
+            'episodes': self.run.episodes, 'env_steps': self.run.env_steps,
+            'epoch': self.epoch, 'batch': f'{len(self.batch)}/{self.config.batch_size}',
+            'awaiting_pi_neutral': self.awaiting_neutral, 'missing_peers': self.peers.missing,
+            'run_dir': str(self.run_dir)})
         cfg = self.config
         self.get_logger().info(
             f'{cfg.experiment}: {cfg.algorithm} on {cfg.env_id}, N={cfg.batch_size}, '

@@ -26,7 +26,8 @@ from rclpy.node import Node
 from mixcvar_ros.core.checkpoint import load_checkpoint, load_into
 from mixcvar_ros.core.errors import CheckpointError
 from mixcvar_ros.core.trainer import build_policy, install_fixed_neutral
-from mixcvar_ros.nodes.common import PeerWatch, RecordIO, declare_peer_timeout
+from mixcvar_ros.nodes.common import (PeerWatch, RecordIO, add_status_service,
+                                      declare_peer_timeout)
 from mixcvar_ros.nodes.launch import EXIT_PEER_MISSING, Stop
 from mixcvar_ros.nodes.params import NodeParam, declare_experiment, declare_node_params
 from msg_schemas.records import ActionBatch, ShutdownNotice, StateBatch, seq_stream
@@ -94,6 +95,10 @@ class PolicyNode(Node):
             peers['learner'] = lambda: f'weights (holds version {self.version})'
         self.peers = PeerWatch(self, peers, declare_peer_timeout(self),
                                on_timeout=self.on_peer_timeout)
+        add_status_service(self, lambda: {
+            'version': self.version, 'neutral_version': self.neutral_version,
+            'actions_sent': self.actions_sent, 'waiting_states': len(self.pending),
+            'deployed': self.deployed, 'missing_peers': self.peers.missing})
 
     def on_policy_weights(self, blob: bytes) -> None:
         """Swap in the learner's weights (checked before anything changes)."""

@@ -22,7 +22,8 @@ from pathlib import Path
 from rclpy.node import Node
 
 from mixcvar_ros.core.assembler import EpisodeAssembler
-from mixcvar_ros.nodes.common import PeerWatch, RecordIO, declare_peer_timeout
+from mixcvar_ros.nodes.common import (PeerWatch, RecordIO, add_status_service,
+                                      declare_peer_timeout)
 from mixcvar_ros.nodes.launch import EXIT_FAILED, EXIT_PEER_MISSING, Stop
 from mixcvar_ros.nodes.params import NodeParam, declare_experiment, declare_node_params
 from mixcvar_ros.store.errors import StoreError
@@ -95,6 +96,11 @@ class RolloutNode(Node):
                                       'policy': lambda: 'actions',
                                       'learner': lambda: 'collect requests'},
                                declare_peer_timeout(self), on_timeout=self.on_peer_timeout)
+        add_status_service(self, lambda: {
+            'episodes_published': self.episodes_published,
+            'cut_episodes': self.assembler.cut_episodes, 'recording': self.record,
+            'store_file': str(self.writer.current_file) if self.writer else None,
+            'missing_peers': self.peers.missing})
 
     def open_store(self) -> BagWriter:
         """Open run_dir/bag for writing: a new bag, or the run's existing one continued."""

@@ -107,7 +107,11 @@ class RiskyMazeEnv(gymnasium.Env[np.int64, np.int64]):
     The episode terminates at the goal and is truncated after ``horizon`` steps.
     """
 
-    metadata = {'render_modes': ['ansi'], 'render_fps': 4}
+    metadata = {'render_modes': ['ansi', 'rgb_array'], 'render_fps': 4}
+    # rgb_array colours per layout character (and the agent), 32 pixels a cell.
+    COLOURS = {'.': (235, 235, 235), '#': (40, 40, 40), 'S': (180, 180, 200),
+               'G': (60, 170, 80), 'R': (210, 50, 50), 'A': (40, 90, 220)}
+    CELL_PX = 32
 
     def __init__(self, step_reward: float = -1.0, goal_reward: float = 10.0,
                  red_noise_scale: float = 30.0, horizon: int = 100,
@@ -121,7 +125,8 @@ class RiskyMazeEnv(gymnasium.Env[np.int64, np.int64]):
         self.horizon = check_horizon(horizon)
         self.risk_averse_max_moves = check_horizon(risk_averse_max_moves)
         if render_mode is not None and render_mode not in self.metadata['render_modes']:
-            raise InvalidParameterError(f'render_mode must be None or "ansi", got {render_mode!r}')
+            raise InvalidParameterError(f'render_mode must be None, "ansi" or "rgb_array", got '
+                                        f'{render_mode!r}')
         self.render_mode = render_mode
         self.observation_space = spaces.Discrete(self.grid.num_cells)
         self.action_space = spaces.Discrete(4)
@@ -175,14 +180,23 @@ class RiskyMazeEnv(gymnasium.Env[np.int64, np.int64]):
                 and self._moves <= self.risk_averse_max_moves)
         return np.int64(self._cell), float(reward), terminated, truncated, info
 
-    def render(self) -> str | None:
-        """Return the maze as text with the agent drawn as ``A`` (render_mode "ansi")."""
-        if self.render_mode != 'ansi':
+    def render(self) -> str | np.ndarray | None:
+        """Draw the maze with the agent: text ("ansi", agent ``A``) or an RGB image."""
+        if self.render_mode not in ('ansi', 'rgb_array'):
             return None
         chars = [list(line) for line in self._layout_rows()]
         row, col = divmod(self._cell, self.grid.cols)
         chars[row][col] = 'A'
-        return '\n'.join(' '.join(line) for line in chars) + '\n'
+        if self.render_mode == 'ansi':
+            return '\n'.join(' '.join(line) for line in chars) + '\n'
+        px = self.CELL_PX
+        image = np.zeros((self.grid.rows * px, self.grid.cols * px, 3), dtype=np.uint8)
+        for r, line in enumerate(chars):
+            for c, char in enumerate(line):
+                image[r * px:(r + 1) * px, c * px:(c + 1) * px] = self.COLOURS[char]
+                image[r * px, c * px:(c + 1) * px] = 255        # grid lines
+                image[r * px:(r + 1) * px, c * px] = 255
+        return image
 
     def _layout_rows(self) -> list[str]:
         """Rebuild the layout text from the parsed grid."""

@@ -7,7 +7,8 @@ import pytest
 import torch
 
 from mixcvar_ros.core.policies import (
-    CategoricalMixturePolicy, GaussianMixturePolicy, TabularMixturePolicy,
+    CategoricalMixturePolicy, GaussianMixturePolicy, GaussianMLPPolicy, TabularMixturePolicy,
+    TabularSoftmaxPolicy,
 )
 
 torch.manual_seed(0)
@@ -115,3 +116,30 @@ def test_neutral_is_frozen_and_not_trained():
         trainable = {id(p) for p in policy.trainable_parameters()}
         assert trainable
         assert not any(id(p) in trainable for p in policy.neutral.parameters())
+
+
+def test_deterministic_actions_follow_each_policys_mode_rule():
+    torch.manual_seed(0)
+    states = torch.arange(6)
+    table = TabularSoftmaxPolicy(6, 4)
+    with torch.no_grad():
+        table.theta.normal_()
+    assert torch.equal(table.act(states, deterministic=True), table.log_probs(states).argmax(-1))
+    mixture = TabularMixturePolicy(6, 4, random_neutral(np.random.default_rng(1), 6, 4))
+    with torch.no_grad():
+        mixture.theta1.normal_()
+        mixture.theta2.normal_()
+    assert torch.equal(mixture.act(states, True), mixture.probs(states).argmax(-1))
+    obs = torch.randn(32, 5)
+    categorical = CategoricalMixturePolicy(5, 3, (16,))
+    assert torch.equal(categorical.act(obs, True), categorical.act(obs, True))
+    gaussian = GaussianMixturePolicy(5, 2, (16,), [-1.0, -1.0], [1.0, 1.0])
+    mean, w_logit = gaussian._adjustable(obs)
+    heavier = torch.where((torch.sigmoid(w_logit) >= 0.5).unsqueeze(-1), mean,
+                          gaussian.neutral.mean(obs))
+    assert torch.equal(gaussian.act(obs, True), heavier)
+    plain = GaussianMLPPolicy(5, 2, (16,), [-1.0, -1.0], [1.0, 1.0])
+    assert torch.equal(plain.act(obs, True), plain.actor.mean(obs))
+    # Not deterministic: the same draws as sample() with the same generator.
+    a = gaussian.act(obs, False, torch.Generator().manual_seed(3))
+    assert torch.equal(a, gaussian.sample(obs, torch.Generator().manual_seed(3)))

@@ -63,7 +63,8 @@ def test_aggregate_numbers_and_files(tmp_path):
     assert mix.final_return == pytest.approx((4.5, 1.0))
     assert mix.final_risk_averse_rate == pytest.approx((0.9, 0.1))
     assert mix.episodes_to_rate == {'0.5': [150.0, 150.0], '0.9': [150.0, 200.0]}
-    assert cvar.zero_grad_fraction == pytest.approx((0.75, 0.0))
+    assert cvar.zero_grad_fraction[0] == pytest.approx(0.75)
+    assert math.isnan(cvar.zero_grad_fraction[1])              # one seed: no SE
     assert mix.wall_time_s == [12.0, 13.0]
     out = tmp_path / 'aggregate'
     with (out / 'curves.csv').open() as fh:
@@ -72,6 +73,9 @@ def test_aggregate_numbers_and_files(tmp_path):
         [0.0, 0.3, 0.8, 1.0])
     assert float(rows[1]['risk_averse_rate_se']) == pytest.approx(0.1)
     assert json.loads((out / 'summary.json').read_text())['methods'][0]['method'] == 'mix'
-    assert '| mix | 2 | 200 | 4.50 ± 1.00 |' in (out / 'summary.md').read_text()
+    summary = (out / 'summary.md').read_text()
+    assert '| mix | 2 | 200 | 4.50 ± 1.00 |' in summary
+    assert '| cvar_pg | 1 | 200 | -90.00 | -100.00 |' in summary       # no '± 0.00'
+    json.loads((out / 'summary.json').read_text(), parse_constant=pytest.fail)   # no NaN
     for name in ('learning_curves.png', 'grad_norm.png', 'quantile_function.png'):
         assert (out / name).stat().st_size > 10_000

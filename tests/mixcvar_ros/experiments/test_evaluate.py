@@ -74,7 +74,7 @@ def test_evaluation_is_cached_and_summarised(tmp_path):
     assert (spec.run_dir / 'evaluation.json').stat().st_mtime_ns == written   # reused
     table = json.loads((tmp_path / 'agg' / 'evaluation.json').read_text())
     assert table['reinforce']['seeds'] == [0]
-    assert table['reinforce']['risk_averse_rate'] == [0.0, 0.0]
+    assert table['reinforce']['risk_averse_rate'] == [0.0, None]   # no SE from one seed
     assert '| reinforce | 1 |' in (tmp_path / 'agg' / 'evaluation.md').read_text()
 
 
@@ -96,3 +96,36 @@ def test_cli_evaluates_finished_runs_only(tmp_path):
                           '--evaluate', '-1', '--out', str(tmp_path)], cwd=REPO,
                          capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and '--evaluate' in bad.stderr
+
+
+def test_evaluate_command_on_a_saved_checkpoint(tmp_path):
+    from mixcvar_ros.experiments.local import main as local_main
+    run = tmp_path / 'run'
+    assert local_main(['experiment:=maze', 'max_updates:=40', 'batch_size:=20',
+                       'num_envs:=8', f'run_dir:={run}']) == 0
+    result = subprocess.run(
+        [sys.executable, '-m', 'mixcvar_ros', 'evaluate', '--checkpoint', str(run),
+         '--episodes', '60', '--deterministic', '--video', str(tmp_path / 'maze.gif'),
+         '--video-episodes', '2', '--json', str(tmp_path / 'e.json')],
+        cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    numbers = json.loads((tmp_path / 'e.json').read_text())
+    assert numbers['episodes'] == 60 and numbers['deterministic'] is True
+    assert numbers['experiment'] == 'maze' and numbers['policy_version'] == 40
+    # A deterministic tabular policy takes one path (the maze's moves are deterministic):
+    # every episode is, or none is, the long path, and all have one length.
+    assert numbers['risk_averse_rate'] in (0.0, 1.0)
+    assert numbers['mean_length'] == int(numbers['mean_length'])
+    assert 'long-path rate' in result.stdout and 'video:' in result.stdout
+    import imageio.v2 as imageio
+    frames = imageio.mimread(tmp_path / 'maze.gif')
+    assert len(frames) >= 2 * 10 and frames[0].shape == (192, 192, 3)
+    sampled = subprocess.run(
+        [sys.executable, '-m', 'mixcvar_ros', 'evaluate', '--checkpoint',
+         str(run / 'checkpoints' / 'policy.safetensors'), '--episodes', '60'],
+        cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert sampled.returncode == 0 and 'sampled actions' in sampled.stdout
+    missing = subprocess.run([sys.executable, '-m', 'mixcvar_ros', 'evaluate', '--checkpoint',
+                              str(tmp_path / 'nothing')], cwd=REPO, capture_output=True,
+                             text=True, timeout=60)
+    assert missing.returncode == 2 and 'no policy.safetensors' in missing.stderr

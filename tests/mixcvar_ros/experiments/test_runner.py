@@ -54,9 +54,16 @@ def test_plan_refuses_bad_arguments(tmp_path, args, message):
 
 def test_overrides_are_checked():
     assert parse_overrides(['max_updates=3', 'lr=0.1']) == (('max_updates', '3'), ('lr', '0.1'))
-    for bad in ('max_updates', '=3', 'nonsense=1', 'seed=3', 'run_dir=/tmp'):
-        with pytest.raises(ExperimentError, match='--set'):
+    assert parse_overrides(['lr=1']) == (('lr', '1.0'),)      # what both engines then accept
+    for bad, message in (('max_updates', 'expects NAME=VALUE'), ('=3', 'expects NAME=VALUE'),
+                         ('nonsense=1', 'no such parameter'),
+                         ('max_update=5', 'no such parameter; did you mean max_updates?'),
+                         ('max_updates=abc', "max_updates must be of type int, got 'abc'"),
+                         ('alpha=2', 'alpha must be in'), ('seed=3', 'the runner sets'),
+                         ('run_dir=/tmp', 'the runner sets')):
+        with pytest.raises(ExperimentError, match='--set') as caught:
             parse_overrides([bad])
+        assert message in str(caught.value), bad
     with pytest.raises(ExperimentError, match='outside 0..232'):
         Runner([], jobs=2, domain_base=232)
 
@@ -151,7 +158,8 @@ def test_bad_command_line_exits_2(tmp_path):
                              '--set', 'nonsense=1', '--out', str(tmp_path)],
                             cwd=REPO, capture_output=True, text=True, timeout=60)
     assert result.returncode == 2
-    assert "--set nonsense: not a parameter" in result.stderr
+    assert 'error: --set nonsense: no such parameter' in result.stderr
+    assert not tmp_path.exists() or not any(tmp_path.iterdir())      # before any run
 
 
 def test_local_engine_command_and_run(tmp_path):
