@@ -78,3 +78,20 @@ def test_python_dash_m_refuses_unknown_executables():
     run = subprocess.run([sys.executable, '-m', 'mixcvar_ros', 'no_such_node'], cwd=REPO,
                          capture_output=True, text=True, timeout=60)
     assert run.returncode == 2 and 'no_such_node' in run.stderr
+
+
+def test_the_installed_api_works_from_any_directory(tmp_path):
+    """The pip-installed package finds its params YAMLs without AMENT_PREFIX_PATH."""
+    env = {k: v for k, v in os.environ.items() if k not in ('AMENT_PREFIX_PATH', 'PYTHONPATH')}
+    script = ('import mixcvar_ros, sys\n'
+              'from mixcvar_ros.core.experiment import config_dir, load_experiment\n'
+              'print(mixcvar_ros.__file__)\n'
+              'print(config_dir())\n'
+              'print(load_experiment("inverted_pendulum").batch_size)\n')
+    result = subprocess.run([sys.executable, '-c', script], cwd=tmp_path, env=env,
+                            capture_output=True, text=True, timeout=60)
+    assert result.returncode == 0, result.stderr
+    package, config, batch = result.stdout.split()
+    assert not package.startswith(str(REPO / 'mixcvar_ros'))    # installed, not this checkout
+    assert Path(config).parts[-3:] == ('share', 'mixcvar_ros', 'config')
+    assert batch == '30'

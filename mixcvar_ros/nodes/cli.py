@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import difflib
 import importlib
+import sys
 import textwrap
 from collections.abc import Sequence
 from pathlib import Path
@@ -55,6 +56,8 @@ def node_parameters(node: str) -> list[Known]:
     module = importlib.import_module(module_name)
     names = (list(FIELDS) if shared is None else
              list(getattr(module, shared)) if isinstance(shared, str) else list(shared))
+    if isinstance(shared, str):
+        names = ['experiment', *names]          # declare_experiment declares it first
     out = []
     for name in names:
         meta = FIELDS[name].metadata
@@ -156,13 +159,16 @@ def hosted_nodes(executable: str, line: CommandLine) -> list[str]:
     return ['learner', *[n for n in hosted if n in HOSTABLE]]
 
 
-def check_command_line(executable: str, argv: Sequence[str]) -> list[str]:
+def check_command_line(executable: str, argv: Sequence[str],
+                       warn=lambda line: sys.stderr.write(line + '\n')) -> list[str]:
     """Refuse unknown parameters, params-file keys and stray arguments; return the argv.
 
-    A `-p` name must be a parameter of a node this process runs; a params-file key one of
-    any node of the package (one file configures every process of a graph). An integer given
-    with -p for a floating-point parameter is passed on as a float; in a params file it is
-    refused with what to write.
+    A `-p` name or params-file key must be a parameter of some node of the package (one
+    command line or file often configures every process of a graph); a node's own parameter
+    that no node of this process declares is named in a warning, since it has no effect
+    here (experiment fields are for every node, as in the /** section). An integer
+    given with -p for a floating-point parameter is passed on as a float; in a params file it
+    is refused with what to write.
     """
     line = parse(argv)
     if line.stray:
@@ -171,12 +177,14 @@ def check_command_line(executable: str, argv: Sequence[str]) -> list[str]:
     here = {k.name: k for node in hosted_nodes(executable, line) for k in node_parameters(node)}
     everywhere = every_parameter()
     for name in line.assignments:
-        if name in here or name in ROS_PARAMETERS or name.startswith('qos_overrides.'):
-            continue
+        if (name in here or name in ROS_PARAMETERS or name in FIELDS
+                or name.startswith('qos_overrides.')):
+            continue        # an experiment field is for every node: like the /** section
         if name in everywhere:
-            raise ValueError(f'-p {name}: not a parameter of the nodes this process runs '
-                             f'({", ".join(hosted_nodes(executable, line))})')
-        raise _unknown(name, set(here), '-p: no parameter')
+            warn(f'{executable}: -p {name} is not a parameter of the nodes this process runs '
+                 f'({", ".join(hosted_nodes(executable, line))}): it has no effect here')
+            continue
+        raise _unknown(name, set(here) | everywhere, '-p: no parameter')
     floating = {name for name, k in here.items() if k.floating}
     for path, document in line.files:
         for section, body in document.items():

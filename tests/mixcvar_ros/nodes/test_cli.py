@@ -24,15 +24,28 @@ def run(executable: str, *args: str, timeout: float = 120) -> subprocess.Complet
 @pytest.mark.parametrize('args, message', [
     (['-p', 'max_update:=2'], "no parameter 'max_update'; did you mean max_updates?"),
     (['-p', 'store_split_episode:=100'], 'did you mean store_split_episodes'),
-    (['-p', 'nodes:=[]', '-p', 'lanes:=2'],
-     '-p lanes: not a parameter of the nodes this process runs (learner)'),
 ])
-def test_unknown_or_misplaced_parameters_are_refused(args, message):
-    with pytest.raises(ValueError, match='did you mean|not a parameter') as caught:
+def test_unknown_parameters_are_refused(args, message):
+    with pytest.raises(ValueError, match='did you mean') as caught:
         check_command_line('learner', ['learner', '--ros-args', *args])
     assert message in str(caught.value)
+
+
+def test_a_parameter_of_another_process_is_named_but_allowed():
+    """One ARGS for all five processes (the README's layout) gives each some of others'."""
+    warnings = []
     check_command_line('learner', ['learner', '--ros-args', '-p', 'lanes:=2',   # hosted here
-                                   '-p', 'use_sim_time:=true'])
+                                   '-p', 'use_sim_time:=true'], warn=warnings.append)
+    assert warnings == []
+    check_command_line('learner', ['learner', '--ros-args', '-p', 'nodes:=[]',
+                                   '-p', 'lanes:=2'], warn=warnings.append)
+    assert warnings == ['learner: -p lanes is not a parameter of the nodes this process runs '
+                        '(learner): it has no effect here']
+    warnings.clear()              # experiment fields are for every node (the /** section)
+    check_command_line('policy', ['policy', '--ros-args', '-p', 'experiment:=ant',
+                                  '-p', 'run_dir:=runs/x', '-p', 'checkpoint:=p.safetensors'],
+                       warn=warnings.append)
+    assert warnings == []
 
 
 def test_arguments_outside_ros_args_are_refused():
@@ -84,8 +97,8 @@ def test_learner_help_lists_the_hosted_nodes_with_the_experiments_values():
                                             'experiment:=inverted_pendulum', '-p', 'nodes:=[]'])
     assert 'batch_size = 30' in pendulum and "neutral_source = 'iql'" in pendulum
     assert 'sim_bridge (hosted)' not in pendulum
-    assert "lr = '0.05' (given)" in help_text('learner', 'doc', ['learner', '--ros-args',
-                                                                  '-p', 'lr:=0.05'])
+    given = help_text('learner', 'doc', ['learner', '--ros-args', '-p', 'lr:=0.05'])
+    assert "lr = '0.05' (given)" in given
 
 
 @pytest.mark.parametrize('executable, names', [
