@@ -44,7 +44,8 @@ setup(
     data_files=[
         ('share/ament_index/resource_index/packages', ['resource/' + PACKAGE]),
         ('share/' + PACKAGE, ['package.xml']),
-        ('share/' + PACKAGE + '/config', sorted(glob('config/*.yaml'))),
+        ('share/' + PACKAGE + '/config',
+         sorted(glob('config/*.yaml')) + ['config/foxglove_layout.json']),
     ],
     python_requires='>=3.10',
     install_requires=pins['core'],

@@ -14,6 +14,7 @@ EXECUTABLES = {
     'replay': 'mixcvar_ros.nodes.replay:main',
     'reindex': 'mixcvar_ros.store.reindex:main',
     'evaluate': 'mixcvar_ros.experiments.evaluate:main',
+    'live_view': 'mixcvar_ros.nodes.live_view:main',
 }
 
 # What `python -m mixcvar_ros` also runs, for the pip route that has no ros2 CLI: stand-ins for
@@ -22,4 +23,6 @@ TOOLS = {
     'status': 'mixcvar_ros.nodes.tools:main',
     'param': 'mixcvar_ros.nodes.tools:main',
     'echo': 'mixcvar_ros.nodes.tools:main',
+    'export': 'mixcvar_ros.experiments.export:main',
+    'foxglove': 'mixcvar_ros.nodes.live_view:main',      # the live view, by what it serves
 }

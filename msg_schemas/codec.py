@@ -28,7 +28,8 @@ from std_msgs.msg import (Float64MultiArray, Int64MultiArray, MultiArrayDimensio
                           UInt8MultiArray)
 
 from msg_schemas.records import (ActionBatch, CollectRequest, EpisodeRecord, INFO_FIELDS,
-                                 IQLRequest, RewardBatch, ShutdownNotice, StateBatch)
+                                 IQLRequest, MetricsRecord, RewardBatch, ShutdownNotice,
+                                 StateBatch)
 
 # Integers carried in float64 must be exactly representable.
 MAX_EXACT_INT = 2 ** 53
@@ -723,6 +724,63 @@ def decode_iql_request(msg: Any) -> IQLRequest:
     return _decode_request(_IQL, msg)
 
 
+# ------------------------------------------------------------ metrics (DiagnosticArray)
+
+METRICS_STATUS = 'mixcvar_ros/metrics'
+
+
+def encode_metrics(record: MetricsRecord) -> Any:
+    """Encode a metrics row as a DiagnosticArray of one status whose values are the columns.
+
+    DiagnosticStatus name 'mixcvar_ros/metrics', hardware_id the run (record.source),
+    message 'update <n>', one KeyValue per column with the number as text (repr: exact;
+    'nan' where the run has no value), which PlotJuggler and rqt plot by key.
+    """
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+
+    topic = 'metrics'
+    if not isinstance(record.source, str):
+        raise DTypeError(topic, 'source', f'must be a str, got {type(record.source).__name__}')
+    values = []
+    for key, value in record.values.items():
+        numeric = isinstance(value, (int, float, np.integer, np.floating))
+        if isinstance(value, bool) or not numeric:
+            raise DTypeError(topic, f'values.{key}', f'must be a number, got {value!r}')
+        if math.isinf(float(value)):
+            raise NonFiniteError(topic, f'values.{key}', f'{value!r} (NaN is allowed, not inf)')
+        values.append(KeyValue(key=str(key), value=repr(float(value)) if isinstance(
+            value, (float, np.floating)) else str(int(value))))
+    update = record.values.get('update', '')
+    status = DiagnosticStatus(level=DiagnosticStatus.OK, name=METRICS_STATUS,
+                              message=f'update {update}', hardware_id=record.source,
+                              values=values)
+    return DiagnosticArray(status=[status])
+
+
+def decode_metrics(msg: Any) -> MetricsRecord:
+    """Decode and validate a 'metrics' DiagnosticArray."""
+    topic = 'metrics'
+    statuses = getattr(msg, 'status', None)
+    if statuses is None:
+        raise MessageTypeError(topic, 'message', f'expected diagnostic_msgs/msg/DiagnosticArray, '
+                                                 f'got {type(msg).__name__}')
+    ours = [s for s in statuses if getattr(s, 'name', '') == METRICS_STATUS]
+    if len(ours) != 1:
+        raise LayoutError(topic, 'status', f'{len(ours)} statuses named {METRICS_STATUS!r}, '
+                                           f'expected 1')
+    values = {}
+    for pair in ours[0].values:
+        try:
+            number = float(pair.value)
+        except ValueError:
+            raise DTypeError(topic, f'values.{pair.key}', f'{pair.value!r} is not a '
+                                                          f'number') from None
+        if math.isinf(number):
+            raise NonFiniteError(topic, f'values.{pair.key}', f'{pair.value!r}')
+        values[pair.key] = number
+    return MetricsRecord(ours[0].hardware_id, values)
+
+
 # ------------------------------------------------------------ the shutdown notice (String)
 
 def encode_shutdown(record: ShutdownNotice) -> String:
@@ -1012,7 +1070,7 @@ ENCODERS: dict[str, Callable[[Any], Any]] = {
     'state': encode_state, 'action': encode_action, 'reward': encode_reward,
     'collect': encode_collect, 'episodes': encode_episode, 'iql_request': encode_iql_request,
     'weights/policy': encode_weights, 'weights/pi_neutral': encode_weights,
-    'shutdown': encode_shutdown,
+    'shutdown': encode_shutdown, 'metrics': encode_metrics,
 }
 # The per-step table topics, encoded straight to serialized CDR (what a publisher sends).
 CDR_ENCODERS: dict[str, Callable[[Any], bytes]] = {
@@ -1031,7 +1089,7 @@ DECODERS: dict[str, Callable[[Any], Any]] = {
     'state': decode_state, 'action': decode_action, 'reward': decode_reward,
     'collect': decode_collect, 'episodes': decode_episode, 'iql_request': decode_iql_request,
     'weights/policy': decode_weights, 'weights/pi_neutral': decode_weights,
-    'shutdown': decode_shutdown,
+    'shutdown': decode_shutdown, 'metrics': decode_metrics,
 }
 
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 from rclpy.duration import Duration
 from rclpy.qos import (DurabilityPolicy, HistoryPolicy, LivelinessPolicy, QoSProfile,
                        ReliabilityPolicy)
+from diagnostic_msgs.msg import DiagnosticArray
 from std_msgs.msg import Float64MultiArray, Int64MultiArray, String, UInt8MultiArray
 
 # Record name -> relative topic name.
@@ -24,6 +25,7 @@ TOPICS: dict[str, str] = {
     'PolicyWeights': 'weights/policy',
     'NeutralWeights': 'weights/pi_neutral',
     'ShutdownNotice': 'shutdown',
+    'MetricsRecord': 'metrics',
 }
 
 # Relative topic name -> std_msgs message class.
@@ -37,6 +39,7 @@ TOPIC_TYPES: dict[str, type] = {
     'weights/policy': UInt8MultiArray,
     'weights/pi_neutral': UInt8MultiArray,
     'shutdown': String,
+    'metrics': DiagnosticArray,
 }
 
 # Transient-local on the step and episode streams too: DDS discovery is not atomic, so a
@@ -48,6 +51,10 @@ STEP_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
 LATCHED_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
                          reliability=ReliabilityPolicy.RELIABLE,
                          durability=DurabilityPolicy.TRANSIENT_LOCAL)
+# The last 100 rows stay for a plot started during the run (PlotJuggler, Foxglove).
+METRICS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
+                         reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
 EPISODES_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=256,
                           reliability=ReliabilityPolicy.RELIABLE,
                           durability=DurabilityPolicy.TRANSIENT_LOCAL)
@@ -56,7 +63,7 @@ _QOS: dict[str, QoSProfile] = {
     'state': STEP_QOS, 'action': STEP_QOS, 'reward': STEP_QOS,
     'collect': LATCHED_QOS, 'iql_request': LATCHED_QOS,
     'weights/policy': LATCHED_QOS, 'weights/pi_neutral': LATCHED_QOS,
-    'episodes': EPISODES_QOS, 'shutdown': LATCHED_QOS,
+    'episodes': EPISODES_QOS, 'shutdown': LATCHED_QOS, 'metrics': METRICS_QOS,
 }
 
 
@@ -86,7 +93,7 @@ def qos_for(topic: str) -> QoSProfile:
 def type_name(topic: str) -> str:
     """Return the ROS type name of a topic's messages, e.g. 'std_msgs/msg/Float64MultiArray'."""
     cls = TOPIC_TYPES[topic_key(topic)]
-    return f'std_msgs/msg/{cls.__name__}'
+    return f'{cls.__module__.split(".")[0]}/msg/{cls.__name__}'
 
 
 # rmw's RMW_DURATION_INFINITE, which is how rmw_fastrtps reports an unspecified duration.

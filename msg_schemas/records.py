@@ -106,6 +106,13 @@ class IQLRequest(NamedTuple):
     epoch: int = 0              # the learner's incarnation (see CollectRequest)
 
 
+class MetricsRecord(NamedTuple):
+    """One metrics.csv row of a learner (topic 'metrics', diagnostic_msgs/DiagnosticArray)."""
+
+    source: str                 # '<experiment>/<algorithm>/seed<k>': the run the row is of
+    values: dict                # column -> float (NaN where the run has no value)
+
+
 class ShutdownNotice(NamedTuple):
     """The learner ended the experiment (topic 'shutdown', std_msgs/String of JSON)."""
 

@@ -90,3 +90,38 @@ def read_metrics(path: str | Path) -> list[dict[str, float]]:
     with Path(path).open() as fh:
         return [{k: float(v) if v not in ('', None) else math.nan for k, v in row.items()}
                 for row in csv.DictReader(fh)]
+
+
+class TensorBoardWriter:
+    """A run's TensorBoard event files: every metrics column, w(s) histograms, IQL's losses.
+
+    Scalars go under metrics/<column> (and iql/<loss>), one point per update, so `tensorboard
+    --logdir runs/experiments/<domain>` compares the runs. A resumed run passes the update it
+    resumes from as purge_step: TensorBoard then hides what the stopped run logged after it.
+    """
+
+    def __init__(self, folder: str | Path, purge_step: int | None = None):
+        from torch.utils.tensorboard import SummaryWriter
+
+        self.writer = SummaryWriter(str(folder), purge_step=purge_step)
+
+    def row(self, row: dict, step: int) -> None:
+        """Log a metrics row's numbers (the NaN ones are left out)."""
+        for key, value in row.items():
+            if key != 'update' and isinstance(value, (int, float)) and not isinstance(
+                    value, bool) and math.isfinite(value):
+                self.writer.add_scalar(f'metrics/{key}', value, step)
+
+    def scalars(self, prefix: str, values: dict, step: int) -> None:
+        """Log some named numbers under a prefix (IQL's losses)."""
+        for key, value in values.items():
+            if isinstance(value, (int, float)) and math.isfinite(value):
+                self.writer.add_scalar(f'{prefix}/{key}', value, step)
+
+    def histogram(self, name: str, values, step: int) -> None:
+        """Log the distribution of some values (w(s) over a batch's states)."""
+        self.writer.add_histogram(name, values, step)
+
+    def close(self) -> None:
+        """Flush and close the event file."""
+        self.writer.close()

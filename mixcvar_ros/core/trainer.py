@@ -24,7 +24,7 @@ from mixcvar_ros.core.episodes import Episode
 from mixcvar_ros.core.experiment import LIVE_PARAMETERS, ExperimentConfig, check_value
 from mixcvar_ros.core.errors import CheckpointError, CoreInputError
 from mixcvar_ros.core.iql import IQL
-from mixcvar_ros.core.metrics import MetricsWriter
+from mixcvar_ros.core.metrics import MetricsWriter, TensorBoardWriter
 from mixcvar_ros.core.networks import TabularValue, ValueNet
 from mixcvar_ros.core.pg import EpisodicPGLearner
 from mixcvar_ros.core.plots import plot_run
@@ -103,7 +103,7 @@ class TrainingRun:
 
     def __init__(self, cfg: ExperimentConfig, obs_space: gymnasium.Space,
                  act_space: gymnasium.Space, log: Callable[[str], None] = print,
-                 resume: bool = False):
+                 resume: bool = False, tensorboard: bool = False):
         self.cfg = cfg
         self.log = log
         self.run_dir = Path(cfg.run_dir) if cfg.run_dir else default_run_dir(cfg)
@@ -135,6 +135,9 @@ class TrainingRun:
             self.load_state(self.resume_state['run'])
             self.state_saved_at = self.resumed_from
         self.metrics = MetricsWriter(self.run_dir, keep_until=self.resumed_from)
+        self.tensorboard = (TensorBoardWriter(self.run_dir / 'tb', purge_step=(
+            self.resumed_from + 1 if self.resumed_from is not None else None))
+            if tensorboard else None)
 
     @property
     def uses_iql(self) -> bool:
@@ -292,9 +295,21 @@ class TrainingRun:
             'policy_version': self.updates,
         }
         self.metrics.write(row)
+        if self.tensorboard is not None:
+            self.tensorboard.row(row, self.updates)
+            w = self.batch_weights(batch)
+            if w is not None:
+                self.tensorboard.histogram('w', w, self.updates)
         if self.updates % cfg.checkpoint_every == 0:
             self.save_checkpoints()
         return row
+
+    def batch_weights(self, batch: list[Episode]) -> np.ndarray | None:
+        """Return w(s) over a batch's states (None for a plain policy)."""
+        obs = self.policy.obs_tensor(np.concatenate([e.observations for e in batch]))
+        with torch.no_grad():
+            w = self.policy.mixture_weight(obs)
+        return None if w is None else w.numpy()
 
     def save_checkpoints(self) -> list[Path]:
         """Write every learnable part as safetensors under run_dir/checkpoints/.
@@ -320,6 +335,8 @@ class TrainingRun:
         """Write the final checkpoints and plots, close everything; return the run directory."""
         self.save_checkpoints()
         self.metrics.close()
+        if self.tensorboard is not None:
+            self.tensorboard.close()
         if self.updates:
             plot_run(self.run_dir, f'{self.cfg.experiment} / {self.cfg.algorithm} / '
                                    f'seed {self.cfg.seed}', self.cfg.domain.risk_averse_meaning)
@@ -344,13 +361,13 @@ class LocalTrainer(TrainingRun):
     STATE_NAME = 'local'
 
     def __init__(self, cfg: ExperimentConfig, log: Callable[[str], None] = print,
-                 resume: bool = False):
+                 resume: bool = False, tensorboard: bool = False):
         from sim_bridge.vector import VectorEnv
 
         self.env = VectorEnv(cfg.env_id, cfg.slots, cfg.seed, cfg.env_kwargs())
         try:
             super().__init__(cfg, self.env.single_observation_space,
-                             self.env.single_action_space, log, resume)
+                             self.env.single_action_space, log, resume, tensorboard)
         except BaseException:
             self.env.close()
             raise
@@ -420,6 +437,8 @@ class LocalTrainer(TrainingRun):
                 self.load_neutral(to_bytes(self.iql.actor, 'pi_neutral', self.iql_updates))
                 self.log(f'iql update {self.iql_updates}: {stats.steps} steps, '
                          f'q_loss {stats.q_loss:.3f}, v_loss {stats.v_loss:.3f}')
+                if self.tensorboard is not None:
+                    self.tensorboard.scalars('iql', dataclasses.asdict(stats), self.iql_updates)
         if self.checkpoint_due:
             self.save_run_state()
         return row

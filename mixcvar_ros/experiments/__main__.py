@@ -48,6 +48,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument('--set', dest='overrides', action='append', default=[],
                    metavar='NAME=VALUE', help='override a parameter of every run '
                    '(e.g. max_updates=100); recorded in each run.json')
+    p.add_argument('--no-tensorboard', action='store_true',
+                   help='do not write TensorBoard event files (default: each run writes '
+                   '<run>/tb, so `tensorboard --logdir <out>` compares them)')
     p.add_argument('--engine', choices=ENGINES, default='graph',
                    help='graph: each run is the learner node hosting the others (default); '
                    'local: the same training loop without ROS (see docs/results.md)')
@@ -87,7 +90,7 @@ def main(argv: list[str] | None = None) -> int:
             raise CoreInputError('--evaluate and --evaluation-seed must be >= 0')
         specs = plan(args.domain, args.methods,
                      list(range(args.first_seed, args.first_seed + args.seeds)), out,
-                     overrides, args.engine)
+                     overrides, args.engine, not args.no_tensorboard)
         runner = Runner(specs, args.jobs, args.domain_base if args.domain_base is not None
                         else default_domain_base(), progress_every=args.progress_every)
     except CoreInputError as exc:

@@ -192,6 +192,41 @@ def run_settings(run_dir: Path) -> dict | None:
     return None
 
 
+def load_saved_policy(checkpoint: Path, experiment: str | None = None,
+                      algorithm: str | None = None, overrides: Sequence[str] = ()):
+    """Return (config, policy with its weights, BlobInfo, file) of a saved policy.
+
+    The settings come from the run's newest run state; `experiment` (and `algorithm`,
+    `--set`-style overrides) give or replace them.
+    """
+    from mixcvar_ros.core.checkpoint import load_checkpoint
+    from mixcvar_ros.core.experiment import ExperimentConfig
+    from mixcvar_ros.core.trainer import build_policy, install_fixed_neutral
+    from mixcvar_ros.experiments.runner import parse_overrides
+    from sim_bridge.envs import make
+
+    policy_file, run_dir = find_policy(checkpoint)
+    settings = run_settings(run_dir) or {}
+    if experiment and settings.get('experiment') != experiment:
+        settings = dict(load_experiment(experiment).__dict__)
+    if not settings:
+        raise CoreInputError(f'{run_dir} holds no run state to take the settings from: give '
+                             f'--experiment and --algorithm')
+    if algorithm:
+        settings['algorithm'] = algorithm
+    settings.update({name: yaml.safe_load(value) for name, value in parse_overrides(overrides)})
+    settings['run_dir'] = ''
+    cfg = ExperimentConfig(**settings)
+    probe = make(cfg.env_id, **cfg.env_kwargs())
+    try:
+        policy, _ = build_policy(cfg, probe.observation_space, probe.action_space)
+    finally:
+        probe.close()
+    install_fixed_neutral(policy, cfg)
+    info = load_checkpoint(policy_file, policy, 'policy')
+    return cfg, policy, info, policy_file
+
+
 def episode_frames(cfg, policy, episodes: int, seed: int, deterministic: bool) -> list:
     """Return the RGB frames of `episodes` episodes of the policy in a rendering env."""
     import gymnasium
@@ -256,37 +291,17 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
     if args.video is not None and 'DISPLAY' not in os.environ:
         os.environ.setdefault('MUJOCO_GL', 'egl')       # before MuJoCo is imported
-    from mixcvar_ros.core.checkpoint import load_checkpoint
     from mixcvar_ros.core.collect import EpisodeCollector
     from mixcvar_ros.core.errors import CheckpointError
-    from mixcvar_ros.core.experiment import ExperimentConfig
-    from mixcvar_ros.core.trainer import build_policy, install_fixed_neutral
-    from mixcvar_ros.experiments.runner import parse_overrides
     from sim_bridge.vector import VectorEnv
 
     try:
         if args.episodes < 1 or args.video_episodes < 1:
             raise CoreInputError('--episodes and --video-episodes must be >= 1')
-        policy_file, run_dir = find_policy(args.checkpoint)
-        settings = run_settings(run_dir) or {}
-        if args.experiment:
-            settings = {**load_experiment(args.experiment).__dict__, **(
-                {} if settings.get('experiment') != args.experiment else settings)}
-        if not settings:
-            raise CoreInputError(f'{run_dir} holds no run state to take the settings from: '
-                                 f'give --experiment and --algorithm')
-        if args.algorithm:
-            settings['algorithm'] = args.algorithm
-        settings.update({name: yaml.safe_load(value)
-                         for name, value in parse_overrides(args.overrides)})
-        settings['run_dir'] = ''
-        cfg = ExperimentConfig(**settings)
+        cfg, policy, info, policy_file = load_saved_policy(
+            args.checkpoint, args.experiment, args.algorithm, args.overrides)
         env = VectorEnv(cfg.env_id, min(cfg.slots, args.episodes), args.seed, cfg.env_kwargs())
         try:
-            policy, _ = build_policy(cfg, env.single_observation_space,
-                                     env.single_action_space)
-            install_fixed_neutral(policy, cfg)
-            info = load_checkpoint(policy_file, policy, 'policy')
             batch = EpisodeCollector(env, policy, args.seed, args.deterministic).collect(
                 args.episodes)
         finally:
@@ -326,8 +341,8 @@ def main(argv: list[str] | None = None) -> int:
              + ', '.join(f'{k} {v:.3f}' for k, v in result['outcomes'].items())]
     if frames:
         write_video(frames, args.video, 30 if cfg.experiment != 'maze' else 4)
-        lines.append(f'  video: {args.video} ({len(frames)} frames, {args.video_episodes} '
-                     f'episodes)')
+        lines.append(f'  video: {args.video} ({len(frames)} frames of {args.video_episodes} '
+                     f'episode(s))')
     sys.stdout.write('\n'.join(lines) + '\n')
     if args.json is not None:
         args.json.write_text(json.dumps(strict_json(result), indent=1, allow_nan=False))

@@ -6,7 +6,8 @@ core.collect.EpisodeCollector and IQL trained in this process (core.trainer.Loca
 instead of by the sim_bridge / policy / rollout / iql nodes. Nothing is recorded to MCAP.
 Values are parsed as YAML, as `-p NAME:=VALUE` is by ROS. SIGINT / SIGTERM stop after the
 current update and still write the checkpoints. `resume:=true` continues the run in run_dir
-from its last checkpoint (a run_dir that holds a run is refused without it).
+from its last checkpoint (a run_dir that holds a run is refused without it);
+`tensorboard:=true` also writes TensorBoard event files to run_dir/tb.
 """
 
 from __future__ import annotations
@@ -46,8 +47,10 @@ def main(argv: list[str] | None = None) -> int:
         values = parse_assignments(argv)
         experiment = str(values.pop('experiment', 'maze'))
         resume = bool(values.pop('resume', False))
+        tensorboard = bool(values.pop('tensorboard', False))
         trainer = LocalTrainer(load_experiment(experiment, values),
-                               log=lambda line: print(line, flush=True), resume=resume)
+                               log=lambda line: print(line, flush=True), resume=resume,
+                               tensorboard=tensorboard)
     except (CoreInputError, CheckpointError) as exc:
         sys.stderr.write(f'local: {exc}\n')
         return 2

@@ -52,6 +52,7 @@ class RunSpec:
     run_dir: Path
     overrides: tuple[tuple[str, str], ...] = ()   # (parameter, value as on the command line)
     engine: str = 'graph'                           # graph: the learner node; local: no ROS
+    tensorboard: bool = True                        # event files in <run>/tb for each run
 
     @property
     def name(self) -> str:
@@ -60,8 +61,10 @@ class RunSpec:
 
     def parameters(self) -> list[tuple[str, str]]:
         """Return every `-p name:=value` of the run, overrides last (they win)."""
+        board = [('tensorboard', 'true')] if self.tensorboard else []
         return [('experiment', self.domain), ('algorithm', self.method),
-                ('seed', str(self.seed)), ('run_dir', str(self.run_dir)), *self.overrides]
+                ('seed', str(self.seed)), ('run_dir', str(self.run_dir)), *board,
+                *self.overrides]
 
     def command(self, python: str = sys.executable, resume: bool = False) -> list[str]:
         """Return the run's command line (the learner, or the ROS-free local engine)."""
@@ -139,7 +142,8 @@ def parse_overrides(items: Sequence[str]) -> tuple[tuple[str, str], ...]:
 
 
 def plan(domain: str, methods: Sequence[str], seeds: Sequence[int], out: Path,
-         overrides: tuple[tuple[str, str], ...] = (), engine: str = 'graph') -> list[RunSpec]:
+         overrides: tuple[tuple[str, str], ...] = (), engine: str = 'graph',
+         tensorboard: bool = True) -> list[RunSpec]:
     """Return the runs of an experiment, seed-major so that early results cover every method."""
     if domain not in DOMAINS:
         raise ExperimentError(f'domain must be one of {tuple(DOMAINS)}, got {domain!r}')
@@ -150,7 +154,7 @@ def plan(domain: str, methods: Sequence[str], seeds: Sequence[int], out: Path,
         raise ExperimentError(f'seeds must be non-negative integers, got {list(seeds)}')
     if engine not in ENGINES:
         raise ExperimentError(f'engine must be one of {ENGINES}, got {engine!r}')
-    return [RunSpec(domain, m, s, out / f'{m}-seed{s}', overrides, engine)
+    return [RunSpec(domain, m, s, out / f'{m}-seed{s}', overrides, engine, tensorboard)
             for s in seeds for m in methods]
 
 

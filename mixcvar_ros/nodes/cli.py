@@ -34,8 +34,10 @@ NODES = {
     'rollout': ('mixcvar_ros.nodes.rollout', 'SHARED', True),
     'iql': ('mixcvar_ros.nodes.iql', 'SHARED', True),
     'replay': ('mixcvar_ros.nodes.replay', (), False),
+    'live_view': ('mixcvar_ros.nodes.live_view', 'SHARED', False),
 }
-HOSTABLE = ('sim_bridge', 'policy', 'rollout', 'iql')
+HOSTED_BY_DEFAULT = ('sim_bridge', 'policy', 'rollout', 'iql')
+HOSTABLE = (*HOSTED_BY_DEFAULT, 'live_view')
 ROS_PARAMETERS = ('use_sim_time',)          # what rclpy declares on every node itself
 
 
@@ -148,15 +150,18 @@ def hosted_nodes(executable: str, line: CommandLine) -> list[str]:
     """Return the nodes the executable's process runs (the learner: its `nodes` too)."""
     if executable != 'learner':
         return [executable]
-    value = line.assignments.get('nodes')
+    value, view = line.assignments.get('nodes'), line.assignments.get('live_view', False)
     for _, document in line.files:
         for section, body in document.items():
             if section.rsplit('/', 1)[-1] in ('learner', '**', '*'):
                 value = body['ros__parameters'].get('nodes', value)
+                view = body['ros__parameters'].get('live_view', view)
     if isinstance(value, str):
         value = yaml.safe_load(value)
-    hosted = list(HOSTABLE) if value is None else list(value or [])
-    return ['learner', *[n for n in hosted if n in HOSTABLE]]
+    hosted = list(HOSTED_BY_DEFAULT) if value is None else list(value or [])
+    if (yaml.safe_load(view) if isinstance(view, str) else view) is True:
+        hosted.append('live_view')
+    return ['learner', *dict.fromkeys(n for n in hosted if n in HOSTABLE)]
 
 
 def check_command_line(executable: str, argv: Sequence[str],

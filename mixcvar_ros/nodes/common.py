@@ -254,22 +254,30 @@ class RecordIO:
         """Wait up to timeout seconds until every reader acknowledged the topic's messages."""
         return self._publishers[name].wait_for_all_acked(Duration(seconds=timeout))
 
-    def subscribe(self, name: str, callback: Callable[..., None], raw: bool = False) -> None:
+    def subscribe(self, name: str, callback: Callable[..., None], raw: bool = False,
+                  qos: QoSProfile | None = None,
+                  accept: Callable[[], bool] | None = None) -> None:
         """Subscribe to a record topic; malformed messages are dropped, counted and logged.
 
         With raw=True the callback also gets the message's serialized CDR bytes (what a bag
-        stores), so recording costs no second serialization.
+        stores), so recording costs no second serialization. `qos` replaces the graph's
+        reader profile; `accept()`, asked before decoding, skips a message when False (a
+        throttled viewer pays nothing for what it does not show).
         """
         msg_type, decode = TOPIC_TYPES[name], DECODERS[name]
         table = name in CDR_ENCODERS    # parsed from CDR by numpy, no rclpy message
         topic = self._local_topic(name)
         if topic is not None:
-            self.bus.add_reader(self.node, topic, (lambda record, data: callback(record, data))
-                                if raw else (lambda record, data: callback(record)))
+            self.bus.add_reader(self.node, topic, (
+                lambda record, data: (accept is None or accept()) and callback(record, data))
+                if raw else (lambda record, data: (accept is None or accept())
+                             and callback(record)))
             self.bus.dds_readers[topic] += 1
         bus = self.bus
 
         def on_message(msg: Any) -> None:
+            if accept is not None and not accept():
+                return
             data = None
             try:
                 if table:
@@ -291,7 +299,8 @@ class RecordIO:
             else:
                 callback(record)
 
-        self.node.create_subscription(msg_type, name, on_message, subscriber_qos(name),
+        self.node.create_subscription(msg_type, name, on_message,
+                                      qos if qos is not None else subscriber_qos(name),
                                       raw=raw or table)
 
 

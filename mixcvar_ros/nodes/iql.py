@@ -19,6 +19,7 @@ pre-trained pi_neutral with `-p neutral_source:=checkpoint -p neutral_checkpoint
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 import time
 from pathlib import Path
@@ -48,6 +49,8 @@ PARAMETERS = (
     NodeParam('offline_updates', 10, 'IQL updates of an offline run', low=1, high=10**6),
     NodeParam('checkpoint', '', 'where an offline run writes pi_neutral (default: '
               '<bag>/../pi_neutral_offline.safetensors)'),
+    NodeParam('tensorboard', False, 'write each update\'s losses as TensorBoard events to '
+              'run_dir/tb/iql'),
 )
 # Seconds a request may wait for the store to hold its episodes; then IQL trains on what is
 # there (an episode cut by a restart can leave the count short forever).
@@ -69,6 +72,8 @@ class IQLNode(Node):
         own = declare_node_params(self, PARAMETERS)
         self.offline, bag = own['offline'], own['bag']
         self.offline_updates, checkpoint = own['offline_updates'], own['checkpoint']
+        self.tensorboard = None           # opened at the first update (nothing written before)
+        self._tensorboard_wanted = own['tensorboard'] and bool(cfg.run_dir)
         self.finished = False
         self.io = RecordIO(self)
         self.active = self.offline or (cfg.algorithm == 'mix' and cfg.neutral_source == 'iql')
@@ -198,6 +203,11 @@ class IQLNode(Node):
                                       f'IQL update {self.version + 1} skipped')
             return False
         stats = self.iql.train(self.sample)
+        if self._tensorboard_wanted and self.tensorboard is None:
+            from mixcvar_ros.core.metrics import TensorBoardWriter
+            self.tensorboard = TensorBoardWriter(Path(self.config.run_dir) / 'tb' / 'iql')
+        if self.tensorboard is not None:
+            self.tensorboard.scalars('iql', dataclasses.asdict(stats), self.version + 1)
         self.get_logger().info(
             f'IQL update {self.version + 1}: {stats.steps} steps on {stored} stored '
             f'transitions, q_loss {stats.q_loss:.3f}, v_loss {stats.v_loss:.4f}')
@@ -282,6 +292,12 @@ class IQLNode(Node):
     def on_shutdown(self, notice: ShutdownNotice) -> None:
         """Stop: the learner ended the experiment."""
         self.stop = Stop(f'the learner ended the experiment ({notice.reason})', 0)
+
+    def destroy_node(self) -> None:
+        """Close the TensorBoard events (if any), then the node."""
+        if getattr(self, 'tensorboard', None) is not None:
+            self.tensorboard.close()
+        super().destroy_node()
 
     # --- offline ----------------------------------------------------------------------------
 

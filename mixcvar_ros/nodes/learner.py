@@ -20,6 +20,7 @@ in their own processes.
 
 from __future__ import annotations
 
+import math
 import sys
 import time
 from pathlib import Path
@@ -42,17 +43,24 @@ from mixcvar_ros.nodes.params import (NodeParam, declare_experiment, declare_nod
                                       validate_parameters)
 from mixcvar_ros.nodes.policy import env_spaces
 from msg_schemas.records import (MAX_EPOCH, CollectRequest, EpisodeRecord, IQLRequest,
-                                 ShutdownNotice)
+                                 MetricsRecord, ShutdownNotice)
 
-HOSTABLE = ('sim_bridge', 'policy', 'rollout', 'iql')
+HOSTED_BY_DEFAULT = ('sim_bridge', 'policy', 'rollout', 'iql')
+HOSTABLE = (*HOSTED_BY_DEFAULT, 'live_view')
 PARAMETERS = (
-    NodeParam('nodes', list(HOSTABLE), 'nodes hosted in this process (sim_bridge, policy, '
-              'rollout, iql); [] = each runs as its own process'),
+    NodeParam('nodes', list(HOSTED_BY_DEFAULT), 'nodes hosted in this process (sim_bridge, '
+              'policy, rollout, iql, live_view); [] = each runs as its own process'),
+    NodeParam('live_view', False, 'also host the Foxglove live view (its port, slots and '
+              'publish_hz as for `python -m mixcvar_ros foxglove`): it then reads the steps '
+              'in-process, without sending them on DDS'),
     NodeParam('intra_process', True, 'deliver state, action, reward and episodes in-process, '
               'without the DDS hop, between the nodes hosted here (each topic also goes out '
               'on DDS for its readers in other processes)'),
     NodeParam('resume', False, 'continue the run in run_dir from its newest complete '
               'checkpoint (a run_dir holding a run is refused without it)'),
+    NodeParam('tensorboard', False, 'also write TensorBoard event files to run_dir/tb: every '
+              'metrics column, w(s) histograms for MIX (and iql\'s losses, with iql hosted or '
+              'given it too)'),
 )
 
 
@@ -75,6 +83,9 @@ def node_class(name: str) -> type:
     if name == 'rollout':
         from mixcvar_ros.nodes.rollout import RolloutNode
         return RolloutNode
+    if name == 'live_view':
+        from mixcvar_ros.nodes.live_view import LiveViewNode
+        return LiveViewNode
     from mixcvar_ros.nodes.iql import IQLNode
     return IQLNode
 
@@ -106,6 +117,8 @@ class LearnerNode(Node):
         self.config = declare_experiment(self, live=True)
         own = declare_node_params(self, PARAMETERS)
         self.hosted = list(own['nodes'])
+        if own['live_view'] and 'live_view' not in self.hosted:
+            self.hosted.append('live_view')
         unknown = sorted(set(self.hosted) - set(HOSTABLE))
         if unknown:
             raise ValueError(f'nodes: unknown {unknown}; choose from {list(HOSTABLE)}')
@@ -113,7 +126,7 @@ class LearnerNode(Node):
         topics, shared = local_topics(self.hosted) if self.intra_process else ((), ())
         obs_space, act_space = env_spaces(self.config.env_id, self.config.env_kwargs())
         self.run = GraphRun(self.config, obs_space, act_space, log=self.get_logger().info,
-                            resume=resume)
+                            resume=resume, tensorboard=own['tensorboard'])
         if topics:      # before any RecordIO of this process exists, this node's included
             enable_local_delivery(self.context, topics, shared)
         self._pending: dict[str, object] = {}
@@ -137,8 +150,9 @@ class LearnerNode(Node):
                 raise CheckpointError(f'{self.run_dir}: resumed more than {MAX_EPOCH} times')
         write_json(epoch_file, {'epoch': self.epoch})
         self.io = RecordIO(self)
-        for name in ('weights/policy', 'collect', 'iql_request', 'shutdown'):
+        for name in ('weights/policy', 'collect', 'iql_request', 'shutdown', 'metrics'):
             self.io.publisher(name)
+        self.source = f'{self.config.experiment}/{self.config.algorithm}/seed{self.config.seed}'
         self.io.subscribe('episodes', self.on_episode)
         self.io.subscribe('weights/pi_neutral', self.on_neutral)
         peers = {'sim_bridge': lambda: f'the episodes of version {self.run.updates}',
@@ -298,6 +312,9 @@ class LearnerNode(Node):
         except OSError as exc:
             self.fail(exc)
             return
+        self.io.publish('metrics', MetricsRecord(self.source, {
+            k: v for k, v in row.items() if isinstance(v, (int, float)) and not isinstance(
+                v, bool) and not (isinstance(v, float) and math.isinf(v))}))
         now = time.monotonic()
         if self.finished or now - self._progress_logged >= PROGRESS_EVERY_S:
             self.get_logger().info(self.run.progress_line(row))
@@ -317,8 +334,12 @@ class LearnerNode(Node):
 # Who publishes and who reads each topic that can be delivered in-process.
 LOCAL_PUBLISHER = {'state': 'sim_bridge', 'action': 'policy', 'reward': 'sim_bridge',
                    'episodes': 'rollout'}
-LOCAL_READERS = {'state': {'policy', 'rollout'}, 'action': {'sim_bridge', 'rollout'},
-                 'reward': {'rollout'}, 'episodes': {'learner'}}
+LOCAL_READERS = {'state': {'policy', 'rollout', 'live_view'},
+                 'action': {'sim_bridge', 'rollout', 'live_view'},
+                 'reward': {'rollout', 'live_view'}, 'episodes': {'learner', 'live_view'}}
+# Readers that never make a topic shared: a live view elsewhere gets the steps published
+# while it is matched, which is all it shows.
+VIEWERS = {'live_view'}
 
 
 def local_topics(hosted: list[str]) -> tuple[tuple[str, ...], tuple[str, ...]]:
@@ -331,7 +352,7 @@ def local_topics(hosted: list[str]) -> tuple[tuple[str, ...], tuple[str, ...]]:
     here = set(hosted) | {'learner'}
     topics = tuple(t for t, publisher in LOCAL_PUBLISHER.items()
                    if publisher in here and LOCAL_READERS[t] & here)
-    return topics, tuple(t for t in topics if LOCAL_READERS[t] - here)
+    return topics, tuple(t for t in topics if LOCAL_READERS[t] - here - VIEWERS)
 
 
 def host(names: list[str], run_dir: str, **kwargs) -> list[Node]:
@@ -375,6 +396,14 @@ def main(args: list[str] | None = None) -> int:
                 return 2
             learner.start()
             spin([learner, *hosted], stop, until=lambda: learner.finished, executor=kind)
+            rollout = next((n for n in hosted if isinstance(n, node_class('rollout'))), None)
+            if rollout is not None and rollout.record and learner.finished and (
+                    rollout.stop is None):
+                # The last metrics row is still on its way to the hosted rollout: store it.
+                deadline = time.monotonic() + 2.0
+                spin([learner, *hosted], stop, executor=kind, until=lambda: (
+                    rollout.metrics_update >= learner.run.updates
+                    or time.monotonic() > deadline))
         ended = stop_requested([learner, *hosted])
         reason = (ended.reason if ended is not None else
                   'stopped by signal' if stop.requested else 'budget reached')

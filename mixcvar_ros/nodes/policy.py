@@ -25,6 +25,7 @@ from rclpy.node import Node
 
 from mixcvar_ros.core.checkpoint import load_checkpoint, load_into
 from mixcvar_ros.core.errors import CheckpointError
+from mixcvar_ros.core.export import OnnxPolicy
 from mixcvar_ros.core.trainer import build_policy, install_fixed_neutral
 from mixcvar_ros.nodes.common import (PeerWatch, RecordIO, add_status_service,
                                       declare_peer_timeout)
@@ -44,7 +45,10 @@ def draw_seed(seed: int, stream: int) -> int:
 SHARED = ('env', 'noise_mode', 'seed', 'algorithm', 'hidden_sizes', 'init_log_std',
           'neutral_source', 'neutral_temperature', 'neutral_checkpoint', 'gamma')
 PARAMETERS = (
-    NodeParam('checkpoint', '', 'policy.safetensors to deploy without a learner (empty: learn)'),
+    NodeParam('checkpoint', '', 'policy.safetensors, or an exported policy.onnx (run by '
+              'onnxruntime), to deploy without a learner (empty: learn)'),
+    NodeParam('deterministic', False, 'act by the policy\'s mode (the mixture\'s most probable '
+              'action, or its heavier Gaussian\'s mean) instead of sampling'),
 )
 
 
@@ -58,13 +62,21 @@ def env_spaces(env_id: str, env_kwargs: dict) -> tuple[gymnasium.Space, gymnasiu
         env.close()
 
 
+def load_learner_weights(policy: torch.nn.Module, blob: bytes, mix: bool):
+    """Load a `weights/policy` blob: pi_adj and w for MIX (pi_neutral is not in it), else all."""
+    if mix:
+        return load_into(policy, blob, 'pi_adj_w', skip=('neutral.', 'neutral_probs'))
+    return load_into(policy, blob, 'policy')
+
+
 class PolicyNode(Node):
     """Serves actions for `state` with the current mixture weights."""
 
     def __init__(self, **kwargs):
         super().__init__('policy', **kwargs)
         self.config = declare_experiment(self, SHARED)
-        self.checkpoint = declare_node_params(self, PARAMETERS)['checkpoint']
+        own = declare_node_params(self, PARAMETERS)
+        self.checkpoint, self.deterministic = own['checkpoint'], own['deterministic']
         cfg = self.config
         torch.manual_seed(cfg.seed)
         obs_space, self.action_space = env_spaces(cfg.env_id, cfg.env_kwargs())
@@ -75,7 +87,18 @@ class PolicyNode(Node):
         self.neutral_version = -1
         install_fixed_neutral(self.policy, cfg)
         self.deployed = bool(self.checkpoint)
-        if self.deployed:
+        self.onnx: OnnxPolicy | None = None
+        if self.checkpoint.endswith('.onnx'):
+            self.onnx = OnnxPolicy(self.checkpoint)
+            expected = self.policy.architecture()
+            if self.onnx.architecture != expected:
+                raise CheckpointError(f'{self.checkpoint}: a policy of '
+                                      f'{self.onnx.architecture}, this experiment needs '
+                                      f'{expected}')
+            self.version = self.onnx.version
+            self.get_logger().info(f'deploying {self.checkpoint} with onnxruntime (version '
+                                   f'{self.version})')
+        elif self.deployed:
             info = load_checkpoint(self.checkpoint, self.policy, 'policy')
             self.version = info.version
             self.get_logger().info(f'deploying {self.checkpoint} (version {info.version})')
@@ -102,10 +125,8 @@ class PolicyNode(Node):
 
     def on_policy_weights(self, blob: bytes) -> None:
         """Swap in the learner's weights (checked before anything changes)."""
-        component = 'pi_adj_w' if self.mix else 'policy'
-        skip = ('neutral.', 'neutral_probs') if self.mix else ()
         try:
-            info = load_into(self.policy, blob, component, skip=skip)
+            info = load_learner_weights(self.policy, blob, self.mix)
         except CheckpointError as exc:
             self.io.dropped.drop('weights/policy', str(exc))
             return
@@ -179,10 +200,14 @@ class PolicyNode(Node):
         obs = state.obs[rows]
         obs = obs[:, 0] if self.policy.tabular else obs.astype(np.float32)
         actions = np.zeros((len(active), self.act_width))
-        if len(rows):
+        if len(rows) and self.onnx is not None:
+            rng = np.random.default_rng(draw_seed(self.config.seed, seq_stream(state.seq)))
+            actions[rows] = self.onnx.act(obs, self.deterministic, rng).reshape(len(rows), -1)
+        elif len(rows):
             self.generator.manual_seed(draw_seed(self.config.seed, seq_stream(state.seq)))
             with torch.inference_mode():
-                sampled = self.policy.sample(self.policy.obs_tensor(obs), self.generator)
+                sampled = self.policy.act(self.policy.obs_tensor(obs), self.deterministic,
+                                          self.generator)
             actions[rows] = sampled.numpy().reshape(len(rows), -1)
         version = np.where(active, self.version, -1).astype(np.int64)
         self.io.publish('action', ActionBatch(seq=state.seq, version=version,

@@ -31,8 +31,9 @@ from mixcvar_ros.store.writer import BagWriter
 from msg_schemas.records import INFO_FIELDS, EpisodeRecord, ShutdownNotice, seq_epoch
 from msg_schemas.qos import offered_qos_yaml, qos_for, type_name
 
-RECORDED = ('state', 'action', 'reward', 'collect')
+RECORDED = ('state', 'action', 'reward', 'collect', 'metrics')
 COMPRESSIONS = ('zstd', 'lz4', 'none')
+METRICS_WAIT_S = 2.0      # how long a shutdown notice waits for the learner's last metrics row
 SHARED = ('run_dir', 'algorithm', 'neutral_source', 'neutral_checkpoint')
 PARAMETERS = (
     NodeParam('store_compression', 'zstd', 'MCAP chunk compression: zstd | lz4 | none'),
@@ -85,6 +86,8 @@ class RolloutNode(Node):
         self.writer_seconds = 0.0
         self.first_recorded: float | None = None
         self.batch_left = 0           # episodes of the current collect request still to come
+        self.metrics_update = 0       # the update of the last metrics row recorded
+        self._ending: tuple[ShutdownNotice, float] | None = None   # waiting for the last row
         self.get_logger().info(f'recording to {self.bag_dir}' if self.record
                                else 'not recording (record:=false)')
         self.topics = {name: self.resolve_topic_name(name) for name in RECORDED}
@@ -126,6 +129,11 @@ class RolloutNode(Node):
                 self._in_writer(writer.write, topic, data, self._now_ns())
             if name == 'collect':
                 self.batch_left = record.episodes
+                return
+            if name == 'metrics':
+                self.metrics_update = int(record.values.get('update', 0))
+                if self._ending is not None and self.metrics_update >= self._ending[0].update:
+                    self._end(self._ending[0])
                 return
             for done in self.assembler.add(name, record):
                 self.batch_left -= 1
@@ -188,8 +196,25 @@ class RolloutNode(Node):
                              EXIT_PEER_MISSING)
 
     def on_shutdown(self, notice: ShutdownNotice) -> None:
-        """Stop: the learner ended the experiment (destroy_node closes the store)."""
-        self.stop = Stop(f'the learner ended the experiment ({notice.reason})', 0)
+        """Stop once the learner's last metrics row is stored (destroy_node closes the store).
+
+        The row and the notice travel on different topics, so the notice can come first: wait
+        for the row up to METRICS_WAIT_S.
+        """
+        if not self.record or self.metrics_update >= notice.update:
+            self._end(notice)
+        elif self._ending is None:
+            self._ending = (notice, time.monotonic() + METRICS_WAIT_S)
+            self._ending_timer = self.create_timer(0.05, self._check_ending)
+
+    def _check_ending(self) -> None:
+        if self._ending is not None and time.monotonic() > self._ending[1]:
+            self._end(self._ending[0])
+
+    def _end(self, notice: ShutdownNotice) -> None:
+        self._ending = None
+        if self.stop is None:
+            self.stop = Stop(f'the learner ended the experiment ({notice.reason})', 0)
 
     def _on_drop(self, dropped) -> None:
         self.get_logger().warning(

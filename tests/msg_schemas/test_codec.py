@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import array
 import json
+import math
 import pickle
 from types import SimpleNamespace
 
@@ -18,7 +19,8 @@ from msg_schemas.codec import (DTypeError, LayoutError, MessageTypeError, NonFin
                                NotIntegralError, PayloadError, SchemaError, SizeMismatchError,
                                ValueRangeError)
 from msg_schemas.records import (ActionBatch, CollectRequest, EpisodeRecord, INFO_FIELDS,
-                                 IQLRequest, RewardBatch, ShutdownNotice, StateBatch)
+                                 IQLRequest, MetricsRecord, RewardBatch, ShutdownNotice,
+                                 StateBatch)
 
 BATCHES = (1, 5, 64)
 
@@ -416,6 +418,35 @@ def test_shutdown_notice_round_trip_and_bad_ones():
         codec.encode_shutdown(ShutdownNotice('', 1))
     with raises(MessageTypeError, 'shutdown: message:'):
         codec.decode_shutdown(UInt8MultiArray())
+
+
+def test_metrics_round_trip_by_key_and_bad_ones():
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+    record = MetricsRecord('maze/mix/seed0', {'update': 3, 'cvar_return': -0.1 + -0.2,
+                                              'mean_w': float('nan')})
+    msg = codec.encode_metrics(record)
+    status = msg.status[0]
+    assert (status.name, status.hardware_id, status.message) == (
+        'mixcvar_ros/metrics', 'maze/mix/seed0', 'update 3')
+    assert [(kv.key, kv.value) for kv in status.values] == [
+        ('update', '3'), ('cvar_return', repr(-0.1 + -0.2)), ('mean_w', 'nan')]
+    back = codec.decode_metrics(msg)
+    assert back.source == 'maze/mix/seed0' and back.values['cvar_return'] == -0.1 + -0.2
+    assert math.isnan(back.values['mean_w'])
+    with raises(DTypeError, 'metrics: values.flag:'):
+        codec.encode_metrics(MetricsRecord('x', {'flag': True}))
+    with raises(NonFiniteError, 'metrics: values.loss:'):
+        codec.encode_metrics(MetricsRecord('x', {'loss': float('inf')}))
+    other = DiagnosticArray(status=[DiagnosticStatus(name='motor', values=[
+        KeyValue(key='temp', value='hot')])])
+    with raises(LayoutError, 'metrics: status:'):
+        codec.decode_metrics(other)              # someone else's diagnostics, not a row
+    other.status.append(DiagnosticStatus(name='mixcvar_ros/metrics', values=[
+        KeyValue(key='update', value='three')]))
+    with raises(DTypeError, 'metrics: values.update:'):
+        codec.decode_metrics(other)
+    with raises(MessageTypeError, 'metrics: message:'):
+        codec.decode_metrics(String(data='{}'))
 
 
 # ----------------------------------------------------------------------------- safetensors

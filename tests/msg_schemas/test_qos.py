@@ -34,11 +34,12 @@ def test_topic_names():
         'StateBatch': 'state', 'ActionBatch': 'action', 'RewardBatch': 'reward',
         'CollectRequest': 'collect', 'EpisodeRecord': 'episodes', 'IQLRequest': 'iql_request',
         'PolicyWeights': 'weights/policy', 'NeutralWeights': 'weights/pi_neutral',
-        'ShutdownNotice': 'shutdown'}
+        'ShutdownNotice': 'shutdown', 'MetricsRecord': 'metrics'}
     assert set(TOPIC_TYPES) == set(TOPICS.values())
     assert type_name('state') == 'std_msgs/msg/Float64MultiArray'
     assert type_name('/exp/weights/pi_neutral') == 'std_msgs/msg/UInt8MultiArray'
     assert type_name('CollectRequest') == 'std_msgs/msg/Int64MultiArray'
+    assert type_name('/exp/metrics') == 'diagnostic_msgs/msg/DiagnosticArray'
 
 
 @pytest.mark.parametrize('topic, depth, durability', [
@@ -51,6 +52,7 @@ def test_topic_names():
     ('weights/policy', 1, DurabilityPolicy.TRANSIENT_LOCAL),
     ('weights/pi_neutral', 1, DurabilityPolicy.TRANSIENT_LOCAL),
     ('shutdown', 1, DurabilityPolicy.TRANSIENT_LOCAL),
+    ('metrics', 100, DurabilityPolicy.TRANSIENT_LOCAL),
 ])
 def test_profiles(topic, depth, durability):
     profile = qos_for(topic)

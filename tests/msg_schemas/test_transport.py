@@ -14,7 +14,8 @@ from rosbags.typesys import get_typestore, Stores
 from msg_schemas import codec
 from msg_schemas.qos import qos_for, TOPIC_TYPES, type_name
 from msg_schemas.records import (ActionBatch, CollectRequest, EpisodeRecord, INFO_FIELDS,
-                                 IQLRequest, RewardBatch, ShutdownNotice, StateBatch)
+                                 IQLRequest, MetricsRecord, RewardBatch, ShutdownNotice,
+                                 StateBatch)
 
 
 def samples() -> dict[str, tuple]:
@@ -39,6 +40,8 @@ def samples() -> dict[str, tuple]:
         'weights/policy': save({'w': rng.normal(size=(3, 3))}, metadata={'format': 'x'}),
         'weights/pi_neutral': save({'b': np.zeros(2, np.float32)}),
         'shutdown': ShutdownNotice('budget reached', 12, 1),
+        'metrics': MetricsRecord('maze/mix/seed0', {'update': 3, 'cvar_return': -1.25,
+                                                    'w_mean': float('nan')}),
     }
 
 
@@ -49,6 +52,9 @@ def same(got, want) -> bool:
     for a, b in zip(got, want):
         if isinstance(b, np.ndarray):
             np.testing.assert_array_equal(a, b)
+        elif isinstance(b, dict):
+            assert list(a) == list(b)
+            np.testing.assert_array_equal([a[k] for k in a], [b[k] for k in b])
         elif a != b:
             return False
     return True

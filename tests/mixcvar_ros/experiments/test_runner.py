@@ -32,6 +32,9 @@ def test_plan_is_seed_major_with_one_directory_per_run(tmp_path):
     command = specs[1].command('python')
     assert command[:5] == ['python', '-m', 'mixcvar_ros', 'learner', '--ros-args']
     assert 'algorithm:=reinforce' in command and 'max_updates:=5' in command
+    assert 'tensorboard:=true' in command
+    assert 'tensorboard:=true' not in plan('maze', ['mix'], [0], tmp_path,
+                                           tensorboard=False)[0].command('python')
     assert command.index('max_updates:=5') > command.index('seed:=0')   # overrides win
     assert specs[0].max_updates() == 5
     assert plan('maze', ['mix'], [0], tmp_path)[0].max_updates() == 600   # the domain YAML
@@ -95,6 +98,16 @@ def test_smoke_two_seeds_then_resume(tmp_path):
         assert (out / name / 'checkpoints' / 'policy.safetensors').is_file()
         assert (out / name / 'bag' / 'metadata.yaml').is_file()
     assert domain_ids == {base, base + 1}      # one domain per worker slot, never the shell's
+    # One TensorBoard run per run: `tensorboard --logdir <out>` compares seeds and methods.
+    from tensorboard.backend.event_processing.event_multiplexer import EventMultiplexer
+    board = EventMultiplexer().AddRunsFromDirectory(str(out))
+    board.Reload()
+    assert set(board.Runs()) == {f'{name}/tb' for name in names}
+    for name in names:
+        points = board.Scalars(f'{name}/tb', 'metrics/cvar_return')
+        cvar = [r['cvar_return'] for r in read_metrics(out / name / 'metrics.csv')]
+        assert [p.step for p in points] == [1, 2, 3]
+        assert [p.value for p in points] == pytest.approx(cvar, rel=1e-6)
     summary = json.loads((out / 'aggregate' / 'summary.json').read_text())
     seeds = {m['method']: m['seeds'] for m in summary['methods']}
     assert seeds == {'mix': [0, 1], 'cvar_pg': [0, 1]}

@@ -14,6 +14,7 @@ from mixcvar_ros.nodes.common import local_bus
 from msg_schemas.codec import decode_reward, decode_state
 from rclpy.serialization import deserialize_message
 from std_msgs.msg import Float64MultiArray
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 REPO = Path(__file__).resolve().parents[3]
 
@@ -22,6 +23,21 @@ def metrics(run_dir):
     """Return metrics.csv rows."""
     with (Path(run_dir) / 'metrics.csv').open() as fh:
         return list(csv.DictReader(fh))
+
+
+def bag_metrics(bag_dir):
+    """Return the metrics rows recorded on the 'metrics' topic, in order."""
+    from diagnostic_msgs.msg import DiagnosticArray
+    from msg_schemas.codec import decode_metrics
+    found = []
+    for path in sorted(Path(bag_dir).glob('*.mcap')):
+        with path.open('rb') as fh:
+            for schema, channel, message in make_reader(fh).iter_messages(log_time_order=True):
+                if channel.topic.endswith('/metrics'):
+                    assert schema.name == 'diagnostic_msgs/msg/DiagnosticArray'
+                    found.append(decode_metrics(deserialize_message(message.data,
+                                                                    DiagnosticArray)))
+    return found
 
 
 def bag_steps(bag_dir):
@@ -51,6 +67,7 @@ def test_maze_graph_in_one_process(graph, tmp_path, algorithm):
     assert g.node('policy').versions_acted == {0, 1, 2}
     rollout = g.node('rollout')
     assert rollout.episodes_published == 60
+    g.spin_until(lambda: rollout.metrics_update == 3, 10.0)   # the last row is on its way
     g.node('rollout').writer.close()
     states, rewards = bag_steps(run_dir / 'bag')
     ended = sum(int(np.count_nonzero(r.terminated | r.truncated)) for r in rewards)
@@ -60,12 +77,18 @@ def test_maze_graph_in_one_process(graph, tmp_path, algorithm):
     for s in states:
         versions = set(s.version[s.active].tolist())
         assert len(versions) <= 1
+    # Each metrics row went out on the 'metrics' topic, named column by column, and was stored.
+    published = bag_metrics(run_dir / 'bag')
+    assert [m.source for m in published] == [f'maze/{algorithm}/seed0'] * 3
+    for row, message in zip(rows, published):
+        for column in ('update', 'episodes', 'env_steps', 'cvar_return', 'mean_return'):
+            assert message.values[column] == float(row[column])
 
 
 def test_pendulum_graph_trains_iql_between_updates(graph, tmp_path):
     g = graph('-p', 'experiment:=inverted_pendulum', '-p', 'max_updates:=5',
               '-p', 'batch_size:=6', '-p', 'iql_every:=2', '-p', 'iql_transitions:=512',
-              '-p', 'iql_batch_size:=32',
+              '-p', 'iql_batch_size:=32', '-p', 'tensorboard:=true',
               '-p', 'hidden_sizes:=[32, 32]', '-p', f'run_dir:={tmp_path}')
     run_dir = g.run()
     rows = metrics(run_dir)
@@ -75,6 +98,12 @@ def test_pendulum_graph_trains_iql_between_updates(graph, tmp_path):
     assert g.node('iql').version == 2
     assert g.node('policy').neutral_version == 2
     assert (run_dir / 'checkpoints' / 'pi_neutral.safetensors').exists()
+    # tensorboard:=true: the learner's metrics under tb/, the iql node's losses under tb/iql.
+    g.node('iql').tensorboard.close()
+    learner, iql = (EventAccumulator(str(run_dir / d)) for d in ('tb', 'tb/iql'))
+    learner.Reload(), iql.Reload()
+    assert [p.step for p in learner.Scalars('metrics/cvar_return')] == [1, 2, 3, 4, 5]
+    assert [p.step for p in iql.Scalars('iql/q_loss')] == [1, 2]
 
 
 def without_wall_time(rows):

@@ -97,6 +97,17 @@ def test_a_short_run_writes_the_run_directory(tmp_path):
         assert (tmp_path / 'checkpoints' / f'{name}.safetensors').stat().st_size > 0
     assert (tmp_path / 'plots' / 'learning_curves.png').stat().st_size > 0
     assert 'update 4/4' in err   # the progress lines go to the ROS log (stderr)
+    # Every row also went out on the metrics topic and into the store, the last one included.
+    from diagnostic_msgs.msg import DiagnosticArray
+    from rclpy.serialization import deserialize_message
+
+    from mixcvar_ros.store.reader import BagReader
+    from msg_schemas.codec import decode_metrics
+    with BagReader(tmp_path / 'bag') as bag:
+        stored = [decode_metrics(deserialize_message(m.data, DiagnosticArray)).values
+                  for m in bag if m.topic == '/metrics']
+    assert [v['update'] for v in stored] == [1, 2, 3, 4]
+    assert stored[-1]['cvar_return'] == float(table[-1]['cvar_return'])
     # The rollout says what recording cost (bench/throughput.py reads this line).
     spent, elapsed = (float(v) for v in re.search(
         r'recording took ([0-9.]+) s of the ([0-9.]+) s since the first message', err).groups())
@@ -134,6 +145,12 @@ def test_sigterm_stops_cleanly_with_checkpoint_and_plots(tmp_path):
     (['rollout', 'iql'], ('episodes',), ()),
     (['sim_bridge'], (), ()),
     ([], (), ()),
+    # A hosted live view reads in-process; one elsewhere never makes a topic shared.
+    (['sim_bridge', 'policy', 'rollout', 'iql', 'live_view'],
+     ('state', 'action', 'reward', 'episodes'), ()),
+    (['sim_bridge', 'policy', 'live_view'], ('state', 'action', 'reward'),
+     ('state', 'action', 'reward')),
+    (['live_view'], (), ()),
 ])
 def test_local_topics_follow_who_is_hosted(hosted, local, shared):
     """In-process delivery needs the publisher here; readers elsewhere make a topic shared."""

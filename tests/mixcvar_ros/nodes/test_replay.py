@@ -8,6 +8,7 @@ import sys
 import time
 from pathlib import Path
 
+from diagnostic_msgs.msg import DiagnosticArray
 import pytest
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
@@ -27,7 +28,8 @@ REPO = Path(__file__).resolve().parents[3]
 F64 = 'std_msgs/msg/Float64MultiArray'
 I64 = 'std_msgs/msg/Int64MultiArray'
 GRAPH_TOPICS = {'state': Float64MultiArray, 'action': Float64MultiArray,
-                'reward': Float64MultiArray, 'collect': Int64MultiArray}
+                'reward': Float64MultiArray, 'collect': Int64MultiArray,
+                'metrics': DiagnosticArray}
 
 
 class Harness:

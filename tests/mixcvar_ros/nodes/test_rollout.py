@@ -34,13 +34,17 @@ def test_rollout_bag_opens_with_rosbags_and_mcap_ros2(graph, tmp_path):
     assert [f['path'] for f in meta['files']] == [f.name for f in files]
 
     # rosbags: the bag directory, every message deserialized with its type.
-    counts, stepped = {}, 0
+    counts, stepped, metrics_updates = {}, 0, []
     with AnyReader([bag]) as reader:
         for connection, _, raw in reader.messages():
             counts[connection.topic] = counts.get(connection.topic, 0) + 1
             msg = reader.deserialize(raw, connection.msgtype)
             assert connection.msgtype in ('std_msgs/msg/Float64MultiArray',
-                                          'std_msgs/msg/Int64MultiArray')
+                                          'std_msgs/msg/Int64MultiArray',
+                                          'diagnostic_msgs/msg/DiagnosticArray')
+            if connection.topic == '/metrics':          # a row, its columns by name
+                values = {kv.key: float(kv.value) for kv in msg.status[0].values}
+                metrics_updates.append(values['update'])
             if connection.topic == '/reward':
                 label = msg.layout.dim[1].label
                 fields = label.split('|')[1].split(',')
@@ -50,6 +54,7 @@ def test_rollout_bag_opens_with_rosbags_and_mcap_ros2(graph, tmp_path):
     assert stepped == steps
     assert counts['/state'] == counts['/action'] == counts['/reward']
     assert counts['/collect'] == 3
+    assert metrics_updates and metrics_updates == sorted(metrics_updates)   # the last may lag
     assert sum(counts.values()) == meta['message_count']
 
     # mcap + mcap_ros2: decode every message without rclpy.
