@@ -2,21 +2,11 @@
 
     python bench/faults.py [--scenarios all] [--seed 0] [--out runs/faults]
 
-Scenarios (each in its own ROS domain on loopback, InvertedPendulum with IQL, small budget):
-- kill-<node> for each node of the five-process layout: SIGKILL it after a random update,
-  start it again with its same command after a pause (the learner with resume:=true), let
-  the run finish;
-- kill-learner-one-process: the default one-process layout, killed and resumed;
-- kills-during-checkpoints: checkpoint_every 1 (a state write at every update) and 8
-  SIGKILLs at random moments, each followed by a resume;
-- full-disk: the run directory on a 3 MB tmpfs (needs mount, i.e. root).
-
-For each it reports what happened (exit codes, whether the run finished), what was lost (the
-episodes the learner trained on that the store does not hold: must be 0; episodes cut by a
-kill are dropped and counted by the rollout, never trained on), whether the metrics equal
-those of the same run never killed (an exact continuation: asked of the learner scenarios),
-and the time from the kill to the first 'peer ... is gone' line of another node. Writes
-<out>/faults.json and <out>/faults.md (the table in docs/reliability.md).
+Scenarios: kill-<node> for each node of the five-process layout, kill-learner-one-process,
+kills-during-checkpoints (8 kills, checkpoint_every 1) and full-disk (a 3 MB tmpfs, root only),
+each in its own ROS domain on InvertedPendulum with IQL. Reports exit codes, closed episodes
+lost (must be 0), whether the metrics equal an unkilled run's, and how soon the others noticed;
+writes <out>/faults.json and <out>/faults.md (docs/reliability.md, "Fault tests").
 """
 
 from __future__ import annotations

@@ -50,7 +50,7 @@ from mixcvar_ros.core.runstate import (load_state, node_state_path, read_json, s
                                        state_dir, write_json)
 from mixcvar_ros.nodes.common import (PeerWatch, RecordIO, add_status_service,
                                       declare_peer_timeout)
-from mixcvar_ros.nodes.launch import EXIT_FAILED, EXIT_PEER_MISSING, Stop
+from mixcvar_ros.nodes.launch import EXIT_FAILED, Stop
 from mixcvar_ros.nodes.params import NodeParam, declare_experiment, declare_node_params
 from msg_schemas.records import (INFO_FIELDS, MAX_INCARNATION, ActionBatch, CollectRequest,
                                  RewardBatch, ShutdownNotice, StateBatch, make_seq)
@@ -128,8 +128,7 @@ class SimBridgeNode(Node):
             peers['learner'] = lambda: 'collect requests'
         if self.require_recorder:
             peers['rollout'] = lambda: 'a recorder of every step'
-        self.peers = PeerWatch(self, peers, declare_peer_timeout(self), self.on_peer_back,
-                               self.on_peer_timeout)
+        self.peers = PeerWatch(self, peers, declare_peer_timeout(self), self.on_peer_back)
         add_status_service(self, lambda: {
             'epoch': self.epoch, 'request': self.request_id, 'version': self.request_version,
             'next_seq': self.next_seq, 'in_flight': sorted(self.in_flight),
@@ -267,13 +266,6 @@ class SimBridgeNode(Node):
             for seq, waiting in list(self.in_flight.items()):
                 self.io.publish('state', waiting.state)
                 self.in_flight[seq] = InFlight(waiting.state, time.monotonic())
-
-    def on_peer_timeout(self, name: str) -> None:
-        """Stop once a peer has stayed away longer than peer_timeout."""
-        if self.stop is None:
-            self.stop = Stop(f'peer {name} missing for more than {self.peers.timeout:g} s '
-                             f'(missing now: {", ".join(self.peers.missing)})',
-                             EXIT_PEER_MISSING)
 
     def on_shutdown(self, notice: ShutdownNotice) -> None:
         """Stop: the learner ended the experiment."""

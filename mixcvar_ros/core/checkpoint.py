@@ -21,7 +21,7 @@ from safetensors.torch import load as load_bytes
 from torch import nn
 
 from mixcvar_ros.core.errors import CheckpointError
-from mixcvar_ros.core.runstate import write_atomic
+from mixcvar_ros.core.runstate import read_checkpoint_bytes, write_atomic
 
 FORMAT = 'mixcvar_ros/1'
 
@@ -118,10 +118,7 @@ def load_checkpoint(path: str | os.PathLike, module: nn.Module, component: str,
                     skip: Iterable[str] = ()) -> BlobInfo:
     """Load a checkpoint file into the module, naming the file in any error."""
     path = Path(path)
-    try:
-        data = path.read_bytes()
-    except OSError as exc:
-        raise CheckpointError(f'{path}: cannot read ({exc.strerror})') from None
+    data = read_checkpoint_bytes(path)
     try:
         return load_into(module, data, component, skip)
     except CheckpointError as exc:

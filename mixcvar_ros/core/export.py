@@ -1,20 +1,10 @@
 """Policies out of Python: an ONNX graph of a trained policy, and running it without torch.
 
-The exported graph maps a batch of observations to the deterministic action and to the
-parameters of the action distribution, so a runtime can act either way:
-
-- tabular (maze): `obs` int64 (B,) state indices -> `action` int64 (B,), `probs` (B, A);
-- categorical (LunarLander): `obs` float32 (B, obs_dim) -> `action` int64 (B,), `probs`;
-- Gaussian: `obs` float32 -> `action`, `mean`, `log_std`, each (B, act_dim);
-- Gaussian mixture (MIX): `obs` float32 -> `action`, `w` (B,), `adj_mean`, `adj_log_std`,
-  `neutral_mean`, `neutral_log_std`.
-
-`action` follows each policy's mode rule (Policy.mode: the most probable action; a Gaussian's
-mean; for the mixture, the mean of the component with w(s) >= 0.5 or not). `OnnxPolicy`
-samples as the torch policies do, with numpy: a categorical draw from `probs`; mean + std *
-N(0, 1); for the mixture, pi_adj with probability w(s), else pi_neutral, then that component.
-Its draws come from a numpy generator, so they are not torch's. Continuous actions are
-unclipped, as the policies' own (the bridge clips them into the action box).
+The graph maps a batch of observations to the deterministic action (Policy.mode) and to the
+parameters of the action distribution (probabilities, or means and log-stds; for MIX both
+components and w), so a runtime can act either way. `OnnxPolicy` runs it in onnxruntime and
+samples as the torch policies do, with a numpy generator. Inputs, outputs and the two rules
+per policy kind: docs/watching.md.
 """
 
 from __future__ import annotations

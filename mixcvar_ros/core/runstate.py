@@ -1,17 +1,10 @@
 """Resume state of a run: nested Python state as safetensors files, written atomically.
 
 A state is a tree of dicts, lists, tuples, numbers, strings, None, numpy arrays and torch
-tensors (an optimizer's state_dict, a generator's state, counters). `save_state` stores every
-array as a safetensors tensor and the rest of the tree as JSON in the file's metadata, so a
-run's resume files hold no pickle; `load_state` gives the same tree back (tensors as torch
-tensors, arrays as numpy arrays, dict keys with their types). Files are written to a temporary
-name, fsynced and renamed, so a crash leaves the previous file or the new one, never a torn one.
-
-The layout of a run directory's resume state (docs/reliability.md):
-
-    checkpoints/run/epoch.json            the highest learner epoch that ever started here
-    checkpoints/run/u<update>/<node>.safetensors   each node's state at a checkpoint boundary
-    checkpoints/run/iql/v<version>.safetensors     IQL's state after each of its updates
+tensors. `save_state` stores the arrays as safetensors tensors and the rest of the tree as JSON
+metadata (no pickle); `load_state` gives the same tree back. Files are written to a temporary
+name, fsynced and renamed, so a crash leaves the old file or the new one, never a torn one.
+The run directory's layout of these files: docs/reliability.md.
 """
 
 from __future__ import annotations
@@ -122,13 +115,18 @@ def save_state(path: str | os.PathLike, component: str, tree: Any) -> Path:
     return write_atomic(path, save_arrays(arrays, metadata=metadata))
 
 
+def read_checkpoint_bytes(path: Path) -> bytes:
+    """Return a checkpoint file's bytes; CheckpointError naming the file if unreadable."""
+    try:
+        return path.read_bytes()
+    except OSError as exc:
+        raise CheckpointError(f'{path}: cannot read ({exc.strerror})') from None
+
+
 def load_state(path: str | os.PathLike, component: str) -> Any:
     """Return the state tree a save_state file holds; CheckpointError naming the file."""
     path = Path(path)
-    try:
-        data = path.read_bytes()
-    except OSError as exc:
-        raise CheckpointError(f'{path}: cannot read ({exc.strerror})') from None
+    data = read_checkpoint_bytes(path)
     try:
         arrays = load_arrays(data)
         header_len = int.from_bytes(data[:8], 'little')

@@ -1,17 +1,11 @@
 """Run many (method, seed) learner processes of one domain, in parallel and resumably.
 
-Each run is, with the default engine `graph`, the user's own command, `python -m mixcvar_ros
-learner --ros-args -p ...` (the learner hosting sim_bridge, policy, rollout and iql), with its run
-directory and its own ROS domain id (one per worker slot, so runs that overlap in time never see
-each other's topics; runs of one slot follow each other). The engine `local` runs the same
-TrainingRun without ROS (`python -m mixcvar_ros.experiments.local`, collection and IQL in one
-process, no MCAP), for budgets the graph's throughput does not fit. A run directory holds
-`run.json` (command, overrides, domain id, status, wall time) next to what the learner writes;
-a run whose `run.json` says `done` is skipped on the next invocation; an unfinished one with
-the same overrides and engine resumes from its newest checkpoint (`resume:=true`: the learner
-continues exactly where that checkpoint was); anything else (other overrides, no checkpoint,
-a resume the learner refuses) starts again from scratch, the unfinished attempt's directory
-kept beside it as `<name>.attempt<k>`.
+Each run is the user's own command (engine `graph`: `python -m mixcvar_ros learner`; engine
+`local`: the same TrainingRun without ROS) with its run directory and a ROS domain id per
+worker slot. `run.json` records command, overrides, domain, status and wall time: a `done` run
+is skipped next time, an unfinished one with the same settings resumes from its newest
+checkpoint, anything else starts again with the old attempt kept as `<name>.attempt<k>`
+(docs/reliability.md).
 """
 
 from __future__ import annotations

@@ -1,21 +1,11 @@
 """What every node of the graph shares: record publishers and subscribers, dropped counts.
 
-The per-step topics (state, action, reward: Float64MultiArray tables) skip rclpy's message
-objects on the hot path: records are encoded straight to CDR bytes and published raw, and
-subscriptions take the raw bytes and parse them with numpy (docs/performance.md). Every check
-of msg_schemas.codec still runs on both sides.
-
-In-process delivery: when one process hosts the publisher of a topic and some of its
-readers (the whole step loop, sim_bridge, policy and rollout, is the learner's default),
-`enable_local_delivery(context)` makes the topic skip DDS between them. A publish encodes
-once (with every check) and queues, for each subscriber in the process, the record a decoder
-would have made of those bytes (and the bytes, for the rollout's recording); a task on the
-nodes' executor delivers the queue, FIFO, up to MAX_BATCH deliveries per task (guard
-conditions would do, but the EventsExecutor has none). The messages still go out on DDS
-whenever a reader outside the process is matched (`ros2 topic echo`, a recorder), and always
-for a topic `shared` with nodes of the graph in other processes: the local subscribers then
-drop their DDS copy. Their DDS subscriptions stay, so messages from anyone else (another
-process, a hand-made publisher) arrive and are checked as before.
+The per-step topics skip rclpy's message objects: records are encoded straight to CDR bytes
+and subscriptions parse raw bytes with numpy, with every msg_schemas.codec check on both sides.
+`enable_local_delivery(context)` lets a process that hosts a topic's publisher and readers
+skip DDS between them (queued, FIFO, on the nodes' executor); the topic still goes out on DDS
+whenever a reader elsewhere is matched, and always when `shared`. PeerWatch notices missing
+peers. Details and measurements: docs/performance.md, docs/reliability.md.
 """
 
 from __future__ import annotations
@@ -31,6 +21,7 @@ from rclpy.node import Node
 from rclpy.qos import LivelinessPolicy, QoSProfile
 from rclpy.serialization import deserialize_message
 
+from mixcvar_ros.nodes.launch import EXIT_PEER_MISSING, Stop
 from mixcvar_ros.store.transitions import parse_float64_multiarray
 from msg_schemas.codec import (CDR_ENCODERS, DECODERS, ENCODERS, LOCAL_ENCODERS,
                                LOCAL_LAZY_ENCODERS, SchemaError, episode_message)
@@ -268,10 +259,12 @@ class RecordIO:
         table = name in CDR_ENCODERS    # parsed from CDR by numpy, no rclpy message
         topic = self._local_topic(name)
         if topic is not None:
-            self.bus.add_reader(self.node, topic, (
-                lambda record, data: (accept is None or accept()) and callback(record, data))
-                if raw else (lambda record, data: (accept is None or accept())
-                             and callback(record)))
+            deliver = callback if raw else (lambda record, data: callback(record))
+
+            def gated(record: Any, data: bytes) -> None:
+                if accept():
+                    deliver(record, data)
+            self.bus.add_reader(self.node, topic, deliver if accept is None else gated)
             self.bus.dds_readers[topic] += 1
         bus = self.bus
 
@@ -323,7 +316,7 @@ class PeerWatch:
     `peers` maps a peer's node name to what this node waits for from it (a callable, so the
     log says what is pending now). Each change is logged once: missing (or never seen after
     STARTUP_GRACE_S) and back. `on_back(name)` runs when a peer that was missing returns;
-    with timeout > 0, `on_timeout(name)` runs once a peer has been missing that long.
+    with timeout > 0, a peer missing that long sets the node's `stop` (exit code 3).
 
     A peer's first liveliness report can take seconds after discovery, so a peer also counts
     as up once the ROS graph shows its `peers/<name>` publisher. One that dies before
@@ -332,8 +325,7 @@ class PeerWatch:
     """
 
     def __init__(self, node: Node, peers: dict[str, Callable[[], str]], timeout: float = 0.0,
-                 on_back: Callable[[str], None] | None = None,
-                 on_timeout: Callable[[str], None] | None = None) -> None:
+                 on_back: Callable[[str], None] | None = None) -> None:
         from rclpy.event_handler import SubscriptionEventCallbacks
         from std_msgs.msg import Empty
 
@@ -341,7 +333,6 @@ class PeerWatch:
         self.peers = dict(peers)
         self.timeout = float(timeout)
         self.on_back = on_back
-        self.on_timeout = on_timeout
         self.alive: dict[str, bool] = {name: False for name in self.peers}
         self.seen: set[str] = set()
         self.missing_since: dict[str, float] = {name: time.monotonic() for name in self.peers}
@@ -415,9 +406,12 @@ class PeerWatch:
                     f'peer {name} has not appeared after {waited:.0f} s; '
                     f'{self.node.get_name()} waits for {self.peers[name]()} from it '
                     f'(start it in this namespace)')
-            if self.timeout > 0 and waited > self.timeout and self.on_timeout is not None:
+            if self.timeout > 0 and waited > self.timeout:
                 self.missing_since.pop(name)
-                self.on_timeout(name)
+                if getattr(self.node, 'stop', None) is None:
+                    self.node.stop = Stop(f'peer {name} missing for more than {self.timeout:g} '
+                                          f's (missing now: {", ".join(self.missing)})',
+                                          EXIT_PEER_MISSING)
 
     @property
     def missing(self) -> list[str]:

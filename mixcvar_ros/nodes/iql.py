@@ -1,20 +1,14 @@
 """The iql node: learns the risk-neutral pi_neutral off-policy from every transition stored.
 
-Online (default): when the learner's `iql_request` comes (every C policy updates) and the
-run's MCAP store (run_dir/bag, written by the rollout node) holds the end of every episode the
-request counts, it brings its index of the store up to date, samples the update's transitions
-from it (mixcvar_ros.store.transitions.TransitionIndex: the data stay on disk), runs one IQL
-update (core.iql.IQL.train), saves its whole state for that version
-(run_dir/checkpoints/run/iql/) and publishes the actor on `weights/pi_neutral` with the
-requested version. At start it publishes its newest saved version, or version 0, the
-untrained actor, in a new run, so the learner and the policy begin from the same weights.
-A resumed learner that holds an older version (its collect says which) makes it go back to
-that version's saved state. In the maze pi_neutral is precomputed and the node idles.
+Online (default): on the learner's `iql_request`, once the run's MCAP store holds every episode
+the request counts, it samples the store (store.transitions.TransitionIndex), runs one IQL
+update, saves its state for that version and publishes the actor on `weights/pi_neutral`. It
+starts from its newest saved version (version 0 in a new run) and goes back to an older one
+for a resumed learner. In the maze pi_neutral is precomputed and the node idles.
 
-Offline (`-p offline:=true -p bag:=<dir>`): trains pi_neutral from any bag of ours for
-`offline_updates` IQL updates, writes it as a safetensors checkpoint (`checkpoint`, default
-<bag>/../pi_neutral_offline.safetensors) and exits. The learner and the policy take it as a fixed
-pre-trained pi_neutral with `-p neutral_source:=checkpoint -p neutral_checkpoint:=<file>`.
+Offline (`-p offline:=true -p bag:=<dir>`): trains pi_neutral from a bag for `offline_updates`
+updates, writes it as a safetensors checkpoint and exits; use it with
+`-p neutral_source:=checkpoint -p neutral_checkpoint:=<file>`.
 """
 
 from __future__ import annotations
@@ -36,7 +30,7 @@ from mixcvar_ros.core.runstate import (generator_state, load_state, read_json,
 from mixcvar_ros.core.trainer import make_iql
 from mixcvar_ros.nodes.common import (PeerWatch, RecordIO, add_status_service,
                                       declare_peer_timeout)
-from mixcvar_ros.nodes.launch import EXIT_FAILED, EXIT_PEER_MISSING, Stop
+from mixcvar_ros.nodes.launch import EXIT_FAILED, Stop
 from mixcvar_ros.nodes.params import NodeParam, declare_experiment, declare_node_params
 from mixcvar_ros.nodes.policy import env_spaces
 from mixcvar_ros.store.reindex import reindex_hint
@@ -118,7 +112,7 @@ class IQLNode(Node):
         self.create_timer(0.25, self.serve)
         self.peers = PeerWatch(self, {'learner': lambda: 'IQL requests',
                                       'rollout': lambda: 'the store\'s episodes'},
-                               declare_peer_timeout(self), on_timeout=self.on_peer_timeout)
+                               declare_peer_timeout(self))
         add_status_service(self, lambda: {
             'version': self.version, 'epoch': self.epoch,
             'pending_requests': [r.neutral_version for r in self.requests],
@@ -281,13 +275,6 @@ class IQLNode(Node):
                     self.stop = Stop(f'write error: {exc}', EXIT_FAILED)
                     return
             self.publish_actor()
-
-    def on_peer_timeout(self, name: str) -> None:
-        """Stop once a peer has stayed away longer than peer_timeout."""
-        if self.stop is None:
-            self.stop = Stop(f'peer {name} missing for more than {self.peers.timeout:g} s '
-                             f'(missing now: {", ".join(self.peers.missing)})',
-                             EXIT_PEER_MISSING)
 
     def on_shutdown(self, notice: ShutdownNotice) -> None:
         """Stop: the learner ended the experiment."""

@@ -1,21 +1,13 @@
 """The learner node: collects N single-version episodes, applies CVaR-PG, publishes weights.
 
-One update of Algorithm 1, over the graph: publish `collect` (N episodes of version v) ->
-take the `episodes` of version v as they come (older ones are counted as wasted: they go to the
-store and to IQL, never into a CVaR-PG batch) -> update (pi_adj, w) -> publish
-`weights/policy` version v + 1 -> every C updates ask iql (`iql_request`) and wait for the new
-`weights/pi_neutral` -> next collect. It writes metrics.csv, checkpoints and plots.
+One update of Algorithm 1 over the graph: `collect` (N episodes of version v) -> `episodes` of
+version v (older ones are counted as wasted) -> update (pi_adj, w) -> `weights/policy` v + 1 ->
+every C updates `iql_request` and wait for `weights/pi_neutral`. It writes metrics.csv (and the
+`metrics` topic), checkpoints and plots.
 
-`nodes` lists the nodes this process also hosts on its executor (default: all of them); with
-`nodes:=[]` they run as their own processes (`ros2 run mixcvar_ros sim_bridge`, ...) in the same
-namespace and find each other over DDS.
-
-A run_dir that holds a run is refused unless `resume:=true`, which continues it from its newest
-complete checkpoint (docs/reliability.md): every checkpoint_every updates the learner saves its
-state and flags the next collect, so that the bridge (and IQL, after each of its updates) save
-theirs; a resumed learner starts a new epoch whose first request sends every node back to that
-checkpoint. When the run ends the learner publishes `shutdown`, which stops the nodes running
-in their own processes.
+`nodes` lists the nodes this process hosts (default: all); with `nodes:=[]` each runs as its own
+process in the same namespace. A run_dir holding a run is refused unless `resume:=true`
+(docs/reliability.md). At the end it publishes `shutdown`, which stops the other processes.
 """
 
 from __future__ import annotations
@@ -38,7 +30,7 @@ from mixcvar_ros.core.trainer import TrainingRun
 from mixcvar_ros.nodes.common import (PeerWatch, RecordIO, add_status_service,
                                       declare_peer_timeout, disable_local_delivery,
                                       enable_local_delivery)
-from mixcvar_ros.nodes.launch import EXIT_FAILED, EXIT_PEER_MISSING, Stop
+from mixcvar_ros.nodes.launch import EXIT_FAILED, Stop
 from mixcvar_ros.nodes.params import (NodeParam, declare_experiment, declare_node_params,
                                       validate_parameters)
 from mixcvar_ros.nodes.policy import env_spaces
@@ -161,8 +153,7 @@ class LearnerNode(Node):
         if self.run.uses_iql:
             peers['iql'] = lambda: (f'pi_neutral version {self.awaiting_neutral}'
                                     if self.awaiting_neutral is not None else 'nothing now')
-        self.peers = PeerWatch(self, peers, declare_peer_timeout(self), self.on_peer_back,
-                               self.on_peer_timeout)
+        self.peers = PeerWatch(self, peers, declare_peer_timeout(self), self.on_peer_back)
         add_status_service(self, lambda: {
             'update': self.run.updates, 'max_updates': self.config.max_updates,
             'episodes': self.run.episodes, 'env_steps': self.run.env_steps,
@@ -239,13 +230,6 @@ class LearnerNode(Node):
             self.get_logger().info(f'{name} is back: asking again for the {rest} episodes of '
                                    f'version {self.run.updates} still missing')
             self.request(episodes=rest)
-
-    def on_peer_timeout(self, name: str) -> None:
-        """Stop once a peer has stayed away longer than peer_timeout."""
-        if self.stop is None:
-            self.stop = Stop(f'peer {name} missing for more than {self.peers.timeout:g} s '
-                             f'(missing now: {", ".join(self.peers.missing)})',
-                             EXIT_PEER_MISSING)
 
     def announce_end(self, reason: str) -> None:
         """Publish the shutdown notice and give it a moment to reach the other processes."""

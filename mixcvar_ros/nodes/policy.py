@@ -29,7 +29,7 @@ from mixcvar_ros.core.export import OnnxPolicy
 from mixcvar_ros.core.trainer import build_policy, install_fixed_neutral
 from mixcvar_ros.nodes.common import (PeerWatch, RecordIO, add_status_service,
                                       declare_peer_timeout)
-from mixcvar_ros.nodes.launch import EXIT_PEER_MISSING, Stop
+from mixcvar_ros.nodes.launch import Stop
 from mixcvar_ros.nodes.params import NodeParam, declare_experiment, declare_node_params
 from msg_schemas.records import ActionBatch, ShutdownNotice, StateBatch, seq_stream
 
@@ -116,8 +116,7 @@ class PolicyNode(Node):
             self.io.subscribe('weights/policy', self.on_policy_weights)
             self.io.subscribe('weights/pi_neutral', self.on_neutral_weights)
             peers['learner'] = lambda: f'weights (holds version {self.version})'
-        self.peers = PeerWatch(self, peers, declare_peer_timeout(self),
-                               on_timeout=self.on_peer_timeout)
+        self.peers = PeerWatch(self, peers, declare_peer_timeout(self))
         add_status_service(self, lambda: {
             'version': self.version, 'neutral_version': self.neutral_version,
             'actions_sent': self.actions_sent, 'waiting_states': len(self.pending),
@@ -215,13 +214,6 @@ class PolicyNode(Node):
                                               actions=actions))
         self.actions_sent += 1
         self.versions_acted.add(self.version)
-
-    def on_peer_timeout(self, name: str) -> None:
-        """Stop once a peer has stayed away longer than peer_timeout."""
-        if self.stop is None:
-            self.stop = Stop(f'peer {name} missing for more than {self.peers.timeout:g} s '
-                             f'(missing now: {", ".join(self.peers.missing)})',
-                             EXIT_PEER_MISSING)
 
     def on_shutdown(self, notice: ShutdownNotice) -> None:
         """Stop: the learner ended the experiment (a deployed policy keeps serving)."""

@@ -1,38 +1,11 @@
 """The replay node: republishes a recorded bag's topics in log-time order, like `ros2 bag play`.
 
-`-p bag:=<dir or .mcap>` names the bag (any rosbag2 MCAP bag; damaged files are replayed as far
-as they are readable and their problems logged). Each message goes out as the CDR bytes that
-were recorded, on a publisher with the message class of its recorded type and the topic's QoS
-(the bag's offered profile; transient-local topics stay transient-local), strictly in log-time
-order across topics.
-
-- `rate`: 1.0 keeps the recorded timing (log times), 2.0 plays twice as fast, 0 as fast as
-  subscribers keep up. Changes live (`ros2 param set`). The node publishes at most one message
-  per executor cycle, so subscribers on the same executor take each message before the next
-  one goes out. At rate 0 it also never lets a reliable keep-last topic have `depth` messages
-  that some subscriber has not acknowledged (`Publisher.wait_for_all_acked`, checked without
-  waiting from `depth // 2` unacknowledged messages on, waited for at `depth - 1`; 1 for a
-  latched depth-1 topic), so the publisher's queue never overwrites a message before every
-  subscriber has it. Timed replay does not wait for acknowledgments, like `ros2 bag play`.
-  Across processes Fast DDS (before eProsima/Fast-DDS#6098) acknowledges only at the writer's
-  periodic heartbeat, 3 s by default, so rate 0 into another process stalls up to 3 s per
-  `depth` messages of a topic (the summary says how long it waited); an XML profile with a
-  shorter data_writer `heartbeatPeriod` (FASTRTPS_DEFAULT_PROFILES_FILE) removes that. An
-  acknowledgment means a message reached the subscriber's queue, not that a callback ran: a
-  subscriber in another process whose callbacks are slower than the replay can still
-  overflow its own keep-last queue; give it a rate > 0.
-- `topics`: recorded or relative names to replay (empty: all).
-- `remap_namespace`: the recorded namespace prefix to replace by this node's namespace
-  ('/exp1': '/exp1/state' plays on '<node ns>/state'; '/' puts every recorded name under the
-  node's namespace). Empty (default): the prefix the graph's known topic names (state,
-  action, ...) were recorded under, so `-r __ns:=/other` replays an experiment into another
-  one. Topics outside the prefix keep their recorded absolute names.
-- `wait_for_subscribers`: start once every replayed topic has this many subscribers.
-- `loop`: start again from the beginning when the bag is exhausted (changes live).
-
-Otherwise the node stops publishing when the bag is exhausted and every reliable subscriber
-has acknowledged the last messages, logs a summary (messages per topic, wall time, problems
-met in the bag) and reports `finished`.
+`-p bag:=<dir or .mcap>` names any rosbag2 MCAP bag (damaged files are replayed as far as they
+are readable). Each message goes out as its recorded CDR bytes with the recorded type and QoS,
+in log-time order across topics, at `rate` (1.0 the recorded timing, 0 as fast as subscribers
+keep up; live). `topics`, `remap_namespace`, `wait_for_subscribers` and `loop` select what and
+where; how rate 0 waits for acknowledgments and what that costs across processes:
+docs/store.md, "Replay". At the end it logs a summary and reports `finished`.
 """
 
 from __future__ import annotations

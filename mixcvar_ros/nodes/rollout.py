@@ -1,16 +1,11 @@
 """The rollout node: records the step streams to the MCAP store and assembles episodes.
 
-It subscribes `state`, `action` and `reward` as serialized messages, appends each one to the
-run's rosbag2-compatible MCAP store (run_dir/bag) exactly as received, pairs them by seq into
-per-slot episodes, and publishes every completed episode on `episodes` for the learner and iql.
-The store is opened at the first message to record (a learner's collect request: the learner
-is the one that refuses a run_dir holding another run). An existing run_dir/bag is never
-overwritten: a rollout started again (after a crash, or in a resumed run) continues it in new
-files, repairing the file a crash left incomplete first. Episodes it did not see from their
-first step are dropped and counted, never published. With `record:=false` nothing is written
-(episodes are still assembled and published): for runs that need no store, and to measure
-what recording costs; refused when IQL trains pi_neutral, since IQL samples the store. A
-write error (a full disk) stops the node with one line, after closing what it can.
+It appends `state`, `action`, `reward` (and `collect`, `metrics`) to run_dir/bag exactly as
+received, pairs the steps by seq into per-slot episodes and publishes each completed one on
+`episodes`. An existing bag is continued in new files, the one a crash left incomplete
+repaired first; episodes not seen from their first step are dropped and counted.
+`record:=false` writes nothing (refused when IQL needs the store); a write error stops the
+node with one line (docs/reliability.md).
 """
 
 from __future__ import annotations
@@ -24,7 +19,7 @@ from rclpy.node import Node
 from mixcvar_ros.core.assembler import EpisodeAssembler
 from mixcvar_ros.nodes.common import (PeerWatch, RecordIO, add_status_service,
                                       declare_peer_timeout)
-from mixcvar_ros.nodes.launch import EXIT_FAILED, EXIT_PEER_MISSING, Stop
+from mixcvar_ros.nodes.launch import EXIT_FAILED, Stop
 from mixcvar_ros.nodes.params import NodeParam, declare_experiment, declare_node_params
 from mixcvar_ros.store.errors import StoreError
 from mixcvar_ros.store.writer import BagWriter
@@ -87,7 +82,8 @@ class RolloutNode(Node):
         self.first_recorded: float | None = None
         self.batch_left = 0           # episodes of the current collect request still to come
         self.metrics_update = 0       # the update of the last metrics row recorded
-        self._ending: tuple[ShutdownNotice, float] | None = None   # waiting for the last row
+        self._ending: ShutdownNotice | None = None    # a notice waiting for the last row
+        self._ending_timer = None
         self.get_logger().info(f'recording to {self.bag_dir}' if self.record
                                else 'not recording (record:=false)')
         self.topics = {name: self.resolve_topic_name(name) for name in RECORDED}
@@ -98,7 +94,7 @@ class RolloutNode(Node):
         self.peers = PeerWatch(self, {'sim_bridge': lambda: 'states and rewards',
                                       'policy': lambda: 'actions',
                                       'learner': lambda: 'collect requests'},
-                               declare_peer_timeout(self), on_timeout=self.on_peer_timeout)
+                               declare_peer_timeout(self))
         add_status_service(self, lambda: {
             'episodes_published': self.episodes_published,
             'cut_episodes': self.assembler.cut_episodes, 'recording': self.record,
@@ -132,8 +128,8 @@ class RolloutNode(Node):
                 return
             if name == 'metrics':
                 self.metrics_update = int(record.values.get('update', 0))
-                if self._ending is not None and self.metrics_update >= self._ending[0].update:
-                    self._end(self._ending[0])
+                if self._ending is not None and self.metrics_update >= self._ending.update:
+                    self._end(self._ending)
                 return
             for done in self.assembler.add(name, record):
                 self.batch_left -= 1
@@ -188,13 +184,6 @@ class RolloutNode(Node):
         self.get_logger().warning(f'{repaired.path}: left incomplete by a crash; repaired '
                                   f'({repaired.info.message_count} messages kept)')
 
-    def on_peer_timeout(self, name: str) -> None:
-        """Stop once a peer has stayed away longer than peer_timeout."""
-        if self.stop is None:
-            self.stop = Stop(f'peer {name} missing for more than {self.peers.timeout:g} s '
-                             f'(missing now: {", ".join(self.peers.missing)})',
-                             EXIT_PEER_MISSING)
-
     def on_shutdown(self, notice: ShutdownNotice) -> None:
         """Stop once the learner's last metrics row is stored (destroy_node closes the store).
 
@@ -204,15 +193,14 @@ class RolloutNode(Node):
         if not self.record or self.metrics_update >= notice.update:
             self._end(notice)
         elif self._ending is None:
-            self._ending = (notice, time.monotonic() + METRICS_WAIT_S)
-            self._ending_timer = self.create_timer(0.05, self._check_ending)
-
-    def _check_ending(self) -> None:
-        if self._ending is not None and time.monotonic() > self._ending[1]:
-            self._end(self._ending[0])
+            self._ending = notice
+            self._ending_timer = self.create_timer(METRICS_WAIT_S, lambda: self._end(notice))
 
     def _end(self, notice: ShutdownNotice) -> None:
         self._ending = None
+        if self._ending_timer is not None:
+            self.destroy_timer(self._ending_timer)
+            self._ending_timer = None
         if self.stop is None:
             self.stop = Stop(f'the learner ended the experiment ({notice.reason})', 0)
 

@@ -1,17 +1,9 @@
 """`python -m mixcvar_ros status | param | echo`: what `ros2 node/param/topic` give, on rclpy.
 
-The pip route has no ros2 CLI (no ros2cli wheel, PLATFORM.md). These are thin layers over
-rclpy and msg_schemas for an experiment's namespace:
-
-- status: which of the graph's nodes are up, each one's `~/status` (progress, peers it misses,
-  drop counts), and the latched collect request and pi_neutral version;
-- param list|get|describe|set NODE [NAME [VALUE]]: the parameter services every node has,
-  as `ros2 param` uses them (a refused set prints the node's reason);
-- echo TOPIC: the graph's topics decoded through msg_schemas (arrays shown by shape and
-  first values), as `ros2 topic echo` would print the raw messages.
-
-Each takes `--ns /exp1` (the experiment's namespace, default /) and `--timeout S`; DDS stays
-on the loopback range and domain of the environment, as for the nodes.
+The pip route has no ros2 CLI. `status` shows which of the graph's nodes are up and each one's
+`~/status`; `param list|get|describe|set NODE [NAME [VALUE]]` uses the parameter services as
+`ros2 param` does; `echo TOPIC` prints the graph's topics decoded through msg_schemas. Each
+takes `--ns /exp1` and `--timeout S`; DDS stays on the environment's loopback range and domain.
 """
 
 from __future__ import annotations

@@ -1,20 +1,11 @@
 """Read a bag directory (or one .mcap file) back, keeping every message that is readable.
 
-``BagReader`` opens a rosbag2 bag directory through its ``metadata.yaml`` (without one, it warns
-and reads the ``*.mcap`` files present, in split order), or a single ``.mcap`` file, and yields
-``BagMessage(topic, type_name, data, log_time_ns)`` in log-time order, ``data`` being the CDR
-bytes as stored.
-
-Each file is walked record by record from its start (not through its summary, which a crashed
-or truncated file does not have), and every chunk is decompressed and CRC-checked when the
-reader opens, so what it reports is exact. Problems are collected per file as ``StoreWarning``
-records in ``reader.problems`` (and issued with ``warnings.warn``) instead of raising, whenever
-something can be kept: not an MCAP file, a profile other than ``ros2``, a schema encoding other
-than ``ros2msg``/``ros2idl`` or a message encoding other than ``cdr`` (those channels are
-skipped), a corrupt chunk (skipped; the others are kept), damaged record framing (the chunks
-the file's summary index still locates are kept), a truncated file (everything up to the last
-complete chunk is kept), files missing from or not listed in metadata.yaml. ``StoreError`` is
-raised only when nothing at all is readable.
+``BagReader`` opens a rosbag2 bag through its ``metadata.yaml`` (without one it warns and reads
+the ``*.mcap`` files present) or one ``.mcap`` file, and yields ``BagMessage(topic, type_name,
+data, log_time_ns)`` in log-time order, ``data`` being the stored CDR bytes. Every file is
+walked record by record and every chunk CRC-checked at open; problems become ``StoreWarning``
+records in ``reader.problems`` and the readable rest is kept. ``StoreError`` only when nothing
+is readable. What is recovered from what damage: docs/store.md.
 """
 
 from __future__ import annotations

@@ -1,22 +1,11 @@
 """Index the transitions of a bag across all its files and sample them uniformly from disk.
 
-A transition is one env slot's step: for each slot ``i`` with ``reward.stepped[i]`` at seq
-``k``, where the ``state``, ``action`` and ``reward`` messages of seq ``k`` are all in the
-store: ``obs = state_k.obs[i]``, ``action = action_k.actions[i]``,
-``reward = reward_k.reward[i]``, ``next_obs = reward_k.next_obs[i]``,
-``terminal = reward_k.terminated[i]`` (truncation is not terminal), plus the slot, the seq,
-``episode = state_k.episode[i]`` and the policy ``version = action_k.version[i]``.
-
-``TransitionIndex`` keeps only where each transition is: per transition its step and slot
-(two int32), per step its seq and, for each of the three messages, the chunk it is in and the
-byte offset of its values in that chunk once decompressed; per chunk its file and location.
-Observations stay on disk; ``sample`` draws all indices at once, groups them by chunk, reads
-and decompresses each needed chunk once and gathers the rows. ``refresh`` indexes what was
-added since the last call, including the complete chunks of a file still being written, and
-never decodes a chunk twice. Every message is checked with ``msg_schemas.codec`` (the same
-decoders the nodes use), so the index holds exactly the steps an online subscriber would
-accept; messages it refuses, corrupt chunks and truncated files are recorded as
-``StoreWarning`` records in ``problems`` and the readable rest is kept.
+A transition is one slot's step at a seq whose ``state``, ``action`` and ``reward`` are all
+stored: (obs, action, reward, next_obs, terminal = terminated) plus slot, seq, episode and
+policy version. ``TransitionIndex`` keeps only where each one is (chunk and byte offset), so
+observations stay on disk; ``sample`` reads each needed chunk once; ``refresh`` indexes what was
+added since, including a file still being written. Messages are checked with msg_schemas.codec
+and what is refused is recorded in ``problems``. Layout and costs: docs/store.md.
 """
 
 from __future__ import annotations
