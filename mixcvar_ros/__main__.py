@@ -9,6 +9,7 @@ from __future__ import annotations
 import importlib
 import sys
 
+from mixcvar_ros.core.process import exit_now
 from mixcvar_ros.executables import EXECUTABLES, TOOLS
 
 
@@ -33,4 +34,4 @@ def main() -> int:
 
 
 if __name__ == '__main__':
-    sys.exit(main())
+    exit_now(main())      # the teardown with torch loaded costs ~1 s

@@ -635,6 +635,52 @@ def _reward_record(seq: int, rows: np.ndarray, table: _Table) -> RewardBatch:
                        info=rows[:, table.real_stop:].copy())
 
 
+def _trusted_rows(spec: _TableSpec, header: Sequence[int], batch: int, widths: tuple[int, ...]
+                  ) -> tuple[np.ndarray, np.ndarray, str]:
+    """Return (flat buffer, (B, W) rows, label) of a table, the header filled."""
+    label = spec.label(widths)
+    offset = len(spec.header)
+    buf = np.empty(offset + batch * spec.table(label).width)
+    buf[:offset] = header
+    return buf, buf[offset:].reshape(batch, -1), label
+
+
+def trusted_state_cdr(record: StateBatch) -> bytes:
+    """Return the CDR of a StateBatch made by our own code (no checks)."""
+    batch, obs_dim = record.obs.shape
+    buf, rows, label = _trusted_rows(_STATE, (record.seq, record.neutral_version), batch,
+                                     (obs_dim,))
+    rows[:, 0] = record.active
+    rows[:, 1] = record.episode
+    rows[:, 2] = record.step
+    rows[:, 3] = record.version
+    rows[:, 4:] = record.obs
+    return _STATE.cdr(buf, rows, label)
+
+
+def trusted_action_cdr(record: ActionBatch) -> bytes:
+    """Return the CDR of an ActionBatch made by our own code (no checks)."""
+    batch, act_dim = record.actions.shape
+    buf, rows, label = _trusted_rows(_ACTION, (record.seq, record.neutral_version), batch,
+                                     (act_dim,))
+    rows[:, 0] = record.version
+    rows[:, 1:] = record.actions
+    return _ACTION.cdr(buf, rows, label)
+
+
+def trusted_reward_cdr(record: RewardBatch) -> bytes:
+    """Return the CDR of a RewardBatch made by our own code (no checks)."""
+    batch, obs_dim = record.next_obs.shape
+    buf, rows, label = _trusted_rows(_REWARD, (record.seq,), batch, (obs_dim,))
+    rows[:, 0] = record.stepped
+    rows[:, 1] = record.terminated
+    rows[:, 2] = record.truncated
+    rows[:, 3] = record.reward
+    rows[:, 4:4 + obs_dim] = record.next_obs
+    rows[:, 4 + obs_dim:] = record.info
+    return _REWARD.cdr(buf, rows, label)
+
+
 # ------------------------------------------------------------ Int64MultiArray requests
 
 class _RequestSpec(NamedTuple):
@@ -1084,6 +1130,11 @@ LOCAL_ENCODERS: dict[str, Callable[[Any], tuple[bytes, Any]]] = {
 # Episodes: validated, with the safetensors bytes made only if a reader outside needs them.
 LOCAL_LAZY_ENCODERS: dict[str, Callable[[Any], tuple[Callable[[], bytes], Any]]] = {
     'episodes': encode_episode_local,
+}
+# The table topics' CDR bytes of a record our own node made, without the checks (they ran
+# where it was made; common.RecordIO verifies them in debug mode).
+TRUSTED_CDR_ENCODERS: dict[str, Callable[[Any], bytes]] = {
+    'state': trusted_state_cdr, 'action': trusted_action_cdr, 'reward': trusted_reward_cdr,
 }
 DECODERS: dict[str, Callable[[Any], Any]] = {
     'state': decode_state, 'action': decode_action, 'reward': decode_reward,

@@ -39,6 +39,7 @@ from typing import NamedTuple
 import numpy as np
 from builtin_interfaces.msg import Time
 from rcl_interfaces.msg import SetParametersResult
+from rclpy.event_handler import PublisherEventCallbacks
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 from std_srvs.srv import SetBool, Trigger
@@ -67,6 +68,9 @@ PARAMETERS = (
     NodeParam('lanes', 1, 'states in flight at once, each for its own group of the active '
               'slots: the bridge steps one group while the policy acts on another (1 = '
               'lockstep; 2 keeps two processes busy)', low=1, high=64),
+    NodeParam('shards', 1, 'step the slots in this many processes at once (this one and '
+              'shards - 1 workers, each its share): env-bound domains use more cores; the '
+              'results do not change', low=1, high=64),
 )
 # The bridge's own file in the resume state: its highest incarnation and the last epoch whose
 # first request it served (a bridge restarted in that epoch must not go back again).
@@ -91,9 +95,11 @@ class SimBridgeNode(Node):
                                   defaults={'require_recorder': not autostart})
         self.action_timeout, self.autostart = own['action_timeout'], autostart
         self.require_recorder, self.lanes = own['require_recorder'], own['lanes']
+        self.shards = own['shards']
         self.add_on_set_parameters_callback(self._on_set_parameters)
         cfg = self.config
-        self.env = VectorEnv(cfg.env_id, cfg.slots, cfg.seed, cfg.env_kwargs())
+        self.env = VectorEnv(cfg.env_id, cfg.slots, cfg.seed, cfg.env_kwargs(),
+                             shards=self.shards)
         self.obs_dim = int(np.prod(self.env.single_observation_space.shape) or 1)
         self.action_space = self.env.single_action_space
         self.act_dim = int(np.prod(self.action_space.shape) or 1)
@@ -118,7 +124,11 @@ class SimBridgeNode(Node):
         self.io = RecordIO(self)
         for name in ('state', 'reward'):
             self.io.publisher(name)
-        self.clock_pub = self.create_publisher(Clock, '/clock', 10)
+        # /clock readers, counted on match events (not asked every step)
+        self.clock_readers = 0
+        self.clock_pub = self.create_publisher(
+            Clock, '/clock', 10, event_callbacks=PublisherEventCallbacks(
+                matched=lambda info: setattr(self, 'clock_readers', info.current_count)))
         self.io.subscribe('action', self.on_action)
         self.io.subscribe('collect', self.on_collect)
         self.io.subscribe('shutdown', self.on_shutdown)
@@ -204,7 +214,7 @@ class SimBridgeNode(Node):
             self.env.close()
             cfg = self.config
             self.env = VectorEnv(cfg.env_id, cfg.slots, cfg.seed, cfg.env_kwargs(),
-                                 stream=self.incarnation)
+                                 stream=self.incarnation, shards=self.shards)
             self.counter = 0
             self.get_logger().info(f'started again without a state to resume from: '
                                    f'incarnation {self.incarnation} (new seqs and env seeds)')
@@ -253,7 +263,7 @@ class SimBridgeNode(Node):
             self.env.close()
             cfg = self.config
             self.env = VectorEnv(cfg.env_id, cfg.slots, cfg.seed, cfg.env_kwargs(),
-                                 stream=state['env']['stream'])
+                                 stream=state['env']['stream'], shards=self.shards)
         self.env.restore(state['env'])
         self.incarnation, self.counter = state['incarnation'], state['counter']
         self.applied, self.steps = state['applied'], state['steps']
@@ -379,7 +389,7 @@ class SimBridgeNode(Node):
             seq=action.seq, stepped=step.stepped, reward=step.reward,
             terminated=step.terminated, truncated=step.truncated,
             next_obs=step.obs.reshape(self.env.num_envs, -1).astype(np.float64), info=info))
-        if self.clock_pub.get_subscription_count():     # nobody on use_sim_time: skip it
+        if self.clock_readers:          # nobody on use_sim_time: skip it
             self.clock_pub.publish(Clock(clock=self.sim_time()))
         self.start_slots()
         self.publish_states()

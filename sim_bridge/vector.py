@@ -13,11 +13,15 @@ Backends (same results, different speed; see docs/environments.md for measuremen
   the active slots.
 - ``"gym_sync"``: gymnasium's SyncVectorEnv (autoreset disabled) around the same envs.
 - ``"gym_async"``: gymnasium's AsyncVectorEnv, one worker process per slot.
+
+With ``shards`` K > 1 the loop backend runs K contiguous groups of slots, K - 1 of them in
+worker processes, stepped at once: the way to use several cores on env-bound domains.
 """
 
 from __future__ import annotations
 
 import functools
+import pickle
 from typing import Any, Callable, NamedTuple, Sequence
 
 import gymnasium
@@ -145,6 +149,205 @@ class _LoopBackend:
             env.close()
 
 
+def _shard_worker(conn: Any) -> None:
+    """Run one shard's envs in a worker process: answer each command on the connection.
+
+    Steps travel as raw array bytes (b'S', dtype, active flags, actions; the answer b'O' +
+    rewards, flags and observations, then the info dicts): pickling arrays costs more than
+    a cheap env step. Other commands are pickled tuples from the parent that started us.
+    """
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)    # Ctrl-C is the parent's; it closes us
+    env_id, count, env_kwargs = pickle.loads(conn.recv_bytes())
+    backend = _LoopBackend(env_id, count, env_kwargs)
+    space = backend.envs[0].action_space
+    obs_dtype = backend.envs[0].observation_space.dtype
+    try:
+        while True:
+            message = conn.recv_bytes()
+            try:
+                if message[:1] == b'S':             # b'S', the actions' dtype char, ...
+                    active = np.frombuffer(message, bool, count, 2)
+                    actions = np.frombuffer(message, np.dtype(chr(message[1])),
+                                            offset=2 + count).reshape((count,) + space.shape)
+                    stepped = [r for r in backend.step(actions, active) if r is not None]
+                    obs, rewards, terminated, truncated, infos = (zip(*stepped) if stepped
+                                                                  else ((),) * 5)
+                    conn.send_bytes(b'O' + np.array(rewards, np.float64).tobytes()
+                                    + np.array(terminated, bool).tobytes()
+                                    + np.array(truncated, bool).tobytes()
+                                    + np.array(obs, obs_dtype).tobytes())
+                    conn.send(list(infos))
+                    continue
+                command, args = pickle.loads(message)
+                if command == 'close':
+                    break
+                if command == 'reset':
+                    answer = backend.reset(*args)
+                elif command == 'rng_get':
+                    answer = [rng_state(env) for env in backend.envs]
+                else:                               # 'rng_set'
+                    for env, state in zip(backend.envs, args[0]):
+                        set_rng_state(env, state)
+                    answer = None
+            except Exception as exc:                # the parent raises it as its own
+                conn.send_bytes(b'E' + pickle.dumps(exc))
+                continue
+            conn.send_bytes(b'O' + pickle.dumps(answer))
+    except (EOFError, KeyboardInterrupt):
+        pass                                        # the parent went away or was stopped
+    finally:
+        backend.close()
+        conn.close()
+
+
+class _ShardedBackend:
+    """The slots split into K contiguous shards: shard 0 here, the others in worker processes.
+
+    A step sends each busy worker its shard's actions, steps shard 0 meanwhile, then collects
+    the workers' results, so K shards use K cores. Each slot's env and seed are those of the
+    other backends: the results are the same, only where the envs step differs.
+    """
+
+    def __init__(self, env_id: str, num_envs: int, env_kwargs: dict[str, Any],
+                 shards: int) -> None:
+        """Start shards - 1 worker processes (spawned: no state of this process is copied)."""
+        import socket
+        import subprocess
+        import sys
+        from multiprocessing.connection import Connection
+
+        if not 2 <= shards <= num_envs:
+            raise InvalidParameterError(f'shards must be in [2, num_envs={num_envs}], got '
+                                        f'{shards}')
+        bounds = np.linspace(0, num_envs, shards + 1).round().astype(int)
+        self.ranges = [range(a, b) for a, b in zip(bounds[:-1], bounds[1:])]
+        self.local = _LoopBackend(env_id, len(self.ranges[0]), env_kwargs)
+        space = self.local.envs[0].observation_space
+        self.obs_dtype, self.obs_shape = space.dtype, space.shape
+        # Plain subprocesses (python -m sim_bridge.vector FD), not multiprocessing: nothing
+        # of the caller's main module is imported again, whatever started it.
+        self.pipes: list[Connection] = []
+        self.workers: list[subprocess.Popen] = []
+        for shard in self.ranges[1:]:
+            ours, theirs = socket.socketpair()
+            worker = subprocess.Popen([sys.executable, '-m', 'sim_bridge.vector',
+                                       str(theirs.fileno())], pass_fds=(theirs.fileno(),))
+            theirs.close()
+            pipe = Connection(ours.detach())
+            pipe.send_bytes(pickle.dumps((env_id, len(shard), env_kwargs)))
+            self.pipes.append(pipe)
+            self.workers.append(worker)
+
+    def _ask(self, requests: dict[int, tuple[str, tuple]]) -> dict[int, Any]:
+        """Send each worker (by shard index >= 1) its command; return the answers."""
+        for k, request in requests.items():
+            self.pipes[k - 1].send_bytes(pickle.dumps(request))
+        return {k: pickle.loads(self._answer(k)) for k in requests}
+
+    def _answer(self, k: int) -> bytes:
+        """Return worker k's next answer (without its b'O'); raise the error it sent."""
+        try:
+            message = self.pipes[k - 1].recv_bytes()
+        except EOFError:
+            raise RuntimeError(f'sim_bridge shard {k} (pid {self.workers[k - 1].pid}) '
+                               f'exited with {self.workers[k - 1].poll()}') from None
+        if message[:1] == b'E':
+            raise pickle.loads(message[1:])
+        return message[1:]
+
+    def _split(self, slots: Sequence[int]) -> dict[int, list[int]]:
+        """Return each shard's local indices of the given slots."""
+        out: dict[int, list[int]] = {}
+        for i in slots:
+            k = next(k for k, r in enumerate(self.ranges) if i in r)
+            out.setdefault(k, []).append(i - self.ranges[k].start)
+        return out
+
+    def reset(self, slots: Sequence[int], seeds: Sequence[int | None]
+              ) -> list[tuple[Any, dict[str, Any]]]:
+        """Reset the given slots in their shards; return their (obs, info) in order."""
+        seed_of = dict(zip(slots, seeds))
+        by_shard = self._split(slots)
+        requests = {k: ('reset', (local, [seed_of[self.ranges[k].start + i] for i in local]))
+                    for k, local in by_shard.items() if k}
+        for k, request in requests.items():
+            self.pipes[k - 1].send_bytes(pickle.dumps(request))
+        results: dict[int, Any] = {}
+        if 0 in by_shard:
+            results[0] = self.local.reset(by_shard[0], [seed_of[i] for i in by_shard[0]])
+        results.update({k: pickle.loads(self._answer(k)) for k in requests})
+        where = {self.ranges[k].start + i: (k, n) for k, local in by_shard.items()
+                 for n, i in enumerate(local)}
+        return [results[where[i][0]][where[i][1]] for i in slots]
+
+    def step(self, actions: np.ndarray, active: np.ndarray
+             ) -> list[tuple[Any, float, bool, bool, dict[str, Any]] | None]:
+        """Step the active slots of every shard at once; None for the others."""
+        busy = [k for k, r in enumerate(self.ranges) if k and active[r.start:r.stop].any()]
+        head = b'S' + actions.dtype.char.encode()
+        for k in busy:
+            r = self.ranges[k]
+            self.pipes[k - 1].send_bytes(head + active[r.start:r.stop].tobytes()
+                                         + np.ascontiguousarray(actions[r.start:r.stop])
+                                         .tobytes())
+        first = self.ranges[0]
+        results = self.local.step(actions[first.start:first.stop], active[first.start:first.stop])
+        for k, r in enumerate(self.ranges[1:], start=1):
+            part: list = [None] * len(r)
+            if k in busy:
+                part = self._results(self._answer(k), active[r.start:r.stop],
+                                     self.pipes[k - 1].recv())
+            results += part
+        return results
+
+    def _results(self, data: bytes, active: np.ndarray, infos: list) -> list:
+        """Return a worker's step answer as per-slot results (None for its idle slots)."""
+        n = len(infos)
+        rewards = np.frombuffer(data, np.float64, n)
+        flags = np.frombuffer(data, bool, 2 * n, 8 * n).reshape(2, n)
+        obs = np.frombuffer(data, self.obs_dtype, offset=10 * n).reshape((n,) + self.obs_shape)
+        results: list = [None] * len(active)
+        for m, i in enumerate(np.flatnonzero(active).tolist()):
+            results[i] = (obs[m], float(rewards[m]), bool(flags[0, m]), bool(flags[1, m]),
+                          infos[m])
+        return results
+
+    def rng_states(self) -> list[dict[str, Any]]:
+        """Return every slot's generator state (for snapshots)."""
+        answers = self._ask({k: ('rng_get', ()) for k in range(1, len(self.ranges))})
+        return [rng_state(env) for env in self.local.envs] + [
+            state for k in range(1, len(self.ranges)) for state in answers[k]]
+
+    def set_rng_states(self, states: Sequence[dict[str, Any]]) -> None:
+        """Put every slot's generators back (restore)."""
+        first = len(self.ranges[0])
+        for env, state in zip(self.local.envs, states[:first]):
+            set_rng_state(env, state)
+        self._ask({k: ('rng_set', (list(states[r.start:r.stop]),))
+                   for k, r in enumerate(self.ranges) if k})
+
+    def close(self) -> None:
+        """Stop the workers (they close their envs), then close shard 0."""
+        import subprocess
+
+        for pipe in self.pipes:
+            try:
+                pipe.send_bytes(pickle.dumps(('close', ())))
+            except (BrokenPipeError, OSError):
+                pass                            # already gone
+        for worker in self.workers:
+            try:
+                worker.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                worker.kill()
+                worker.wait()
+        for pipe in self.pipes:
+            pipe.close()
+        self.local.close()
+
+
 class _GymVectorBackend:
     """gymnasium's SyncVectorEnv or AsyncVectorEnv with autoreset disabled."""
 
@@ -193,11 +396,12 @@ class VectorEnv:
 
     def __init__(self, env_id: str, num_envs: int, seed: int,
                  env_kwargs: dict[str, Any] | None = None,
-                 backend: str = DEFAULT_BACKEND, stream: int = 0) -> None:
+                 backend: str = DEFAULT_BACKEND, stream: int = 0, shards: int = 1) -> None:
         """Create ``num_envs`` environments of ``env_id`` (kwargs ``env_kwargs``).
 
         ``stream`` selects independent seed streams for the slots (slot_seed); 0 is the
-        default, which every earlier result used.
+        default, which every earlier result used. ``shards`` > 1 (loop backend) steps the
+        slots in that many processes, the same envs and results.
         """
         check_env_id(env_id)
         if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) \
@@ -207,14 +411,22 @@ class VectorEnv:
             raise InvalidParameterError(f'seed must be a non-negative integer, got {seed!r}')
         if backend not in BACKENDS:
             raise InvalidParameterError(f'backend must be one of {BACKENDS}, got {backend!r}')
+        if isinstance(shards, bool) or not isinstance(shards, (int, np.integer)) or not (
+                1 <= shards <= num_envs) or (shards > 1 and backend != 'loop'):
+            raise InvalidParameterError(f'shards must be an integer in [1, num_envs={num_envs}] '
+                                        f'(more than 1 with the loop backend), got {shards!r}')
+        self.shards = int(shards)
         self.env_id = env_id
         self.num_envs = int(num_envs)
         self.seed = int(seed)
         self.stream = int(stream)
         self.backend = backend
         self.env_kwargs = dict(env_kwargs or {})
-        self._backend: _LoopBackend | _GymVectorBackend
-        if backend == 'loop':
+        self._backend: _LoopBackend | _ShardedBackend | _GymVectorBackend
+        if backend == 'loop' and self.shards > 1:
+            self._backend = _ShardedBackend(env_id, self.num_envs, self.env_kwargs, self.shards)
+            first = self._backend.local.envs[0]
+        elif backend == 'loop':
             self._backend = _LoopBackend(env_id, self.num_envs, self.env_kwargs)
             first = self._backend.envs[0]
         else:
@@ -323,7 +535,8 @@ class VectorEnv:
                 'stream': self.stream, 'seeded': self._seeded.copy(),
                 'episode_index': self.episode_index.copy(),
                 'episode_steps': self.episode_steps.copy(), 'obs': self._obs.copy(),
-                'slots': [rng_state(env) for env in self._slot_envs()]}
+                'slots': (self._backend.rng_states() if self.shards > 1
+                          else [rng_state(env) for env in self._slot_envs()])}
 
     def restore(self, state: dict[str, Any]) -> None:
         """Return to a snapshot() of a VectorEnv of the same id, size and seed."""
@@ -332,8 +545,11 @@ class VectorEnv:
             if state[key] != getattr(self, key):
                 raise InvalidParameterError(f'snapshot of {key} {state[key]!r} does not fit '
                                             f'this VectorEnv ({getattr(self, key)!r})')
-        for env, slot in zip(self._slot_envs(), state['slots']):
-            set_rng_state(env, slot)
+        if self.shards > 1:
+            self._backend.set_rng_states(state['slots'])
+        else:
+            for env, slot in zip(self._slot_envs(), state['slots']):
+                set_rng_state(env, slot)
         self.stream = int(state['stream'])
         self._seeded[:] = state['seeded']
         self.episode_index[:] = state['episode_index']
@@ -427,3 +643,9 @@ class VectorEnv:
                 f'actions of slots {slots} are non-finite or outside the bounds '
                 f'[{space.low.tolist()}, {space.high.tolist()}]: {actions[bad].tolist()}')
         return actions
+
+
+if __name__ == '__main__':      # a shard's worker process (_ShardedBackend): FD of its socket
+    import sys
+    from multiprocessing.connection import Connection
+    _shard_worker(Connection(int(sys.argv[1])))

@@ -37,9 +37,7 @@ def plot_run(run_dir: str | Path, title: str = '', risk_meaning: str = '') -> Pa
     Each panel has the raw per-update curve, faint, and its moving average. A panel with no
     values for this run (w for a plain policy) says so instead of drawing an empty axis.
     """
-    import matplotlib
-    matplotlib.use('Agg')
-    from matplotlib import pyplot as plt
+    from matplotlib.figure import Figure     # no pyplot: no backend, no GUI state, faster
 
     run_dir = Path(run_dir)
     rows = read_metrics(run_dir / 'metrics.csv')
@@ -55,7 +53,8 @@ def plot_run(run_dir: str | Path, title: str = '', risk_meaning: str = '') -> Pa
         rate[1:] = np.diff(steps) / np.maximum(np.diff(wall), 1e-9)
     columns['steps_per_s'] = rate
     window = max(min(5, len(rows) // 5), int(SMOOTH_FRACTION * len(rows)), 1)
-    fig, axes = plt.subplots(2, 3, figsize=(13, 7))
+    fig = Figure(figsize=(13, 7))
+    axes = fig.subplots(2, 3)
     for ax, (key, name, label) in zip(axes.flat, PANELS):
         values = columns[key]
         ax.set_title(name, fontsize=10)
@@ -77,7 +76,8 @@ def plot_run(run_dir: str | Path, title: str = '', risk_meaning: str = '') -> Pa
     axes.flat[0].legend(fontsize=7)
     if title:
         fig.suptitle(title, fontsize=11)
-    fig.tight_layout()
+    # Fixed margins: tight_layout would lay all the text out once more (half the time).
+    fig.subplots_adjust(left=0.06, right=0.985, bottom=0.075, top=0.9 if title else 0.95,
+                        wspace=0.3, hspace=0.38)
     fig.savefig(out, dpi=100)
-    plt.close(fig)
     return out

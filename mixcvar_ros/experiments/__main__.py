@@ -20,6 +20,7 @@ from pathlib import Path
 
 from mixcvar_ros.core.errors import CoreInputError
 from mixcvar_ros.core.experiment import DOMAINS
+from mixcvar_ros.core.process import exit_now, limit_torch_threads
 from mixcvar_ros.experiments.aggregate import aggregate
 from mixcvar_ros.experiments.evaluate import EVALUATION_SEED, evaluate
 from mixcvar_ros.experiments.runner import ENGINES, METHODS, Runner, parse_overrides, plan
@@ -84,6 +85,7 @@ def main(argv: list[str] | None = None) -> int:
     except CoreInputError as exc:
         cli.error(str(exc))             # usage and the reason, exit 2, before any run
     try:
+        limit_torch_threads()       # the figures' rollouts, as in every run's process
         if args.seeds < 1 or args.first_seed < 0:
             raise CoreInputError('--seeds must be >= 1 and --first-seed >= 0')
         if args.evaluate < 0 or args.evaluation_seed < 0:
@@ -93,7 +95,7 @@ def main(argv: list[str] | None = None) -> int:
                      overrides, args.engine, not args.no_tensorboard)
         runner = Runner(specs, args.jobs, args.domain_base if args.domain_base is not None
                         else default_domain_base(), progress_every=args.progress_every)
-    except CoreInputError as exc:
+    except (CoreInputError, ValueError) as exc:
         sys.stderr.write(f'experiments: {exc}\n')
         return 2
     counts = {'failed': 0, 'interrupted': 0}
@@ -115,4 +117,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == '__main__':
-    sys.exit(main())
+    exit_now(main())      # the teardown with torch loaded costs ~1 s

@@ -19,6 +19,7 @@ import yaml
 
 from mixcvar_ros.core.errors import CheckpointError, CoreInputError
 from mixcvar_ros.core.experiment import load_experiment
+from mixcvar_ros.core.process import exit_now, limit_torch_threads
 
 
 def parse_assignments(argv: list[str]) -> dict[str, object]:
@@ -44,6 +45,7 @@ def main(argv: list[str] | None = None) -> int:
         sys.stdout.write(__doc__)
         return 0
     try:
+        limit_torch_threads()       # as every node does: the same work on the same threads
         values = parse_assignments(argv)
         experiment = str(values.pop('experiment', 'maze'))
         resume = bool(values.pop('resume', False))
@@ -51,7 +53,7 @@ def main(argv: list[str] | None = None) -> int:
         trainer = LocalTrainer(load_experiment(experiment, values),
                                log=lambda line: print(line, flush=True), resume=resume,
                                tensorboard=tensorboard)
-    except (CoreInputError, CheckpointError) as exc:
+    except (CoreInputError, CheckpointError, ValueError) as exc:
         sys.stderr.write(f'local: {exc}\n')
         return 2
     stop = []
@@ -70,4 +72,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == '__main__':
-    sys.exit(main())
+    exit_now(main())      # the teardown with torch loaded costs ~1 s

@@ -10,21 +10,24 @@ peers. Details and measurements: docs/performance.md, docs/reliability.md.
 
 from __future__ import annotations
 
+import os
 import time
 import weakref
 from collections import Counter, OrderedDict, deque
 from collections.abc import Callable, Sequence
 from typing import Any
 
+import numpy as np
 from rclpy.duration import Duration
+from rclpy.event_handler import PublisherEventCallbacks
 from rclpy.node import Node
 from rclpy.qos import LivelinessPolicy, QoSProfile
-from rclpy.serialization import deserialize_message
+from rclpy.serialization import deserialize_message, serialize_message
 
 from mixcvar_ros.nodes.launch import EXIT_PEER_MISSING, Stop
 from mixcvar_ros.store.transitions import parse_float64_multiarray
-from msg_schemas.codec import (CDR_ENCODERS, DECODERS, ENCODERS, LOCAL_ENCODERS,
-                               LOCAL_LAZY_ENCODERS, SchemaError, episode_message)
+from msg_schemas.codec import (CDR_ENCODERS, DECODERS, ENCODERS, TRUSTED_CDR_ENCODERS,
+                               SchemaError)
 from msg_schemas.qos import TOPIC_TYPES, qos_for
 
 
@@ -67,51 +70,127 @@ class DropCounter:
         return sum(n for (t, _), n in self.counts.items() if t == topic)
 
 
+class Payload:
+    """A record published in-process and its serialized CDR, made on first use (once)."""
+
+    __slots__ = ('record', '_encode', '_data')
+
+    def __init__(self, record: Any, encode: Callable[[Any], bytes]) -> None:
+        self.record = record
+        self._encode = encode
+        self._data: bytes | None = None
+
+    @property
+    def data(self) -> bytes:
+        """Return the record's serialized CDR (what a DDS reader gets, what a bag stores)."""
+        if self._data is None:
+            self._data = self._encode(self.record)
+        return self._data
+
+
+def serializer(name: str) -> Callable[[Any], bytes]:
+    """Return the function making a record's serialized CDR for in-process publication."""
+    if name in TRUSTED_CDR_ENCODERS:
+        return TRUSTED_CDR_ENCODERS[name]
+    encode = ENCODERS[name]
+    return lambda record: serialize_message(encode(record))
+
+
+def decode_bytes(name: str, data: bytes) -> Any:
+    """Decode a record topic's serialized CDR with every check (what a DDS reader does)."""
+    if name in CDR_ENCODERS:
+        msg, _ = parse_float64_multiarray(data, 0, len(data))
+    else:
+        msg = deserialize_message(data, TOPIC_TYPES[name])
+    return DECODERS[name](msg)
+
+
+def same_record(a: Any, b: Any) -> bool:
+    """Return True if two records hold the same values with the same array dtypes."""
+    if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+        return (isinstance(a, np.ndarray) and isinstance(b, np.ndarray)
+                and a.dtype == b.dtype and a.shape == b.shape
+                and bool(np.array_equal(a, b, equal_nan=a.dtype.kind == 'f')))
+    if isinstance(a, dict) and isinstance(b, dict):
+        return a.keys() == b.keys() and all(same_record(a[k], b[k]) for k in a)
+    if isinstance(a, (tuple, list)) and isinstance(b, (tuple, list)):
+        return len(a) == len(b) and all(same_record(x, y) for x, y in zip(a, b))
+    if isinstance(a, float) and isinstance(b, float) and a != a and b != b:
+        return True             # NaN, as in the metrics rows
+    return a == b
+
+
+# MIXCVAR_CHECK_RECORDS=1: every in-process record is also encoded, decoded with every check
+# and compared with the object its readers get (the debug mode of "check once").
+CHECK_RECORDS = os.environ.get('MIXCVAR_CHECK_RECORDS', '') not in ('', '0')
+
+
 class LocalBus:
-    """The step topics' in-process delivery for the nodes of one rclpy context."""
+    """In-process delivery of record topics for the nodes of one rclpy context."""
 
     MAX_ECHOES = 1024      # DDS copies awaited; a copy that never arrives is forgotten
-    MAX_BATCH = 64         # deliveries per executor turn
+    TURN_S = 0.05          # seconds of deliveries per executor turn
 
-    def __init__(self, topics: frozenset[str] = frozenset(LOCAL_ENCODERS),
+    def __init__(self, topics: frozenset[str] = frozenset(TRUSTED_CDR_ENCODERS),
                  shared: frozenset[str] = frozenset()) -> None:
         self.topics = topics                 # record topics delivered in-process
         # Of those, the topics with readers in other processes by construction: every
         # publication also goes out on DDS, so their transient-local history is complete.
         self.shared = shared
-        self.readers: dict[str, list[Callable[[Any, bytes], None]]] = {}
-        self.pending: deque[tuple[Callable[[Any, bytes], None], Any, bytes]] = deque()
+        self.readers: dict[str, list[Callable[[Payload], None]]] = {}
+        self.pending: deque[tuple[Callable[[Payload], None], Payload]] = deque()
+        # The latest publications per topic (its QoS depth; all are transient-local): what a
+        # reader created later gets first, as from DDS, and what the first outside reader gets.
+        self.history: dict[str, deque[Payload]] = {}
         self.echoes: OrderedDict[tuple[str, bytes], int] = OrderedDict()
         self.dds_readers: Counter[str] = Counter()    # local readers' DDS subscriptions
         self.delivered = 0
         self._node: Node | None = None      # whose executor runs the deliveries
         self._scheduled = False
 
-    def add_reader(self, node: Node, topic: str, deliver: Callable[[Any, bytes], None]) -> None:
-        """Register a subscriber of the (resolved) topic in this process."""
+    def add_reader(self, node: Node, topic: str, deliver: Callable[[Payload], None]) -> None:
+        """Register a subscriber of the (resolved) topic in this process; give it the history."""
         self._node = self._node or node
         self.readers.setdefault(topic, []).append(deliver)
+        for payload in self.history.get(topic, ()):
+            self.pending.append((deliver, payload))
+        if self.pending:
+            self._schedule()
 
     def _schedule(self) -> None:
         executor = self._node.executor if self._node is not None else None
         if executor is None or self._scheduled:
-            return      # not spun yet: the first publish from a callback schedules it all
+            return      # not spun yet: spin() calls restart()
         self._scheduled = True
         executor.create_task(self.drain)
 
-    def publish(self, topic: str, record: Any, data: bytes, echoed: bool) -> None:
+    def restart(self) -> None:
+        """Schedule the queue on the executor now spinning the nodes (launch.spin)."""
+        self._scheduled = False
+        if self.pending:
+            self._schedule()
+
+    def publish(self, topic: str, payload: Payload, depth: int, echoed: bool) -> None:
         """Queue the record for every local reader; echoed: it also went out on DDS."""
+        history = self.history.get(topic)
+        if history is None:
+            history = self.history[topic] = deque(maxlen=depth)
+        history.append(payload)
         readers = self.readers.get(topic, ())
         if not readers:
             return
         for deliver in readers:
-            self.pending.append((deliver, record, data))
+            self.pending.append((deliver, payload))
         if echoed:
-            key = (topic, data)
-            self.echoes[key] = self.echoes.get(key, 0) + len(readers)
-            while len(self.echoes) > self.MAX_ECHOES:
-                self.echoes.popitem(last=False)
+            self.expect_echo(topic, payload.data)
         self._schedule()
+
+    def expect_echo(self, topic: str, data: bytes) -> None:
+        """Expect the DDS copy of data at each local reader of the topic (to drop it)."""
+        key = (topic, data)
+        self.echoes[key] = self.echoes.get(key, 0) + self.dds_readers[topic]
+        while len(self.echoes) > self.MAX_ECHOES:
+            self.echoes.popitem(last=False)
 
     def is_echo(self, topic: str, data: bytes) -> bool:
         """Return True (once per local reader) for the DDS copy of a local publication."""
@@ -128,38 +207,48 @@ class LocalBus:
     def drain(self) -> None:
         """Deliver the queue in order, with what the deliveries publish, then yield.
 
-        Up to MAX_BATCH deliveries per call: the step loop of one process keeps its queue
-        full, and the executor must get its turn for timers, services and DDS messages (a
-        new task per hop costs more than the deliveries of a small step).
+        For up to TURN_S seconds: the step loop of one process keeps its queue full, and the
+        executor must get its turn for timers, services and DDS messages (an executor turn
+        costs more than the deliveries of a small step).
         """
         pending = self.pending
+        deadline = time.perf_counter() + self.TURN_S
         try:
             # Still marked scheduled: what the deliveries publish is drained here.
-            for _ in range(self.MAX_BATCH):
-                if not pending:
-                    break
-                deliver, record, data = pending.popleft()
+            while pending:
+                deliver, payload = pending.popleft()
                 self.delivered += 1
-                deliver(record, data)
+                deliver(payload)
+                if not self.delivered & 15 and time.perf_counter() > deadline:
+                    break
         finally:
             self._scheduled = False
             if pending:
                 self._schedule()
 
+    def flush(self, limit: int = 10_000) -> None:
+        """Deliver what is queued now, without the executor (the run's last weights, say)."""
+        for _ in range(limit):
+            if not self.pending:
+                break
+            deliver, payload = self.pending.popleft()
+            self.delivered += 1
+            deliver(payload)
+
 
 _BUSES: dict[int, tuple[Any, LocalBus]] = {}
 
 
-def enable_local_delivery(context: Any, topics: Sequence[str] = tuple(LOCAL_ENCODERS),
+def enable_local_delivery(context: Any, topics: Sequence[str] = tuple(TRUSTED_CDR_ENCODERS),
                           shared: Sequence[str] = ()) -> LocalBus:
     """Turn on in-process delivery of these record topics for nodes created in context next.
 
     Every publisher of a listed topic must live in this process. Its readers elsewhere must
     be named in `shared`: those topics are published on DDS every time. The others go out on
-    DDS only while a reader outside is matched, which then gets only what is published
-    after that (a recorder or `ros2 topic echo` started by hand).
+    DDS only while a reader outside is matched; the first such reader also gets the topic's
+    history (its QoS depth), later ones only what is published after they matched.
     """
-    unknown = set(topics) - set(LOCAL_ENCODERS) - set(LOCAL_LAZY_ENCODERS)
+    unknown = set(topics) - set(TOPIC_TYPES)
     if unknown:
         raise ValueError(f'no in-process delivery for {sorted(unknown)}')
     if not set(shared) <= set(topics):
@@ -182,14 +271,6 @@ def disable_local_delivery(context: Any) -> None:
         del _BUSES[id(context)]
 
 
-def _payload(msg: Any) -> bytes:
-    """Return a UInt8MultiArray's data as bytes (b'' for anything else: never an echo)."""
-    try:
-        return bytes(msg.data)
-    except (AttributeError, TypeError, ValueError):
-        return b''
-
-
 class RecordIO:
     """Publishes and subscribes records of msg_schemas on the graph's topics for one node."""
 
@@ -199,6 +280,9 @@ class RecordIO:
         self._publishers: dict[str, Any] = {}
         self.bus = local_bus(node.context)
         self._local_topics: dict[str, str] = {}       # record topic -> resolved name
+        self._serializers: dict[str, Callable[[Any], bytes]] = {}
+        self._depths: dict[str, int] = {}
+        self.outside: Counter[str] = Counter()        # readers in other processes, per topic
 
     def _local_topic(self, name: str) -> str | None:
         """Return the resolved topic name if the topic is delivered in-process, else None."""
@@ -211,29 +295,37 @@ class RecordIO:
     def publisher(self, name: str) -> None:
         """Create the publisher of a record topic."""
         msg_type = TOPIC_TYPES[name]
-        self._publishers[name] = self.node.create_publisher(msg_type, name,
-                                                            qos_for(name))
-        self._local_topic(name)
+        topic = self._local_topic(name)
+        events = None
+        if topic is not None:
+            self._serializers[name] = serializer(name)
+            self._depths[name] = qos_for(name).depth
+            events = PublisherEventCallbacks(matched=lambda _info: self._matched(name, topic))
+        self._publishers[name] = self.node.create_publisher(msg_type, name, qos_for(name),
+                                                            event_callbacks=events)
+
+    def _matched(self, name: str, topic: str) -> None:
+        """Recount the readers outside this process; the first one gets the history."""
+        publisher = self._publishers[name]
+        before = self.outside[name]
+        self.outside[name] = max(0, publisher.get_subscription_count()
+                                 - self.bus.dds_readers[topic])
+        if before == 0 < self.outside[name] and name not in self.bus.shared:
+            for payload in self.bus.history.get(topic, ()):
+                self.bus.expect_echo(topic, payload.data)
+                publisher.publish(payload.data)
 
     def publish(self, name: str, record: Any) -> None:
-        """Encode and publish a record (the table topics as serialized CDR)."""
+        """Publish a record: to the readers in this process as it is, on DDS as CDR."""
         topic = self._local_topic(name)
         if topic is not None:
-            publisher = self._publishers[name]
-            # DDS always for a shared topic, else only when a reader outside this process is
-            # matched (each local reader has a DDS subscription too, counted in dds_readers).
-            outside = (name in self.bus.shared
-                       or publisher.get_subscription_count() > self.bus.dds_readers[topic])
-            if name in LOCAL_ENCODERS:
-                data, decoded = LOCAL_ENCODERS[name](record)
-                message = data
-            else:
-                make, decoded = LOCAL_LAZY_ENCODERS[name](record)
-                data = make() if outside else b''
-                message = episode_message(data) if outside else None
-            self.bus.publish(topic, decoded, data, echoed=outside)
+            payload = Payload(record, self._serializers[name])
+            if CHECK_RECORDS:
+                check_record(name, payload)
+            outside = name in self.bus.shared or self.outside[name] > 0
+            self.bus.publish(topic, payload, self._depths[name], echoed=outside)
             if outside:
-                publisher.publish(message)
+                self._publishers[name].publish(payload.data)
             return
         encode = CDR_ENCODERS.get(name)
         if encode is not None:
@@ -258,32 +350,40 @@ class RecordIO:
         msg_type, decode = TOPIC_TYPES[name], DECODERS[name]
         table = name in CDR_ENCODERS    # parsed from CDR by numpy, no rclpy message
         topic = self._local_topic(name)
-        if topic is not None:
-            deliver = callback if raw else (lambda record, data: callback(record))
-
-            def gated(record: Any, data: bytes) -> None:
-                if accept():
-                    deliver(record, data)
-            self.bus.add_reader(self.node, topic, deliver if accept is None else gated)
-            self.bus.dds_readers[topic] += 1
         bus = self.bus
+        if topic is not None:
+            if raw:
+                def deliver(payload: Payload) -> None:
+                    callback(payload.record, payload.data)
+            else:
+                def deliver(payload: Payload) -> None:
+                    callback(payload.record)
+
+            def gated(payload: Payload) -> None:
+                if accept():
+                    deliver(payload)
+            bus.dds_readers[topic] += 1
+            bus.add_reader(self.node, topic, deliver if accept is None else gated)
 
         def on_message(msg: Any) -> None:
             if accept is not None and not accept():
                 return
             data = None
             try:
-                if table:
-                    data = bytes(msg)
-                    if topic is not None and bus.is_echo(topic, data):
+                if topic is not None:
+                    data = msg                  # raw: the serialized CDR
+                    if bus.is_echo(topic, data):
                         return          # already delivered in-process
+                    record = decode_bytes(name, data)
+                elif table:
+                    data = bytes(msg)
                     msg, _ = parse_float64_multiarray(data, 0, len(data))
+                    record = decode(msg)
                 elif raw:
                     data = bytes(msg)
-                    msg = deserialize_message(data, msg_type)
-                elif topic is not None and bus.echoes and bus.is_echo(topic, _payload(msg)):
-                    return              # already delivered in-process
-                record = decode(msg)
+                    record = decode(deserialize_message(data, msg_type))
+                else:
+                    record = decode(msg)
             except (SchemaError, ValueError, TypeError) as exc:
                 self.dropped.drop(name, str(exc) or type(exc).__name__)
                 return
@@ -294,7 +394,15 @@ class RecordIO:
 
         self.node.create_subscription(msg_type, name, on_message,
                                       qos if qos is not None else subscriber_qos(name),
-                                      raw=raw or table)
+                                      raw=raw or table or topic is not None)
+
+
+def check_record(name: str, payload: Payload) -> None:
+    """Check an in-process record as a DDS reader would, and that readers get the same."""
+    decoded = decode_bytes(name, payload.data)
+    if not same_record(decoded, payload.record):
+        raise SchemaError(name, 'record', 'the in-process record differs from what its bytes '
+                                          'decode to')
 
 
 # Liveliness: every node offers one (never published) topic `peers/<node name>` whose

@@ -28,6 +28,7 @@ from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
 
 from mixcvar_ros.core.errors import CheckpointError, CoreInputError
+from mixcvar_ros.core.process import limit_torch_threads  # noqa: F401 (for the nodes)
 from mixcvar_ros.nodes.params import EXECUTOR, declare_node_params
 
 SETUP_ERRORS = (CoreInputError, CheckpointError, InvalidParameterValueException,
@@ -50,26 +51,6 @@ def stop_requested(nodes: Sequence[Node]) -> Stop | None:
 
 
 EXECUTORS = ('single', 'events')
-THREADS_ENV = 'MIXCVAR_TORCH_THREADS'
-
-
-def limit_torch_threads(environ: dict[str, str] | None = None) -> int:
-    """Set torch's intra-op threads from MIXCVAR_TORCH_THREADS (default 1; 0 keeps torch's).
-
-    Return the number of threads torch uses afterwards.
-    """
-    import torch
-
-    value = (os.environ if environ is None else environ).get(THREADS_ENV, '1').strip() or '1'
-    try:
-        threads = int(value)
-    except ValueError:
-        raise ValueError(f'{THREADS_ENV} must be a whole number, got {value!r}') from None
-    if threads < 0:
-        raise ValueError(f'{THREADS_ENV} must be >= 0, got {threads}')
-    if threads:
-        torch.set_num_threads(threads)
-    return torch.get_num_threads()
 
 
 def declare_executor(node: Node) -> str:
@@ -129,6 +110,10 @@ def spin(nodes: Sequence[Node], stop: StopFlag,
     runner = make_executor(kind)
     for node in nodes:
         runner.add_node(node)
+    from mixcvar_ros.nodes.common import local_bus
+    bus = local_bus(nodes[0].context)
+    if bus is not None:
+        bus.restart()       # what was published before this executor spun
     try:
         while not (stop.requested or until() or stop_requested(nodes)) and rclpy.ok():
             try:

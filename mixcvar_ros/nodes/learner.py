@@ -29,7 +29,7 @@ from mixcvar_ros.core.runstate import (node_state_path, read_json, state_dir, up
 from mixcvar_ros.core.trainer import TrainingRun
 from mixcvar_ros.nodes.common import (PeerWatch, RecordIO, add_status_service,
                                       declare_peer_timeout, disable_local_delivery,
-                                      enable_local_delivery)
+                                      enable_local_delivery, local_bus)
 from mixcvar_ros.nodes.launch import EXIT_FAILED, Stop
 from mixcvar_ros.nodes.params import (NodeParam, declare_experiment, declare_node_params,
                                       validate_parameters)
@@ -45,7 +45,7 @@ PARAMETERS = (
     NodeParam('live_view', False, 'also host the Foxglove live view (its port, slots and '
               'publish_hz as for `python -m mixcvar_ros foxglove`): it then reads the steps '
               'in-process, without sending them on DDS'),
-    NodeParam('intra_process', True, 'deliver state, action, reward and episodes in-process, '
+    NodeParam('intra_process', True, 'deliver the graph\'s topics (all but shutdown) in-process, '
               'without the DDS hop, between the nodes hosted here (each topic also goes out '
               'on DDS for its readers in other processes)'),
     NodeParam('resume', False, 'continue the run in run_dir from its newest complete '
@@ -315,12 +315,17 @@ class LearnerNode(Node):
             self.request()
 
 
-# Who publishes and who reads each topic that can be delivered in-process.
+# Who publishes and who reads each topic that can be delivered in-process (all but shutdown,
+# sent once at the end, which every process must get).
 LOCAL_PUBLISHER = {'state': 'sim_bridge', 'action': 'policy', 'reward': 'sim_bridge',
-                   'episodes': 'rollout'}
+                   'episodes': 'rollout', 'collect': 'learner', 'weights/policy': 'learner',
+                   'iql_request': 'learner', 'metrics': 'learner', 'weights/pi_neutral': 'iql'}
 LOCAL_READERS = {'state': {'policy', 'rollout', 'live_view'},
                  'action': {'sim_bridge', 'rollout', 'live_view'},
-                 'reward': {'rollout', 'live_view'}, 'episodes': {'learner', 'live_view'}}
+                 'reward': {'rollout', 'live_view'}, 'episodes': {'learner', 'live_view'},
+                 'collect': {'sim_bridge', 'rollout', 'iql'},
+                 'weights/policy': {'policy', 'live_view'}, 'iql_request': {'iql'},
+                 'metrics': {'rollout', 'live_view'}, 'weights/pi_neutral': {'policy', 'learner'}}
 # Readers that never make a topic shared: a live view elsewhere gets the steps published
 # while it is matched, which is all it shows.
 VIEWERS = {'live_view'}
@@ -388,6 +393,9 @@ def main(args: list[str] | None = None) -> int:
                 spin([learner, *hosted], stop, executor=kind, until=lambda: (
                     rollout.metrics_update >= learner.run.updates
                     or time.monotonic() > deadline))
+            bus = local_bus(learner.context)
+            if bus is not None:
+                bus.flush()     # the last weights and metrics, for a hosted live view
         ended = stop_requested([learner, *hosted])
         reason = (ended.reason if ended is not None else
                   'stopped by signal' if stop.requested else 'budget reached')

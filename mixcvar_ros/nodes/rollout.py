@@ -141,10 +141,11 @@ class RolloutNode(Node):
                 self.io.publish('episodes', EpisodeRecord(
                     slot=done.slot, episode=done.episode, version=episode.policy_version,
                     neutral_version=done.neutral_version,
-                    observations=episode.observations.astype('float64'),
-                    actions=episode.actions.astype('float64').reshape(episode.length, -1),
+                    observations=episode.observations.astype('float64', copy=False),
+                    actions=episode.actions.astype('float64', copy=False).reshape(
+                        episode.length, -1),
                     rewards=episode.rewards,
-                    final_observation=episode.final_observation.astype('float64'),
+                    final_observation=episode.final_observation.astype('float64', copy=False),
                     terminated=episode.terminated, info=episode.info,
                     epoch=seq_epoch(done.first_seq)))
                 self.episodes_published += 1

@@ -288,3 +288,43 @@ def test_other_streams_give_other_episodes():
     again = VectorEnv('mixcvar/RiskyInvertedPendulum-v0', 2, 5).reset()
     other = VectorEnv('mixcvar/RiskyInvertedPendulum-v0', 2, 5, stream=1).reset()
     assert np.array_equal(first, again) and not np.array_equal(first, other)
+
+
+@pytest.mark.parametrize('env_id', [envs.MAZE_ID, envs.INVERTED_PENDULUM_ID,
+                                    'mixcvar/RiskyLunarLander-v0'])
+def test_sharded_slots_step_exactly_as_in_one_process(env_id: str) -> None:
+    """Shards change where slots step, not what they do: same logs, snapshots across them."""
+    with VectorEnv(env_id, 5, seed=9) as vec:
+        expected = scripted_run(vec, 90)
+        vec.active[:] = False               # episodes given up, as the bridge does
+        snapshot = vec.snapshot()
+    with VectorEnv(env_id, 5, seed=9, shards=2) as vec:
+        workers = vec._backend.workers
+        assert len(workers) == 1 and [len(r) for r in vec._backend.ranges] == [2, 3]
+        assert_logs_equal(expected, scripted_run(vec, 90))
+        vec.active[:] = False
+        in_shards = vec.snapshot()
+    assert all(w.poll() is not None for w in workers)        # closed: the workers ended
+    assert len(in_shards['slots']) == 5
+    for mine, theirs in zip(in_shards['slots'], snapshot['slots']):
+        assert mine == theirs
+    with VectorEnv(env_id, 5, seed=9, shards=3) as one, VectorEnv(env_id, 5, seed=9) as two:
+        one.restore(in_shards)
+        two.restore(in_shards)
+        assert_logs_equal(scripted_run(two, 40), scripted_run(one, 40))
+
+
+def test_a_worker_shard_raises_its_error_here_and_bad_shards_are_refused() -> None:
+    with VectorEnv(envs.MAZE_ID, 4, seed=1, shards=2) as vec:
+        vec.reset()
+        backend = vec._backend
+        backend.step(np.zeros(4, dtype=np.int64), np.ones(4, dtype=bool))
+        with pytest.raises(envs.common.InvalidActionError, match='outside the action space'):
+            backend.step(np.full(4, 7, dtype=np.int64), np.array([False, False, True, False]))
+        # The worker goes on after an error.
+        assert vec.step(np.zeros(4, dtype=np.int64)).stepped[2:].all()
+    for bad in (0, 5, True, 1.5):
+        with pytest.raises(InvalidParameterError, match='shards'):
+            VectorEnv(envs.MAZE_ID, 4, seed=1, shards=bad)
+    with pytest.raises(InvalidParameterError, match='loop backend'):
+        VectorEnv(envs.MAZE_ID, 4, seed=1, backend='gym_sync', shards=2)

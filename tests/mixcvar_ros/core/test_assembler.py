@@ -86,3 +86,42 @@ def test_info_rows_round_trip():
     assert info_from_row(INFO_FIELDS, row) == info
     assert info_from_row(INFO_FIELDS, info_to_row(INFO_FIELDS, {'landing_side': None})) == {
         'landing_side': None}
+
+
+def test_long_episodes_of_interleaved_slot_groups_come_out_whole():
+    """Episodes longer than the ring, two groups stepping by turns (lanes): each in order."""
+    rng = np.random.default_rng(3)
+    batch, lengths = 4, [37, 5, 23, 61]     # slot i's episode has lengths[i] steps
+    assembler = EpisodeAssembler(INFO_FIELDS, capacity=8)
+    steps_done = np.zeros(batch, dtype=int)
+    expected = {i: rng.normal(size=(n, 2)) for i, n in enumerate(lengths)}
+    done, seq = [], 0
+    while (steps_done < lengths).any():
+        for group in (np.array([0, 1]), np.array([2, 3])):      # lane 0, then lane 1
+            active = np.zeros(batch, bool)
+            active[group] = steps_done[group] < np.array(lengths)[group]
+            if not active.any():
+                continue
+            obs = np.zeros((batch, 2))
+            rewards = np.zeros(batch)
+            ended = np.zeros(batch, bool)
+            for i in np.flatnonzero(active):
+                obs[i] = expected[i][steps_done[i]]
+                rewards[i] = steps_done[i]
+                ended[i] = steps_done[i] == lengths[i] - 1
+            info = np.full((batch, len(INFO_FIELDS)), NAN)
+            state = StateBatch(seq, active, np.zeros(batch, np.int64), steps_done.copy(),
+                               np.zeros(batch, np.int64), -1, obs)
+            action = ActionBatch(seq, np.zeros(batch, np.int64), -1, obs[:, :1] * 2)
+            reward = RewardBatch(seq, active, rewards, ended, np.zeros(batch, bool),
+                                 obs + 1.0, info)
+            done += feed(assembler, [(state, action, reward)])
+            steps_done[active] += 1
+            seq += 1
+    assert sorted(d.slot for d in done) == [0, 1, 2, 3] and assembler.cut_episodes == 0
+    for d in done:
+        np.testing.assert_array_equal(d.data.observations, expected[d.slot])
+        np.testing.assert_array_equal(d.data.actions, expected[d.slot][:, :1] * 2)
+        np.testing.assert_array_equal(d.data.rewards, np.arange(lengths[d.slot]))
+        np.testing.assert_array_equal(d.data.final_observation, expected[d.slot][-1] + 1.0)
+    assert assembler.steps == sum(lengths)

@@ -8,7 +8,8 @@ from pathlib import Path
 
 import pytest
 
-from mixcvar_ros.nodes.launch import EXECUTORS, limit_torch_threads
+from mixcvar_ros.core.process import limit_torch_threads
+from mixcvar_ros.nodes.launch import EXECUTORS
 
 REPO = Path(__file__).resolve().parents[3]
 PENDULUM_IQL = ['-p', 'experiment:=inverted_pendulum', '-p', 'batch_size:=6', '-p', 'num_envs:=3',

@@ -179,6 +179,25 @@ def test_two_lanes_pipeline_the_slots_and_keep_batches_exact(graph, tmp_path):
     assert sum(int(np.count_nonzero(r.terminated | r.truncated)) for r in bag_rewards) == 36
 
 
+def test_a_sharded_bridge_trains_exactly_as_one_process(graph, tmp_path):
+    """shards:=2 steps half the slots in a worker process; nothing else changes."""
+    args = ['-p', 'experiment:=inverted_pendulum', '-p', 'batch_size:=6', '-p', 'num_envs:=4',
+            '-p', 'max_updates:=3', '-p', 'iql_every:=1', '-p', 'iql_batch_size:=32',
+            '-p', 'iql_transitions:=256', '-p', 'hidden_sizes:=[32, 32]',
+            '-p', 'checkpoint_every:=1']           # the bridge saves its state each update
+    runs, orders = {}, {}
+    for shards in (1, 2):
+        g = graph(*args, '-p', f'shards:={shards}', '-p', f'run_dir:={tmp_path / str(shards)}')
+        assert len(getattr(g.node('sim_bridge').env._backend, 'workers', ())) == shards - 1
+        runs[shards] = without_wall_time(metrics(g.run()))
+        g.close()
+        orders[shards] = bag_order(tmp_path / str(shards) / 'bag')
+    assert runs[1] == runs[2] and len(runs[1]) == 3
+    assert len(orders[1]) == len(orders[2])
+    assert all(a[:2] == b[:2] and np.array_equal(a[2], b[2])
+               for a, b in zip(orders[1], orders[2]))
+
+
 @pytest.mark.parametrize('lanes', [1, 2])
 def test_two_processes_find_each_other_and_train_as_one_does(graph, tmp_path, lanes):
     common = ['-p', 'max_updates:=2', '-p', 'batch_size:=8', '-p', 'num_envs:=4',
@@ -216,9 +235,13 @@ def test_recorder_in_its_own_process_gets_every_step_of_the_in_process_loop(grap
         g = graph(*common, '-p', 'nodes:=[sim_bridge, policy]', '-p', f'run_dir:={run_dir}',
                   '-r', '__ns:=/split')
         bus = local_bus(g.context)
-        # bridge -> policy and policy -> bridge in-process; both also on DDS for the rollout.
-        assert bus.topics == bus.shared == {'state', 'action'}
+        # bridge -> policy, policy -> bridge and learner -> bridge, policy in-process; all but
+        # the weights also on DDS for the rollout (and iql, which reads collect).
+        assert bus.topics == {'state', 'action', 'collect', 'weights/policy'}
+        assert bus.shared == {'state', 'action', 'collect'}
         split = metrics(g.run(timeout=180))
+        for _ in range(20):                # what was queued when the learner finished
+            g.executor.spin_once(timeout_sec=0.01)
         assert bus.delivered > 0 and not bus.pending
         assert sum(n.io.dropped.total for n in (g.learner, *g.hosted)) == 0
         g.close()

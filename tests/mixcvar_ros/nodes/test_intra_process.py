@@ -1,14 +1,20 @@
 """In-process delivery of the step topics and episodes in a hosted graph."""
 
 import csv
+from collections import Counter
 from pathlib import Path
 
+import numpy as np
+import pytest
 from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray, UInt8MultiArray
 
+from mixcvar_ros.nodes import common
 from mixcvar_ros.nodes.common import local_bus
-from msg_schemas.codec import decode_episode
-from msg_schemas.qos import qos_for
+from mixcvar_ros.nodes.policy import load_learner_weights
+from msg_schemas.codec import SchemaError, decode_episode, decode_weights
+from msg_schemas.records import StateBatch
+from msg_schemas.qos import TOPIC_TYPES, qos_for
 
 PENDULUM_IQL = ['-p', 'experiment:=inverted_pendulum', '-p', 'batch_size:=6', '-p',
                 'num_envs:=3', '-p', 'iql_every:=1', '-p', 'iql_batch_size:=32', '-p',
@@ -43,7 +49,7 @@ def test_in_process_delivery_changes_nothing_but_the_transport(graph, tmp_path):
         assert (bus is not None) == (mode == 'true')
         runs[mode] = rows_without_wall_time(g.run())
         if bus is not None:
-            assert bus.topics == {'state', 'action', 'reward', 'episodes'}
+            assert bus.topics == set(TOPIC_TYPES) - {'shutdown'}
             assert g.learner.io.bus is bus       # the learner is one of the local readers
             assert not bus.echoes                # nobody outside: nothing went out on DDS
             # every state went to the policy and the rollout, every episode to learner + iql
@@ -86,3 +92,53 @@ def test_readers_outside_still_get_everything_and_nodes_no_duplicates(graph, tmp
     assert len(observer.episodes) == 18              # 3 updates x N = 6
     assert len(observer.states) > 18
     assert not local_bus(g.context).echoes           # every DDS copy was recognised
+
+
+def test_debug_mode_checks_every_in_process_record_against_its_bytes(graph, tmp_path,
+                                                                     monkeypatch):
+    """MIXCVAR_CHECK_RECORDS: each record readers get equals what its CDR decodes to."""
+    checked = Counter()
+    real = common.check_record
+
+    def counting(name, payload):
+        checked[name] += 1
+        real(name, payload)
+    monkeypatch.setattr(common, 'CHECK_RECORDS', True)
+    monkeypatch.setattr(common, 'check_record', counting)
+    g = graph(*PENDULUM_IQL, '-p', f'run_dir:={tmp_path / "checked"}')
+    rows = rows_without_wall_time(g.run())
+    g.close()
+    assert set(checked) == set(TOPIC_TYPES) - {'shutdown'}
+    steps = int(rows[-1]['env_steps'])
+    assert checked['episodes'] == 18 and checked['state'] == checked['reward'] >= steps // 3
+    monkeypatch.setattr(common, 'CHECK_RECORDS', False)
+    plain = graph(*PENDULUM_IQL, '-p', f'run_dir:={tmp_path / "plain"}')
+    assert rows_without_wall_time(plain.run()) == rows
+
+
+def test_a_record_that_differs_from_its_bytes_is_refused():
+    """A float32 observation would reach local readers as float32 but DDS readers as float64."""
+    state = StateBatch(3, np.array([True]), np.array([0]), np.array([0]), np.array([-1]), -1,
+                       np.array([[0.25, 0.5]], dtype=np.float32))
+    with pytest.raises(SchemaError, match='differs from what its bytes decode to'):
+        common.check_record('state', common.Payload(state, common.serializer('state')))
+    common.check_record('state', common.Payload(state._replace(obs=state.obs.astype(float)),
+                                                common.serializer('state')))
+
+
+def test_a_reader_outside_that_comes_late_gets_the_latest_weights(graph, tmp_path):
+    """Latched topics: the first reader outside gets the history (here the last weights)."""
+    g = graph(*PENDULUM_IQL, '-p', f'run_dir:={tmp_path / "late"}')
+    g.run()
+    late = Node('late_reader', context=g.context)
+    got = []
+    late.create_subscription(UInt8MultiArray, 'weights/policy',
+                             lambda m: got.append(decode_weights(m)), qos_for('weights/policy'))
+    g.executor.add_node(late)
+    try:
+        g.spin_until(lambda: got, timeout=30)
+    finally:
+        g.executor.remove_node(late)
+        late.destroy_node()
+    policy = g.node('policy')
+    assert load_learner_weights(policy.policy, got[-1], mix=True).version == 3

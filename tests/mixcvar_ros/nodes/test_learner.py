@@ -137,22 +137,33 @@ def test_sigterm_stops_cleanly_with_checkpoint_and_plots(tmp_path):
     assert 2 <= len(rows(tmp_path)) < 100000
 
 
+ALL_BUT_SHUTDOWN = {'state', 'action', 'reward', 'episodes', 'collect', 'weights/policy',
+                    'iql_request', 'metrics', 'weights/pi_neutral'}
+
+
 @pytest.mark.parametrize('hosted, local, shared', [
-    (['sim_bridge', 'policy', 'rollout', 'iql'], ('state', 'action', 'reward', 'episodes'), ()),
-    (['sim_bridge', 'policy', 'rollout'], ('state', 'action', 'reward', 'episodes'), ()),
-    (['sim_bridge', 'policy'], ('state', 'action'), ('state', 'action')),
-    (['policy', 'rollout', 'iql'], ('action', 'episodes'), ('action',)),
-    (['rollout', 'iql'], ('episodes',), ()),
-    (['sim_bridge'], (), ()),
-    ([], (), ()),
+    (['sim_bridge', 'policy', 'rollout', 'iql'], ALL_BUT_SHUTDOWN, set()),
+    (['sim_bridge', 'policy', 'rollout'],
+     {'state', 'action', 'reward', 'episodes', 'collect', 'weights/policy', 'metrics'},
+     {'collect'}),                                      # iql elsewhere reads collect
+    (['sim_bridge', 'policy'], {'state', 'action', 'collect', 'weights/policy'},
+     {'state', 'action', 'collect'}),
+    (['policy', 'rollout', 'iql'],
+     {'action', 'episodes', 'collect', 'weights/policy', 'iql_request', 'metrics',
+      'weights/pi_neutral'}, {'action', 'collect'}),
+    (['rollout', 'iql'], {'episodes', 'collect', 'iql_request', 'metrics', 'weights/pi_neutral'},
+     {'collect', 'weights/pi_neutral'}),
+    (['sim_bridge'], {'collect'}, {'collect'}),
+    ([], set(), set()),
     # A hosted live view reads in-process; one elsewhere never makes a topic shared.
-    (['sim_bridge', 'policy', 'rollout', 'iql', 'live_view'],
-     ('state', 'action', 'reward', 'episodes'), ()),
-    (['sim_bridge', 'policy', 'live_view'], ('state', 'action', 'reward'),
-     ('state', 'action', 'reward')),
-    (['live_view'], (), ()),
+    (['sim_bridge', 'policy', 'rollout', 'iql', 'live_view'], ALL_BUT_SHUTDOWN, set()),
+    (['sim_bridge', 'policy', 'live_view'],
+     {'state', 'action', 'reward', 'collect', 'weights/policy', 'metrics'},
+     {'state', 'action', 'reward', 'collect', 'metrics'}),
+    (['live_view'], {'weights/policy', 'metrics'}, {'weights/policy', 'metrics'}),
 ])
 def test_local_topics_follow_who_is_hosted(hosted, local, shared):
     """In-process delivery needs the publisher here; readers elsewhere make a topic shared."""
     from mixcvar_ros.nodes.learner import local_topics
-    assert local_topics(hosted) == (local, shared)
+    topics, shared_topics = local_topics(hosted)
+    assert (set(topics), set(shared_topics)) == (local, shared)

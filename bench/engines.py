@@ -1,0 +1,206 @@
+"""The node graph next to the in-process loop: training env steps/s and time outside training.
+
+Each row runs the command a user runs: the learner (`python -m mixcvar_ros learner`, every
+node hosted in one process) and the ROS-free local engine (`python -m
+mixcvar_ros.experiments.local`), on the same experiment, seed and budget. Rows of one domain
+alternate engines, so each round's ratio is taken between runs minutes apart; the verdict is
+the median over rounds. With --runner, the experiment runner runs one run per engine and the
+time it spends outside training (start-up, shutdown, aggregation, figures) is reported.
+
+    ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST .venv/bin/python bench/engines.py --rounds 3 \
+        --domain 150 --out engines.json
+
+Results and how to read them: docs/performance.md ("Fifth round").
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+# Budgets per domain: the maze's default run, and fixed budgets for the MuJoCo domains.
+BUDGETS = {
+    'maze': {},
+    'inverted_pendulum': {'max_updates': '40'},
+    'half_cheetah': {'max_updates': '8'},
+}
+COMPARED = ('episodes', 'env_steps', 'mean_return', 'cvar_return', 'risk_averse_rate')
+# Sharded stepping (sim_bridge -p shards:=K) against one process, graph engine, B = 16.
+SHARDING = {
+    'ant': {'num_envs': '16', 'batch_size': '16', 'max_updates': '3', 'iql_every': '100000'},
+    'half_cheetah': {'num_envs': '16', 'batch_size': '16', 'max_updates': '6',
+                     'iql_every': '100000'},
+}
+
+
+def steal_jiffies() -> tuple[int, int]:
+    """Return (steal, total) CPU jiffies from /proc/stat (0, 1 where it is unreadable)."""
+    try:
+        fields = [int(v) for v in Path('/proc/stat').read_text().split('\n')[0].split()[1:]]
+    except (OSError, ValueError):
+        return 0, 1
+    return (fields[7] if len(fields) > 7 else 0), sum(fields)
+
+
+def command(engine: str, domain: str, run_dir: Path, extra: dict[str, str]) -> list[str]:
+    """Return the user's command line for one engine."""
+    params = {'experiment': domain, 'run_dir': str(run_dir), 'tensorboard': 'false', **extra}
+    if engine == 'local':
+        return [sys.executable, '-m', 'mixcvar_ros.experiments.local',
+                *(f'{k}:={v}' for k, v in params.items())]
+    args = [sys.executable, '-m', 'mixcvar_ros', 'learner', '--ros-args']
+    for k, v in params.items():
+        args += ['-p', f'{k}:={v}']
+    return args
+
+
+def run_row(engine: str, domain: str, run_dir: Path, extra: dict[str, str],
+            env: dict[str, str], timeout: float) -> dict:
+    """Run one engine once; return its rates, times and last metrics row."""
+    steal0, total0 = steal_jiffies()
+    started = time.perf_counter()
+    done = subprocess.run(command(engine, domain, run_dir, extra), env=env, timeout=timeout,
+                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    wall = time.perf_counter() - started
+    steal1, total1 = steal_jiffies()
+    if done.returncode != 0:
+        raise RuntimeError(f'{engine} {domain} exited {done.returncode}:\n{done.stdout[-3000:]}')
+    with open(run_dir / 'metrics.csv', newline='') as f:
+        last = list(csv.DictReader(f))[-1]
+    train = float(last['wall_time_s'])
+    return {'engine': engine, 'domain': domain, 'wall_s': wall, 'train_s': train,
+            'outside_s': wall - train, 'env_steps': int(last['env_steps']),
+            'steps_per_s': int(last['env_steps']) / train,
+            'steal_pct': 100.0 * (steal1 - steal0) / max(total1 - total0, 1),
+            'last': {k: last[k] for k in COMPARED}}
+
+
+def runner_row(engine: str, work: Path, env: dict[str, str], domain_id: int,
+               timeout: float) -> dict:
+    """Run the experiment runner for one maze run; return its time outside training."""
+    out = Path(tempfile.mkdtemp(prefix=f'runner-{engine}-', dir=work))
+    started = time.perf_counter()
+    done = subprocess.run([sys.executable, '-m', 'mixcvar_ros.experiments', 'maze',
+                           '--methods', 'mix', '--seeds', '1', '--engine', engine,
+                           '--out', str(out), '--domain-base', str(domain_id)],
+                          env=env, timeout=timeout, stdout=subprocess.PIPE,
+                          stderr=subprocess.STDOUT, text=True)
+    wall = time.perf_counter() - started
+    if done.returncode != 0:
+        raise RuntimeError(f'runner {engine} exited {done.returncode}:\n{done.stdout[-3000:]}')
+    metrics = next(out.glob('*/metrics.csv'))
+    with open(metrics, newline='') as f:
+        train = float(list(csv.DictReader(f))[-1]['wall_time_s'])
+    return {'engine': engine, 'wall_s': wall, 'train_s': train, 'outside_s': wall - train}
+
+
+def sharding(domains: list[str], args: argparse.Namespace, work: Path,
+             env: dict[str, str]) -> int:
+    """Run the graph with shards:=1 and shards:=K in turn; print the ratios."""
+    rows = []
+    for domain in domains:
+        for k in range(args.rounds):
+            order = (1, args.shards) if k % 2 == 0 else (args.shards, 1)
+            for shards in order:
+                run_dir = work / f'{domain}-shards{shards}-{k}'
+                row = run_row('graph', domain, run_dir,
+                              {**SHARDING[domain], 'shards': str(shards)}, env, args.timeout)
+                row.update(round=k, shards=shards)
+                rows.append(row)
+                print(f'{domain:13s} round {k} shards {shards}: {row["steps_per_s"]:8,.0f} env '
+                      f'steps/s, steal {row["steal_pct"]:.0f}%  {row["last"]}', flush=True)
+    print(f'\n| domain, B = 16 | shards 1 | shards {args.shards} | ratio (median of rounds) '
+          f'| rounds |')
+    print('|---|---|---|---|---|')
+    ratios = {}
+    for domain in domains:
+        by = {(r['round'], r['shards']): r['steps_per_s'] for r in rows
+              if r['domain'] == domain}
+        each = [by[(k, args.shards)] / by[(k, 1)] for k in range(args.rounds)]
+        ratios[domain] = statistics.median(each)
+        one = statistics.median(by[(k, 1)] for k in range(args.rounds))
+        many = statistics.median(by[(k, args.shards)] for k in range(args.rounds))
+        print(f'| {domain} | {one:,.0f} | {many:,.0f} | **{ratios[domain]:.2f}x** | '
+              f'{", ".join(f"{x:.2f}" for x in each)} |')
+    if args.out:
+        args.out.write_text(json.dumps({'rows': rows, 'ratios': ratios}, indent=1))
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the rounds, print the table and the verdicts."""
+    p = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
+    p.add_argument('--domains', nargs='+', default=list(BUDGETS), choices=list(BUDGETS))
+    p.add_argument('--rounds', type=int, default=3, help='rounds per domain (default 3)')
+    p.add_argument('--set', nargs='*', default=[], metavar='NAME:=VALUE',
+                   help='extra parameters for both engines (e.g. max_updates:=100)')
+    p.add_argument('--sharding', nargs='*', default=None, choices=list(SHARDING),
+                   help='instead: the graph with sim_bridge shards:=K against shards:=1 on '
+                        'these domains (default both) at B = 16')
+    p.add_argument('--shards', type=int, default=2, help='K for --sharding (default 2)')
+    p.add_argument('--runner', action='store_true',
+                   help='also time the experiment runner outside training, per engine')
+    p.add_argument('--domain', type=int, default=150, help='ROS_DOMAIN_ID of the graph rows')
+    p.add_argument('--timeout', type=float, default=900.0, help='seconds per row')
+    p.add_argument('--work', type=Path, default=None, help='keep run directories here')
+    p.add_argument('--out', type=Path, default=None, help='write every row as JSON')
+    args = p.parse_args(argv)
+    extra = dict(item.split(':=', 1) for item in args.set)
+    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST',
+               ROS_DOMAIN_ID=str(args.domain))
+    work = args.work or Path(tempfile.mkdtemp(prefix='engines-'))
+    if args.sharding is not None:
+        return sharding(args.sharding or list(SHARDING), args, work, env)
+    rows, runner = [], []
+    for domain in args.domains:
+        for k in range(args.rounds):
+            order = ('graph', 'local') if k % 2 == 0 else ('local', 'graph')
+            for engine in order:
+                run_dir = work / f'{domain}-{engine}-{k}'
+                row = run_row(engine, domain, run_dir, {**BUDGETS[domain], **extra}, env,
+                              args.timeout)
+                row['round'] = k
+                rows.append(row)
+                print(f'{domain:18s} round {k} {engine:5s}: {row["steps_per_s"]:9,.0f} env '
+                      f'steps/s, train {row["train_s"]:6.2f} s, outside {row["outside_s"]:5.2f} '
+                      f's, steal {row["steal_pct"]:.0f}%  {row["last"]}', flush=True)
+    if args.runner:
+        for k, engine in enumerate(('graph', 'local')):
+            runner.append(runner_row(engine, work, env, args.domain + 1 + k, args.timeout))
+            print(f'runner {engine}: {runner[-1]}', flush=True)
+    print('\n| domain | graph env steps/s | local env steps/s | graph / local (median of rounds) '
+          '| rounds | outside training, graph / local (s) |')
+    print('|---|---|---|---|---|---|')
+    verdicts = {}
+    for domain in args.domains:
+        mine = [r for r in rows if r['domain'] == domain]
+        graph = {r['round']: r for r in mine if r['engine'] == 'graph'}
+        local = {r['round']: r for r in mine if r['engine'] == 'local'}
+        ratios = [graph[k]['steps_per_s'] / local[k]['steps_per_s'] for k in graph]
+        verdicts[domain] = statistics.median(ratios)
+        med = {e: statistics.median(r['steps_per_s'] for r in d.values())
+               for e, d in (('graph', graph), ('local', local))}
+        outside = {e: statistics.median(r['outside_s'] for r in d.values())
+                   for e, d in (('graph', graph), ('local', local))}
+        print(f'| {domain} | {med["graph"]:,.0f} | {med["local"]:,.0f} | '
+              f'**{verdicts[domain]:.2f}x** | {", ".join(f"{x:.2f}" for x in ratios)} | '
+              f'{outside["graph"]:.1f} / {outside["local"]:.1f} |')
+    for domain, ratio in verdicts.items():
+        print(f'target graph >= 0.8x local on {domain}: {ratio:.2f}x '
+              f'{"met" if ratio >= 0.8 else "NOT met"}')
+    if args.out:
+        args.out.write_text(json.dumps({'rows': rows, 'runner': runner,
+                                        'ratios': verdicts}, indent=1))
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
