@@ -29,7 +29,7 @@ from pathlib import Path
 # Budgets per domain: the maze's default run, and fixed budgets for the MuJoCo domains.
 BUDGETS = {
     'maze': {},
-    'inverted_pendulum': {'max_updates': '40'},
+    'inverted_pendulum': {'max_updates': '200'},
     'half_cheetah': {'max_updates': '8'},
 }
 COMPARED = ('episodes', 'env_steps', 'mean_return', 'cvar_return', 'risk_averse_rate')

@@ -520,13 +520,6 @@ def decode_state(msg: Any) -> StateBatch:
     return _state_record(seq, neutral, rows, table)
 
 
-def encode_state_local(record: StateBatch) -> tuple[bytes, StateBatch]:
-    """Return the CDR of a StateBatch and the record decode_state would return from it."""
-    buf, rows, label = _fill_state(record)
-    return (_STATE.cdr(buf, rows, label),
-            _state_record(int(buf[0]), int(buf[1]), rows, _STATE.table(label)))
-
-
 def _fill_action(record: ActionBatch) -> tuple[np.ndarray, np.ndarray, str]:
     """Validate an ActionBatch; return its (buffer, rows, label)."""
     topic = 'action'
@@ -562,12 +555,6 @@ def decode_action(msg: Any) -> ActionBatch:
     head, rows, table = _ACTION.unpack(msg)
     seq, neutral = _ACTION.check(head, (0, -1), rows, table)
     return _action_record(seq, neutral, rows)
-
-
-def encode_action_local(record: ActionBatch) -> tuple[bytes, ActionBatch]:
-    """Return the CDR of an ActionBatch and the record decode_action would return from it."""
-    buf, rows, label = _fill_action(record)
-    return _ACTION.cdr(buf, rows, label), _action_record(int(buf[0]), int(buf[1]), rows)
 
 
 def _check_idle_rewards(rows: np.ndarray) -> None:
@@ -617,13 +604,6 @@ def decode_reward(msg: Any) -> RewardBatch:
     (seq,) = _REWARD.check(head, (0,), rows, table)
     _check_idle_rewards(rows)
     return _reward_record(seq, rows, table)
-
-
-def encode_reward_local(record: RewardBatch) -> tuple[bytes, RewardBatch]:
-    """Return the CDR of a RewardBatch and the record decode_reward would return from it."""
-    buf, rows, label = _fill_reward(record)
-    return _REWARD.cdr(buf, rows, label), _reward_record(int(buf[0]), rows,
-                                                         _REWARD.table(label))
 
 
 def _reward_record(seq: int, rows: np.ndarray, table: _Table) -> RewardBatch:
@@ -1039,27 +1019,6 @@ def encode_episode(record: EpisodeRecord) -> UInt8MultiArray:
     return _safetensors_msg(_st_save(arrays, metadata=metadata))
 
 
-def encode_episode_local(record: EpisodeRecord) -> tuple[Callable[[], bytes], EpisodeRecord]:
-    """Validate an EpisodeRecord; return its lazy safetensors bytes and the decoded record.
-
-    The bytes are made only when the returned function is called; the record is what
-    decode_episode would return from them (float64 copies, info through JSON).
-    """
-    arrays, metadata, scalars, info = _episode_parts(record)
-    slot, episode, version, neutral = scalars
-    decoded = EpisodeRecord(
-        slot=slot, episode=episode, version=version, neutral_version=neutral,
-        observations=arrays['observations'].copy(), actions=arrays['actions'].copy(),
-        rewards=arrays['rewards'].copy(), final_observation=arrays['final_observation'].copy(),
-        terminated=bool(record.terminated), info=json.loads(info), epoch=int(metadata['epoch']))
-    return (lambda: _st_save(arrays, metadata=metadata)), decoded
-
-
-def episode_message(blob: bytes) -> UInt8MultiArray:
-    """Return the 'episodes' message carrying encode_episode_local's bytes."""
-    return _safetensors_msg(blob)
-
-
 _INT_TEXT = re.compile(r'-?[0-9]{1,19}')
 
 
@@ -1121,15 +1080,6 @@ ENCODERS: dict[str, Callable[[Any], Any]] = {
 # The per-step table topics, encoded straight to serialized CDR (what a publisher sends).
 CDR_ENCODERS: dict[str, Callable[[Any], bytes]] = {
     'state': encode_state_cdr, 'action': encode_action_cdr, 'reward': encode_reward_cdr,
-}
-# The same, also returning the record a decoder would make of those bytes (what a subscriber
-# in the same process gets without parsing them again; see mixcvar_ros.nodes.common).
-LOCAL_ENCODERS: dict[str, Callable[[Any], tuple[bytes, Any]]] = {
-    'state': encode_state_local, 'action': encode_action_local, 'reward': encode_reward_local,
-}
-# Episodes: validated, with the safetensors bytes made only if a reader outside needs them.
-LOCAL_LAZY_ENCODERS: dict[str, Callable[[Any], tuple[Callable[[], bytes], Any]]] = {
-    'episodes': encode_episode_local,
 }
 # The table topics' CDR bytes of a record our own node made, without the checks (they ran
 # where it was made; common.RecordIO verifies them in debug mode).

@@ -26,17 +26,17 @@ STYLES = {'mix': '-', 'cvar_pg': '--', 'reinforce': ':'}
 LABELS = {'mix': 'MIX', 'cvar_pg': 'CVaR-PG', 'reinforce': 'REINFORCE'}
 
 
-def _pyplot():
-    import matplotlib
-    matplotlib.use('Agg')
-    from matplotlib import pyplot as plt
-    return plt
+def _figure(rows: int = 1, cols: int = 1, **kwargs):
+    """Return (figure, axes) without pyplot: no backend or GUI state to import or keep."""
+    from matplotlib.figure import Figure
+
+    fig = Figure(**kwargs)
+    return fig, fig.subplots(rows, cols)
 
 
-def _save(plt, fig, path: Path) -> Path:
+def _save(fig, path: Path) -> Path:
     fig.tight_layout()
     fig.savefig(path, dpi=120)
-    plt.close(fig)
     return path
 
 
@@ -54,13 +54,12 @@ def _band(ax, x, matrix, method: str) -> None:
 def learning_curves(domain: str, by_method: dict[str, dict[str, np.ndarray]],
                     path: Path) -> Path:
     """Draw return, its CVaR (the objective) and the risk-averse measure (and final X)."""
-    plt = _pyplot()
     panels = [('mean_return', 'return (batch mean)'),
               ('cvar_return', 'CVaR_alpha of the batch returns (the objective)'),
               ('risk_averse_rate', DOMAINS[domain].risk_averse_meaning)]
     if domain in ('half_cheetah', 'ant'):
         panels.append(('final_x', 'final X position'))
-    fig, axes = plt.subplots(1, len(panels), figsize=(5.2 * len(panels), 3.6))
+    fig, axes = _figure(1, len(panels), figsize=(5.2 * len(panels), 3.6))
     for ax, (key, title) in zip(axes, panels):
         for method, c in by_method.items():
             _band(ax, c['episodes'], c[key], method)
@@ -69,13 +68,12 @@ def learning_curves(domain: str, by_method: dict[str, dict[str, np.ndarray]],
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=8)
     fig.suptitle(f'{domain}: mean ± standard error over seeds', fontsize=11)
-    return _save(plt, fig, path)
+    return _save(fig, path)
 
 
 def grad_norm(domain: str, by_method: dict[str, dict[str, np.ndarray]], path: Path) -> Path:
     """Draw the policy-gradient norm per update, mean over seeds, on a symlog axis."""
-    plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(6.4, 3.8))
+    fig, ax = _figure(figsize=(6.4, 3.8))
     for method, c in by_method.items():
         g = c['grad_norm']
         zero = float(np.mean(g == 0.0))
@@ -88,7 +86,7 @@ def grad_norm(domain: str, by_method: dict[str, dict[str, np.ndarray]], path: Pa
     ax.set_title(f'{domain}: policy-gradient norm', fontsize=10)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-    return _save(plt, fig, path)
+    return _save(fig, path)
 
 
 def maze_w_map(specs: Sequence[RunSpec], path: Path) -> Path | None:
@@ -115,9 +113,10 @@ def maze_w_map(specs: Sequence[RunSpec], path: Path) -> Path | None:
     masked = np.ma.masked_array(w, mask=np.zeros_like(w, dtype=bool))
     for cell in grid.walls:
         masked.mask[divmod(cell, grid.cols)] = True
-    plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(4.6, 4.2))
-    cmap = plt.get_cmap('viridis').copy()
+    from matplotlib import colormaps
+
+    fig, ax = _figure(figsize=(4.6, 4.2))
+    cmap = colormaps['viridis'].copy()
     cmap.set_bad('0.6')
     image = ax.imshow(masked, cmap=cmap, vmin=0.0, vmax=1.0)
     marks = {grid.start: 'S', grid.goal: 'G', **{c: 'R' for c in grid.red}}
@@ -133,12 +132,12 @@ def maze_w_map(specs: Sequence[RunSpec], path: Path) -> Path | None:
     ax.set_yticks([])
     fig.colorbar(image, ax=ax, label="w(s): probability of acting with pi'")
     ax.set_title(f'maze: w(s) after training (MIX, mean of {len(maps)} seeds)', fontsize=9)
-    return _save(plt, fig, path)
+    return _save(fig, path)
 
 
-def maze_quantile_function(path: Path, episodes: int = 2000, seed: int = 0,
-                           temperature: float | None = None) -> Path:
-    """Draw the quantile function of G_0 at initialisation: random vs mixture policy (Fig. 2c)."""
+def initial_returns(method: str, episodes: int, seed: int,
+                    temperature: float | None) -> np.ndarray:
+    """Return the sorted discounted returns of the initial maze policy of a method."""
     import torch
 
     from mixcvar_ros.core.collect import EpisodeCollector
@@ -147,24 +146,49 @@ def maze_quantile_function(path: Path, episodes: int = 2000, seed: int = 0,
     from mixcvar_ros.core.trainer import build_policy, install_fixed_neutral
     from sim_bridge.vector import VectorEnv
 
-    plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(5.4, 3.8))
-    for method, label in (('cvar_pg', 'random initial policy'),
-                          ('mix', 'initial mixture policy')):
-        overrides = {'algorithm': method, 'seed': seed}
-        if temperature is not None:
-            overrides['neutral_temperature'] = temperature
-        cfg = load_experiment('maze', overrides)
-        torch.manual_seed(seed)
-        env = VectorEnv(cfg.env_id, 50, seed)
-        try:
-            policy, _ = build_policy(cfg, env.single_observation_space,
-                                     env.single_action_space)
-            install_fixed_neutral(policy, cfg)
-            batch = EpisodeCollector(env, policy, seed).collect(episodes)
-        finally:
-            env.close()
-        returns = np.sort([discounted_return(e.rewards, cfg.gamma) for e in batch])
+    overrides = {'algorithm': method, 'seed': seed}
+    if temperature is not None:
+        overrides['neutral_temperature'] = temperature
+    cfg = load_experiment('maze', overrides)
+    torch.manual_seed(seed)
+    env = VectorEnv(cfg.env_id, 50, seed)
+    try:
+        policy, _ = build_policy(cfg, env.single_observation_space, env.single_action_space)
+        install_fixed_neutral(policy, cfg)
+        batch = EpisodeCollector(env, policy, seed).collect(episodes)
+    finally:
+        env.close()
+    return np.sort([discounted_return(e.rewards, cfg.gamma) for e in batch])
+
+
+def maze_quantile_function(path: Path, episodes: int = 2000, seed: int = 0,
+                           temperature: float | None = None) -> Path:
+    """Draw the quantile function of G_0 at initialisation: random vs mixture policy (Fig. 2c).
+
+    The returns do not depend on the runs: they are kept in <figure>.json with what they were
+    sampled with (and the maze layout), and sampled again only when that changes.
+    """
+    import json
+
+    from mixcvar_ros.core.experiment import load_experiment
+    from sim_bridge.envs.maze import MAZE_LAYOUT
+
+    methods = (('cvar_pg', 'random initial policy'), ('mix', 'initial mixture policy'))
+    key = {'episodes': episodes, 'seed': seed, 'temperature': temperature,
+           'layout': list(MAZE_LAYOUT),
+           'configs': [repr(load_experiment('maze', {'algorithm': m})) for m, _ in methods]}
+    cache = path.with_suffix('.json')
+    try:
+        kept = json.loads(cache.read_text())
+    except (OSError, ValueError):
+        kept = {}
+    if kept.get('key') != key:
+        kept = {'key': key, 'returns': {m: initial_returns(m, episodes, seed, temperature)
+                                        .tolist() for m, _ in methods}}
+        cache.write_text(json.dumps(kept))
+    fig, ax = _figure(figsize=(5.4, 3.8))
+    for method, label in methods:
+        returns = np.asarray(kept['returns'][method])
         levels = (np.arange(len(returns)) + 0.5) / len(returns)
         ax.step(levels, returns, where='mid', color=COLOURS[method], label=label)
     ax.axvline(0.1, color='0.4', ls='--', lw=0.8, label='alpha = 0.1')
@@ -174,7 +198,7 @@ def maze_quantile_function(path: Path, episodes: int = 2000, seed: int = 0,
                  f'({episodes} episodes each)', fontsize=9)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-    return _save(plt, fig, path)
+    return _save(fig, path)
 
 
 def draw_figures(specs: Sequence[RunSpec], by_method: dict[str, dict[str, np.ndarray]],

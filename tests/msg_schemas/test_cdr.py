@@ -75,52 +75,10 @@ def test_truncated_cdr_is_a_value_error():
         parse_float64_multiarray(data[:40], 0, 40)
 
 
-def same_record(a, b) -> bool:
-    """Return True if two records hold equal values of the same dtypes (NaN == NaN)."""
-    if type(a) is not type(b):
-        return False
-    for x, y in zip(a, b):
-        if isinstance(x, np.ndarray):
-            if not (isinstance(y, np.ndarray) and x.dtype == y.dtype and x.shape == y.shape
-                    and np.array_equal(x, y, equal_nan=True)):
-                return False
-        elif x != y or type(x) is not type(y):
-            return False
-    return True
-
-
 @pytest.mark.parametrize('topic', ['state', 'action', 'reward'])
-def test_local_encoders_give_the_bytes_and_the_decoded_record(topic):
-    """In-process delivery: the record a subscriber gets is what decoding the bytes gives."""
-    record = records(5, 3, np.random.default_rng(7))[topic]
-    data, local = codec.LOCAL_ENCODERS[topic](record)
-    assert data == codec.CDR_ENCODERS[topic](record)
-    msg, _ = parse_float64_multiarray(data, 0, len(data))
-    assert same_record(local, codec.DECODERS[topic](msg))
-    for mine, theirs in zip(local, record):      # the subscriber's arrays are its own
-        if isinstance(mine, np.ndarray) and isinstance(theirs, np.ndarray):
-            assert not np.shares_memory(mine, theirs)
-
-
-def test_local_encoders_refuse_what_the_cdr_encoders_refuse():
-    record = records(4, 2, np.random.default_rng(1))['state']
-    bad = record._replace(obs=np.full((4, 2), np.nan))
-    with pytest.raises(NonFiniteError, match='obs'):
-        codec.LOCAL_ENCODERS['state'](bad)
-
-
-def test_local_episode_encoder_is_lazy_and_matches_decode():
-    from msg_schemas.records import EpisodeRecord
-    rng = np.random.default_rng(3)
-    record = EpisodeRecord(slot=1, episode=4, version=2, neutral_version=-1,
-                           observations=rng.normal(size=(6, 3)).astype(np.float32),
-                           actions=rng.normal(size=(6, 1)), rewards=rng.normal(size=6),
-                           final_observation=rng.normal(size=3), terminated=np.bool_(True),
-                           info={'final_x': np.float64(1.5), 'noisy_steps': 2})
-    make, local = codec.encode_episode_local(record)
-    decoded = codec.decode_episode(codec.encode_episode(record))
-    assert same_record(local._replace(info=None), decoded._replace(info=None))
-    assert local.info == decoded.info == {'final_x': 1.5, 'noisy_steps': 2}
-    assert codec.decode_episode(codec.episode_message(make())).info == local.info
-    with pytest.raises(codec.SchemaError, match='rewards'):
-        codec.encode_episode_local(record._replace(rewards=np.array([np.inf] * 6)))
+def test_trusted_encoders_make_the_bytes_of_the_checked_ones(topic):
+    """In-process records skip the checks; the bytes recorded and sent stay the same."""
+    rng = np.random.default_rng(7)
+    for batch, width in ((1, 1), (5, 3), (16, 27)):
+        record = records(batch, width, rng)[topic]
+        assert codec.TRUSTED_CDR_ENCODERS[topic](record) == codec.CDR_ENCODERS[topic](record)

@@ -79,3 +79,26 @@ def test_aggregate_numbers_and_files(tmp_path):
     json.loads((out / 'summary.json').read_text(), parse_constant=pytest.fail)   # no NaN
     for name in ('learning_curves.png', 'grad_norm.png', 'quantile_function.png'):
         assert (out / name).stat().st_size > 10_000
+
+
+def test_the_quantile_function_is_sampled_once_per_setting(tmp_path, monkeypatch):
+    """Fig. 2c does not depend on the runs: its returns are kept and reused while they fit."""
+    from mixcvar_ros.experiments import figures
+
+    calls = []
+    real = figures.initial_returns
+
+    def counting(*args):
+        calls.append(args)
+        return real(*args)
+    monkeypatch.setattr(figures, 'initial_returns', counting)
+    path = tmp_path / 'quantile_function.png'
+    figures.maze_quantile_function(path, episodes=60)
+    first = path.with_suffix('.json').read_text()
+    figures.maze_quantile_function(path, episodes=60)
+    assert len(calls) == 2 and path.with_suffix('.json').read_text() == first  # reused
+    figures.maze_quantile_function(path, episodes=80)
+    assert len(calls) == 4 and path.is_file()                                  # resampled
+    returns = json.loads(path.with_suffix('.json').read_text())['returns']
+    assert [len(r) for r in returns.values()] == [80, 80]
+    assert all(r == sorted(r) for r in returns.values())
