@@ -329,7 +329,7 @@ class SimBridgeNode(Node):
             return
         self.deferred = False
         slots = np.flatnonzero(free)
-        obs = env.observations.reshape(env.num_envs, -1).astype(np.float64)
+        obs = env.observations.reshape(env.num_envs, -1).astype(np.float64, copy=False)
         groups = [slots] if lanes == 1 else np.array_split(slots, min(lanes, len(slots)))
         for group in groups:
             active = np.zeros(env.num_envs, dtype=bool)
@@ -388,7 +388,8 @@ class SimBridgeNode(Node):
         self.io.publish('reward', RewardBatch(
             seq=action.seq, stepped=step.stepped, reward=step.reward,
             terminated=step.terminated, truncated=step.truncated,
-            next_obs=step.obs.reshape(self.env.num_envs, -1).astype(np.float64), info=info))
+            next_obs=step.obs.reshape(self.env.num_envs, -1).astype(np.float64, copy=False),
+            info=info))
         if self.clock_readers:          # nobody on use_sim_time: skip it
             self.clock_pub.publish(Clock(clock=self.sim_time()))
         self.start_slots()

@@ -183,15 +183,18 @@ class EpisodeAssembler:
             start[i] = -1
             if self._first_step[i]:
                 continue                    # seen from its middle: counted when it began
-            rows = np.arange(first, row + 1) % self._capacity
-            mine = self._stepped[rows, i]
-            rows = rows[mine]
+            start_row, end_row = first % self._capacity, row % self._capacity
+            if start_row <= end_row and self._length[i] == row - first + 1:
+                rows = slice(start_row, end_row + 1)      # every row its own, no wrap: a slice
+            else:
+                rows = np.arange(first, row + 1) % self._capacity
+                rows = rows[self._stepped[rows, i]]
             info = info_from_row(self.info_names, reward.info[i])
             noisy = int(np.count_nonzero(self._noisy[rows, i]))
             done.append(AssembledEpisode(i, int(self._episode[i]), int(action.neutral_version),
                                          Episode(
-                observations=self._obs[rows, i], actions=self._act[rows, i],
-                rewards=self._rew[rows, i], final_observation=reward.next_obs[i].copy(),
+                observations=self._obs[rows, i].copy(), actions=self._act[rows, i].copy(),
+                rewards=self._rew[rows, i].copy(), final_observation=reward.next_obs[i].copy(),
                 terminated=bool(reward.terminated[i]), policy_version=int(action.version[i]),
                 info=summarize_info(info, noisy)), int(self._first_seq[i])))
         return done

@@ -86,9 +86,13 @@ def status(args) -> int:
                 TOPIC_TYPES[topic], topic,
                 lambda msg, topic=topic: latest.__setitem__(topic, DECODERS[topic](msg)),
                 subscriber_qos(topic))
-        _spin_until(executor, lambda: False, min(2.0, args.timeout))   # discovery
-        present = {name for name, ns in node.get_node_names_and_namespaces()
-                   if ns == args.ns.rstrip('/') or (ns == '/' and args.ns in ('', '/'))}
+
+        def found() -> set[str]:
+            return {name for name, ns in node.get_node_names_and_namespaces()
+                    if ns == args.ns.rstrip('/') or (ns == '/' and args.ns in ('', '/'))}
+        # Discovery: until every node of the graph is seen (a busy host can take seconds).
+        _spin_until(executor, lambda: set(GRAPH_NODES) <= found(), args.timeout)
+        present = found()
         print(f'experiment {args.ns}: ' + ', '.join(
             f'{name} {"up" if name in present else "MISSING"}' for name in GRAPH_NODES))
         for name in GRAPH_NODES:

@@ -67,11 +67,13 @@ def test_out_of_range_wrong_type_and_read_only_sets_are_refused(maze):
 def test_live_learning_rate_change_applies_at_the_next_update(maze):
     learner = maze.learner
     maze.spin_until(lambda: learner.run.updates >= 1)
+    done = learner.run.updates      # an executor turn can hold more than one update
+    assert done < 3
     assert learner.set_parameters([Parameter('lr', value=0.05)])[0].successful
     assert learner.run.learner.optimizer.param_groups[0]['lr'] == pytest.approx(0.01)
     run_dir = maze.run()
     table = rows(run_dir)
-    assert [float(r['lr']) for r in table] == [0.01, 0.05, 0.05]
+    assert [float(r['lr']) for r in table] == [0.01] * done + [0.05] * (3 - done)
     assert [int(r['episodes']) for r in table] == [50, 100, 150]
 
 
