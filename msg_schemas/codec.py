@@ -615,21 +615,10 @@ def _reward_record(seq: int, rows: np.ndarray, table: _Table) -> RewardBatch:
                        info=rows[:, table.real_stop:].copy())
 
 
-def _trusted_rows(spec: _TableSpec, header: Sequence[int], batch: int, widths: tuple[int, ...]
-                  ) -> tuple[np.ndarray, np.ndarray, str]:
-    """Return (flat buffer, (B, W) rows, label) of a table, the header filled."""
-    label = spec.label(widths)
-    offset = len(spec.header)
-    buf = np.empty(offset + batch * spec.table(label).width)
-    buf[:offset] = header
-    return buf, buf[offset:].reshape(batch, -1), label
-
-
 def trusted_state_cdr(record: StateBatch) -> bytes:
     """Return the CDR of a StateBatch made by our own code (no checks)."""
     batch, obs_dim = record.obs.shape
-    buf, rows, label = _trusted_rows(_STATE, (record.seq, record.neutral_version), batch,
-                                     (obs_dim,))
+    buf, rows, _, label = _STATE.pack((record.seq, record.neutral_version), batch, (obs_dim,))
     rows[:, 0] = record.active
     rows[:, 1] = record.episode
     rows[:, 2] = record.step
@@ -641,8 +630,7 @@ def trusted_state_cdr(record: StateBatch) -> bytes:
 def trusted_action_cdr(record: ActionBatch) -> bytes:
     """Return the CDR of an ActionBatch made by our own code (no checks)."""
     batch, act_dim = record.actions.shape
-    buf, rows, label = _trusted_rows(_ACTION, (record.seq, record.neutral_version), batch,
-                                     (act_dim,))
+    buf, rows, _, label = _ACTION.pack((record.seq, record.neutral_version), batch, (act_dim,))
     rows[:, 0] = record.version
     rows[:, 1:] = record.actions
     return _ACTION.cdr(buf, rows, label)
@@ -651,7 +639,7 @@ def trusted_action_cdr(record: ActionBatch) -> bytes:
 def trusted_reward_cdr(record: RewardBatch) -> bytes:
     """Return the CDR of a RewardBatch made by our own code (no checks)."""
     batch, obs_dim = record.next_obs.shape
-    buf, rows, label = _trusted_rows(_REWARD, (record.seq,), batch, (obs_dim,))
+    buf, rows, _, label = _REWARD.pack((record.seq,), batch, (obs_dim,))
     rows[:, 0] = record.stepped
     rows[:, 1] = record.terminated
     rows[:, 2] = record.truncated

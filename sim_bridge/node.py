@@ -1,32 +1,11 @@
 """The simulation bridge node: steps B environments in lockstep with the policy's actions.
 
-Protocol (one experiment = one namespace):
-- `collect` (CollectRequest) asks for N episodes of a policy version: the bridge starts
-  min(N, B) slots, restarts finished slots until N have started, then lets them idle.
-- `state` (StateBatch, seq k) carries every slot's observation and the version its episode
-  must be acted on with; the bridge then waits for `action` seq k, steps every active slot,
-  publishes `reward` seq k, and the next `state` (k + 1) while any slot is active.
-- With `lanes` L > 1, up to L states are in flight at once, each for its own group of the
-  active slots (`active` marks the group): the bridge steps one group while the policy acts
-  on another, so a graph in several processes keeps two cores busy. When a group's actions
-  arrive the bridge steps that group, restarts finished slots, and publishes the slots that
-  are in no state in flight, split into as many groups as lanes are free. Every record still
-  covers all B slots; steps of different groups interleave by seq. A run stays a function of
-  its seeds (for the same lanes: the policy's random stream follows the states).
-- `/clock` advances by the env's dt per step, so nodes can run with use_sim_time (published
-  only while it has a subscriber: the topic is volatile, so nobody misses anything).
-Nothing waits on wall-clock time: a run is a deterministic function of its seeds. If no action
-comes within action_timeout seconds the bridge says so in the log and re-sends the state (at
-once when the policy node comes back after it was seen missing).
-With autostart, slots restart forever (version -1): a deployable simulator for the policy node.
-
-Restarts and resumes (docs/reliability.md): a collect with the checkpoint flag makes the bridge
-save its state (the envs' generators, counters) for that update in the run directory before it
-serves the request. The first request of a new learner epoch (a resumed learner) makes it go
-back to the state it saved for that update, so the resumed run steps exactly the episodes the
-stopped one did. A new request abandons the episodes still running (the learner no longer
-wants them). A bridge started without a state to go back to takes a new incarnation: new seqs
-(records.make_seq) and new env seed streams, so nothing it steps repeats earlier steps.
+`collect` asks for N episodes of a policy version; the bridge starts slots until N have
+started, publishes `state` (seq k), waits for `action` seq k, steps the active slots and
+publishes `reward` seq k. Options: `lanes` (several states in flight), `shards` (slots stepped
+in worker processes), `autostart` (a deployable simulator). Nothing waits on wall-clock time,
+so a run is a function of its seeds; checkpoints and resumes go through the run directory.
+Protocol, restarts and resumes: docs/environments.md ("The bridge node"), docs/reliability.md.
 """
 
 from __future__ import annotations

@@ -1,21 +1,10 @@
 """Step a batch of B environments of one id together, with explicit episode boundaries.
 
-Unlike gymnasium's vector envs there is no autoreset: a slot whose episode ended stays
-idle (not stepped, ``active[i]`` False) until ``reset([i])`` is called, so a caller can
-collect batches made entirely by one policy version. Slot ``i`` is seeded once, on its
-first reset, with ``slot_seed(seed, i)`` (the i-th child of ``numpy.random.SeedSequence
-(seed)``, independent of B); later resets continue that slot's own stream, so a run is
-reproducible given the same sequence of calls.
-
-Backends (same results, different speed; see docs/environments.md for measurements):
-
-- ``"loop"`` (default): the environments in this process, stepped in a plain loop, only
-  the active slots.
-- ``"gym_sync"``: gymnasium's SyncVectorEnv (autoreset disabled) around the same envs.
-- ``"gym_async"``: gymnasium's AsyncVectorEnv, one worker process per slot.
-
-With ``shards`` K > 1 the loop backend runs K contiguous groups of slots, K - 1 of them in
-worker processes, stepped at once: the way to use several cores on env-bound domains.
+No autoreset: a finished slot idles until ``reset([i])``, so a caller can collect batches of
+one policy version. Slot ``i`` is seeded once with ``slot_seed(seed, i)``, independent of B.
+Backends ``loop`` (default), ``gym_sync`` and ``gym_async``, and ``shards`` K > 1 (the loop
+backend over K groups of slots, K - 1 in worker processes) give the same results at different
+speeds (docs/environments.md).
 """
 
 from __future__ import annotations

@@ -204,36 +204,33 @@ class LocalBus:
             self.echoes[key] = left - 1
         return True
 
-    def drain(self) -> None:
-        """Deliver the queue in order, with what the deliveries publish, then yield.
-
-        For up to TURN_S seconds: the step loop of one process keeps its queue full, and the
-        executor must get its turn for timers, services and DDS messages (an executor turn
-        costs more than the deliveries of a small step).
-        """
+    def _deliver(self, seconds: float) -> None:
+        """Deliver the queue in order, with what the deliveries publish, for that long."""
         pending = self.pending
-        deadline = time.perf_counter() + self.TURN_S
-        try:
-            # Still marked scheduled: what the deliveries publish is drained here.
-            while pending:
-                deliver, payload = pending.popleft()
-                self.delivered += 1
-                deliver(payload)
-                if not self.delivered & 15 and time.perf_counter() > deadline:
-                    break
-        finally:
-            self._scheduled = False
-            if pending:
-                self._schedule()
-
-    def flush(self, limit: int = 10_000) -> None:
-        """Deliver what is queued now, without the executor (the run's last weights, say)."""
-        for _ in range(limit):
-            if not self.pending:
-                break
-            deliver, payload = self.pending.popleft()
+        deadline = time.perf_counter() + seconds
+        while pending:
+            deliver, payload = pending.popleft()
             self.delivered += 1
             deliver(payload)
+            if not self.delivered & 15 and time.perf_counter() > deadline:
+                break
+
+    def drain(self) -> None:
+        """Deliver for up to TURN_S seconds, then give the executor its turn.
+
+        The step loop of one process keeps its queue full, and the executor must get its
+        turn for timers, services and DDS messages (a turn costs more than a delivery).
+        """
+        try:
+            self._deliver(self.TURN_S)    # still marked scheduled: its publications run here
+        finally:
+            self._scheduled = False
+            if self.pending:
+                self._schedule()
+
+    def flush(self, seconds: float = 2.0) -> None:
+        """Deliver what is queued, without the executor (the run's last weights, say)."""
+        self._deliver(seconds)
 
 
 _BUSES: dict[int, tuple[Any, LocalBus]] = {}

@@ -249,19 +249,11 @@ class _Skipped:
 class TransitionIndex:
     """An index of every transition in a bag, sampled uniformly with the data left on disk.
 
-    ``bag_path`` is a bag directory (``metadata.yaml`` and split ``.mcap`` files, including a
-    file still being written and files metadata.yaml does not list) or one ``.mcap`` file.
-    ``obs_dim`` / ``act_dim`` fix the widths (default: those of the first message); messages
-    with other widths are skipped as problems. ``namespace`` picks the experiment whose
-    ``<namespace>/state``, ``/action`` and ``/reward`` topics are indexed (default: the first
-    one found). ``live=True`` says the bag is still being written: its newest file lacking a
-    footer, a missing metadata.yaml and a bag without topics yet are then expected, not
-    problems or errors. ``warn`` also issues each problem with ``warnings.warn``.
-
-    The constructor indexes what is there (``refresh``); call ``refresh`` again to add what
-    has been written since. Files that disappear (the writer's disk cap) leave the index at
-    the next ``refresh`` (their transitions can still be sampled until then). Not
-    thread-safe.
+    ``bag_path``: a bag directory (split files, one still being written included) or one
+    ``.mcap`` file. ``obs_dim`` / ``act_dim`` fix the widths (default: the first message's);
+    ``namespace`` picks the experiment; ``live=True`` expects a bag still being written;
+    ``warn`` also warns each problem. ``refresh`` adds what was written since (and drops
+    files that disappeared). Not thread-safe. Details: docs/store.md, "Transition index".
     """
 
     def __init__(self, bag_path: str | os.PathLike[str], *, obs_dim: int | None = None,

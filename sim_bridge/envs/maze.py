@@ -1,18 +1,8 @@
 """The paper's 6x6 risky maze (its motivating example and Maze experiment), tabular.
 
-The layout is our reconstruction (DESIGN.md): rows top to bottom, ``#`` wall, ``S``
-start, ``G`` goal, ``R`` red (noisy) cell::
-
-    . . . . . .
-    . # # # # G
-    . # # # # .
-    . # # # # R
-    . # # # # .
-    S . . . . .
-
-Observation: the cell index ``row * 6 + col`` (row 0 is the top row). Actions in the
-paper's order: 0 up, 1 down, 2 left, 3 right. A move into a wall or off the grid keeps
-the agent where it is (and still costs the step).
+The layout (MAZE_LAYOUT) is our reconstruction, drawn in docs/environments.md. Observation:
+the cell index ``row * 6 + col`` (row 0 at the top). Actions in the paper's order: 0 up,
+1 down, 2 left, 3 right; a move into a wall or off the grid stays put and costs the step.
 """
 
 from __future__ import annotations
