@@ -8,7 +8,9 @@ Usage::
 "single" is one ``gymnasium.make`` env in a plain loop; the vector rows use
 ``sim_bridge.vector.VectorEnv`` with each backend. Actions are uniform random (drawn
 before timing); a finished episode is reset at once, as the bridge node does, and resets
-count in the time. Prints a Markdown table.
+count in the time. Prints a Markdown table. The Driving Game's numpy core (DrivingBatch,
+B games per call) gets its own rows: random actions, and a lane-keeping follower whose
+episodes last ~50 of the 60 steps (its few numpy ops per call are timed too).
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from sim_bridge.envs import ENV_IDS  # noqa: E402
+from sim_bridge.envs.driving import DrivingBatch  # noqa: E402
 from sim_bridge.vector import BACKENDS, VectorEnv  # noqa: E402
 
 
@@ -96,6 +99,42 @@ def bench_vector(env_id: str, batch: int, backend: str, seconds: float, seed: in
     return steps / elapsed
 
 
+def follower_actions(obs: np.ndarray) -> np.ndarray:
+    """Return a simple follower's actions: keep the lane, brake when close, gas when far."""
+    actions = np.full(len(obs), 2)
+    lateral = 0.2 * obs[:, 3] + obs[:, 4]                 # mostly damp the heading
+    actions[lateral > 0.5] = 3                            # drifting to +y: steer to -y
+    actions[lateral < -0.5] = 1
+    actions[(obs[:, 0] < -2.0) & (obs[:, 1] < 0.5)] = 4   # > 10 m behind, not closing: gas
+    actions[(obs[:, 0] > -1.0) | (obs[:, 1] > 1.5)] = 0   # < 5 m behind or closing fast: brake
+    return actions
+
+
+def bench_driving_batch(batch: int, seconds: float, seed: int, policy: str) -> float:
+    """Return env-steps/s of DrivingBatch (B games per call), finished games reset at once."""
+    games = DrivingBatch(batch)
+    rngs = [np.random.default_rng([seed, i]) for i in range(batch)]
+    obs = games.reset(np.arange(batch), rngs)
+    actions = random_actions(spaces.Discrete(5), 256, batch, np.random.default_rng(seed))
+    steps = 0
+    calls = 0
+    start = time.perf_counter()
+    while True:
+        stepping = ~games.done
+        action = actions[calls % len(actions)] if policy == 'random' else follower_actions(obs)
+        obs, _, _, _ = games.step(action)
+        calls += 1
+        steps += int(stepping.sum())
+        done = np.flatnonzero(games.done)
+        if done.size:
+            obs[done] = games.reset(done, [rngs[i] for i in done.tolist()])
+        if calls % 16 == 0:
+            elapsed = time.perf_counter() - start
+            if elapsed >= seconds:
+                break
+    return steps / elapsed
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the benchmark and print the table."""
     parser = argparse.ArgumentParser(description=__doc__.strip().splitlines()[0])
@@ -107,6 +146,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--repeats', type=int, default=1,
                         help='measure this many times and keep the best (less noise from '
                              'other load on the machine)')
+    parser.add_argument('--driving-batch-sizes', nargs='*', type=int, default=[80],
+                        help='B of the DrivingBatch rows (none: skip them)')
     parser.add_argument('--json', help='also write the measurements to this JSON file')
     args = parser.parse_args(argv)
     import sim_bridge.envs  # noqa: F401  (registers the ids)
@@ -127,6 +168,20 @@ def main(argv: list[str] | None = None) -> int:
                 rate = max(bench_vector(env_id, batch, backend, args.seconds, args.seed)
                            for _ in range(args.repeats))
                 rows.append(Measurement(env_id, backend, batch, rate))
+                cells.append(f'{rate:,.0f}')
+        print('| ' + ' | '.join(cells) + ' |', flush=True)
+    if args.driving_batch_sizes:
+        print('\n| DrivingBatch (numpy core) | ' + ' | '.join(
+            f'{p} B={n}' for p in ('random', 'follower') for n in args.driving_batch_sizes)
+              + ' |', flush=True)
+        print('|' + '---|' * (1 + 2 * len(args.driving_batch_sizes)), flush=True)
+        cells = ['DrivingGame-v0']
+        for policy in ('random', 'follower'):
+            for batch in args.driving_batch_sizes:
+                rate = max(bench_driving_batch(batch, args.seconds, args.seed, policy)
+                           for _ in range(args.repeats))
+                rows.append(Measurement('mixcvar/DrivingGame-v0', f'batch_{policy}', batch,
+                                        rate))
                 cells.append(f'{rate:,.0f}')
         print('| ' + ' | '.join(cells) + ' |', flush=True)
     print(f'# load average after: {os.getloadavg()[0]:.2f}', flush=True)

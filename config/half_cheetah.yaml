@@ -18,6 +18,12 @@ learner:
     max_updates: 1000
     neutral_source: iql
     checkpoint_every: 50
+    # Off-policy baselines (algorithm:=sac | drl_mkv | drl_lim), appendix values; the
+    # rest (replay, batch, targets, exploration) are documented in docs/algorithms.md.
+    sac_lr: 3.0e-4
+    drl_mkv_lr: 3.0e-4
+    drl_lim_lr: 1.0e-4
+    n_quantiles: 80
 iql:
   ros__parameters:
     iql_every: 30

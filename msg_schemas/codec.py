@@ -471,6 +471,10 @@ _STATE = _TableSpec('state', ('seq', 'neutral_version'), (
     _Column('obs', 'real', True)))
 _ACTION = _TableSpec('action', ('seq', 'neutral_version'), (
     _Column('version', 'index', False), _Column('actions', 'real', True)))
+# The same with DRL-lim's tracking variable k as a last column (the label ends in ',k').
+_ACTION_K = _TableSpec('action', ('seq', 'neutral_version'), (
+    _Column('version', 'index', False), _Column('actions', 'real', True),
+    _Column('k', 'real', False)))
 _REWARD = _TableSpec('reward', ('seq',), (
     _Column('stepped', 'flag', False), _Column('terminated', 'flag', False),
     _Column('truncated', 'flag', False), _Column('reward', 'real', False),
@@ -520,41 +524,56 @@ def decode_state(msg: Any) -> StateBatch:
     return _state_record(seq, neutral, rows, table)
 
 
-def _fill_action(record: ActionBatch) -> tuple[np.ndarray, np.ndarray, str]:
-    """Validate an ActionBatch; return its (buffer, rows, label)."""
+def _fill_action(record: ActionBatch) -> tuple[_TableSpec, np.ndarray, np.ndarray, str]:
+    """Validate an ActionBatch; return its (spec, buffer, rows, label)."""
     topic = 'action'
     seq = _int_scalar(record.seq, topic, 'seq', 0)
     neutral = _int_scalar(record.neutral_version, topic, 'neutral_version', -1)
     actions, batch, act_dim = _batch_of(record.actions, topic, 'actions', 'act_dim')
     version = _slot_array(record.version, batch, topic, 'version')
-    buf, rows, table, label = _ACTION.pack((seq, neutral), batch, (act_dim,))
+    spec = _ACTION if record.k is None else _ACTION_K
+    buf, rows, table, label = spec.pack((seq, neutral), batch, (act_dim,))
     rows[:, 0] = version
-    rows[:, 1:] = actions
-    _ACTION.check([float(seq), float(neutral)], (0, -1), rows, table)
-    return buf, rows, label
+    rows[:, 1:1 + act_dim] = actions
+    if record.k is not None:
+        rows[:, -1] = _slot_array(record.k, batch, topic, 'k')
+    spec.check([float(seq), float(neutral)], (0, -1), rows, table)
+    return spec, buf, rows, label
 
 
 def encode_action(record: ActionBatch) -> Float64MultiArray:
     """Encode an ActionBatch as the 'action' Float64MultiArray."""
-    return _ACTION.message(*_fill_action(record))
+    spec, *filled = _fill_action(record)
+    return spec.message(*filled)
 
 
 def encode_action_cdr(record: ActionBatch) -> bytes:
     """Encode an ActionBatch as the serialized CDR of its 'action' message (no rclpy)."""
-    return _ACTION.cdr(*_fill_action(record))
+    spec, *filled = _fill_action(record)
+    return spec.cdr(*filled)
 
 
-def _action_record(seq: int, neutral: int, rows: np.ndarray) -> ActionBatch:
+def _action_record(seq: int, neutral: int, rows: np.ndarray, table: _Table) -> ActionBatch:
     """Return the ActionBatch of checked rows (owning its arrays)."""
+    with_k = len(table.slices) == 3
     return ActionBatch(seq=seq, version=rows[:, 0].astype(np.int64),
-                       neutral_version=neutral, actions=rows[:, 1:].copy())
+                       neutral_version=neutral, actions=rows[:, table.slices[1]].copy(),
+                       k=rows[:, table.slices[2].start].copy() if with_k else None)
+
+
+def _action_spec(msg: Any) -> _TableSpec:
+    """Return the action spec a message's dim[1] label names (with k or without)."""
+    dims = getattr(getattr(msg, 'layout', None), 'dim', None)
+    label = getattr(dims[1], 'label', '') if dims is not None and len(dims) == 2 else ''
+    return _ACTION_K if isinstance(label, str) and label.endswith(',k') else _ACTION
 
 
 def decode_action(msg: Any) -> ActionBatch:
     """Decode and validate an 'action' Float64MultiArray."""
-    head, rows, table = _ACTION.unpack(msg)
-    seq, neutral = _ACTION.check(head, (0, -1), rows, table)
-    return _action_record(seq, neutral, rows)
+    spec = _action_spec(msg)
+    head, rows, table = spec.unpack(msg)
+    seq, neutral = spec.check(head, (0, -1), rows, table)
+    return _action_record(seq, neutral, rows, table)
 
 
 def _check_idle_rewards(rows: np.ndarray) -> None:
@@ -630,10 +649,13 @@ def trusted_state_cdr(record: StateBatch) -> bytes:
 def trusted_action_cdr(record: ActionBatch) -> bytes:
     """Return the CDR of an ActionBatch made by our own code (no checks)."""
     batch, act_dim = record.actions.shape
-    buf, rows, _, label = _ACTION.pack((record.seq, record.neutral_version), batch, (act_dim,))
+    spec = _ACTION if record.k is None else _ACTION_K
+    buf, rows, _, label = spec.pack((record.seq, record.neutral_version), batch, (act_dim,))
     rows[:, 0] = record.version
-    rows[:, 1:] = record.actions
-    return _ACTION.cdr(buf, rows, label)
+    rows[:, 1:1 + act_dim] = record.actions
+    if record.k is not None:
+        rows[:, -1] = record.k
+    return spec.cdr(buf, rows, label)
 
 
 def trusted_reward_cdr(record: RewardBatch) -> bytes:

@@ -56,6 +56,7 @@ class ActionBatch(NamedTuple):
     version: np.ndarray         # (B,) int64: policy version of each action (-1 for idle slots)
     neutral_version: int
     actions: np.ndarray         # (B, act_dim) float64, finite; discrete: act_dim 1 (the index)
+    k: np.ndarray | None = None  # (B,) float64: DRL-lim's tracking variable per slot, if any
 
 
 class RewardBatch(NamedTuple):

@@ -36,7 +36,8 @@ from msg_schemas.records import (INFO_FIELDS, MAX_INCARNATION, ActionBatch, Coll
                                  RewardBatch, ShutdownNotice, StateBatch, make_seq)
 from sim_bridge.vector import VectorEnv
 
-SHARED = ('env', 'noise_mode', 'seed', 'num_envs', 'batch_size', 'run_dir')
+SHARED = ('env', 'noise_mode', 'seed', 'num_envs', 'batch_size', 'run_dir', 'algorithm',
+          'learning_starts', 'weights_every_steps', 'max_env_steps')
 PARAMETERS = (
     NodeParam('action_timeout', 10.0, 'seconds to wait for a step\'s actions before saying so '
               'and re-sending the state', read_only=False, low=0.01, high=3600.0),
@@ -77,6 +78,12 @@ class SimBridgeNode(Node):
         self.shards = own['shards']
         self.add_on_set_parameters_callback(self._on_set_parameters)
         cfg = self.config
+        # Off-policy learners: one request runs episodes continuously, each state requiring
+        # the weights of the env steps stepped so far (core.offpolicy).
+        self.streaming = cfg.off_policy and not self.autostart
+        if self.streaming and self.lanes > 1:
+            raise ValueError(f'lanes:={self.lanes}: {cfg.algorithm} acts on every state with the '
+                             f'weights of all the steps before it; use lanes:=1')
         self.env = VectorEnv(cfg.env_id, cfg.slots, cfg.seed, cfg.env_kwargs(),
                              shards=self.shards)
         self.obs_dim = int(np.prod(self.env.single_observation_space.shape) or 1)
@@ -99,6 +106,7 @@ class SimBridgeNode(Node):
         self.paused = False
         self.held: deque[ActionBatch] = deque()   # actions received while paused
         self.steps = 0
+        self.stream_from = (0, 0)     # (learner's env steps, self.steps) at the request
         self.timeouts = 0             # times the actions for a state were overdue
         self.io = RecordIO(self)
         for name in ('state', 'reward'):
@@ -168,7 +176,9 @@ class SimBridgeNode(Node):
                 self.stop = Stop(f'write error: {exc}', EXIT_FAILED)
                 return
         self.request_id = request.request_id
-        self.to_start = request.episodes
+        self.to_start = sys.maxsize if self.streaming else request.episodes
+        # Streaming: the request's version is the env steps the learner has consumed.
+        self.stream_from = (request.version, self.steps)
         self.request_version = request.version
         self.neutral_version = request.neutral_version
         self.start_slots()
@@ -303,6 +313,14 @@ class SimBridgeNode(Node):
         lanes = self.lanes - len(self.in_flight)
         if lanes < 1 or not free.any():
             return
+        if self.streaming:
+            cfg = self.config
+            base, at = self.stream_from
+            consumed = base + self.steps - at     # the learner's env steps once it has these
+            if cfg.env_step_budget and consumed >= cfg.env_step_budget:
+                return                # the learner's budget is stepped: nothing more
+            self.version[:] = (-1 if consumed < cfg.learning_starts
+                               else consumed // cfg.weights_every_steps)
         if not self.peers_ready():
             self.deferred = True      # check_timeout publishes it once the peers are there
             return

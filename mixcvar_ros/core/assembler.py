@@ -93,9 +93,11 @@ class EpisodeAssembler:
         self.steps = 0
         self.discarded_steps = 0   # incomplete steps pushed out by max_pending
         self.cut_episodes = 0      # episodes dropped: not seen whole (see the module doc)
+        self.completed: tuple[Any, Any, Any] | None = None   # the last add()'s complete step
 
     def add(self, kind: str, record: Any) -> list[AssembledEpisode]:
         """Add a 'state', 'action' or 'reward' record; return the episodes it completed."""
+        self.completed = None
         parts = self._parts.setdefault(int(record.seq), {})
         parts[kind] = record
         if len(self._parts) > self.max_pending:
@@ -105,7 +107,8 @@ class EpisodeAssembler:
         if len(parts) < 3:
             return []
         del self._parts[int(record.seq)]
-        return self._step(parts['state'], parts['action'], parts['reward'])
+        self.completed = (parts['state'], parts['action'], parts['reward'])
+        return self._step(*self.completed)
 
     def _allocate(self, shape: tuple[int, ...]) -> None:
         """(Re)start the rings for B slots; traces running in other shapes are cut."""

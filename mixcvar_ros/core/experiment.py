@@ -24,6 +24,10 @@ from mixcvar_ros.core.iql import IQLConfig
 from mixcvar_ros.core.pg import ALGORITHMS, OPTIMIZERS, PGConfig
 
 NEUTRAL_SOURCES = ('maze_precomputed', 'iql', 'checkpoint')
+# Learners that take a gradient step per env step from a replay buffer (core.offpolicy).
+OFF_POLICY = ('sac', 'drl_mkv', 'drl_lim')
+K0_MODES = ('var', 'cvar')
+ACTOR_GRADIENTS = ('likelihood', 'dpg')
 # Parameters a running learner applies from its next update on; every other one is read-only.
 LIVE_PARAMETERS = frozenset({'lr', 'alpha', 'batch_size', 'max_updates', 'checkpoint_every',
                              'iql_every', 'iql_lr', 'max_grad_norm'})
@@ -62,19 +66,20 @@ class Domain:
     env_id: str
     risk_averse_rate: Callable[[Sequence[Episode]], float]
     risk_averse_meaning: str
+    off_policy_env_steps: int = 0     # the appendix's env-step budget of SAC / DRL (0: none)
 
 
 DOMAINS: dict[str, Domain] = {
     'maze': Domain('mixcvar/RiskyMaze-v0', maze_long_path_rate,
                    'long-path rate: first move up, reaches G, <= 14 moves'),
     'lunar_lander': Domain('mixcvar/RiskyLunarLander-v0', left_landing_rate,
-                           'left-landing rate'),
+                           'left-landing rate', 2_000_000),
     'inverted_pendulum': Domain('mixcvar/RiskyInvertedPendulum-v0', safe_region_rate,
-                                'fraction of steps at X <= 0.04'),
+                                'fraction of steps at X <= 0.04', 1_000_000),
     'half_cheetah': Domain('mixcvar/RiskyHalfCheetah-v0', positive_final_x_rate,
-                           'fraction of episodes ending at X > 0'),
+                           'fraction of episodes ending at X > 0', 1_000_000),
     'ant': Domain('mixcvar/RiskyAnt-v0', positive_final_x_rate,
-                  'fraction of episodes ending at X > 0'),
+                  'fraction of episodes ending at X > 0', 1_000_000),
 }
 
 
@@ -98,7 +103,8 @@ class ExperimentConfig:
     seed: int = field(default=0, metadata=meta('seed of envs, policy sampling and networks',
                                                min=0, max=2**31 - 1, read_only=True))
     num_envs: int = field(default=0, metadata=meta(
-        'environments stepped together (B); 0 = batch_size', min=0, max=1024, read_only=True))
+        'environments stepped together (B); 0 = batch_size (off-policy: 1)', min=0, max=1024,
+        read_only=True))
     batch_size: int = field(default=50, metadata=meta(
         'episodes per policy-gradient update (N)', min=1, max=100000))
     alpha: float = field(default=0.1, metadata=meta('CVaR level of the objective',
@@ -106,7 +112,8 @@ class ExperimentConfig:
     gamma: float = field(default=0.999, metadata=meta('discount of R(tau) and of IQL',
                                                       min=1e-6, max=1.0, read_only=True))
     algorithm: str = field(default='mix', metadata=meta(
-        'episodic learner: mix | cvar_pg | reinforce', choices=ALGORITHMS, read_only=True))
+        'learner: episodic mix | cvar_pg | reinforce, or off-policy sac | drl_mkv | drl_lim',
+        choices=ALGORITHMS + OFF_POLICY, read_only=True))
     lr: float = field(default=1e-2, metadata=meta(
         'policy learning rate (pi_adj and w for mix)', min=1e-9, max=10.0))
     value_lr: float = field(default=1e-1, metadata=meta(
@@ -120,7 +127,12 @@ class ExperimentConfig:
     max_grad_norm: float = field(default=0.0, metadata=meta(
         'clip the policy gradient to this norm; 0 = off (paper)', min=0.0, max=1e9))
     max_updates: int = field(default=200, metadata=meta(
-        'the run stops by itself after this many policy updates', min=1, max=10**9))
+        'the run stops by itself after this many policy updates (episodic learners)',
+        min=1, max=10**9))
+    max_env_steps: int = field(default=0, metadata=meta(
+        'the run stops once this many env steps are consumed (every learner; the episodic '
+        'ones after the update that reaches it); 0 = none (off-policy: the paper\'s budget)',
+        min=0, max=10**12, read_only=True))
     neutral_source: str = field(default='maze_precomputed', metadata=meta(
         'where pi_neutral comes from: maze_precomputed | iql | checkpoint',
         choices=NEUTRAL_SOURCES, read_only=True))
@@ -142,6 +154,61 @@ class ExperimentConfig:
                                                            min=1, max=65536, read_only=True))
     iql_transitions: int = field(default=200000, metadata=meta(
         'transitions sampled per IQL update (appendix: 2e5)', min=1, max=10**9, read_only=True))
+    learning_starts: int = field(default=5000, metadata=meta(
+        'off-policy: env steps of uniformly random actions before the first update',
+        min=0, max=10**9, read_only=True))
+    updates_per_step: int = field(default=1, metadata=meta(
+        'off-policy: gradient updates per env step after learning_starts', min=1, max=64,
+        read_only=True))
+    weights_every_steps: int = field(default=1, metadata=meta(
+        'off-policy: the acting weights lag the learner by at most this many env steps',
+        min=1, max=10**6, read_only=True))
+    log_every_steps: int = field(default=1000, metadata=meta(
+        'off-policy: a metrics row (and checkpoints) every this many env steps, and at the '
+        'end', min=1, max=10**9, read_only=True))
+    state_every_steps: int = field(default=10_000, metadata=meta(
+        'off-policy: save the resume state (networks, optimisers, new transitions) at the '
+        'first metrics row after every this many env steps', min=1, max=10**9,
+        read_only=True))
+    replay_size: int = field(default=1_000_000, metadata=meta(
+        'off-policy: replay buffer capacity in transitions (CleanRL: 1e6)', min=1,
+        max=10**8, read_only=True))
+    replay_batch_size: int = field(default=256, metadata=meta(
+        'off-policy: minibatch of one gradient update (CleanRL: 256)', min=1, max=65536,
+        read_only=True))
+    sac_lr: float = field(default=3e-4, metadata=meta(
+        'SAC: learning rate of actor, Q nets and temperature (the paper\'s single rate)',
+        min=1e-9, max=10.0, read_only=True))
+    drl_mkv_lr: float = field(default=7e-4, metadata=meta(
+        'DRL-mkv: critic learning rate (appendix, per domain)', min=1e-9, max=10.0,
+        read_only=True))
+    drl_lim_lr: float = field(default=1e-3, metadata=meta(
+        'DRL-lim: critic learning rate (appendix, per domain)', min=1e-9, max=10.0,
+        read_only=True))
+    drl_actor_lr: float = field(default=0.0, metadata=meta(
+        'DRL continuous actor learning rate; 0 = the critic\'s (paper silent)', min=0.0,
+        max=10.0, read_only=True))
+    n_quantiles: int = field(default=80, metadata=meta(
+        'DRL: quantiles of the critic (appendix: 80)', min=1, max=1024, read_only=True))
+    target_tau: float = field(default=0.005, metadata=meta(
+        'off-policy: Polyak rate of the target networks (1 = hard copy)', min=1e-6, max=1.0,
+        read_only=True))
+    target_every: int = field(default=1, metadata=meta(
+        'DRL: update the target critic every this many gradient updates', min=1, max=10**7,
+        read_only=True))
+    eps_start: float = field(default=1.0, metadata=meta(
+        'DRL discrete: epsilon-greedy, linear from eps_start...', min=0.0, max=1.0,
+        read_only=True))
+    eps_end: float = field(default=0.05, metadata=meta(
+        '...to eps_end...', min=0.0, max=1.0, read_only=True))
+    eps_steps: int = field(default=100_000, metadata=meta(
+        '...over this many env steps', min=1, max=10**9, read_only=True))
+    k0_mode: str = field(default='var', metadata=meta(
+        'DRL-lim: initial tracking variable, VaR (Lim & Malik) | cvar (the paper\'s text)',
+        choices=K0_MODES, read_only=True))
+    actor_gradient: str = field(default='likelihood', metadata=meta(
+        'DRL continuous actor: likelihood (the paper\'s formula) | dpg',
+        choices=ACTOR_GRADIENTS, read_only=True))
     checkpoint_every: int = field(default=50, metadata=meta(
         'write safetensors checkpoints every this many updates (and at the end)',
         min=1, max=10**9))
@@ -164,9 +231,21 @@ class ExperimentConfig:
         return self.env or self.domain.env_id
 
     @property
+    def off_policy(self) -> bool:
+        """Return True for a learner that updates from a replay buffer every env step."""
+        return self.algorithm in OFF_POLICY
+
+    @property
+    def env_step_budget(self) -> int:
+        """Return the env steps after which the run stops (0: no such limit)."""
+        if self.max_env_steps or not self.off_policy:
+            return self.max_env_steps
+        return self.domain.off_policy_env_steps
+
+    @property
     def slots(self) -> int:
         """Return B, the number of environments stepped together."""
-        return self.num_envs or self.batch_size
+        return self.num_envs or (1 if self.off_policy else self.batch_size)
 
     def pg_config(self) -> PGConfig:
         """Return the policy-gradient learner's config."""

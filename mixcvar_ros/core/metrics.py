@@ -13,7 +13,7 @@ from mixcvar_ros.core.runstate import write_atomic
 COLUMNS = ('update', 'episodes', 'env_steps', 'mean_return', 'cvar_return', 'risk_averse_rate',
            'grad_norm', 'mean_w', 'wall_time_s', 'q_alpha', 'n_tail', 'n_contributing',
            'objective_cvar', 'final_x', 'wasted_fraction', 'iql_updates', 'lr', 'alpha',
-           'policy_version')
+           'policy_version', 'weights_lag')
 
 
 class MetricsWriter:
@@ -21,10 +21,12 @@ class MetricsWriter:
 
     A new writer creates both files. With `keep_until=u` it continues a run instead: the rows
     of updates <= u are kept (rewritten atomically, so a crash leaves the old or the new file)
-    and later ones, written after the checkpoint it resumes from, are dropped.
+    and later ones, written after the checkpoint it resumes from, are dropped (`key` names
+    the column compared: env_steps for the off-policy learners).
     """
 
-    def __init__(self, run_dir: str | Path, keep_until: int | None = None):
+    def __init__(self, run_dir: str | Path, keep_until: int | None = None,
+                 key: str = 'update'):
         self.run_dir = Path(run_dir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self.csv_path = self.run_dir / 'metrics.csv'
@@ -36,22 +38,22 @@ class MetricsWriter:
             self._writer.writeheader()
             self._csv.flush()
             return
-        self._keep(keep_until)
+        self._keep(keep_until, key)
         self._csv = self.csv_path.open('a', newline='')
         self._jsonl = self.jsonl_path.open('a')
         self._writer = csv.DictWriter(self._csv, fieldnames=COLUMNS)
 
-    def _keep(self, until: int) -> None:
-        """Rewrite both files with only the rows of updates <= until."""
+    def _keep(self, until: int, key: str) -> None:
+        """Rewrite both files with only the rows whose key column is <= until."""
         rows: list[dict] = []
         if self.csv_path.exists():
             with self.csv_path.open(newline='') as fh:
-                rows = [r for r in csv.DictReader(fh) if _update_of(r) <= until]
+                rows = [r for r in csv.DictReader(fh) if _number(r, key) <= until]
         lines: list[str] = []
         if self.jsonl_path.exists():
             for line in self.jsonl_path.read_text().splitlines():
                 try:
-                    if int(json.loads(line).get('update', 0)) <= until:
+                    if int(json.loads(line).get(key, 0)) <= until:
                         lines.append(line)
                 except (ValueError, TypeError, AttributeError):
                     continue            # a line cut by the crash
@@ -77,10 +79,10 @@ class MetricsWriter:
         self._jsonl.close()
 
 
-def _update_of(row: dict) -> float:
-    """Return a CSV row's update number (inf for a row cut by a crash: never kept)."""
+def _number(row: dict, key: str) -> float:
+    """Return a CSV row's update (or other key) number (inf for a row cut by a crash)."""
     try:
-        return int(row.get('update') or '')
+        return int(row.get(key) or '')
     except ValueError:
         return math.inf
 

@@ -31,11 +31,13 @@ def smoothed(values: np.ndarray, window: int) -> np.ndarray:
     return out
 
 
-def plot_run(run_dir: str | Path, title: str = '', risk_meaning: str = '') -> Path:
+def plot_run(run_dir: str | Path, title: str = '', risk_meaning: str = '',
+             x: str = 'episodes') -> Path:
     """Draw plots/learning_curves.png from metrics.csv: 2x3 labelled panels; return its path.
 
     Each panel has the raw per-update curve, faint, and its moving average. A panel with no
     values for this run (w for a plain policy) says so instead of drawing an empty axis.
+    x is the metrics column of the horizontal axis: episodes, or env_steps (off-policy).
     """
     from matplotlib.figure import Figure     # no pyplot: no backend, no GUI state, faster
 
@@ -43,7 +45,7 @@ def plot_run(run_dir: str | Path, title: str = '', risk_meaning: str = '') -> Pa
     rows = read_metrics(run_dir / 'metrics.csv')
     out = run_dir / 'plots' / 'learning_curves.png'
     out.parent.mkdir(parents=True, exist_ok=True)
-    x = np.array([r['episodes'] for r in rows])
+    xs = np.array([r[x] for r in rows])
     columns = {key: np.array([r.get(key, math.nan) for r in rows], dtype=float)
                for key, _, _ in PANELS if key != 'steps_per_s'}
     wall = np.array([r['wall_time_s'] for r in rows], dtype=float)
@@ -58,7 +60,7 @@ def plot_run(run_dir: str | Path, title: str = '', risk_meaning: str = '') -> Pa
     for ax, (key, name, label) in zip(axes.flat, PANELS):
         values = columns[key]
         ax.set_title(name, fontsize=10)
-        ax.set_xlabel('training episodes')
+        ax.set_xlabel('training episodes' if x == 'episodes' else 'env steps')
         ax.set_ylabel(textwrap.fill(risk_meaning, 40) if key == 'risk_averse_rate'
                       and risk_meaning else label, fontsize=8)
         ax.grid(alpha=0.3)
@@ -68,12 +70,13 @@ def plot_run(run_dir: str | Path, title: str = '', risk_meaning: str = '') -> Pa
                     transform=ax.transAxes, color='0.4')
             continue
         if window > 1:
-            ax.plot(x, values, color='tab:blue', lw=0.6, alpha=0.3, label='per update')
-        ax.plot(x, smoothed(values, window), color='tab:blue', lw=1.5,
+            ax.plot(xs, values, color='tab:blue', lw=0.6, alpha=0.3, label='per update')
+        ax.plot(xs, smoothed(values, window), color='tab:blue', lw=1.5,
                 label=f'moving average of {window}' if window > 1 else 'per update')
         if key == 'grad_norm':
             ax.set_yscale('symlog', linthresh=1e-3)
-    axes.flat[0].legend(fontsize=7)
+    if axes.flat[0].get_legend_handles_labels()[0]:
+        axes.flat[0].legend(fontsize=7)
     if title:
         fig.suptitle(title, fontsize=11)
     # Fixed margins: tight_layout would lay all the text out once more (half the time).

@@ -267,8 +267,10 @@ class TrainingRun:
 
     @property
     def done(self) -> bool:
-        """Return True once max_updates updates are done."""
-        return self.updates >= self.cfg.max_updates
+        """Return True once the budget is spent: max_updates updates or max_env_steps steps."""
+        cfg = self.cfg
+        return self.updates >= cfg.max_updates or bool(
+            cfg.max_env_steps and self.env_steps >= cfg.max_env_steps)
 
     def update(self, batch: list[Episode], wasted: int = 0) -> dict:
         """Apply one update to a single-version batch; record and return its metrics row."""

@@ -38,8 +38,9 @@ def parser() -> argparse.ArgumentParser:
                                 description=__doc__.split('\n\n', 1)[1],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument('domain', choices=tuple(DOMAINS), help='the paper domain')
-    p.add_argument('--methods', nargs='+', default=list(METHODS), choices=METHODS,
-                   help='episodic learners to run (default: all three)')
+    p.add_argument('--methods', nargs='+', default=list(METHODS[:3]), choices=METHODS,
+                   help='learners to run: episodic mix cvar_pg reinforce (the default), '
+                   'off-policy sac drl_mkv drl_lim (their budget: the paper\'s env steps)')
     p.add_argument('--seeds', type=int, default=10, help='seeds 0..N-1 (default 10)')
     p.add_argument('--first-seed', type=int, default=0, help='first seed (default 0)')
     p.add_argument('--jobs', type=int, default=os.cpu_count() or 1,
@@ -64,6 +65,10 @@ def parser() -> argparse.ArgumentParser:
                    help='moving-average window of the curves, in updates (default 10)')
     p.add_argument('--final-window', type=int, default=10,
                    help='updates averaged for the summary\'s final values (default 10)')
+    p.add_argument('--x-axis', choices=('split', 'env_steps'), default='split',
+                   help='split: episodic methods against training episodes, off-policy ones '
+                   'against env steps (the paper\'s two panels; default); env_steps: all '
+                   'against env steps')
     p.add_argument('--aggregate-only', action='store_true',
                    help='do not start runs; aggregate the finished ones')
     p.add_argument('--evaluate', type=int, default=0, metavar='K',
@@ -104,7 +109,8 @@ def main(argv: list[str] | None = None) -> int:
               f'seeds, engine {args.engine}), {runner.jobs} at a time -> {out}', flush=True)
         counts = runner.run()
         print(f'runs: {counts}', flush=True)
-    summaries = aggregate(specs, out / 'aggregate', args.smooth, args.final_window)
+    summaries = aggregate(specs, out / 'aggregate', args.smooth, args.final_window,
+                          args.x_axis)
     if summaries:
         print((out / 'aggregate' / 'summary.md').read_text())
         print(f'aggregate: {(out / "aggregate").resolve()}')

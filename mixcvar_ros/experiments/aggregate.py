@@ -98,7 +98,7 @@ def finished_runs(specs: Sequence[RunSpec]) -> dict[str, list[tuple[RunSpec, lis
 def curves(runs: list[tuple[RunSpec, list[dict]]], window: int) -> dict[str, np.ndarray]:
     """Return episodes and, per key, the (seeds, updates) matrix of smoothed curves."""
     length = min(len(rows) for _, rows in runs)
-    out = {'episodes': np.asarray([r['episodes'] for r in runs[0][1][:length]])}
+    out = {x: np.asarray([r[x] for r in runs[0][1][:length]]) for x in ('episodes', 'env_steps')}
     for key in CURVE_KEYS:
         raw = np.asarray([[r[key] for r in rows[:length]] for _, rows in runs], dtype=float)
         out[key] = raw if key == 'grad_norm' else np.stack([smooth(c, window) for c in raw])
@@ -128,7 +128,8 @@ def summarize(method: str, runs: list[tuple[RunSpec, list[dict]]], c: dict[str, 
         episodes=int(episodes[-1]) if len(episodes) else 0,
         final_return=final('mean_return'), final_cvar=final('cvar_return'),
         final_risk_averse_rate=final('risk_averse_rate'), final_x=final('final_x'),
-        zero_grad_fraction=mean_se([float(np.mean(row == 0.0)) for row in c['grad_norm']]),
+        zero_grad_fraction=mean_se([float(np.mean(row == 0.0)) if np.isfinite(row).any()
+                                    else math.nan for row in c['grad_norm']]),
         episodes_to_rate={str(t): [episodes_to_pass(episodes, rate, t)
                                    for rate in c['risk_averse_rate']] for t in THRESHOLDS},
         wall_time_s=[r.wall_time_s for r in records],
@@ -137,7 +138,7 @@ def summarize(method: str, runs: list[tuple[RunSpec, list[dict]]], c: dict[str, 
 
 def write_curves(path: Path, by_method: dict[str, dict[str, np.ndarray]]) -> None:
     """Write curves.csv: method, update, episodes, then mean and SE of every curve key."""
-    header = ['method', 'update', 'episodes']
+    header = ['method', 'update', 'episodes', 'env_steps']
     for key in CURVE_KEYS:
         header += [f'{key}_mean', f'{key}_se']
     with path.open('w', newline='') as fh:
@@ -145,8 +146,8 @@ def write_curves(path: Path, by_method: dict[str, dict[str, np.ndarray]]) -> Non
         writer.writerow(header)
         for method, c in by_method.items():
             n = c['mean_return'].shape[0]
-            for i, ep in enumerate(c['episodes']):
-                row = [method, i + 1, int(ep)]
+            for i, (ep, steps) in enumerate(zip(c['episodes'], c['env_steps'])):
+                row = [method, i + 1, int(ep), int(steps)]
                 for key in CURVE_KEYS:
                     col = c[key][:, i]
                     m, se = mean_se(col.tolist())
@@ -190,8 +191,12 @@ def summary_table(summaries: Sequence[MethodSummary], risk_meaning: str) -> str:
 
 
 def aggregate(specs: Sequence[RunSpec], out: Path, window: int = 10,
-              final_window: int = 10) -> list[MethodSummary]:
-    """Write curves.csv, summary.json and summary.md under out; return the summaries."""
+              final_window: int = 10, x_axis: str = 'split') -> list[MethodSummary]:
+    """Write curves.csv, summary.json and summary.md under out; return the summaries.
+
+    x_axis 'split' draws episodic methods on training episodes and off-policy ones on env
+    steps (the paper's two panels); 'env_steps' puts every method on env steps.
+    """
     from mixcvar_ros.core.experiment import DOMAINS
 
     out.mkdir(parents=True, exist_ok=True)
@@ -209,5 +214,5 @@ def aggregate(specs: Sequence[RunSpec], out: Path, window: int = 10,
                                     'mean ± SE over seeds (the mean alone for one '
                                     'seed).\n')
     from mixcvar_ros.experiments.figures import draw_figures
-    draw_figures(specs, by_method, out)
+    draw_figures(specs, by_method, out, x_axis)
     return summaries

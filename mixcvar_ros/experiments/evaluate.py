@@ -67,11 +67,18 @@ def evaluate_run(spec: RunSpec, episodes: int, seed: int = EVALUATION_SEED) -> d
     cfg = load_experiment(spec.domain, {'algorithm': spec.method, 'seed': spec.seed,
                                         **overrides})
     env = VectorEnv(cfg.env_id, cfg.slots, seed, cfg.env_kwargs())
+    checkpoint = spec.run_dir / 'checkpoints' / 'policy.safetensors'
     try:
-        policy, _ = build_policy(cfg, env.single_observation_space, env.single_action_space)
-        info = load_checkpoint(spec.run_dir / 'checkpoints' / 'policy.safetensors', policy,
-                               'policy')
-        batch = EpisodeCollector(env, policy, seed).collect(episodes)
+        if cfg.off_policy:
+            from mixcvar_ros.core.offpolicy import OffPolicyActor, rollout_actor
+            actor = OffPolicyActor(cfg, env.single_observation_space, env.single_action_space)
+            info = actor.load_file(str(checkpoint))
+            batch = rollout_actor(actor, env, episodes, info.version, seed)
+        else:
+            policy, _ = build_policy(cfg, env.single_observation_space,
+                                     env.single_action_space)
+            info = load_checkpoint(checkpoint, policy, 'policy')
+            batch = EpisodeCollector(env, policy, seed).collect(episodes)
     finally:
         env.close()
     returns = [e.total_reward for e in batch]

@@ -17,21 +17,25 @@ from pathlib import Path
 
 import numpy as np
 
-from mixcvar_ros.core.experiment import DOMAINS
+from mixcvar_ros.core.experiment import DOMAINS, OFF_POLICY
 from mixcvar_ros.experiments.runner import RunSpec, finished
 
-COLOURS = {'mix': 'tab:red', 'cvar_pg': 'tab:blue', 'reinforce': 'tab:green'}
+COLOURS = {'mix': 'tab:red', 'cvar_pg': 'tab:blue', 'reinforce': 'tab:green',
+           'sac': 'tab:purple', 'drl_mkv': 'tab:orange', 'drl_lim': 'tab:brown'}
 # Line styles too: curves that overlap (two methods at 0) stay told apart.
-STYLES = {'mix': '-', 'cvar_pg': '--', 'reinforce': ':'}
-LABELS = {'mix': 'MIX', 'cvar_pg': 'CVaR-PG', 'reinforce': 'REINFORCE'}
+STYLES = {'mix': '-', 'cvar_pg': '--', 'reinforce': ':', 'sac': ':', 'drl_mkv': '-',
+          'drl_lim': '--'}
+LABELS = {'mix': 'MIX', 'cvar_pg': 'CVaR-PG', 'reinforce': 'REINFORCE', 'sac': 'SAC',
+          'drl_mkv': 'DRL-mkv', 'drl_lim': 'DRL-lim'}
 
 
 def _figure(rows: int = 1, cols: int = 1, **kwargs):
     """Return (figure, axes) without pyplot: no backend or GUI state to import or keep."""
     from matplotlib.figure import Figure
 
+    squeeze = kwargs.pop('squeeze', True)
     fig = Figure(**kwargs)
-    return fig, fig.subplots(rows, cols)
+    return fig, fig.subplots(rows, cols, squeeze=squeeze)
 
 
 def _save(fig, path: Path) -> Path:
@@ -52,21 +56,34 @@ def _band(ax, x, matrix, method: str) -> None:
 
 
 def learning_curves(domain: str, by_method: dict[str, dict[str, np.ndarray]],
-                    path: Path) -> Path:
-    """Draw return, its CVaR (the objective) and the risk-averse measure (and final X)."""
+                    path: Path, x_axis: str = 'split') -> Path:
+    """Draw return, its CVaR (the objective) and the risk-averse measure (and final X).
+
+    A row of panels per x axis: episodic methods against training episodes, off-policy ones
+    against env steps (x_axis 'split', the paper's two panels), or all on env steps.
+    """
     panels = [('mean_return', 'return (batch mean)'),
               ('cvar_return', 'CVaR_alpha of the batch returns (the objective)'),
               ('risk_averse_rate', DOMAINS[domain].risk_averse_meaning)]
     if domain in ('half_cheetah', 'ant'):
         panels.append(('final_x', 'final X position'))
-    fig, axes = _figure(1, len(panels), figsize=(5.2 * len(panels), 3.6))
-    for ax, (key, title) in zip(axes, panels):
-        for method, c in by_method.items():
-            _band(ax, c['episodes'], c[key], method)
-        ax.set_xlabel('training episodes')
-        ax.set_title(title, fontsize=10)
-        ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=8)
+    if x_axis == 'env_steps':
+        groups = [('env_steps', 'env steps', list(by_method))]
+    else:
+        groups = [(x, label, [m for m in by_method if (m in OFF_POLICY) == off])
+                  for x, label, off in (('episodes', 'training episodes', False),
+                                        ('env_steps', 'env steps', True))]
+        groups = [g for g in groups if g[2]]
+    fig, axes = _figure(len(groups), len(panels), squeeze=False,
+                        figsize=(5.2 * len(panels), 3.6 * len(groups)))
+    for row, (x, label, methods) in zip(axes, groups):
+        for ax, (key, title) in zip(row, panels):
+            for method in methods:
+                _band(ax, by_method[method][x], by_method[method][key], method)
+            ax.set_xlabel(label)
+            ax.set_title(title, fontsize=10)
+            ax.grid(alpha=0.3)
+        row[0].legend(fontsize=8)
     fig.suptitle(f'{domain}: mean ± standard error over seeds', fontsize=11)
     return _save(fig, path)
 
@@ -76,6 +93,8 @@ def grad_norm(domain: str, by_method: dict[str, dict[str, np.ndarray]], path: Pa
     fig, ax = _figure(figsize=(6.4, 3.8))
     for method, c in by_method.items():
         g = c['grad_norm']
+        if not np.isfinite(g).any():
+            continue            # an off-policy learner: no policy-gradient norm
         zero = float(np.mean(g == 0.0))
         ax.plot(c['episodes'], np.nanmean(g, axis=0), color=COLOURS.get(method),
                 ls=STYLES.get(method, '-'), lw=1.0,
@@ -202,12 +221,12 @@ def maze_quantile_function(path: Path, episodes: int = 2000, seed: int = 0,
 
 
 def draw_figures(specs: Sequence[RunSpec], by_method: dict[str, dict[str, np.ndarray]],
-                 out: Path) -> list[Path]:
+                 out: Path, x_axis: str = 'split') -> list[Path]:
     """Draw every figure of the experiment under out; return their paths."""
     if not by_method:
         return []
     domain = specs[0].domain
-    paths = [learning_curves(domain, by_method, out / 'learning_curves.png'),
+    paths = [learning_curves(domain, by_method, out / 'learning_curves.png', x_axis),
              grad_norm(domain, by_method, out / 'grad_norm.png')]
     if domain == 'maze':
         w_map = maze_w_map(specs, out / 'w_map.png')

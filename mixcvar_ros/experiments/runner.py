@@ -24,10 +24,11 @@ from pathlib import Path
 import yaml
 
 from mixcvar_ros.core.errors import CoreInputError
-from mixcvar_ros.core.experiment import DOMAINS, ExperimentConfig, check_value, load_experiment
-from mixcvar_ros.core.runstate import checkpoint_updates, node_state_path
+from mixcvar_ros.core.experiment import (DOMAINS, OFF_POLICY, ExperimentConfig, check_value,
+                                         load_experiment)
+from mixcvar_ros.core.runstate import checkpoint_updates, node_state_path, state_dir
 
-METHODS = ('mix', 'cvar_pg', 'reinforce')
+METHODS = ('mix', 'cvar_pg', 'reinforce', *OFF_POLICY)
 ENGINES = ('graph', 'local')
 RUN_FILE = 'run.json'
 
@@ -73,16 +74,26 @@ class RunSpec:
 
     def resumable(self) -> bool:
         """Return True if the run directory holds a checkpoint of this engine's learner."""
+        if self.method in OFF_POLICY:
+            return (state_dir(self.run_dir) / 'offpolicy' / 'state.safetensors').exists()
         name = 'local' if self.engine == 'local' else 'learner'
         return any(node_state_path(self.run_dir, u, name).exists()
                    for u in checkpoint_updates(self.run_dir))
 
+    def config(self) -> ExperimentConfig:
+        """Return the run's config: the domain YAML, the method, then the overrides."""
+        values = {name: yaml.safe_load(value) for name, value in self.overrides}
+        return load_experiment(self.domain, {**values, 'algorithm': self.method})
+
     def max_updates(self) -> int:
-        """Return the run's budget of updates (domain YAML, then overrides)."""
-        for name, value in reversed(self.overrides):
-            if name == 'max_updates':
-                return int(value)
-        return load_experiment(self.domain).max_updates
+        """Return the metrics rows of a finished run.
+
+        That is max_updates, or one per log_every_steps env steps of an off-policy budget.
+        """
+        cfg = self.config()
+        if cfg.off_policy:
+            return -(-cfg.env_step_budget // cfg.log_every_steps)
+        return cfg.max_updates
 
 
 @dataclass
@@ -148,6 +159,18 @@ def plan(domain: str, methods: Sequence[str], seeds: Sequence[int], out: Path,
         raise ExperimentError(f'seeds must be non-negative integers, got {list(seeds)}')
     if engine not in ENGINES:
         raise ExperimentError(f'engine must be one of {ENGINES}, got {engine!r}')
+    off_policy = [m for m in methods if m in OFF_POLICY]
+    if off_policy and engine == 'local':
+        raise ExperimentError(f'{", ".join(off_policy)} run in the graph only (engine graph)')
+    if off_policy:
+        from mixcvar_ros.core.offpolicy import supported_algorithms
+        from mixcvar_ros.nodes.policy import env_spaces
+        cfg = load_experiment(domain)
+        supported = supported_algorithms(*env_spaces(cfg.env_id, cfg.env_kwargs()))
+        cannot = [m for m in methods if m not in supported]
+        if cannot:
+            raise ExperimentError(f'{domain} cannot run {", ".join(cannot)}; it supports '
+                                  f'{", ".join(supported)}')
     return [RunSpec(domain, m, s, out / f'{m}-seed{s}', overrides, engine, tensorboard)
             for s in seeds for m in methods]
 

@@ -3,7 +3,8 @@
 One update of Algorithm 1 over the graph: `collect` (N episodes of version v) -> `episodes` of
 version v (older ones are counted as wasted) -> update (pi_adj, w) -> `weights/policy` v + 1 ->
 every C updates `iql_request` and wait for `weights/pi_neutral`. It writes metrics.csv (and the
-`metrics` topic), checkpoints and plots.
+`metrics` topic), checkpoints and plots. Off-policy learners (sac, drl_mkv, drl_lim) read the
+step topics and learn from each step as it completes (core.offpolicy).
 
 `nodes` lists the nodes this process hosts (default: all); with `nodes:=[]` each runs as its own
 process in the same namespace. A run_dir holding a run is refused unless `resume:=true`
@@ -20,13 +21,15 @@ from pathlib import Path
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
+from mixcvar_ros.core.assembler import EpisodeAssembler
 from mixcvar_ros.core.checkpoint import read_info
 from mixcvar_ros.core.episodes import Episode
-from mixcvar_ros.core.errors import CheckpointError
+from mixcvar_ros.core.errors import CheckpointError, CoreInputError
 from mixcvar_ros.core.experiment import LIVE_PARAMETERS
 from mixcvar_ros.core.runstate import (node_state_path, read_json, state_dir, update_dir,
                                        write_json)
-from mixcvar_ros.core.trainer import TrainingRun
+from mixcvar_ros.core.offpolicy import OffPolicyRun
+from mixcvar_ros.core.trainer import TrainingRun, default_run_dir
 from mixcvar_ros.nodes.common import (PeerWatch, RecordIO, add_status_service,
                                       declare_peer_timeout, disable_local_delivery,
                                       enable_local_delivery, local_bus)
@@ -34,8 +37,9 @@ from mixcvar_ros.nodes.launch import EXIT_FAILED, Stop
 from mixcvar_ros.nodes.params import (NodeParam, declare_experiment, declare_node_params,
                                       validate_parameters)
 from mixcvar_ros.nodes.policy import env_spaces
-from msg_schemas.records import (MAX_EPOCH, CollectRequest, EpisodeRecord, IQLRequest,
-                                 MetricsRecord, ShutdownNotice)
+from msg_schemas.records import (INFO_FIELDS, MAX_EPOCH, ActionBatch, CollectRequest,
+                                 EpisodeRecord, IQLRequest, MetricsRecord, RewardBatch,
+                                 ShutdownNotice, StateBatch)
 
 HOSTED_BY_DEFAULT = ('sim_bridge', 'policy', 'rollout', 'iql')
 HOSTABLE = (*HOSTED_BY_DEFAULT, 'live_view')
@@ -115,10 +119,20 @@ class LearnerNode(Node):
         if unknown:
             raise ValueError(f'nodes: unknown {unknown}; choose from {list(HOSTABLE)}')
         self.intra_process, resume = own['intra_process'], own['resume']
-        topics, shared = local_topics(self.hosted) if self.intra_process else ((), ())
+        topics, shared = (local_topics(self.hosted, self.config.off_policy)
+                          if self.intra_process else ((), ()))
         obs_space, act_space = env_spaces(self.config.env_id, self.config.env_kwargs())
-        self.run = GraphRun(self.config, obs_space, act_space, log=self.get_logger().info,
-                            resume=resume, tensorboard=own['tensorboard'])
+        self.off_policy = self.config.off_policy
+        if self.off_policy:
+            self.run = OffPolicyRun(self.config, obs_space, act_space, Path(
+                self.config.run_dir or default_run_dir(self.config)),
+                log=self.get_logger().info, resume=resume, tensorboard=own['tensorboard'])
+            # Pairs the step topics by seq: each complete step is a vector step's
+            # transitions, each completed trace an episode for the metrics rows.
+            self.assembler = EpisodeAssembler(INFO_FIELDS)
+        else:
+            self.run = GraphRun(self.config, obs_space, act_space, log=self.get_logger().info,
+                                resume=resume, tensorboard=own['tensorboard'])
         if topics:      # before any RecordIO of this process exists, this node's included
             enable_local_delivery(self.context, topics, shared)
         self._pending: dict[str, object] = {}
@@ -136,20 +150,29 @@ class LearnerNode(Node):
             self.epoch = 0
         else:
             self.epoch = max(int(read_json(epoch_file, {}).get('epoch', 0)),
-                             int(saved['epoch'])) + 1
-            self.received = int(saved['received'])
+                             int(saved.get('epoch', 0))) + 1
+            self.received = int(saved.get('received', 0))
             if self.epoch > MAX_EPOCH:
                 raise CheckpointError(f'{self.run_dir}: resumed more than {MAX_EPOCH} times')
         write_json(epoch_file, {'epoch': self.epoch})
+        if self.off_policy:
+            self.run.state_extra = {'epoch': self.epoch}
         self.io = RecordIO(self)
         for name in ('weights/policy', 'collect', 'iql_request', 'shutdown', 'metrics'):
             self.io.publisher(name)
         self.source = f'{self.config.experiment}/{self.config.algorithm}/seed{self.config.seed}'
-        self.io.subscribe('episodes', self.on_episode)
-        self.io.subscribe('weights/pi_neutral', self.on_neutral)
-        peers = {'sim_bridge': lambda: f'the episodes of version {self.run.updates}',
-                 'policy': lambda: f'actions for version {self.run.updates}',
-                 'rollout': lambda: f'the episodes of version {self.run.updates}'}
+        if self.off_policy:
+            for kind in ('state', 'action', 'reward'):
+                self.io.subscribe(kind, lambda record, kind=kind: self.on_step(kind, record))
+        else:
+            self.io.subscribe('episodes', self.on_episode)
+            self.io.subscribe('weights/pi_neutral', self.on_neutral)
+        peers = ({'sim_bridge': lambda: f'states after env step {self.run.env_steps}',
+                  'policy': lambda: f'actions of version {self.run.weights_version}'}
+                 if self.off_policy else
+                 {'sim_bridge': lambda: f'the episodes of version {self.run.updates}',
+                  'policy': lambda: f'actions for version {self.run.updates}',
+                  'rollout': lambda: f'the episodes of version {self.run.updates}'})
         if self.run.uses_iql:
             peers['iql'] = lambda: (f'pi_neutral version {self.awaiting_neutral}'
                                     if self.awaiting_neutral is not None else 'nothing now')
@@ -161,10 +184,11 @@ class LearnerNode(Node):
             'awaiting_pi_neutral': self.awaiting_neutral, 'missing_peers': self.peers.missing,
             'run_dir': str(self.run_dir)})
         cfg = self.config
-        self.get_logger().info(
-            f'{cfg.experiment}: {cfg.algorithm} on {cfg.env_id}, N={cfg.batch_size}, '
-            f'B={cfg.slots}, alpha={cfg.alpha}, {cfg.max_updates} updates -> '
-            f'{self.run.run_dir}')
+        budget = (f'{cfg.env_step_budget} env steps (updates from step {cfg.learning_starts})'
+                  if self.off_policy else f'N={cfg.batch_size}, {cfg.max_updates} updates')
+        self.get_logger().info(f'{cfg.experiment}: {cfg.algorithm} on {cfg.env_id}, '
+                               f'B={cfg.slots}, alpha={cfg.alpha}, {budget} -> '
+                               f'{self.run.run_dir}')
 
     @property
     def run_dir(self):
@@ -179,7 +203,17 @@ class LearnerNode(Node):
     def start(self) -> None:
         """Publish the initial weights and the first collect request (or wait for pi_neutral)."""
         self.io.publish('weights/policy', self.run.policy_blob())
-        if self.run.resumed_from is not None:
+        if self.off_policy:
+            # One request: the bridge runs episodes on until the env-step budget is stepped.
+            self.request_id += 1
+            if self.run.resumed_from is not None:
+                self.get_logger().info(f'resumed at {self.run.env_steps} env steps (epoch '
+                                       f'{self.epoch}); the episodes running then start anew')
+            # Its version: the env steps consumed, from which the bridge counts on.
+            self.io.publish('collect', CollectRequest(
+                request_id=self.request_id, version=self.run.env_steps, neutral_version=-1,
+                episodes=self.config.env_step_budget, epoch=self.epoch))
+        elif self.run.resumed_from is not None:
             self.get_logger().info(f'resumed from the checkpoint at update '
                                    f'{self.run.resumed_from} (epoch {self.epoch})')
             self.request()
@@ -268,6 +302,56 @@ class LearnerNode(Node):
             if not self.finished:
                 self.request()
 
+    def on_step(self, kind: str, record: StateBatch | ActionBatch | RewardBatch) -> None:
+        """Pair the step topics; give the run each vector step's transitions as it completes.
+
+        Episodes that end at a step are counted before its transitions, so a metrics row
+        written at that step reports them.
+        """
+        if self.finished:
+            return
+        episodes = self.assembler.add(kind, record)
+        if episodes:
+            self.run.add_episodes([done.data for done in episodes])
+        if self.assembler.completed is None:
+            return
+        state, action, reward = self.assembler.completed
+        stepped = reward.stepped
+        if not stepped.any():
+            return
+        if action.k is None and self.run.tracks_k:
+            self.io.dropped.drop('action', f'seq {action.seq}: no k column, which '
+                                           f'{self.config.algorithm} needs')
+            return
+        try:
+            changed = self.run.add_steps(
+                state.obs[stepped], action.actions[stepped], reward.reward[stepped],
+                reward.next_obs[stepped], reward.terminated[stepped],
+                None if action.k is None else action.k[stepped], action.version[stepped])
+        except CoreInputError as exc:     # e.g. an action outside the space, from elsewhere
+            self.io.dropped.drop('action', f'seq {action.seq}: {exc}')
+            return
+        except OSError as exc:
+            self.fail(exc)
+            return
+        for row in self.run.new_rows:
+            self.publish_row(row)
+        self.run.new_rows.clear()
+        if changed and not self.finished and self.run.env_steps >= self.config.learning_starts:
+            self.io.publish('weights/policy', self.run.policy_blob())
+
+    def publish_row(self, row: dict) -> None:
+        """Publish a metrics row on `metrics` (the store keeps it); log progress now and then."""
+        self.io.publish('metrics', MetricsRecord(self.source, {
+            k: v for k, v in row.items() if isinstance(v, (int, float)) and not isinstance(
+                v, bool) and not (isinstance(v, float) and math.isinf(v))}))
+        now = time.monotonic()
+        if self.finished or now - self._progress_logged >= PROGRESS_EVERY_S:
+            line = (self.run.progress_line() if self.off_policy
+                    else self.run.progress_line(row))
+            self.get_logger().info(line)
+            self._progress_logged = now
+
     def on_episode(self, record: EpisodeRecord) -> None:
         """Keep episodes of the current version; update once N are in."""
         if record.epoch != self.epoch:
@@ -296,13 +380,7 @@ class LearnerNode(Node):
         except OSError as exc:
             self.fail(exc)
             return
-        self.io.publish('metrics', MetricsRecord(self.source, {
-            k: v for k, v in row.items() if isinstance(v, (int, float)) and not isinstance(
-                v, bool) and not (isinstance(v, float) and math.isinf(v))}))
-        now = time.monotonic()
-        if self.finished or now - self._progress_logged >= PROGRESS_EVERY_S:
-            self.get_logger().info(self.run.progress_line(row))
-            self._progress_logged = now
+        self.publish_row(row)
         self.io.publish('weights/policy', self.run.policy_blob())
         if self.finished:
             return
@@ -326,12 +404,15 @@ LOCAL_READERS = {'state': {'policy', 'rollout', 'live_view'},
                  'collect': {'sim_bridge', 'rollout', 'iql'},
                  'weights/policy': {'policy', 'live_view'}, 'iql_request': {'iql'},
                  'metrics': {'rollout', 'live_view'}, 'weights/pi_neutral': {'policy', 'learner'}}
+# An off-policy learner reads the step topics itself; DRL-lim's policy reads the rewards (k).
+OFF_POLICY_READERS = {'state': {'learner'}, 'action': {'learner'}, 'reward': {'learner', 'policy'}}
 # Readers that never make a topic shared: a live view elsewhere gets the steps published
 # while it is matched, which is all it shows.
 VIEWERS = {'live_view'}
 
 
-def local_topics(hosted: list[str]) -> tuple[tuple[str, ...], tuple[str, ...]]:
+def local_topics(hosted: list[str], off_policy: bool = False
+                 ) -> tuple[tuple[str, ...], tuple[str, ...]]:
     """Return (topics delivered in-process, those of them shared with other processes).
 
     A topic is delivered in-process when its publisher and at least one of its readers are
@@ -339,9 +420,11 @@ def local_topics(hosted: list[str]) -> tuple[tuple[str, ...], tuple[str, ...]]:
     not: then every publication also goes out on DDS, for that reader.
     """
     here = set(hosted) | {'learner'}
+    readers = {t: LOCAL_READERS[t] | (OFF_POLICY_READERS.get(t, set()) if off_policy else set())
+               for t in LOCAL_READERS}
     topics = tuple(t for t, publisher in LOCAL_PUBLISHER.items()
-                   if publisher in here and LOCAL_READERS[t] & here)
-    return topics, tuple(t for t in topics if LOCAL_READERS[t] - here - VIEWERS)
+                   if publisher in here and readers[t] & here)
+    return topics, tuple(t for t in topics if readers[t] - here - VIEWERS)
 
 
 def host(names: list[str], run_dir: str, **kwargs) -> list[Node]:

@@ -26,12 +26,13 @@ from rclpy.node import Node
 from mixcvar_ros.core.checkpoint import load_checkpoint, load_into
 from mixcvar_ros.core.errors import CheckpointError
 from mixcvar_ros.core.export import OnnxPolicy
+from mixcvar_ros.core.offpolicy import OffPolicyActor
 from mixcvar_ros.core.trainer import build_policy, install_fixed_neutral
 from mixcvar_ros.nodes.common import (PeerWatch, RecordIO, add_status_service,
                                       declare_peer_timeout)
 from mixcvar_ros.nodes.launch import Stop
 from mixcvar_ros.nodes.params import NodeParam, declare_experiment, declare_node_params
-from msg_schemas.records import ActionBatch, ShutdownNotice, StateBatch, seq_stream
+from msg_schemas.records import ActionBatch, RewardBatch, ShutdownNotice, StateBatch, seq_stream
 
 
 def draw_seed(seed: int, stream: int) -> int:
@@ -43,7 +44,11 @@ def draw_seed(seed: int, stream: int) -> int:
 
 
 SHARED = ('env', 'noise_mode', 'seed', 'algorithm', 'hidden_sizes', 'init_log_std',
-          'neutral_source', 'neutral_temperature', 'neutral_checkpoint', 'gamma')
+          'neutral_source', 'neutral_temperature', 'neutral_checkpoint', 'gamma',
+          # what the off-policy learners' acting modules are built from (core.offpolicy)
+          'alpha', 'weights_every_steps', 'sac_lr', 'drl_mkv_lr', 'drl_lim_lr', 'drl_actor_lr',
+          'n_quantiles', 'replay_batch_size', 'target_tau', 'target_every', 'eps_start',
+          'eps_end', 'eps_steps', 'k0_mode', 'actor_gradient')
 PARAMETERS = (
     NodeParam('checkpoint', '', 'policy.safetensors, or an exported policy.onnx (run by '
               'onnxruntime), to deploy without a learner (empty: learn)'),
@@ -81,14 +86,26 @@ class PolicyNode(Node):
         torch.manual_seed(cfg.seed)
         obs_space, self.action_space = env_spaces(cfg.env_id, cfg.env_kwargs())
         self.act_width = int(np.prod(self.action_space.shape) or 1)   # action columns
-        self.policy, _ = build_policy(cfg, obs_space, self.action_space)
         self.mix = cfg.algorithm == 'mix'
         self.version = -1             # -1: no weights from the learner yet
         self.neutral_version = -1
-        install_fixed_neutral(self.policy, cfg)
         self.deployed = bool(self.checkpoint)
         self.onnx: OnnxPolicy | None = None
-        if self.checkpoint.endswith('.onnx'):
+        self.actor: OffPolicyActor | None = None
+        self.policy = None
+        if cfg.off_policy:
+            self.actor = OffPolicyActor(cfg, obs_space, self.action_space)
+            if self.checkpoint.endswith('.onnx'):
+                raise CheckpointError(f'{self.checkpoint}: ONNX export covers the episodic '
+                                      f'policies; deploy {cfg.algorithm}\'s policy.safetensors')
+            if self.deployed:
+                self.version = self.actor.load_file(self.checkpoint).version
+                self.get_logger().info(f'deploying {self.checkpoint} ({cfg.algorithm}, '
+                                       f'version {self.version})')
+        else:
+            self.policy, _ = build_policy(cfg, obs_space, self.action_space)
+            install_fixed_neutral(self.policy, cfg)
+        if self.policy is not None and self.checkpoint.endswith('.onnx'):
             self.onnx = OnnxPolicy(self.checkpoint)
             expected = self.policy.architecture()
             if self.onnx.architecture != expected:
@@ -98,10 +115,14 @@ class PolicyNode(Node):
             self.version = self.onnx.version
             self.get_logger().info(f'deploying {self.checkpoint} with onnxruntime (version '
                                    f'{self.version})')
-        elif self.deployed:
+        elif self.policy is not None and self.deployed:
             info = load_checkpoint(self.checkpoint, self.policy, 'policy')
             self.version = info.version
             self.get_logger().info(f'deploying {self.checkpoint} (version {info.version})')
+        # DRL-lim's tracking variable per slot: k, the seq it last acted on, and whether the
+        # reward of that step (which moves k) is still to come.
+        self.tracks_k = self.actor is not None and self.actor.tracks_k
+        self.k = self.k_seq = self.k_wait = None
         self.generator = torch.Generator()      # reseeded per state (see the module doc)
         self.pending: deque[StateBatch] = deque()   # states waiting for their weights
         self.actions_sent = 0
@@ -110,6 +131,8 @@ class PolicyNode(Node):
         self.io.publisher('action')
         self.io.subscribe('state', self.on_state)
         self.io.subscribe('shutdown', self.on_shutdown)
+        if self.tracks_k:
+            self.io.subscribe('reward', self.on_reward)
         self.stop: Stop | None = None
         peers = {'sim_bridge': lambda: 'states'}
         if not self.deployed:
@@ -125,7 +148,8 @@ class PolicyNode(Node):
     def on_policy_weights(self, blob: bytes) -> None:
         """Swap in the learner's weights (checked before anything changes)."""
         try:
-            info = load_learner_weights(self.policy, blob, self.mix)
+            info = (self.actor.load(blob) if self.actor is not None
+                    else load_learner_weights(self.policy, blob, self.mix))
         except CheckpointError as exc:
             self.io.dropped.drop('weights/policy', str(exc))
             return
@@ -148,6 +172,9 @@ class PolicyNode(Node):
 
     def ready_for(self, state: StateBatch) -> bool:
         """Return True if the weights held are the ones the state's episodes require."""
+        if self.tracks_k and self.k is not None and np.any(
+                self.k_wait[state.active] & (self.k_seq[state.active] != state.seq)):
+            return False              # the reward that moves k has not come yet
         if self.deployed:
             return True
         needed = state.version[state.active]
@@ -186,6 +213,8 @@ class PolicyNode(Node):
 
     def policy_obs_shape(self) -> tuple[int, ...]:
         """Return the observation shape the policy takes (1 for tabular state indices)."""
+        if self.actor is not None:
+            return (self.actor.obs_dim,)
         return (1,) if self.policy.tabular else (self.policy.arch['obs_dim'],)
 
     def act(self, state: StateBatch) -> None:
@@ -194,6 +223,9 @@ class PolicyNode(Node):
         Idle slots get 0 and no sample: a state of one lane, or near the end of a batch,
         has most of its slots idle.
         """
+        if self.actor is not None:
+            self.act_off_policy(state)
+            return
         active = state.active
         rows = np.flatnonzero(active)
         obs = state.obs[rows]
@@ -214,6 +246,54 @@ class PolicyNode(Node):
                                               actions=actions))
         self.actions_sent += 1
         self.versions_acted.add(self.version)
+
+    def act_off_policy(self, state: StateBatch) -> None:
+        """Act by the off-policy learner's rule; uniform actions before learning_starts.
+
+        A state that requires no version (-1) comes before learning_starts: its actions are
+        uniform and carry version -1, as no weights chose them.
+        """
+        active = state.active
+        rows = np.flatnonzero(active)
+        actions = np.zeros((len(active), self.act_width))
+        uniform = not self.deployed and bool(rows.size) and int(state.version[rows].max()) < 0
+        k = self.tracking_k(state, rows) if self.tracks_k else None
+        if len(rows):
+            self.generator.manual_seed(draw_seed(self.config.seed, seq_stream(state.seq)))
+            actions[rows] = self.actor.act(state.obs[rows].astype(np.float32),
+                                           None if k is None else k[rows],
+                                           -1 if uniform else self.version,
+                                           self.deterministic, self.generator)
+        version = np.where(active, -1 if uniform else self.version, -1).astype(np.int64)
+        self.io.publish('action', ActionBatch(
+            seq=state.seq, version=version, neutral_version=-1, actions=actions,
+            k=None if k is None else np.where(active, k, 0.0)))
+        self.actions_sent += 1
+        self.versions_acted.add(self.version)
+
+    def tracking_k(self, state: StateBatch, rows: np.ndarray) -> np.ndarray:
+        """Return k per slot for a state: k0 at an episode's first step, else as it moved."""
+        if self.k is None or len(self.k) != len(state.active):
+            b = len(state.active)
+            self.k, self.k_wait = np.zeros(b), np.zeros(b, dtype=bool)
+            self.k_seq = np.full(b, -1, dtype=np.int64)
+        fresh = rows[self.k_seq[rows] != state.seq]      # not a state sent again
+        start = fresh[state.step[fresh] == 0]
+        if start.size:
+            self.k[start] = self.actor.initial_k(state.obs[start].astype(np.float32))
+        self.k_seq[fresh] = state.seq
+        self.k_wait[fresh] = True
+        return self.k.copy()
+
+    def on_reward(self, reward: RewardBatch) -> None:
+        """Move DRL-lim's k by the step's reward, k' = (k - r) / gamma; serve held states."""
+        if self.k is None or len(self.k) != len(reward.stepped):
+            return
+        slots = reward.stepped & self.k_wait & (self.k_seq == reward.seq)
+        self.k[slots] = self.actor.agent.next_k(self.k[slots], reward.reward[slots],
+                                                self.config.gamma)
+        self.k_wait[slots] = False
+        self.serve_pending()
 
     def on_shutdown(self, notice: ShutdownNotice) -> None:
         """Stop: the learner ended the experiment (a deployed policy keeps serving)."""

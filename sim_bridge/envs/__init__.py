@@ -16,6 +16,7 @@ import gymnasium
 from sim_bridge.envs.common import (
     EnvironmentInputError, InvalidActionError, InvalidParameterError, NOISE_MODES,
     RegionNoise, ResetNeededError, UnknownEnvironmentError)
+from sim_bridge.envs.driving import DrivingBatch, DrivingContext, DrivingGameEnv
 from sim_bridge.envs.lunar_lander import RiskyLunarLanderEnv
 from sim_bridge.envs.maze import (
     LONG_PATH, MAZE_LAYOUT, optimal_q_values, risk_neutral_policy, RiskyMazeEnv, SHORT_PATH)
@@ -27,6 +28,7 @@ LUNAR_LANDER_ID = 'mixcvar/RiskyLunarLander-v0'
 INVERTED_PENDULUM_ID = 'mixcvar/RiskyInvertedPendulum-v0'
 HALF_CHEETAH_ID = 'mixcvar/RiskyHalfCheetah-v0'
 ANT_ID = 'mixcvar/RiskyAnt-v0'
+DRIVING_ID = 'mixcvar/DrivingGame-v0'
 
 ENTRY_POINTS: dict[str, str] = {
     MAZE_ID: 'sim_bridge.envs.maze:RiskyMazeEnv',
@@ -34,12 +36,14 @@ ENTRY_POINTS: dict[str, str] = {
     INVERTED_PENDULUM_ID: 'sim_bridge.envs.mujoco_risk:RiskyInvertedPendulumEnv',
     HALF_CHEETAH_ID: 'sim_bridge.envs.mujoco_risk:RiskyHalfCheetahEnv',
     ANT_ID: 'sim_bridge.envs.mujoco_risk:RiskyAntEnv',
+    DRIVING_ID: 'sim_bridge.envs.driving:DrivingGameEnv',
 }
 ENV_IDS: tuple[str, ...] = tuple(ENTRY_POINTS)
 """Every environment id this package registers."""
 
 __all__ = [
-    'ANT_ID', 'ENV_IDS', 'EnvironmentInputError', 'HALF_CHEETAH_ID', 'INVERTED_PENDULUM_ID',
+    'ANT_ID', 'DRIVING_ID', 'DrivingBatch', 'DrivingContext', 'DrivingGameEnv', 'ENV_IDS',
+    'EnvironmentInputError', 'HALF_CHEETAH_ID', 'INVERTED_PENDULUM_ID',
     'InvalidActionError', 'InvalidParameterError', 'LONG_PATH', 'LUNAR_LANDER_ID', 'MAZE_ID',
     'MAZE_LAYOUT', 'NOISE_MODES', 'RegionNoise', 'ResetNeededError', 'RiskyAntEnv',
     'RiskyHalfCheetahEnv', 'RiskyInvertedPendulumEnv', 'RiskyLunarLanderEnv', 'RiskyMazeEnv',

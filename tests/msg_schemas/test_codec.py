@@ -610,3 +610,22 @@ def test_field_label_and_episode_metadata_are_readable(rng):
     meta = codec.parse_safetensors_header(blob)['__metadata__']
     assert meta['schema'] == codec.EPISODE_SCHEMA and meta['terminated'] in ('true', 'false')
     assert json.loads(meta['info'])['noisy_steps'] == 3
+
+
+def test_an_action_with_drl_lims_k_round_trips_and_stays_optional():
+    from rclpy.serialization import deserialize_message
+    record = ActionBatch(seq=4, version=np.array([3, -1]), neutral_version=-1,
+                         actions=np.array([[2.0], [0.0]]), k=np.array([-12.5, 0.0]))
+    msg = codec.encode_action(record)
+    assert msg.layout.dim[1].label == 'seq,neutral_version|version,actions[1],k'
+    back = codec.decode_action(msg)
+    assert back.k.tolist() == [-12.5, 0.0] and back.actions.tolist() == [[2.0], [0.0]]
+    trusted = codec.trusted_action_cdr(record)
+    assert trusted == codec.encode_action_cdr(record)
+    assert codec.decode_action(deserialize_message(trusted, Float64MultiArray)).k.tolist() == \
+        [-12.5, 0.0]
+    # Without k the label and the record are as before.
+    plain = codec.decode_action(codec.encode_action(record._replace(k=None)))
+    assert plain.k is None and plain.actions.tolist() == [[2.0], [0.0]]
+    with pytest.raises(NonFiniteError, match='k'):
+        codec.encode_action(record._replace(k=np.array([np.nan, 0.0])))
