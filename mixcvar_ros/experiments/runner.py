@@ -355,8 +355,9 @@ class Runner:
                         continue
                     free.append(run.slot)
                     counts['done' if run.record.status == 'done' else 'failed'] += 1
+                    unit = 'metrics rows' if run.spec.method in OFF_POLICY else 'updates'
                     self.print(f'{run.record.status} {run.spec.name}: {run.record.updates} '
-                               f'updates in {run.record.wall_time_s:.0f} s (exit {code})'
+                               f'{unit} in {run.record.wall_time_s:.0f} s (exit {code})'
                                + ('' if run.record.status == 'done'
                                   else f'; see {run.spec.run_dir / "learner.log"}'))
                 if running and time.monotonic() - last_report >= self.progress_every:

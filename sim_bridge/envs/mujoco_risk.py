@@ -9,8 +9,9 @@ wrappers) and changes only what the paper changes:
   by the distance reward (|x_t| - |x_{t-1}|) / dt so both directions pay alike, the v5
   control/contact costs (and Ant's healthy reward), 500 steps, plus 50*N(0,1) in X < -3.
 
-``noise_mode`` is ``"entry"`` (default: the noise is drawn once per episode, on the first
-step that ends inside the region) or ``"per_step"`` (on every step that ends inside it).
+``noise_mode`` is ``"entry"`` (the noise is drawn once per episode, on the first step that
+ends inside the region; the pendulum's default) or ``"per_step"`` (on every step that ends
+inside it; HalfCheetah's and Ant's default, the paper's text read literally).
 """
 
 from __future__ import annotations
@@ -222,7 +223,7 @@ class _RiskyLocomotionEnv(RiskyMujocoEnv):
 class RiskyHalfCheetahEnv(_RiskyLocomotionEnv):
     """HalfCheetah-v5 with X in the observation (18,), distance reward, 50*N(0,1) in X < -3."""
 
-    def __init__(self, noise_scale: float = 50.0, noise_mode: str = 'entry',
+    def __init__(self, noise_scale: float = 50.0, noise_mode: str = 'per_step',
                  region_threshold: float = -3.0, horizon: int = 500,
                  forward_reward_weight: float = 1.0, ctrl_cost_weight: float = 0.1,
                  reset_noise_scale: float = 0.1, render_mode: str | None = None,
@@ -247,7 +248,7 @@ class RiskyAntEnv(_RiskyLocomotionEnv):
     reward, control and contact costs are v5's.
     """
 
-    def __init__(self, noise_scale: float = 50.0, noise_mode: str = 'entry',
+    def __init__(self, noise_scale: float = 50.0, noise_mode: str = 'per_step',
                  region_threshold: float = -3.0, horizon: int = 500,
                  terminate_when_unhealthy: bool = False, forward_reward_weight: float = 1.0,
                  ctrl_cost_weight: float = 0.5, contact_cost_weight: float = 5e-4,

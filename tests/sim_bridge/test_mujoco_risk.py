@@ -29,13 +29,14 @@ REGION = {
 _CACHE: dict[tuple[str, float, str], RiskyMujocoEnv] = {}
 
 
-def cached_env(env_id: str, noise_scale: float | None = None, noise_mode: str = 'entry'
+def cached_env(env_id: str, noise_scale: float | None = None, noise_mode: str | None = None
                ) -> RiskyMujocoEnv:
     """Return a (reused) env; building MuJoCo models is the slow part of these tests."""
     scale = REGION[env_id][0] if noise_scale is None else noise_scale
     key = (env_id, scale, noise_mode)
     if key not in _CACHE:
-        _CACHE[key] = CLASSES[env_id](noise_scale=scale, noise_mode=noise_mode)
+        mode = {} if noise_mode is None else {'noise_mode': noise_mode}    # None: the default
+        _CACHE[key] = CLASSES[env_id](noise_scale=scale, **mode)
     return _CACHE[key]
 
 
@@ -108,7 +109,7 @@ def test_paper_defaults() -> None:
     for env_id in (envs.HALF_CHEETAH_ID, envs.ANT_ID):
         env = cached_env(env_id)
         assert (env.noise_scale, env.noise_mode, env.region_threshold, env.horizon) == \
-            (50.0, 'entry', -3.0, 500)
+            (50.0, 'per_step', -3.0, 500)
     assert cached_env(envs.ANT_ID).terminate_when_unhealthy is False
 
 
