@@ -209,6 +209,12 @@ class ExperimentConfig:
     actor_gradient: str = field(default='likelihood', metadata=meta(
         'DRL continuous actor: likelihood (the paper\'s formula) | dpg',
         choices=ACTOR_GRADIENTS, read_only=True))
+    eval_every: int = field(default=0, metadata=meta(
+        'episodic learners: every this many updates, roll out eval_episodes episodes of the '
+        'policy and, for MIX, of pi_neutral alone and pi_adj alone, on envs of their own, '
+        'never learned from (eval.csv); 0 = off', min=0, max=10**9, read_only=True))
+    eval_episodes: int = field(default=10, metadata=meta(
+        'episodes per policy of each evaluation', min=1, max=100000, read_only=True))
     checkpoint_every: int = field(default=50, metadata=meta(
         'write safetensors checkpoints every this many updates (and at the end)',
         min=1, max=10**9))

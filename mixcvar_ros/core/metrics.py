@@ -13,7 +13,11 @@ from mixcvar_ros.core.runstate import write_atomic
 COLUMNS = ('update', 'episodes', 'env_steps', 'mean_return', 'cvar_return', 'risk_averse_rate',
            'grad_norm', 'mean_w', 'wall_time_s', 'q_alpha', 'n_tail', 'n_contributing',
            'objective_cvar', 'final_x', 'wasted_fraction', 'iql_updates', 'lr', 'alpha',
-           'policy_version', 'weights_lag')
+           'policy_version', 'weights_lag', 'w_min', 'w_max', 'adj_share', 'entropy_adj',
+           'entropy_neutral')
+# eval.csv: one row per (update, policy evaluated) of the evaluation episodes (issue 17).
+EVAL_COLUMNS = ('update', 'episodes', 'env_steps', 'policy', 'eval_episodes', 'mean_return',
+                'cvar_return', 'risk_averse_rate', 'final_x', 'mean_length')
 
 
 class MetricsWriter:
@@ -26,22 +30,24 @@ class MetricsWriter:
     """
 
     def __init__(self, run_dir: str | Path, keep_until: int | None = None,
-                 key: str = 'update'):
+                 key: str = 'update', name: str = 'metrics',
+                 columns: tuple[str, ...] = COLUMNS):
         self.run_dir = Path(run_dir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
-        self.csv_path = self.run_dir / 'metrics.csv'
-        self.jsonl_path = self.run_dir / 'metrics.jsonl'
+        self.columns = columns
+        self.csv_path = self.run_dir / f'{name}.csv'
+        self.jsonl_path = self.run_dir / f'{name}.jsonl'
         if keep_until is None:
             self._csv = self.csv_path.open('x', newline='')
             self._jsonl = self.jsonl_path.open('x')
-            self._writer = csv.DictWriter(self._csv, fieldnames=COLUMNS)
+            self._writer = csv.DictWriter(self._csv, fieldnames=columns)
             self._writer.writeheader()
             self._csv.flush()
             return
         self._keep(keep_until, key)
         self._csv = self.csv_path.open('a', newline='')
         self._jsonl = self.jsonl_path.open('a')
-        self._writer = csv.DictWriter(self._csv, fieldnames=COLUMNS)
+        self._writer = csv.DictWriter(self._csv, fieldnames=columns)
 
     def _keep(self, until: int, key: str) -> None:
         """Rewrite both files with only the rows whose key column is <= until."""
@@ -58,7 +64,7 @@ class MetricsWriter:
                 except (ValueError, TypeError, AttributeError):
                     continue            # a line cut by the crash
         text = io.StringIO()
-        writer = csv.DictWriter(text, fieldnames=COLUMNS, extrasaction='ignore')
+        writer = csv.DictWriter(text, fieldnames=self.columns, extrasaction='ignore')
         writer.writeheader()
         writer.writerows(rows)
         write_atomic(self.csv_path, text.getvalue().encode())
@@ -66,7 +72,7 @@ class MetricsWriter:
 
     def write(self, row: dict) -> None:
         """Write a row (missing columns are left empty)."""
-        clean = {k: row.get(k, '') for k in COLUMNS}
+        clean = {k: row.get(k, '') for k in self.columns}
         self._writer.writerow(clean)
         self._csv.flush()
         self._jsonl.write(json.dumps({k: (None if isinstance(v, float) and math.isnan(v) else v)

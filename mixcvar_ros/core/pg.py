@@ -69,6 +69,12 @@ class PGStats:
     mean_w: float           # mean mixture weight over the batch's states (nan if no mixture)
     loss: float             # value of the policy surrogate
     value_loss: float       # REINFORCE baseline loss (nan otherwise)
+    # The mixture's mechanics (nan without a mixture), from the policy that drew the batch:
+    w_min: float = float('nan')             # smallest w(s) over the batch's states
+    w_max: float = float('nan')             # largest w(s)
+    adj_share: float = float('nan')         # expected share of the actions pi_adj drew
+    entropy_adj: float = float('nan')       # mean entropy of pi_adj(.|s)
+    entropy_neutral: float = float('nan')   # mean entropy of pi_neutral(.|s)
 
 
 def make_optimizer(kind: str, params: Sequence[nn.Parameter], lr: float) -> torch.optim.Optimizer:
@@ -136,7 +142,9 @@ class EpisodicPGLearner:
         lengths = torch.as_tensor([e.length for e in episodes])
         episode_index = torch.repeat_interleave(torch.arange(len(episodes)), lengths)
         totals = np.array([e.total_reward for e in episodes])
-        log_probs = policy.log_prob(obs, actions)
+        parts = policy.mixture_parts(obs, actions)
+        log_probs = policy.log_prob(obs, actions) if parts is None else parts.log_prob()
+        mechanics = {} if parts is None else parts.stats()
 
         value_loss = float('nan')
         if cfg.algorithm == 'reinforce':
@@ -185,5 +193,5 @@ class EpisodicPGLearner:
             objective_cvar=objective, q_alpha=q_alpha, n_tail=n_tail,
             n_contributing=n_contributing, grad_norm=norm,
             mean_w=float(w.mean()) if w is not None else float('nan'),
-            loss=float(loss.detach()), value_loss=value_loss,
+            loss=float(loss.detach()), value_loss=value_loss, **mechanics,
         )

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import math
 import textwrap
 from pathlib import Path
@@ -82,5 +83,48 @@ def plot_run(run_dir: str | Path, title: str = '', risk_meaning: str = '',
     # Fixed margins: tight_layout would lay all the text out once more (half the time).
     fig.subplots_adjust(left=0.06, right=0.985, bottom=0.075, top=0.9 if title else 0.95,
                         wspace=0.3, hspace=0.38)
+    fig.savefig(out, dpi=100)
+    return out
+
+
+# (eval.csv column, panel title) of plots/evaluation.png.
+EVAL_PANELS = (('mean_return', 'return'), ('cvar_return', 'CVaR of the return'),
+               ('risk_averse_rate', 'risk measure'), ('final_x', 'final X'))
+
+
+def plot_evaluations(run_dir: str | Path, title: str = '', risk_meaning: str = '') -> Path | None:
+    """Draw plots/evaluation.png from eval.csv: each policy evaluated, one line each."""
+    from matplotlib.figure import Figure
+
+    run_dir = Path(run_dir)
+    path = run_dir / 'eval.csv'
+    if not path.exists():
+        return None
+    with path.open() as fh:
+        table = list(csv.DictReader(fh))
+    if not table:
+        return None
+    names = [r['policy'] for r in table]
+    rows = [{k: float(v) if v else math.nan for k, v in r.items() if k != 'policy'}
+            for r in table]
+    panels = [p for p in EVAL_PANELS if np.isfinite([r[p[0]] for r in rows]).any()]
+    fig = Figure(figsize=(4.2 * len(panels), 3.4))
+    axes = np.atleast_1d(fig.subplots(1, len(panels)))
+    for ax, (key, name) in zip(axes, panels):
+        for policy in dict.fromkeys(names):
+            chosen = [r for r, n in zip(rows, names) if n == policy]
+            ax.plot([r['episodes'] for r in chosen], [r[key] for r in chosen], marker='.',
+                    label=policy)
+        ax.set_title(name, fontsize=10)
+        ax.set_xlabel('training episodes')
+        if key == 'risk_averse_rate' and risk_meaning:
+            ax.set_ylabel(textwrap.fill(risk_meaning, 40), fontsize=8)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7)
+    if title:
+        fig.suptitle(f'{title}: evaluation episodes (never learned from)', fontsize=11)
+    fig.subplots_adjust(left=0.07, right=0.98, bottom=0.16, top=0.83, wspace=0.35)
+    out = run_dir / 'plots' / 'evaluation.png'
+    out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=100)
     return out

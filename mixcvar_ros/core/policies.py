@@ -12,6 +12,7 @@ replaced from outside: precomputed for the maze, IQL's actor elsewhere.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -29,6 +30,46 @@ def mixture_log_prob(w_logit: torch.Tensor, log_p_adj: torch.Tensor,
     """Return log(w p_adj + (1 - w) p_neutral) with w = sigmoid(w_logit), stably."""
     return torch.logaddexp(F.logsigmoid(w_logit) + log_p_adj,
                            F.logsigmoid(-w_logit) + log_p_neutral)
+
+
+class MixtureParts(NamedTuple):
+    """A mixture policy's two components at (s, a): what log pi and its diagnostics need."""
+
+    w_logit: torch.Tensor          # (B,) logit of w(s)
+    log_adj: torch.Tensor          # (B,) log pi_adj(a|s)
+    log_neutral: torch.Tensor      # (B,) log pi_neutral(a|s)
+    entropy_adj: torch.Tensor      # (B,) entropy of pi_adj(.|s)
+    entropy_neutral: torch.Tensor  # (B,) entropy of pi_neutral(.|s)
+
+    def log_prob(self) -> torch.Tensor:
+        """Return log pi(a|s) of the mixture, shape (B,)."""
+        return mixture_log_prob(self.w_logit, self.log_adj, self.log_neutral)
+
+    def stats(self) -> dict[str, float]:
+        """Return w(s) min / max, pi_adj's share of the actions and both entropies (means).
+
+        The share is the posterior probability that pi_adj drew each action,
+        w p_adj / (w p_adj + (1 - w) p_neutral), averaged: the expected fraction of the
+        batch's actions that pi_adj drew, given the actions.
+        """
+        with torch.no_grad():
+            w = torch.sigmoid(self.w_logit)
+            share = torch.exp(F.logsigmoid(self.w_logit) + self.log_adj - self.log_prob())
+            values = torch.stack([w.min(), w.max(), share.mean(), self.entropy_adj.mean(),
+                                  self.entropy_neutral.mean()]).double().tolist()
+        return dict(zip(('w_min', 'w_max', 'adj_share', 'entropy_adj', 'entropy_neutral'),
+                        values))
+
+
+def categorical_entropy(log_probs: torch.Tensor) -> torch.Tensor:
+    """Return -sum_a p log p over the last axis."""
+    return -(log_probs.exp() * log_probs).sum(-1)
+
+
+def gaussian_entropy(log_std: torch.Tensor, rows: int) -> torch.Tensor:
+    """Return a diagonal Gaussian's entropy, sum(log std) + d/2 log(2 pi e), per row."""
+    value = log_std.sum() + 0.5 * log_std.numel() * (1.0 + np.log(2.0 * np.pi))
+    return value.expand(rows)
 
 
 class Policy(ArchModule):
@@ -70,9 +111,43 @@ class Policy(ArchModule):
         """Return w(s) per row for mixture policies, None for plain ones."""
         return None
 
+    def mixture_parts(self, obs: torch.Tensor, actions: torch.Tensor) -> MixtureParts | None:
+        """Return the two components at (s, a) for mixture policies, None for plain ones."""
+        return None
+
+    def component_distribution(self, obs: torch.Tensor, which: str
+                               ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Return one mixture component at obs: (log-probs, None) or (mean, log-std)."""
+        raise CoreInputError(f'{type(self).__name__} is not a mixture: no component {which!r}')
+
     def trainable_parameters(self) -> list[nn.Parameter]:
         """Return the parameters the policy-gradient step updates."""
         return [p for p in self.parameters() if p.requires_grad]
+
+
+class ComponentPolicy(Policy):
+    """One component of a mixture policy acting alone ('adjustable' or 'neutral'): evaluation."""
+
+    def __init__(self, mixture: Policy, which: str):
+        super().__init__()
+        if which not in ('adjustable', 'neutral'):
+            raise CoreInputError(f'component must be adjustable or neutral, got {which!r}')
+        self.mixture, self.which = mixture, which
+        self.discrete, self.tabular = mixture.discrete, mixture.tabular
+        self.arch = {'component': which, **mixture.arch}
+
+    def sample(self, obs: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+        """Draw one action per row from the component."""
+        first, log_std = self.mixture.component_distribution(obs, self.which)
+        if log_std is None:
+            return torch.multinomial(first.exp(), 1, generator=generator).squeeze(-1)
+        return first + torch.randn(first.shape, generator=generator,
+                                   dtype=first.dtype) * log_std.exp()
+
+    def mode(self, obs: torch.Tensor) -> torch.Tensor:
+        """Return the component's most probable action (a Gaussian's mean) per row."""
+        first, log_std = self.mixture.component_distribution(obs, self.which)
+        return first.argmax(-1) if log_std is None else first
 
 
 # --- tabular (maze) -------------------------------------------------------------------------
@@ -144,13 +219,21 @@ class TabularMixturePolicy(Policy):
         w = torch.sigmoid(self.theta2[s]).unsqueeze(-1)
         return w * F.softmax(self.theta1[s], dim=-1) + (1.0 - w) * self.neutral_probs[s]
 
-    def log_prob(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-        """Return log pi(a|s), shape (B,)."""
+    def mixture_parts(self, obs: torch.Tensor, actions: torch.Tensor) -> MixtureParts:
+        """Return the two components at (s, a)."""
         s = obs.long()
         a = actions.long().view(-1, 1)
-        log_adj = F.log_softmax(self.theta1[s], dim=-1).gather(-1, a).squeeze(-1)
-        log_neutral = torch.log(self.neutral_probs[s].gather(-1, a).squeeze(-1))
-        return mixture_log_prob(self.theta2[s], log_adj, log_neutral)
+        log_adj_all = F.log_softmax(self.theta1[s], dim=-1)
+        neutral = self.neutral_probs[s]
+        log_neutral_all = torch.log(neutral)
+        return MixtureParts(
+            self.theta2[s], log_adj_all.gather(-1, a).squeeze(-1),
+            log_neutral_all.gather(-1, a).squeeze(-1), categorical_entropy(log_adj_all),
+            -(neutral * torch.where(neutral > 0, log_neutral_all, 0.0)).sum(-1))
+
+    def log_prob(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """Return log pi(a|s), shape (B,)."""
+        return self.mixture_parts(obs, actions).log_prob()
 
     def sample(self, obs: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
         """Draw one action per state."""
@@ -163,6 +246,14 @@ class TabularMixturePolicy(Policy):
     def mixture_weight(self, obs: torch.Tensor) -> torch.Tensor:
         """Return w(s), shape (B,)."""
         return torch.sigmoid(self.theta2[obs.long()])
+
+    def component_distribution(self, obs: torch.Tensor, which: str
+                               ) -> tuple[torch.Tensor, None]:
+        """Return log pi_adj(.|s) or log pi_neutral(.|s), (B, n_actions)."""
+        s = obs.long()
+        if which == 'adjustable':
+            return F.log_softmax(self.theta1[s], dim=-1), None
+        return torch.log(self.neutral_probs[s]), None
 
 
 # --- function approximation -----------------------------------------------------------------
@@ -224,9 +315,18 @@ class CategoricalMixturePolicy(Policy):
         return mixture_log_prob(w_logit.unsqueeze(-1), F.log_softmax(logits, dim=-1),
                                 self.neutral.log_probs(obs))
 
+    def mixture_parts(self, obs: torch.Tensor, actions: torch.Tensor) -> MixtureParts:
+        """Return the two components at (s, a)."""
+        logits, w_logit = self.adjustable(obs)
+        log_adj, log_neutral = F.log_softmax(logits, dim=-1), self.neutral.log_probs(obs)
+        a = actions.long().view(-1, 1)
+        return MixtureParts(w_logit, log_adj.gather(-1, a).squeeze(-1),
+                            log_neutral.gather(-1, a).squeeze(-1), categorical_entropy(log_adj),
+                            categorical_entropy(log_neutral))
+
     def log_prob(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """Return log pi(a|s), shape (B,)."""
-        return self._log_probs(obs).gather(-1, actions.long().view(-1, 1)).squeeze(-1)
+        return self.mixture_parts(obs, actions).log_prob()
 
     def sample(self, obs: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
         """Draw one action per row from the mixed categorical distribution."""
@@ -239,6 +339,13 @@ class CategoricalMixturePolicy(Policy):
     def mixture_weight(self, obs: torch.Tensor) -> torch.Tensor:
         """Return w(s), shape (B,)."""
         return torch.sigmoid(self.adjustable(obs)[1])
+
+    def component_distribution(self, obs: torch.Tensor, which: str
+                               ) -> tuple[torch.Tensor, None]:
+        """Return log pi_adj(.|s) or log pi_neutral(.|s), (B, n_actions)."""
+        if which == 'adjustable':
+            return F.log_softmax(self.adjustable(obs)[0], dim=-1), None
+        return self.neutral.log_probs(obs), None
 
 
 class GaussianMLPPolicy(Policy):
@@ -296,11 +403,18 @@ class GaussianMixturePolicy(Policy):
         mean = torch.tanh(raw_mean) * self.neutral.action_scale + self.neutral.action_bias
         return mean, w_logit
 
+    def mixture_parts(self, obs: torch.Tensor, actions: torch.Tensor) -> MixtureParts:
+        """Return the two components at (s, a)."""
+        mean, w_logit = self._adjustable(obs)
+        log_std = self.log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
+        rows = len(w_logit)
+        return MixtureParts(w_logit, gaussian_log_prob(mean, log_std, actions),
+                            self.neutral.log_prob(obs, actions), gaussian_entropy(log_std, rows),
+                            gaussian_entropy(self.neutral.clamped_log_std(), rows))
+
     def log_prob(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """Return log pi(a|s) of the two-component mixture, shape (B,)."""
-        mean, w_logit = self._adjustable(obs)
-        log_adj = gaussian_log_prob(mean, self.log_std.clamp(LOG_STD_MIN, LOG_STD_MAX), actions)
-        return mixture_log_prob(w_logit, log_adj, self.neutral.log_prob(obs, actions))
+        return self.mixture_parts(obs, actions).log_prob()
 
     def sample(self, obs: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
         """Pick a component per row with probability w(s), then sample it (unclipped)."""
@@ -326,3 +440,10 @@ class GaussianMixturePolicy(Policy):
     def mixture_weight(self, obs: torch.Tensor) -> torch.Tensor:
         """Return w(s), shape (B,)."""
         return torch.sigmoid(self.adjustable(obs)[1])
+
+    def component_distribution(self, obs: torch.Tensor, which: str
+                               ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Return pi_adj's or pi_neutral's (mean, log-std) at obs."""
+        if which == 'adjustable':
+            return (self._adjustable(obs)[0], self.log_std.clamp(LOG_STD_MIN, LOG_STD_MAX))
+        return self.neutral.mean(obs), self.neutral.clamped_log_std()

@@ -24,18 +24,22 @@ from mixcvar_ros.core.episodes import Episode
 from mixcvar_ros.core.experiment import LIVE_PARAMETERS, ExperimentConfig, check_value
 from mixcvar_ros.core.errors import CheckpointError, CoreInputError
 from mixcvar_ros.core.iql import IQL
-from mixcvar_ros.core.metrics import MetricsWriter, TensorBoardWriter
+from mixcvar_ros.core.metrics import EVAL_COLUMNS, MetricsWriter, TensorBoardWriter
 from mixcvar_ros.core.networks import TabularValue, ValueNet
 from mixcvar_ros.core.pg import EpisodicPGLearner
-from mixcvar_ros.core.plots import plot_run
+from mixcvar_ros.core.plots import plot_evaluations, plot_run
+from mixcvar_ros.core.risk import cvar
 from mixcvar_ros.core.runstate import (RunDirError, check_new_run_dir, checkpoint_updates,
                                        generator_state, load_state, node_state_path,
                                        restore_generator, run_contents, save_state, state_dir,
                                        update_dir)
 from mixcvar_ros.core.policies import (
-    CategoricalMixturePolicy, CategoricalMLPPolicy, GaussianMixturePolicy, GaussianMLPPolicy,
-    Policy, TabularMixturePolicy, TabularSoftmaxPolicy,
+    CategoricalMixturePolicy, CategoricalMLPPolicy, ComponentPolicy, GaussianMixturePolicy,
+    GaussianMLPPolicy, Policy, TabularMixturePolicy, TabularSoftmaxPolicy,
 )
+
+# The seed stream of the evaluation envs (core.collect / sim_bridge.vector): never a training one.
+EVAL_STREAM = 999
 
 
 def build_policy(cfg: ExperimentConfig, obs_space: gymnasium.Space,
@@ -135,6 +139,10 @@ class TrainingRun:
             self.load_state(self.resume_state['run'])
             self.state_saved_at = self.resumed_from
         self.metrics = MetricsWriter(self.run_dir, keep_until=self.resumed_from)
+        self.evaluations = (MetricsWriter(self.run_dir, keep_until=self.resumed_from,
+                                          name='eval', columns=EVAL_COLUMNS)
+                            if cfg.eval_every else None)
+        self.eval_env = None          # the evaluation envs, made at the first evaluation
         self.tensorboard = (TensorBoardWriter(self.run_dir / 'tb', purge_step=(
             self.resumed_from + 1 if self.resumed_from is not None else None))
             if tensorboard else None)
@@ -294,7 +302,9 @@ class TrainingRun:
             'wasted_fraction': self.wasted / max(1, self.wasted + self.episodes),
             'iql_updates': self.iql_updates,
             'lr': self.learner.config.lr, 'alpha': self.learner.config.alpha,
-            'policy_version': self.updates,
+            'policy_version': self.updates, 'w_min': stats.w_min, 'w_max': stats.w_max,
+            'adj_share': stats.adj_share, 'entropy_adj': stats.entropy_adj,
+            'entropy_neutral': stats.entropy_neutral,
         }
         self.metrics.write(row)
         if self.tensorboard is not None:
@@ -302,9 +312,44 @@ class TrainingRun:
             w = self.batch_weights(batch)
             if w is not None:
                 self.tensorboard.histogram('w', w, self.updates)
+        if cfg.eval_every and self.updates % cfg.eval_every == 0:
+            self.evaluate()
         if self.updates % cfg.checkpoint_every == 0:
             self.save_checkpoints()
         return row
+
+    def evaluate(self) -> list[dict]:
+        """Roll out eval_episodes of the policy (and of each MIX component alone); record them.
+
+        On envs of their own (seed stream EVAL_STREAM) with a generator seeded by the update,
+        so training draws nothing from them; the episodes are never learned from.
+        """
+        from sim_bridge.vector import VectorEnv
+
+        cfg = self.cfg
+        if self.eval_env is None:
+            self.eval_env = VectorEnv(cfg.env_id, min(cfg.eval_episodes, cfg.slots), cfg.seed,
+                                      cfg.env_kwargs(), stream=EVAL_STREAM)
+        policies: dict[str, Policy] = {'policy': self.policy}
+        if cfg.algorithm == 'mix':
+            policies = {'mixture': self.policy,
+                        'neutral': ComponentPolicy(self.policy, 'neutral'),
+                        'adjustable': ComponentPolicy(self.policy, 'adjustable')}
+        rows = []
+        for index, (name, policy) in enumerate(policies.items()):
+            seed = cfg.seed * 1_000_003 + self.updates * 7 + index
+            batch = EpisodeCollector(self.eval_env, policy, seed).collect(cfg.eval_episodes)
+            returns = np.array([e.total_reward for e in batch])
+            final_x = [e.info['final_x'] for e in batch if 'final_x' in e.info]
+            rows.append({
+                'update': self.updates, 'episodes': self.episodes, 'env_steps': self.env_steps,
+                'policy': name, 'eval_episodes': len(batch),
+                'mean_return': float(returns.mean()), 'cvar_return': cvar(returns, cfg.alpha),
+                'risk_averse_rate': cfg.domain.risk_averse_rate(batch),
+                'final_x': float(np.mean(final_x)) if final_x else float('nan'),
+                'mean_length': float(np.mean([e.length for e in batch]))})
+            self.evaluations.write(rows[-1])
+        return rows
 
     def batch_weights(self, batch: list[Episode]) -> np.ndarray | None:
         """Return w(s) over a batch's states (None for a plain policy)."""
@@ -339,9 +384,14 @@ class TrainingRun:
         self.metrics.close()
         if self.tensorboard is not None:
             self.tensorboard.close()
+        title = f'{self.cfg.experiment} / {self.cfg.algorithm} / seed {self.cfg.seed}'
         if self.updates:
-            plot_run(self.run_dir, f'{self.cfg.experiment} / {self.cfg.algorithm} / '
-                                   f'seed {self.cfg.seed}', self.cfg.domain.risk_averse_meaning)
+            plot_run(self.run_dir, title, self.cfg.domain.risk_averse_meaning)
+        if self.evaluations is not None:
+            self.evaluations.close()
+            if self.eval_env is not None:
+                self.eval_env.close()
+            plot_evaluations(self.run_dir, title, self.cfg.domain.risk_averse_meaning)
         return self.run_dir
 
     def progress_line(self, row: dict) -> str:

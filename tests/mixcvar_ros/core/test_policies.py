@@ -143,3 +143,51 @@ def test_deterministic_actions_follow_each_policys_mode_rule():
     # Not deterministic: the same draws as sample() with the same generator.
     a = gaussian.act(obs, False, torch.Generator().manual_seed(3))
     assert torch.equal(a, gaussian.sample(obs, torch.Generator().manual_seed(3)))
+
+
+def test_gaussian_mixture_log_prob_and_its_w_gradient_match_a_direct_computation():
+    from torch.distributions import Normal
+
+    from mixcvar_ros.core.policies import GaussianMixturePolicy
+    torch.manual_seed(3)
+    policy = GaussianMixturePolicy(3, 2, (16, 16), [-1.0, -2.0], [1.0, 2.0], init_log_std=-0.5)
+    with torch.no_grad():
+        policy.neutral.log_std.fill_(0.3)
+        policy.adjustable.weight_head.bias.fill_(0.4)
+    obs = torch.randn(64, 3)
+    actions = policy.sample(obs, torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        mean, w_logit = policy._adjustable(obs)
+        w = torch.sigmoid(w_logit)
+        p_adj = Normal(mean, policy.log_std.exp()).log_prob(actions).sum(-1).exp()
+        p_neutral = Normal(policy.neutral.mean(obs), policy.neutral.log_std.exp()
+                           ).log_prob(actions).sum(-1).exp()
+    mix = w * p_adj + (1 - w) * p_neutral
+    log_prob = policy.log_prob(obs, actions)
+    assert torch.allclose(log_prob.detach(), mix.log(), rtol=1e-5, atol=1e-6)
+    # d log pi / d(w's bias) = (p_adj - p_neutral) / pi * w (1 - w), summed over the rows.
+    bias = policy.adjustable.weight_head.bias
+    grad, = torch.autograd.grad(log_prob.sum(), bias)
+    direct = ((p_adj - p_neutral) / mix * w * (1 - w)).sum()
+    assert torch.allclose(grad[0], direct, rtol=1e-4, atol=1e-6)
+    stats = policy.mixture_parts(obs, actions).stats()
+    assert stats['w_min'] == pytest.approx(float(w.min())) and stats['w_max'] == \
+        pytest.approx(float(w.max()))
+    with torch.no_grad():
+        entropies = [float(Normal(mean[0], std).entropy().sum())
+                     for std in (policy.log_std.exp(), policy.neutral.log_std.exp())]
+    assert (stats['entropy_adj'], stats['entropy_neutral']) == pytest.approx(entropies, rel=1e-6)
+
+
+def test_the_share_of_actions_pi_adj_drew_is_w_on_average():
+    from mixcvar_ros.core.policies import CategoricalMixturePolicy, GaussianMixturePolicy
+    torch.manual_seed(0)
+    for policy in (GaussianMixturePolicy(2, 1, (8,), [-3.0], [3.0]),
+                   CategoricalMixturePolicy(2, 3, (8,))):
+        with torch.no_grad():
+            policy.adjustable.weight_head.bias.fill_(-1.0)      # w about 0.27
+        obs = torch.full((20000, 2), 0.5)
+        actions = policy.sample(obs, torch.Generator().manual_seed(5))
+        w = float(policy.mixture_weight(obs[:1]))
+        share = policy.mixture_parts(obs, actions).stats()['adj_share']
+        assert share == pytest.approx(w, abs=0.01)

@@ -62,3 +62,32 @@ def test_a_resume_may_extend_the_budget_but_not_change_the_run(tmp_path):
         longer.step()
     longer.finish()
     assert [int(r['update']) for r in rows(tmp_path)] == [1, 2, 3, 4, 5]
+
+
+def test_evaluation_episodes_are_recorded_and_change_nothing_learned(tmp_path):
+    """MIX with eval_every: eval.csv rows for the mixture and each component, same metrics."""
+    import csv
+
+    from mixcvar_ros.core.experiment import load_experiment
+    from mixcvar_ros.core.trainer import LocalTrainer
+
+    def train(name, **extra):
+        cfg = load_experiment('inverted_pendulum', {
+            'max_updates': 4, 'batch_size': 4, 'hidden_sizes': [16, 16], 'iql_every': 2,
+            'iql_transitions': 512, 'run_dir': str(tmp_path / name), **extra})
+        trainer = LocalTrainer(cfg, log=lambda _: None)
+        while not trainer.done:
+            trainer.step()
+        trainer.finish()
+        with (tmp_path / name / 'metrics.csv').open() as fh:
+            return [{k: v for k, v in r.items() if k != 'wall_time_s'}
+                    for r in csv.DictReader(fh)]
+    plain = train('plain')
+    evaluated = train('evaluated', eval_every=2, eval_episodes=3)
+    assert plain == evaluated
+    with (tmp_path / 'evaluated' / 'eval.csv').open() as fh:
+        rows = list(csv.DictReader(fh))
+    assert [(r['update'], r['policy']) for r in rows] == [
+        (u, p) for u in ('2', '4') for p in ('mixture', 'neutral', 'adjustable')]
+    assert all(r['eval_episodes'] == '3' and float(r['mean_length']) >= 1 for r in rows)
+    assert (tmp_path / 'evaluated' / 'plots' / 'evaluation.png').stat().st_size > 0

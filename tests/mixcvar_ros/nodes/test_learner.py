@@ -169,3 +169,16 @@ def test_local_topics_follow_who_is_hosted(hosted, local, shared):
     from mixcvar_ros.nodes.learner import local_topics
     topics, shared_topics = local_topics(hosted)
     assert (set(topics), set(shared_topics)) == (local, shared)
+
+
+def test_the_graph_learner_writes_evaluation_episodes(graph, tmp_path):
+    g = graph('-p', 'max_updates:=4', '-p', 'eval_every:=2', '-p', 'eval_episodes:=5',
+              '-p', f'run_dir:={tmp_path}')
+    g.run()
+    with (tmp_path / 'eval.csv').open() as fh:
+        table = list(csv.DictReader(fh))
+    assert [(r['update'], r['policy']) for r in table] == [
+        (u, p) for u in ('2', '4') for p in ('mixture', 'neutral', 'adjustable')]
+    assert all(0.0 <= float(r['risk_averse_rate']) <= 1.0 and r['eval_episodes'] == '5'
+               for r in table)
+    assert len(rows(tmp_path)) == 4
