@@ -187,3 +187,32 @@ def test_an_episodic_run_stops_at_max_env_steps(graph, tmp_path):
     table = rows(tmp_path)
     steps = [int(r['env_steps']) for r in table]
     assert steps[-1] >= 1500 > steps[-2] and len(table) < 50
+
+
+def test_a_policy_in_its_own_process_gives_the_same_run(graph, tmp_path):
+    """DRL-lim's k and the actions cross DDS; the run is the one-process run, wall time aside."""
+    import os
+    import subprocess
+    import sys
+    repo = Path(__file__).resolve().parents[3]
+    common = ['-p', 'experiment:=lunar_lander', '-p', 'algorithm:=drl_lim', *SMALL]
+
+    def table(run_dir):
+        return [{k: v for k, v in r.items() if k != 'wall_time_s'} for r in rows(run_dir)]
+    g = graph(*common, '-p', f'run_dir:={tmp_path / "one"}')
+    one = table(g.run(timeout=300))
+    policy = subprocess.Popen(
+        [sys.executable, '-m', 'mixcvar_ros', 'policy', '--ros-args', *common,
+         '-r', '__ns:=/apart'], cwd=repo, env=dict(os.environ), stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE, text=True)
+    try:
+        split = graph(*common, '-p', 'nodes:=[sim_bridge, rollout]',
+                      '-p', f'run_dir:={tmp_path / "apart"}', '-r', '__ns:=/apart')
+        apart = table(split.run(timeout=300))
+        split.learner.announce_end('budget reached')     # as main() does: the policy stops
+        _, err = policy.communicate(timeout=60)
+    finally:
+        if policy.poll() is None:
+            policy.kill()
+    assert policy.returncode == 0, err
+    assert apart == one
