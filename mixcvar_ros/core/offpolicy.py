@@ -24,7 +24,7 @@ from torch import nn
 from mixcvar_ros.core.checkpoint import (BlobInfo, load_checkpoint, load_into,
                                          save_checkpoint, to_bytes)
 from mixcvar_ros.core.episodes import Episode
-from mixcvar_ros.core.errors import CheckpointError, CoreInputError
+from mixcvar_ros.core.errors import CheckpointError, CoreInputError, NonFiniteUpdateError
 from mixcvar_ros.core.experiment import OFF_POLICY, ExperimentConfig
 from mixcvar_ros.core.metrics import MetricsWriter, TensorBoardWriter
 from mixcvar_ros.core.plots import plot_run
@@ -187,6 +187,7 @@ class OffPolicyRun:
         self.episodes = 0
         self.env_steps = 0
         self.max_lag = 0              # the most env steps the acting weights lagged
+        self.skipped_updates = 0      # updates whose loss was not finite (not applied)
         self.rows = 0
         self.last_row_steps = -1      # env steps of the latest row
         self.next_row = cfg.log_every_steps
@@ -237,8 +238,8 @@ class OffPolicyRun:
         self.buffer_parts = [p for p in self.buffer_parts if p[1] > oldest]
         self.state_saved_at = self.env_steps
         counters = {name: getattr(self, name) for name in (
-            'updates', 'episodes', 'env_steps', 'max_lag', 'rows', 'last_row_steps',
-            'next_row', 'next_state')}
+            'updates', 'episodes', 'env_steps', 'max_lag', 'skipped_updates', 'rows',
+            'last_row_steps', 'next_row', 'next_state')}
         return save_state(self.state_path, 'offpolicy', {
             'config': dataclasses.asdict(self.cfg), 'agent': self.agent.state(),
             'counters': counters, 'wall_time_s': time.monotonic() - self.started,
@@ -312,8 +313,13 @@ class OffPolicyRun:
         if hasattr(self.agent, 'env_steps'):
             self.agent.env_steps = self.env_steps       # DRL's epsilon, as the actor has it
         while self.updates < owed:
-            stats = self.agent.update(self.buffer.sample(cfg.replay_batch_size))
             self.updates += 1
+            try:
+                stats = self.agent.update(self.buffer.sample(cfg.replay_batch_size))
+            except NonFiniteUpdateError as exc:     # the step is not applied; the run goes on
+                self.skipped_updates += 1
+                self.log(f'{exc} ({self.skipped_updates} skipped so far)')
+                continue
             for name, value in stats.items():
                 self.row_losses.setdefault(name, []).append(float(value))
         while self.env_steps >= self.next_row:

@@ -108,6 +108,10 @@ class TrainingRun:
     def __init__(self, cfg: ExperimentConfig, obs_space: gymnasium.Space,
                  act_space: gymnasium.Space, log: Callable[[str], None] = print,
                  resume: bool = False, tensorboard: bool = False):
+        if cfg.off_policy:
+            raise CoreInputError(f'{cfg.algorithm} learns every env step: it runs in the node '
+                                 f'graph (python -m mixcvar_ros learner), not in an episodic '
+                                 f'TrainingRun')
         self.cfg = cfg
         self.log = log
         self.run_dir = Path(cfg.run_dir) if cfg.run_dir else default_run_dir(cfg)

@@ -202,3 +202,21 @@ def test_rollout_actor_runs_whole_episodes_with_k(tmp_path):
     assert len(episodes) == 4
     assert all(e.length == len(e.observations) == len(e.actions) > 0 for e in episodes)
     assert all(set(np.unique(e.actions).tolist()) <= {0.0, 1.0, 2.0, 3.0} for e in episodes)
+
+
+def test_a_non_finite_update_is_skipped_and_the_run_goes_on(tmp_path):
+    from mixcvar_ros.core.errors import NonFiniteUpdateError
+    said = []
+    run = OffPolicyRun(config('inverted_pendulum', 'sac', max_env_steps=40), *PENDULUM,
+                       tmp_path / 'run', log=said.append)
+    update, calls = run.agent.update, []
+
+    def sometimes_nan(batch):
+        calls.append(1)
+        if len(calls) == 3:
+            raise NonFiniteUpdateError('SAC update 2: non-finite q_loss (nan)')
+        return update(batch)
+    run.agent.update = sometimes_nan
+    feed(run, 40)
+    assert run.updates == 20 and run.skipped_updates == 1 and run.agent.updates == 19
+    assert any('non-finite q_loss' in line for line in said)
