@@ -74,6 +74,12 @@ def plot_run(run_dir: str | Path, title: str = '', risk_meaning: str = '',
             ax.plot(xs, values, color='tab:blue', lw=0.6, alpha=0.3, label='per update')
         ax.plot(xs, smoothed(values, window), color='tab:blue', lw=1.5,
                 label=f'moving average of {window}' if window > 1 else 'per update')
+        if key == 'mean_w':         # the batch's range of w(s) around its mean
+            low, high = (np.array([r.get(name, math.nan) for r in rows], dtype=float)
+                         for name in ('w_min', 'w_max'))
+            if np.isfinite(low).any():
+                ax.fill_between(xs, smoothed(low, window), smoothed(high, window),
+                                color='tab:blue', alpha=0.15, lw=0, label='min-max over states')
         if key == 'grad_norm':
             ax.set_yscale('symlog', linthresh=1e-3)
     if axes.flat[0].get_legend_handles_labels()[0]:
