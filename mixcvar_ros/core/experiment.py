@@ -20,14 +20,14 @@ import yaml
 
 from mixcvar_ros.core.episodes import Episode
 from mixcvar_ros.core.errors import CoreInputError
+from mixcvar_ros.core.drl import ACTOR_GRADIENTS, K0_MODES
 from mixcvar_ros.core.iql import IQLConfig
 from mixcvar_ros.core.pg import ALGORITHMS, OPTIMIZERS, PGConfig
 
 NEUTRAL_SOURCES = ('maze_precomputed', 'iql', 'checkpoint')
 # Learners that take a gradient step per env step from a replay buffer (core.offpolicy).
 OFF_POLICY = ('sac', 'drl_mkv', 'drl_lim')
-K0_MODES = ('var', 'cvar')
-ACTOR_GRADIENTS = ('likelihood', 'dpg')
+
 # Parameters a running learner applies from its next update on; every other one is read-only.
 LIVE_PARAMETERS = frozenset({'lr', 'alpha', 'batch_size', 'max_updates', 'checkpoint_every',
                              'iql_every', 'iql_lr', 'max_grad_norm'})

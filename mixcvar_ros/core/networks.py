@@ -28,6 +28,16 @@ def mlp(in_dim: int, hidden: Sequence[int], out_dim: int) -> nn.Sequential:
     return nn.Sequential(*layers)
 
 
+def relu_trunk(in_dim: int, hidden: Sequence[int]) -> tuple[nn.Sequential, int]:
+    """Return Linear-ReLU layers of the given sizes (no output layer) and their width."""
+    layers: list[nn.Module] = []
+    last = in_dim
+    for size in hidden:
+        layers += [nn.Linear(last, size), nn.ReLU()]
+        last = size
+    return nn.Sequential(*layers), last
+
+
 def gaussian_log_prob(mean: torch.Tensor, log_std: torch.Tensor,
                       actions: torch.Tensor) -> torch.Tensor:
     """Return the log-density of a diagonal Gaussian, summed over the last (action) axis."""

@@ -27,6 +27,7 @@ from mixcvar_ros.core.episodes import Episode
 from mixcvar_ros.core.errors import CheckpointError, CoreInputError, NonFiniteUpdateError
 from mixcvar_ros.core.experiment import OFF_POLICY, ExperimentConfig
 from mixcvar_ros.core.metrics import MetricsWriter, TensorBoardWriter
+from mixcvar_ros.core.pg import ALGORITHMS as EPISODIC
 from mixcvar_ros.core.plots import plot_run
 from mixcvar_ros.core.replay import ReplayBuffer
 from mixcvar_ros.core.risk import cvar
@@ -34,7 +35,6 @@ from mixcvar_ros.core.runstate import (RunDirError, check_new_run_dir, generator
                                        load_state, restore_generator, run_contents, save_state,
                                        state_dir)
 
-EPISODIC = ('mix', 'cvar_pg', 'reinforce')
 # The weights the policy node needs, by algorithm: SAC's actor, or the DRL acting module.
 ACTING_COMPONENT = {'sac': 'sac_actor', 'drl_mkv': 'drl_acting', 'drl_lim': 'drl_acting'}
 

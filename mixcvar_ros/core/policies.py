@@ -22,6 +22,7 @@ from torch.nn import functional as F
 from mixcvar_ros.core.errors import CoreInputError
 from mixcvar_ros.core.networks import (
     ArchModule, CategoricalActor, GaussianActor, LOG_STD_MAX, LOG_STD_MIN, gaussian_log_prob,
+    relu_trunk,
 )
 
 
@@ -263,12 +264,7 @@ class TwoHeadNet(nn.Module):
 
     def __init__(self, obs_dim: int, hidden: Sequence[int], out_dim: int):
         super().__init__()
-        layers: list[nn.Module] = []
-        last = obs_dim
-        for size in hidden:
-            layers += [nn.Linear(last, size), nn.ReLU()]
-            last = size
-        self.trunk = nn.Sequential(*layers)
+        self.trunk, last = relu_trunk(obs_dim, hidden)
         self.policy_head = nn.Linear(last, out_dim)
         self.weight_head = nn.Linear(last, 1)
 
