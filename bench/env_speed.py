@@ -8,9 +8,8 @@ Usage::
 "single" is one ``gymnasium.make`` env in a plain loop; the vector rows use
 ``sim_bridge.vector.VectorEnv`` with each backend. Actions are uniform random (drawn
 before timing); a finished episode is reset at once, as the bridge node does, and resets
-count in the time. Prints a Markdown table. The Driving Game's numpy core (DrivingBatch,
-B games per call) gets its own rows: random actions, and a lane-keeping follower whose
-episodes last ~50 of the 60 steps (its few numpy ops per call are timed too).
+count in the time. Prints a Markdown table; the Driving Game's DrivingBatch has rows of
+its own (random actions, and a lane-keeping follower: docs/environments.md).
 """
 
 from __future__ import annotations

@@ -1,17 +1,13 @@
 """The off-policy learners' speed next to the scripts a user would write (issue 15's targets).
 
-Side by side in one invocation, interleaved in rounds so that both sides see the same machine:
-
-1. gradient updates/s of `core.sac.SAC` against bench/sac_reference.py's CleanRL-style SAC,
-   and of `core.drl.DRLAgent` against bench/quantile_reference.py's quantile-critic step
-   (same networks and batch, random data): target >= 1.0x;
-2. env steps/s of the graph's SAC run on HalfCheetah (`python -m mixcvar_ros learner`, one
-   env, one update per step, recording on), from its metrics rows after learning_starts,
-   against the reference's full training loop over the same steps (`--env-loop`): target
-   >= 0.85x.
+Side by side, interleaved in rounds: gradient updates/s of `core.sac.SAC` and
+`core.drl.DRLAgent` against bench/sac_reference.py and bench/quantile_reference.py (same
+networks and batch; target >= 1.0x), and env steps/s of the graph's SAC run on HalfCheetah
+(one env, one update per step, from metrics.csv after learning_starts) against the
+reference's own training loop (target >= 0.85x). What each side does: docs/performance.md.
 
 Run: ``.venv/bin/python bench/offpolicy_speed.py [--steps 3000] [--learning-starts 1000]
-[--rounds 2]``; results go to docs/performance.md ("Off-policy learners").
+[--rounds 2]``.
 """
 
 from __future__ import annotations

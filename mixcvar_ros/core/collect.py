@@ -29,11 +29,20 @@ def env_action(space: gymnasium.Space, actions: np.ndarray) -> np.ndarray:
 
 
 @dataclass
-class _SlotTrace:
+class SlotTrace:
+    """One slot's episode so far: what EpisodeCollector.finish_episode makes an Episode of."""
+
     observations: list = field(default_factory=list)
     actions: list = field(default_factory=list)
     rewards: list = field(default_factory=list)
     noisy_steps: int = 0
+
+    def add(self, obs, action, reward: float, info: dict) -> None:
+        """Append one step (rows of that step's own arrays) and count a noisy-region step."""
+        self.observations.append(obs)
+        self.actions.append(action)
+        self.rewards.append(reward)
+        self.noisy_steps += int(bool(info.get('in_noisy_region', False)))
 
 
 class EpisodeCollector:
@@ -50,7 +59,7 @@ class EpisodeCollector:
     def collect(self, n: int, version: int = 0) -> list[Episode]:
         """Run the slots until n episodes are complete; return them in completion order."""
         env = self.env
-        traces = [_SlotTrace() for _ in range(env.num_envs)]
+        traces = [SlotTrace() for _ in range(env.num_envs)]
         first = list(range(min(n, env.num_envs)))
         obs = env.reset(first)
         started, done = len(first), []
@@ -64,13 +73,10 @@ class EpisodeCollector:
             acted_on, obs = obs, step.obs
             for i in np.flatnonzero(step.stepped):
                 trace = traces[i]
-                trace.observations.append(acted_on[i])
-                trace.actions.append(sampled[i])
-                trace.rewards.append(step.reward[i])
-                trace.noisy_steps += int(bool(step.infos[i].get('in_noisy_region', False)))
+                trace.add(acted_on[i], sampled[i], step.reward[i], step.infos[i])
                 if step.terminated[i] or step.truncated[i]:
-                    done.append(self._finish(trace, step, i, version))
-                    traces[i] = _SlotTrace()
+                    done.append(self.finish_episode(trace, step, i, version))
+                    traces[i] = SlotTrace()
                     if started < n:
                         obs = env.reset([i])
                         started += 1
@@ -78,7 +84,8 @@ class EpisodeCollector:
         return done
 
     @staticmethod
-    def _finish(trace: _SlotTrace, step, i: int, version: int) -> Episode:
+    def finish_episode(trace: SlotTrace, step, i: int, version: int) -> Episode:
+        """Return the Episode of a slot's trace ended at this step."""
         return Episode(
             observations=np.asarray(trace.observations),
             actions=np.asarray(trace.actions),

@@ -113,6 +113,9 @@ class OffPolicyActor:
         self.tracks_k = cfg.algorithm == 'drl_lim'
         self.discrete = isinstance(act_space, gymnasium.spaces.Discrete)
         self.obs_dim = int(np.prod(obs_space.shape))
+        if not self.discrete:   # (low, high - low) of the uniform actions before learning
+            low = torch.as_tensor(act_space.low, dtype=torch.float64)
+            self._box = (low, torch.as_tensor(act_space.high, dtype=torch.float64) - low)
 
     def load(self, blob: bytes) -> BlobInfo:
         """Install a weights blob from the learner (checked before anything changes)."""
@@ -126,10 +129,9 @@ class OffPolicyActor:
         """Return n uniform actions, (n, act_width)."""
         if self.discrete:
             return torch.randint(int(self.act_space.n), (n, 1), generator=generator).numpy()
-        low = torch.as_tensor(self.act_space.low, dtype=torch.float64)
-        high = torch.as_tensor(self.act_space.high, dtype=torch.float64)
+        low, span = self._box
         u = torch.rand((n, len(low)), generator=generator, dtype=torch.float64)
-        return (low + u * (high - low)).numpy()
+        return (low + u * span).numpy()
 
     def initial_k(self, obs: np.ndarray) -> np.ndarray:
         """Return DRL-lim's k0 for episode-start observations."""
@@ -373,10 +375,6 @@ class OffPolicyRun:
         return {'sac': cfg.sac_lr, 'drl_mkv': cfg.drl_mkv_lr, 'drl_lim': cfg.drl_lim_lr}[
             cfg.algorithm]
 
-    def apply_live(self, name: str, value: object) -> None:
-        """Refuse live changes: the off-policy learners take none yet."""
-        raise CoreInputError(f'{name} has no live effect on {self.cfg.algorithm}')
-
     def save_checkpoints(self) -> list[Path]:
         """Write every network, target and the temperature, and policy.safetensors (acting)."""
         folder = self.run_dir / 'checkpoints'
@@ -412,9 +410,12 @@ class OffPolicyRun:
 
 def rollout_actor(actor: OffPolicyActor, vec_env, n: int, version: int, seed: int = 0,
                   deterministic: bool = False) -> list[Episode]:
-    """Run n episodes of a loaded actor on a sim_bridge VectorEnv (DRL-lim's k included)."""
-    from mixcvar_ros.core.collect import env_action
-    from mixcvar_ros.core.episodes import summarize_info
+    """Run n episodes of a loaded actor on a sim_bridge VectorEnv (DRL-lim's k included).
+
+    The loop of core.collect.EpisodeCollector, with k started at each reset and moved by
+    each reward; its traces and episode records are the collector's.
+    """
+    from mixcvar_ros.core.collect import EpisodeCollector, SlotTrace, env_action
 
     generator = torch.Generator().manual_seed(int(seed))
     b = vec_env.num_envs
@@ -423,7 +424,7 @@ def rollout_actor(actor: OffPolicyActor, vec_env, n: int, version: int, seed: in
     k = np.zeros(b)
     if actor.tracks_k:
         k[first] = actor.initial_k(obs[first].astype(np.float32))
-    traces: list[dict] = [{'obs': [], 'act': [], 'rew': [], 'noisy': 0} for _ in range(b)]
+    traces = [SlotTrace() for _ in range(b)]
     started, done = len(first), []
     while len(done) < n:
         active = vec_env.active.copy()
@@ -436,19 +437,12 @@ def rollout_actor(actor: OffPolicyActor, vec_env, n: int, version: int, seed: in
                   else actions.reshape((b,) + actor.act_space.shape))
         step = vec_env.step(env_action(actor.act_space, shaped), active)
         for i in np.flatnonzero(step.stepped).tolist():
-            trace = traces[i]
-            trace['obs'].append(obs[i].copy())
-            trace['act'].append(actions[i].copy())
-            trace['rew'].append(float(step.reward[i]))
-            trace['noisy'] += int(bool(step.infos[i].get('in_noisy_region', False)))
+            traces[i].add(obs[i], actions[i], step.reward[i], step.infos[i])
             if actor.tracks_k:
                 k[i] = actor.agent.next_k(k[i], step.reward[i], actor.cfg.gamma)
             if step.terminated[i] or step.truncated[i]:
-                done.append(Episode(np.asarray(trace['obs']), np.asarray(trace['act']),
-                                    np.asarray(trace['rew']), np.asarray(step.obs[i]),
-                                    bool(step.terminated[i]), version,
-                                    summarize_info(step.infos[i], trace['noisy'])))
-                traces[i] = {'obs': [], 'act': [], 'rew': [], 'noisy': 0}
+                done.append(EpisodeCollector.finish_episode(traces[i], step, i, version))
+                traces[i] = SlotTrace()
                 if started < n:
                     vec_env.reset([i])
                     started += 1

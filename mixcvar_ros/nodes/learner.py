@@ -272,6 +272,11 @@ class LearnerNode(Node):
 
     def _on_set_parameters(self, parameters):
         result = validate_parameters(parameters)
+        live = sorted(p.name for p in parameters if p.name in LIVE_PARAMETERS)
+        if result.successful and live and self.off_policy:
+            result.successful = False
+            result.reason = (f'{", ".join(live)}: {self.config.algorithm} takes no live '
+                             f'changes (its settings are fixed for the run)')
         if result.successful:
             for param in parameters:
                 if param.name in LIVE_PARAMETERS:

@@ -9,9 +9,8 @@ wrappers) and changes only what the paper changes:
   by the distance reward (|x_t| - |x_{t-1}|) / dt so both directions pay alike, the v5
   control/contact costs (and Ant's healthy reward), 500 steps, plus 50*N(0,1) in X < -3.
 
-``noise_mode`` is ``"entry"`` (the noise is drawn once per episode, on the first step that
-ends inside the region; the pendulum's default) or ``"per_step"`` (on every step that ends
-inside it; HalfCheetah's and Ant's default, the paper's text read literally).
+``noise_mode``: ``"entry"`` (once per episode; the pendulum's default) or ``"per_step"``
+(every step inside; HalfCheetah's and Ant's): docs/environments.md says why.
 """
 
 from __future__ import annotations

@@ -13,13 +13,7 @@ from mixcvar_ros.core.quantile import cvar_from_quantiles, quantile_levels, w_va
 from mixcvar_ros.core.replay import ReplayBatch
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Run each test on one torch thread (small nets; threads only contend), then restore."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures('one_torch_thread')
 
 
 def naive_loss(pred, target, taus):

@@ -17,13 +17,7 @@ OBS, ACT = 3, 2
 LOW, HIGH = [-1.0, -2.0], [1.0, 3.0]
 
 
-@pytest.fixture(autouse=True)
-def one_torch_thread():
-    """Run on one torch thread (as the nodes do): small nets stall on busy cores otherwise."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures('one_torch_thread')
 
 
 def make_batch(n=32, seed=0, terminated=None):

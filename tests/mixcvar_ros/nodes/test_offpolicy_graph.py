@@ -161,6 +161,9 @@ def test_malformed_step_messages_are_dropped_and_counted_by_the_learner(graph, t
     from test_bad_input import Attacker
     g = graph('-p', 'experiment:=lunar_lander', '-p', 'algorithm:=drl_lim', *SMALL,
               '-p', f'run_dir:={tmp_path}')
+    from rclpy.parameter import Parameter
+    refused = g.learner.set_parameters([Parameter('lr', value=0.5)])[0]
+    assert not refused.successful and 'drl_lim takes no live changes' in refused.reason
     attacker = Attacker(g.context)
     g.executor.add_node(attacker)
     try:
