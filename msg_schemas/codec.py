@@ -27,7 +27,8 @@ from safetensors.numpy import save as _st_save
 from std_msgs.msg import (Float64MultiArray, Int64MultiArray, MultiArrayDimension, String,
                           UInt8MultiArray)
 
-from msg_schemas.records import (ActionBatch, CollectRequest, EpisodeRecord, INFO_FIELDS,
+from msg_schemas.records import (BASE_INFO_FIELDS, CONTEXT_FIELDS, CONTEXT_PROBS, CONTEXT_SCALE,
+                                 INFO_FIELDS, ActionBatch, CollectRequest, EpisodeRecord,
                                  IQLRequest, MetricsRecord, RewardBatch, ShutdownNotice,
                                  StateBatch)
 
@@ -475,11 +476,15 @@ _ACTION = _TableSpec('action', ('seq', 'neutral_version'), (
 _ACTION_K = _TableSpec('action', ('seq', 'neutral_version'), (
     _Column('version', 'index', False), _Column('actions', 'real', True),
     _Column('k', 'real', False)))
-_REWARD = _TableSpec('reward', ('seq',), (
-    _Column('stepped', 'flag', False), _Column('terminated', 'flag', False),
-    _Column('truncated', 'flag', False), _Column('reward', 'real', False),
-    _Column('next_obs', 'real', True))
-    + tuple(_Column(f'info.{name}', 'maybe', False) for name in INFO_FIELDS))
+_REWARD_STEP = (_Column('stepped', 'flag', False), _Column('terminated', 'flag', False),
+                _Column('truncated', 'flag', False), _Column('reward', 'real', False),
+                _Column('next_obs', 'real', True))
+# Two layouts: the base info columns (every env but the Driving Game), or all INFO_FIELDS.
+_REWARD = _TableSpec('reward', ('seq',), _REWARD_STEP + tuple(
+    _Column(f'info.{name}', 'maybe', False) for name in BASE_INFO_FIELDS))
+_REWARD_FULL = _TableSpec('reward', ('seq',), _REWARD_STEP + tuple(
+    _Column(f'info.{name}', 'maybe', False) for name in INFO_FIELDS))
+_REWARD_SPECS = {len(BASE_INFO_FIELDS): _REWARD, len(INFO_FIELDS): _REWARD_FULL}
 _STATE_SCALARS = ('active', 'episode', 'step', 'version')
 _REWARD_SCALARS = ('stepped', 'terminated', 'truncated', 'reward')
 
@@ -592,35 +597,48 @@ def _fill_reward(record: RewardBatch) -> tuple[np.ndarray, np.ndarray, str]:
     seq = _int_scalar(record.seq, topic, 'seq', 0)
     next_obs, batch, obs_dim = _batch_of(record.next_obs, topic, 'next_obs', 'obs_dim')
     info = _float_array(record.info, topic, 'info', 2)
-    if info.shape != (batch, len(INFO_FIELDS)):
-        raise SizeMismatchError(topic, 'info', f'shape {info.shape}, expected '
-                                               f'({batch}, {len(INFO_FIELDS)}) = (B, '
-                                               f'len(INFO_FIELDS))')
+    spec = _REWARD_SPECS.get(info.shape[1]) if info.shape[0] == batch else None
+    if spec is None:
+        raise SizeMismatchError(topic, 'info', f'shape {info.shape}, expected ({batch}, '
+                                               f'{len(BASE_INFO_FIELDS)}) or ({batch}, '
+                                               f'{len(INFO_FIELDS)}) (B, the base or all '
+                                               f'INFO_FIELDS)')
     columns = [_slot_array(getattr(record, name), batch, topic, name) for name in _REWARD_SCALARS]
-    buf, rows, table, label = _REWARD.pack((seq,), batch, (obs_dim,))
+    buf, rows, table, label = spec.pack((seq,), batch, (obs_dim,))
     for col, values in enumerate(columns):
         rows[:, col] = values
     rows[:, 4:4 + obs_dim] = next_obs
     rows[:, 4 + obs_dim:] = info
-    _REWARD.check([float(seq)], (0,), rows, table)
+    spec.check([float(seq)], (0,), rows, table)
     _check_idle_rewards(rows)
-    return buf, rows, label
+    return spec, buf, rows, label
 
 
 def encode_reward(record: RewardBatch) -> Float64MultiArray:
     """Encode a RewardBatch as the 'reward' Float64MultiArray."""
-    return _REWARD.message(*_fill_reward(record))
+    spec, *filled = _fill_reward(record)
+    return spec.message(*filled)
 
 
 def encode_reward_cdr(record: RewardBatch) -> bytes:
     """Encode a RewardBatch as the serialized CDR of its 'reward' message (no rclpy)."""
-    return _REWARD.cdr(*_fill_reward(record))
+    spec, *filled = _fill_reward(record)
+    return spec.cdr(*filled)
+
+
+def _reward_spec(msg: Any) -> _TableSpec:
+    """Return the reward layout a message's dim[1] label names (base or all info columns)."""
+    dims = getattr(getattr(msg, 'layout', None), 'dim', None)
+    label = getattr(dims[1], 'label', '') if dims is not None and len(dims) == 2 else ''
+    full = isinstance(label, str) and label.endswith(f',info.{INFO_FIELDS[-1]}')
+    return _REWARD_FULL if full else _REWARD
 
 
 def decode_reward(msg: Any) -> RewardBatch:
-    """Decode and validate a 'reward' Float64MultiArray."""
-    head, rows, table = _REWARD.unpack(msg)
-    (seq,) = _REWARD.check(head, (0,), rows, table)
+    """Decode and validate a 'reward' Float64MultiArray (either layout)."""
+    spec = _reward_spec(msg)
+    head, rows, table = spec.unpack(msg)
+    (seq,) = spec.check(head, (0,), rows, table)
     _check_idle_rewards(rows)
     return _reward_record(seq, rows, table)
 
@@ -661,14 +679,15 @@ def trusted_action_cdr(record: ActionBatch) -> bytes:
 def trusted_reward_cdr(record: RewardBatch) -> bytes:
     """Return the CDR of a RewardBatch made by our own code (no checks)."""
     batch, obs_dim = record.next_obs.shape
-    buf, rows, _, label = _REWARD.pack((record.seq,), batch, (obs_dim,))
+    spec = _REWARD_SPECS[record.info.shape[1]]
+    buf, rows, _, label = spec.pack((record.seq,), batch, (obs_dim,))
     rows[:, 0] = record.stepped
     rows[:, 1] = record.terminated
     rows[:, 2] = record.truncated
     rows[:, 3] = record.reward
     rows[:, 4:4 + obs_dim] = record.next_obs
     rows[:, 4 + obs_dim:] = record.info
-    return _REWARD.cdr(buf, rows, label)
+    return spec.cdr(buf, rows, label)
 
 
 # ------------------------------------------------------------ Int64MultiArray requests
@@ -687,13 +706,18 @@ class _RequestSpec(NamedTuple):
     required: int
 
     @property
+    def names(self) -> tuple[str, ...]:
+        """Return the integer fields, in order (later fields of the record travel elsewhere)."""
+        return self.record._fields[:len(self.lows)]
+
+    @property
     def label(self) -> str:
-        """Return the dim[0] label: the record's field names, comma-separated."""
-        return ','.join(self.record._fields)
+        """Return the dim[0] label: the integer field names, comma-separated."""
+        return ','.join(self.names)
 
     def fields_of(self, label: str) -> int:
         """Return how many fields a label names (a layout of this version or an older one)."""
-        names = self.record._fields
+        names = self.names
         for count in range(len(names), self.required - 1, -1):
             if label == ','.join(names[:count]):
                 return count
@@ -709,7 +733,7 @@ _IQL = _RequestSpec('iql_request', IQLRequest, (0, 0, 0, 0), (_MAX,) * 4, 3)
 def _encode_request(spec: _RequestSpec, record: NamedTuple) -> Int64MultiArray:
     """Validate and encode a request record."""
     values = [_int_scalar(value, spec.topic, name, low, high) for value, name, low, high
-              in zip(record, spec.record._fields, spec.lows, spec.highs)]
+              in zip(record, spec.names, spec.lows, spec.highs)]
     msg = Int64MultiArray()
     msg.layout.dim = [_dim(spec.label, len(values), len(values))]
     msg.layout.data_offset = 0
@@ -736,18 +760,84 @@ def _decode_request(spec: _RequestSpec, msg: Any) -> Any:
     if data.size != count:
         raise SizeMismatchError(topic, 'data', f'{data.size} values, expected {count}')
     values = [_int_scalar(value, topic, name, low, high) for value, name, low, high
-              in zip(data.tolist(), spec.record._fields, spec.lows, spec.highs)]
+              in zip(data.tolist(), spec.names, spec.lows, spec.highs)]
     return spec.record(*values)
 
 
+_CONTEXT_LABEL = 'context|' + ','.join(CONTEXT_FIELDS)
+
+
+def _check_contexts(contexts: Any, episodes: int) -> np.ndarray:
+    """Return the (episodes, 6) int64 contexts, or the SchemaError naming the bad one."""
+    topic, width = 'collect', len(CONTEXT_FIELDS)
+    array_ = np.asarray(contexts)
+    if array_.dtype.kind not in 'iu':
+        raise DTypeError(topic, 'contexts', f'must be integers, got dtype {array_.dtype}')
+    if array_.shape != (episodes, width):
+        raise SizeMismatchError(topic, 'contexts', f'shape {array_.shape}, expected '
+                                                   f'({episodes}, {width}): one row of '
+                                                   f'{",".join(CONTEXT_FIELDS)} per episode')
+    rows = array_.astype(np.int64)
+    negative = np.argwhere(rows < 0)
+    if negative.size:
+        i, j = negative[0]
+        raise ValueRangeError(topic, f'contexts[{i}].{CONTEXT_FIELDS[j]}',
+                              f'{int(rows[i, j])} is negative')
+    tag, length = rows[:, CONTEXT_PROBS], rows[:, CONTEXT_PROBS + 1]
+    bad = np.flatnonzero(tag >= 2 ** 31)
+    if bad.size:
+        raise ValueRangeError(topic, f'contexts[{int(bad[0])}].tag',
+                              f'{int(tag[bad[0]])} is outside [0, 2**31)')
+    bad = np.flatnonzero((length % 100 != 0) | (length > 3_600_000))
+    if bad.size:
+        raise ValueRangeError(topic, f'contexts[{int(bad[0])}].episode_len_ms',
+                              f'{int(length[bad[0]])} is not a multiple of 100 ms (the sim step) '
+                              f'in [0, 3600000]')
+    sums = rows[:, :CONTEXT_PROBS].sum(axis=1)
+    wrong = np.flatnonzero(sums != CONTEXT_SCALE)
+    if wrong.size:
+        i = int(wrong[0])
+        raise ValueRangeError(topic, f'contexts[{i}]', f'leader probabilities sum to '
+                                                       f'{int(sums[i])} parts per 1e9, not '
+                                                       f'{CONTEXT_SCALE} (1.0)')
+    return rows
+
+
 def encode_collect(record: CollectRequest) -> Int64MultiArray:
-    """Encode a CollectRequest as the 'collect' Int64MultiArray."""
-    return _encode_request(_COLLECT, record)
+    """Encode a CollectRequest as the 'collect' Int64MultiArray (with its contexts, if any)."""
+    msg = _encode_request(_COLLECT, record)
+    if record.contexts is not None:
+        rows = _check_contexts(record.contexts, record.episodes)
+        msg.layout.dim = list(msg.layout.dim) + [
+            _dim(_CONTEXT_LABEL, rows.shape[0], rows.shape[1])]
+        msg.data = array.array('q', msg.data.tobytes() + rows.tobytes())
+    return msg
 
 
 def decode_collect(msg: Any) -> CollectRequest:
-    """Decode and validate a 'collect' Int64MultiArray."""
-    return _decode_request(_COLLECT, msg)
+    """Decode and validate a 'collect' Int64MultiArray (with or without per-episode contexts)."""
+    dims, _ = _dims(msg, Int64MultiArray, 'collect')
+    if len(dims) != 2:
+        return _decode_request(_COLLECT, msg)
+    context_dim = dims[1]
+    if context_dim.label != _CONTEXT_LABEL:
+        raise LayoutError('collect', 'dim[1].label', f'{context_dim.label!r}, expected '
+                                                     f'{_CONTEXT_LABEL!r}')
+    rows, width = int(context_dim.size), int(context_dim.stride)
+    if width != len(CONTEXT_FIELDS):
+        raise SizeMismatchError('collect', 'dim[1].stride', f'{width}, expected '
+                                                            f'{len(CONTEXT_FIELDS)}')
+    data = _msg_data(msg, np.dtype(np.int64), 'collect')
+    head = int(dims[0].size)
+    if data.size != head + rows * width:
+        raise SizeMismatchError('collect', 'data', f'{data.size} values, the layout needs '
+                                                   f'{head} + {rows} x {width}')
+    header = Int64MultiArray()
+    header.layout.dim = [dims[0]]
+    header.data = array.array('q', data[:head].tobytes())
+    record = _decode_request(_COLLECT, header)
+    contexts = _check_contexts(data[head:].reshape(rows, width), record.episodes)
+    return record._replace(contexts=contexts.copy())
 
 
 def encode_iql_request(record: IQLRequest) -> Int64MultiArray:

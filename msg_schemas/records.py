@@ -6,7 +6,8 @@ maps each onto a std_msgs message and back, validating every field on the way.
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from collections.abc import Mapping, Sequence
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -34,7 +35,47 @@ def seq_stream(seq: int) -> int:
 
 # Columns of RewardBatch.info, in order. NaN means the env did not report the value.
 # landing_side: -1 left, +1 right, 0 not landed.
-INFO_FIELDS = ('in_noisy_region', 'x_position', 'risk_averse', 'landing_side')
+BASE_INFO_FIELDS = ('in_noisy_region', 'x_position', 'risk_averse', 'landing_side')
+# The Driving Game's, after them: leader-action counts of the drawn sequence, the episode's
+# context (leader probabilities, the sampler's tag) and what a user watches.
+DRIVING_INFO_FIELDS = (
+    'leader_nothing', 'leader_accelerate', 'leader_decelerate', 'leader_hard_brake',
+    'leader_turn', 'context_p_nothing', 'context_p_accelerate', 'context_p_decelerate',
+    'context_p_hard_brake', 'context_p_turn', 'context_tag', 'collisions', 'no_return', 'dx')
+# A reward record's info has the base columns (every env but the Driving Game) or all of them.
+INFO_FIELDS = BASE_INFO_FIELDS + DRIVING_INFO_FIELDS
+
+
+# Columns of CollectRequest.contexts: the Driving Game's leader probabilities (parts per 1e9),
+# the sampler's tag and the episode length in ms (0: the env's own; CeSoR's curriculum).
+CONTEXT_FIELDS = ('p_nothing', 'p_accelerate', 'p_decelerate', 'p_hard_brake', 'p_turn', 'tag',
+                  'episode_len_ms')
+CONTEXT_PROBS = 5              # the first columns are the probabilities
+CONTEXT_SCALE = 10 ** 9        # probabilities travel as integers: parts per billion
+
+
+def context_rows(contexts: Sequence[Mapping[str, Any]]) -> np.ndarray:
+    """Return CollectRequest.contexts of reset contexts (leader_probs, tag, episode_len in s)."""
+    rows = np.zeros((len(contexts), len(CONTEXT_FIELDS)), dtype=np.int64)
+    for i, context in enumerate(contexts):
+        parts = np.rint(np.asarray(context['leader_probs'], dtype=np.float64) * CONTEXT_SCALE)
+        parts[np.argmax(parts)] += CONTEXT_SCALE - parts.sum()    # rounding: sum exactly 1e9
+        rows[i, :CONTEXT_PROBS] = parts
+        rows[i, CONTEXT_PROBS] = int(context.get('tag', 0))
+        rows[i, CONTEXT_PROBS + 1] = round(1000 * float(context.get('episode_len', 0)))
+    return rows
+
+
+def row_contexts(rows: np.ndarray) -> list[dict[str, Any]]:
+    """Return the reset contexts (env reset options) of checked CollectRequest.contexts rows."""
+    contexts = []
+    for row in np.asarray(rows).tolist():
+        context = {'leader_probs': tuple(p / CONTEXT_SCALE for p in row[:CONTEXT_PROBS]),
+                   'tag': row[CONTEXT_PROBS]}
+        if row[CONTEXT_PROBS + 1]:
+            context['episode_len'] = row[CONTEXT_PROBS + 1] / 1000
+        contexts.append(context)
+    return contexts
 
 
 class StateBatch(NamedTuple):
@@ -68,7 +109,7 @@ class RewardBatch(NamedTuple):
     terminated: np.ndarray      # (B,) bool
     truncated: np.ndarray       # (B,) bool
     next_obs: np.ndarray        # (B, obs_dim) float64: obs after the step (final obs if ended)
-    info: np.ndarray            # (B, len(INFO_FIELDS)) float64, NaN = not reported
+    info: np.ndarray            # (B, k) float64, the first k INFO_FIELDS; NaN = not reported
 
 
 class CollectRequest(NamedTuple):
@@ -80,6 +121,10 @@ class CollectRequest(NamedTuple):
     episodes: int               # N, episodes to start (>= 1)
     epoch: int = 0              # the learner's incarnation: +1 each time the run is resumed
     checkpoint: int = 0         # 1: the learner checkpointed; save your state before serving
+    # (episodes, len(CONTEXT_FIELDS)) int64, the reset context of each episode in the order
+    # they start (leader probabilities in parts per 1e9, summing to 1e9, and the sampler's
+    # tag); None: every episode from the env's own distribution.
+    contexts: np.ndarray | None = None
 
 
 class EpisodeRecord(NamedTuple):

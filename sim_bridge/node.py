@@ -32,8 +32,10 @@ from mixcvar_ros.nodes.common import (PeerWatch, RecordIO, add_status_service,
                                       declare_peer_timeout)
 from mixcvar_ros.nodes.launch import EXIT_FAILED, Stop
 from mixcvar_ros.nodes.params import NodeParam, declare_experiment, declare_node_params
-from msg_schemas.records import (INFO_FIELDS, MAX_INCARNATION, ActionBatch, CollectRequest,
-                                 RewardBatch, ShutdownNotice, StateBatch, make_seq)
+from msg_schemas.records import (BASE_INFO_FIELDS, INFO_FIELDS, MAX_INCARNATION, ActionBatch,
+                                 CollectRequest, RewardBatch, ShutdownNotice, StateBatch,
+                                 make_seq, row_contexts)
+from sim_bridge.envs import DRIVING_ID
 from sim_bridge.vector import VectorEnv
 
 SHARED = ('env', 'noise_mode', 'seed', 'num_envs', 'batch_size', 'run_dir', 'algorithm',
@@ -99,6 +101,10 @@ class SimBridgeNode(Node):
         self.abandoned = 0            # episodes given up for a newer request
         self.applied = 0              # states stepped (the clock advances by dt per lanes)
         self.to_start = 0             # episodes of the current request not yet started
+        self.contexts: list[dict] | None = None     # the request's per-episode reset contexts
+        self.started = 0              # episodes of the current request started so far
+        # The Driving Game reports its leader counts and context in the reward's info too.
+        self.info_fields = INFO_FIELDS if cfg.env_id == DRIVING_ID else BASE_INFO_FIELDS
         self.request_id = 0
         self.request_version = -1
         self.deferred = False         # a state waits for its subscribers to appear
@@ -177,6 +183,9 @@ class SimBridgeNode(Node):
                 return
         self.request_id = request.request_id
         self.to_start = sys.maxsize if self.streaming else request.episodes
+        self.contexts = (row_contexts(request.contexts)
+                         if request.contexts is not None and not self.streaming else None)
+        self.started = 0
         # Streaming: the request's version is the env steps the learner has consumed.
         self.stream_from = (request.version, self.steps)
         self.request_version = request.version
@@ -278,7 +287,10 @@ class SimBridgeNode(Node):
         idle = [int(i) for i in np.flatnonzero(~self.env.active)]
         chosen = idle[:min(len(idle), self.to_start)]
         if chosen:
-            self.env.reset(chosen)
+            options = (None if self.contexts is None
+                       else self.contexts[self.started:self.started + len(chosen)])
+            self.env.reset(chosen, options)
+            self.started += len(chosen)
             self.version[chosen] = -1 if self.autostart else self.request_version
             self.to_start -= len(chosen)
 
@@ -379,9 +391,9 @@ class SimBridgeNode(Node):
         del self.in_flight[action.seq]
         self.applied += 1
         self.steps += int(np.count_nonzero(step.stepped))
-        info = np.full((self.env.num_envs, len(INFO_FIELDS)), np.nan)
+        info = np.full((self.env.num_envs, len(self.info_fields)), np.nan)
         stepped = np.flatnonzero(step.stepped)            # idle slots report nothing
-        info[stepped] = info_rows(INFO_FIELDS, [step.infos[i] for i in stepped.tolist()])
+        info[stepped] = info_rows(self.info_fields, [step.infos[i] for i in stepped.tolist()])
         self.io.publish('reward', RewardBatch(
             seq=action.seq, stepped=step.stepped, reward=step.reward,
             terminated=step.terminated, truncated=step.truncated,

@@ -17,7 +17,7 @@ import gymnasium
 from gymnasium import spaces
 import numpy as np
 
-from sim_bridge.envs import check_env_id
+from sim_bridge.envs import DRIVING_ID, check_env_id
 from sim_bridge.envs.common import (InvalidActionError, InvalidParameterError, rng_state,
                                     set_rng_state)
 
@@ -121,10 +121,12 @@ class _LoopBackend:
         """Create ``num_envs`` envs."""
         self.envs = [_make_env(env_id, env_kwargs) for _ in range(num_envs)]
 
-    def reset(self, slots: Sequence[int], seeds: Sequence[int | None]
+    def reset(self, slots: Sequence[int], seeds: Sequence[int | None],
+              options: Sequence[dict[str, Any] | None] | None = None
               ) -> list[tuple[Any, dict[str, Any]]]:
-        """Reset the given slots; return their (obs, info)."""
-        return [self.envs[i].reset(seed=s) for i, s in zip(slots, seeds)]
+        """Reset the given slots (each with its reset options); return their (obs, info)."""
+        options = options if options is not None else [None] * len(slots)
+        return [self.envs[i].reset(seed=s, options=o) for i, s, o in zip(slots, seeds, options)]
 
     def step(self, actions: Sequence[Any], active: np.ndarray
              ) -> list[tuple[Any, float, bool, bool, dict[str, Any]] | None]:
@@ -254,18 +256,24 @@ class _ShardedBackend:
             out.setdefault(k, []).append(i - self.ranges[k].start)
         return out
 
-    def reset(self, slots: Sequence[int], seeds: Sequence[int | None]
+    def reset(self, slots: Sequence[int], seeds: Sequence[int | None],
+              options: Sequence[dict[str, Any] | None] | None = None
               ) -> list[tuple[Any, dict[str, Any]]]:
         """Reset the given slots in their shards; return their (obs, info) in order."""
         seed_of = dict(zip(slots, seeds))
+        option_of = dict(zip(slots, options if options is not None else [None] * len(slots)))
         by_shard = self._split(slots)
-        requests = {k: ('reset', (local, [seed_of[self.ranges[k].start + i] for i in local]))
-                    for k, local in by_shard.items() if k}
+
+        def args(k: int, local: list[int]) -> tuple:
+            where = [self.ranges[k].start + i for i in local]
+            return local, [seed_of[i] for i in where], [option_of[i] for i in where]
+
+        requests = {k: ('reset', args(k, local)) for k, local in by_shard.items() if k}
         for k, request in requests.items():
             self.pipes[k - 1].send_bytes(pickle.dumps(request))
         results: dict[int, Any] = {}
         if 0 in by_shard:
-            results[0] = self.local.reset(by_shard[0], [seed_of[i] for i in by_shard[0]])
+            results[0] = self.local.reset(*args(0, by_shard[0]))
         results.update({k: pickle.loads(self._answer(k)) for k in requests})
         where = {self.ranges[k].start + i: (k, n) for k, local in by_shard.items()
                  for n, i in enumerate(local)}
@@ -353,9 +361,13 @@ class _GymVectorBackend:
         else:
             self.vec = gymnasium.vector.SyncVectorEnv(fns, autoreset_mode=mode)
 
-    def reset(self, slots: Sequence[int], seeds: Sequence[int | None]
+    def reset(self, slots: Sequence[int], seeds: Sequence[int | None],
+              options: Sequence[dict[str, Any] | None] | None = None
               ) -> list[tuple[Any, dict[str, Any]]]:
         """Reset the given slots through reset_mask; return their (obs, info)."""
+        if options is not None and any(o for o in options):
+            raise InvalidParameterError('per-slot reset options need the loop backend: '
+                                        'gymnasium\'s vector envs take one options dict')
         mask = np.zeros(self.num_envs, dtype=bool)
         mask[list(slots)] = True
         seed_list: list[int | None] = [None] * self.num_envs
@@ -411,8 +423,13 @@ class VectorEnv:
         self.stream = int(stream)
         self.backend = backend
         self.env_kwargs = dict(env_kwargs or {})
-        self._backend: _LoopBackend | _ShardedBackend | _GymVectorBackend
-        if backend == 'loop' and self.shards > 1:
+        self._backend: Any      # _LoopBackend | _ShardedBackend | _GymVectorBackend | DrivingSlots
+        if backend == 'loop' and self.shards == 1 and env_id == DRIVING_ID:
+            # The same games as per-slot envs, stepped as one numpy batch.
+            from sim_bridge.envs.driving import DrivingSlots
+            self._backend = DrivingSlots(self.num_envs, self.env_kwargs)
+            first = self._backend.template
+        elif backend == 'loop' and self.shards > 1:
             self._backend = _ShardedBackend(env_id, self.num_envs, self.env_kwargs, self.shards)
             first = self._backend.local.envs[0]
         elif backend == 'loop':
@@ -450,20 +467,25 @@ class VectorEnv:
         self._seeded = np.zeros(self.num_envs, dtype=bool)
         self._closed = False
 
-    def reset(self, slots: Sequence[int] | None = None) -> np.ndarray:
+    def reset(self, slots: Sequence[int] | None = None,
+              options: Sequence[dict[str, Any] | None] | None = None) -> np.ndarray:
         """Start a new episode in ``slots`` (all if None); return the obs of ALL slots.
 
-        Resetting a slot that is inside an episode abandons that episode.
+        ``options``: one reset-options dict (or None) per chosen slot, e.g. the Driving Game's
+        context. Resetting a slot that is inside an episode abandons that episode.
         """
         self._check_open()
         chosen = list(range(self.num_envs)) if slots is None else self._check_slots(slots)
         if not chosen:
             return self._obs.copy()
+        if options is not None and len(options) != len(chosen):
+            raise InvalidParameterError(f'options must hold one entry per slot reset '
+                                        f'({len(chosen)}), got {len(options)}')
         seeds: list[int | None] = []
         for i in chosen:
             seeds.append(None if self._seeded[i] else slot_seed(self.seed, i, self.stream))
             self._seeded[i] = True
-        for i, (obs, info) in zip(chosen, self._backend.reset(chosen, seeds)):
+        for i, (obs, info) in zip(chosen, self._backend.reset(chosen, seeds, options)):
             self._obs[i] = obs
             self.reset_infos[i] = info
             self.active[i] = True
@@ -524,7 +546,7 @@ class VectorEnv:
                 'stream': self.stream, 'seeded': self._seeded.copy(),
                 'episode_index': self.episode_index.copy(),
                 'episode_steps': self.episode_steps.copy(), 'obs': self._obs.copy(),
-                'slots': (self._backend.rng_states() if self.shards > 1
+                'slots': (self._backend.rng_states() if hasattr(self._backend, 'rng_states')
                           else [rng_state(env) for env in self._slot_envs()])}
 
     def restore(self, state: dict[str, Any]) -> None:
@@ -534,7 +556,7 @@ class VectorEnv:
             if state[key] != getattr(self, key):
                 raise InvalidParameterError(f'snapshot of {key} {state[key]!r} does not fit '
                                             f'this VectorEnv ({getattr(self, key)!r})')
-        if self.shards > 1:
+        if hasattr(self._backend, 'set_rng_states'):
             self._backend.set_rng_states(state['slots'])
         else:
             for env, slot in zip(self._slot_envs(), state['slots']):

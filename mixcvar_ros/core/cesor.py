@@ -33,6 +33,18 @@ SOFT_RISK_READINGS = {'cesor_code': (1.0, 0.8), 'paper_text': (0.8, 0.8)}
 _INT_SLACK = 1e-9
 
 
+def quantize_probs(probs: Sequence[float] | np.ndarray, scale: int = 10 ** 9) -> np.ndarray:
+    """Return probabilities rounded to multiples of 1/scale that still sum to exactly 1.
+
+    The graph carries them as integers (parts per 1e9); both engines sample from these.
+    """
+    p = np.asarray(probs, dtype=np.float64) * scale
+    parts = np.floor(p)
+    short = int(round(scale - parts.sum()))
+    parts[np.argsort(parts - p, kind='stable')[:short]] += 1     # largest remainders first
+    return parts / scale
+
+
 def _finite(name: str, value: Any) -> float:
     """Return value as a finite float, or raise CoreInputError naming the field."""
     try:
@@ -367,7 +379,7 @@ class CrossEntropySampler:
     def contexts(self, m: int) -> list[dict[str, list[float]]]:
         """Return m reset options {'leader_probs': [...]}: n_orig with p0, then the current p."""
         n_orig = self.n_reference(m)
-        original, current = self.original.tolist(), self._probs.tolist()
+        original, current = (quantize_probs(p).tolist() for p in (self.original, self._probs))
         return [{'leader_probs': list(original if i < n_orig else current)} for i in range(m)]
 
     def weights(self, counts: np.ndarray, is_reference: np.ndarray) -> np.ndarray:
@@ -420,7 +432,7 @@ class CrossEntropySampler:
             new = np.empty(N_LEADER_ACTIONS)
             new[:-1] = (1.0 - cfg.uniform_mix) * p_hat[:-1] + cfg.uniform_mix / N_LEADER_ACTIONS
             new[-1] = 1.0 - new[:-1].sum()
-            self._probs = new
+            self._probs = quantize_probs(new)     # what the episodes are drawn from
         self.updates += 1
         self.last_update = CEUpdateInfo(q_int, q_ref, q, int(selected.sum()), self.probs)
         return self.probs

@@ -7,13 +7,16 @@ quota is filled stay idle until the next call.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import gymnasium
 import numpy as np
 import torch
 
 from mixcvar_ros.core.episodes import Episode, summarize_info
+from mixcvar_ros.core.errors import CoreInputError
 from mixcvar_ros.core.policies import Policy
 
 
@@ -56,12 +59,19 @@ class EpisodeCollector:
         self.action_space = vec_env.single_action_space
         self.total_steps = 0
 
-    def collect(self, n: int, version: int = 0) -> list[Episode]:
-        """Run the slots until n episodes are complete; return them in completion order."""
+    def collect(self, n: int, version: int = 0,
+                contexts: Sequence[dict[str, Any]] | None = None) -> list[Episode]:
+        """Run the slots until n episodes are complete; return them in completion order.
+
+        contexts: reset options of each of the n episodes, in the order they start.
+        """
         env = self.env
+        if contexts is not None and len(contexts) != n:
+            raise CoreInputError(f'contexts must hold one entry per episode ({n}), '
+                                 f'got {len(contexts)}')
         traces = [SlotTrace() for _ in range(env.num_envs)]
         first = list(range(min(n, env.num_envs)))
-        obs = env.reset(first)
+        obs = env.reset(first, None if contexts is None else list(contexts[:len(first)]))
         started, done = len(first), []
         while len(done) < n:
             with torch.no_grad():
@@ -78,7 +88,7 @@ class EpisodeCollector:
                     done.append(self.finish_episode(trace, step, i, version))
                     traces[i] = SlotTrace()
                     if started < n:
-                        obs = env.reset([i])
+                        obs = env.reset([i], None if contexts is None else [contexts[started]])
                         started += 1
             self.total_steps += int(step.stepped.sum())
         return done

@@ -22,6 +22,7 @@ from mixcvar_ros.core.episodes import Episode
 from mixcvar_ros.core.errors import CoreInputError
 from mixcvar_ros.core.drl import ACTOR_GRADIENTS, K0_MODES
 from mixcvar_ros.core.iql import IQLConfig
+from mixcvar_ros.core.networks import ACTIVATIONS
 from mixcvar_ros.core.pg import ALGORITHMS, OPTIMIZERS, PGConfig
 
 NEUTRAL_SOURCES = ('maze_precomputed', 'iql', 'checkpoint')
@@ -54,6 +55,11 @@ def safe_region_rate(episodes: Sequence[Episode]) -> float:
     return 1.0 - noisy / steps if steps else float('nan')
 
 
+def collision_free_rate(episodes: Sequence[Episode]) -> float:
+    """Return the fraction of Driving Game episodes without a collision with the leader."""
+    return _rate([float(e.info.get('collisions', 0.0)) == 0.0 for e in episodes])
+
+
 def positive_final_x_rate(episodes: Sequence[Episode]) -> float:
     """Return the fraction of episodes that end at X > 0, away from the noisy region X < -3."""
     return _rate([float(e.info.get('final_x', 0.0)) > 0.0 for e in episodes])
@@ -67,6 +73,9 @@ class Domain:
     risk_averse_rate: Callable[[Sequence[Episode]], float]
     risk_averse_meaning: str
     off_policy_env_steps: int = 0     # the appendix's env-step budget of SAC / DRL (0: none)
+    # Env kwargs of the evaluation test set over the training ones (Driving: CeSoR's mid 0.2).
+    test_env_kwargs: Mapping[str, Any] = field(default_factory=dict)
+    contexts: bool = False            # reset options choose each episode's world (CeSoR)
 
 
 DOMAINS: dict[str, Domain] = {
@@ -80,7 +89,12 @@ DOMAINS: dict[str, Domain] = {
                            'fraction of episodes ending at X > 0', 1_000_000),
     'ant': Domain('mixcvar/RiskyAnt-v0', positive_final_x_rate,
                   'fraction of episodes ending at X > 0', 1_000_000),
+    'driving': Domain('mixcvar/DrivingGame-v0', collision_free_rate,
+                      'fraction of episodes without a collision',
+                      test_env_kwargs={'mid_ratio': 0.2}, contexts=True),
 }
+RISK_SCHEDULES = ('none', 'soft')
+EPISODE_SAMPLERS = ('original', 'cross_entropy')
 
 
 def meta(description: str, **constraints: Any) -> dict[str, Any]:
@@ -122,6 +136,9 @@ class ExperimentConfig:
         'optimizer of the policy-gradient step: adam | sgd', choices=OPTIMIZERS, read_only=True))
     hidden_sizes: list[int] = field(default_factory=lambda: [128, 128], metadata=meta(
         'hidden layer sizes of every network (ignored by the tabular maze)', read_only=True))
+    activation: str = field(default='relu', metadata=meta(
+        'hidden activation of every episodic and IQL network: relu | tanh (Driving)',
+        choices=tuple(ACTIVATIONS), read_only=True))
     init_log_std: float = field(default=0.0, metadata=meta(
         'initial log-std of Gaussian policies', min=-5.0, max=2.0, read_only=True))
     max_grad_norm: float = field(default=0.0, metadata=meta(
@@ -209,12 +226,51 @@ class ExperimentConfig:
     actor_gradient: str = field(default='likelihood', metadata=meta(
         'DRL continuous actor: likelihood (the paper\'s formula) | dpg',
         choices=ACTOR_GRADIENTS, read_only=True))
+    risk_schedule: str = field(default='none', metadata=meta(
+        'CVaR level of the updates: none (alpha throughout) | soft (SoR: from '
+        'soft_risk_start down to alpha over soft_risk_fraction of max_updates)',
+        choices=RISK_SCHEDULES, read_only=True))
+    soft_risk_start: float = field(default=1.0, metadata=meta(
+        'SoR: the level alpha\' starts at (CeSoR\'s code: 1.0; the paper\'s text: 0.8)',
+        min=1e-6, max=1.0, read_only=True))
+    soft_risk_fraction: float = field(default=0.8, metadata=meta(
+        'SoR: share of max_updates by which alpha\' reaches alpha (CeSoR\'s code: 0.8)',
+        min=0.0, max=1.0, read_only=True))
+    episode_sampler: str = field(default='original', metadata=meta(
+        'what each episode\'s world is drawn from: original (the env\'s) | cross_entropy '
+        '(CeSoR\'s sampler over the leader\'s manoeuvres; Driving only)',
+        choices=EPISODE_SAMPLERS, read_only=True))
+    ce_reference_fraction: float = field(default=0.2, metadata=meta(
+        'CeSoR: share of each batch drawn from the original distribution (n_orig)',
+        min=0.0, max=0.99, read_only=True))
+    ce_alpha: float = field(default=0.2, metadata=meta(
+        'CeSoR: level of the sampler\'s own elite set before the reference share',
+        min=0.01, max=0.99, read_only=True))
+    ce_w_clip: float = field(default=5.0, metadata=meta(
+        'CeSoR: importance weights clipped to [1/w_clip, w_clip]', min=1.0, max=1e9,
+        read_only=True))
+    episode_len_curriculum: str = field(default='off', metadata=meta(
+        'Driving: episode length 6 s -> 30 s over the first half of the training episodes, '
+        'as CeSoR\'s code does (the paper never mentions it): off | cesor',
+        choices=('off', 'cesor'), read_only=True))
+    lr_decay_every: int = field(default=0, metadata=meta(
+        'multiply the policy lr by lr_decay_factor every this many updates (CeSoR\'s '
+        'StepLR(100, 0.5); the paper never mentions it); 0 = off', min=0, max=10**9,
+        read_only=True))
+    lr_decay_factor: float = field(default=0.5, metadata=meta(
+        'the factor of lr_decay_every', min=1e-6, max=1.0, read_only=True))
+    keep_best: str = field(default='off', metadata=meta(
+        'also keep checkpoints/best_policy.safetensors, the policy of the evaluation '
+        '(eval_every) with the highest CVaR, which --evaluate then uses (CeSoR\'s model '
+        'selection; the paper never mentions it): off | eval_cvar',
+        choices=('off', 'eval_cvar'), read_only=True))
     eval_every: int = field(default=0, metadata=meta(
         'episodic learners: every this many updates, roll out eval_episodes episodes of the '
         'policy and, for MIX, of pi_neutral alone and pi_adj alone, on envs of their own, '
         'never learned from (eval.csv); 0 = off', min=0, max=10**9, read_only=True))
     eval_episodes: int = field(default=10, metadata=meta(
-        'episodes per policy of each evaluation', min=1, max=100000, read_only=True))
+        'episodes per policy of each evaluation: the same fixed test set every time',
+        min=1, max=100000, read_only=True))
     checkpoint_every: int = field(default=50, metadata=meta(
         'write safetensors checkpoints every this many updates (and at the end)',
         min=1, max=10**9))
@@ -263,6 +319,7 @@ class ExperimentConfig:
         """Return IQL's config."""
         return IQLConfig(gamma=self.gamma, expectile=self.iql_expectile, beta=self.iql_beta,
                          lr=self.iql_lr, hidden=tuple(self.hidden_sizes),
+                         activation=self.activation,
                          batch_size=self.iql_batch_size,
                          transitions_per_update=self.iql_transitions)
 
@@ -302,6 +359,23 @@ def check_fields(config: ExperimentConfig) -> None:
     if config.neutral_source == 'checkpoint' and not config.neutral_checkpoint:
         raise CoreInputError('neutral_checkpoint must name a file when neutral_source is '
                              'checkpoint')
+    if config.episode_sampler != 'original' and not config.domain.contexts:
+        raise CoreInputError(f'episode_sampler {config.episode_sampler} chooses each '
+                             f'episode\'s world through reset options, which only the driving '
+                             f'domain has (experiment is {config.experiment})')
+    if config.off_policy and (config.episode_sampler != 'original'
+                              or config.risk_schedule != 'none'):
+        raise CoreInputError(f'risk_schedule and episode_sampler apply to episodic learners, '
+                             f'not to {config.algorithm}')
+    if config.episode_len_curriculum != 'off' and not config.domain.contexts:
+        raise CoreInputError(f'episode_len_curriculum sets each episode\'s length through reset '
+                             f'options, which only the driving domain has (experiment is '
+                             f'{config.experiment})')
+    if config.keep_best != 'off' and not config.eval_every:
+        raise CoreInputError('keep_best selects among the evaluations: set eval_every too')
+    if config.risk_schedule == 'soft' and config.soft_risk_start < config.alpha:
+        raise CoreInputError(f'soft_risk_start ({config.soft_risk_start}) must be >= alpha '
+                             f'({config.alpha})')
 
 
 def config_dir() -> Path:

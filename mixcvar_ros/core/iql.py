@@ -60,6 +60,7 @@ class IQLConfig:
     beta: float = 1.0                     # temperature of Eq. 8
     lr: float = 1e-4                      # learning rate of Q, V and the actor (Adam)
     hidden: tuple[int, ...] = (128, 128)  # hidden sizes of every network
+    activation: str = 'relu'              # hidden activation of every network: relu | tanh
     batch_size: int = 256                 # minibatch size of one gradient step
     tau: float = 0.005                    # Polyak rate of the target Q
     exp_adv_max: float = 100.0            # clip of exp(beta * advantage)
@@ -112,17 +113,18 @@ class IQL:
             raise CoreInputError('give exactly one of n_actions (discrete) or act_dim')
         self.config = config
         self.discrete = n_actions is not None
-        hidden = config.hidden
+        hidden, act = config.hidden, config.activation
         if self.discrete:
-            self.actor: nn.Module = CategoricalActor(obs_dim, n_actions, hidden)
-            self.q_nets = nn.ModuleList([DiscreteQNet(obs_dim, n_actions, hidden)
+            self.actor: nn.Module = CategoricalActor(obs_dim, n_actions, hidden, act)
+            self.q_nets = nn.ModuleList([DiscreteQNet(obs_dim, n_actions, hidden, act)
                                          for _ in range(2)])
         else:
-            self.actor = GaussianActor(obs_dim, act_dim, hidden, action_low, action_high)
-            self.q_nets = nn.ModuleList([ContinuousQNet(obs_dim, act_dim, hidden)
+            self.actor = GaussianActor(obs_dim, act_dim, hidden, action_low, action_high,
+                                       activation=act)
+            self.q_nets = nn.ModuleList([ContinuousQNet(obs_dim, act_dim, hidden, act)
                                          for _ in range(2)])
         self.q_target = copy.deepcopy(self.q_nets).requires_grad_(False)
-        self.value = ValueNet(obs_dim, hidden)
+        self.value = ValueNet(obs_dim, hidden, act)
         self.q_optimizer = make_optimizer('adam', list(self.q_nets.parameters()), config.lr)
         self.v_optimizer = make_optimizer('adam', list(self.value.parameters()), config.lr)
         self.actor_optimizer = make_optimizer('adam', list(self.actor.parameters()), config.lr)

@@ -9,11 +9,13 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import torch
 from torch import nn
 
+from mixcvar_ros.core.cesor import cvar_threshold_and_selection, weighted_cvar_pg_loss
 from mixcvar_ros.core.cvar_pg import cvar_pg_surrogate
 from mixcvar_ros.core.episodes import Episode, check_batch, discounted_return, reward_to_go
 from mixcvar_ros.core.errors import CoreInputError, NonFiniteUpdateError
@@ -77,6 +79,14 @@ class PGStats:
     entropy_neutral: float = float('nan')   # mean entropy of pi_neutral(.|s)
 
 
+class RiskBatch(NamedTuple):
+    """How a batch was drawn and the level its update applies: CeSoR's update (spec 2.1)."""
+
+    alpha: float            # alpha' of this update (SoR's schedule, else the target alpha)
+    weights: np.ndarray     # importance weight per episode (1 without the CE sampler)
+    n_reference: int        # leading episodes drawn from the original distribution (0: none)
+
+
 def make_optimizer(kind: str, params: Sequence[nn.Parameter], lr: float) -> torch.optim.Optimizer:
     """Return an Adam or plain SGD optimizer.
 
@@ -132,8 +142,12 @@ class EpisodicPGLearner:
         """Change the CVaR level from the next update on."""
         self.config.alpha = check_alpha(alpha)
 
-    def update(self, episodes: Sequence[Episode]) -> PGStats:
-        """Apply one policy-gradient step on a batch of complete episodes."""
+    def update(self, episodes: Sequence[Episode], risk: RiskBatch | None = None) -> PGStats:
+        """Apply one policy-gradient step on a batch of complete episodes.
+
+        With `risk` (SoR or CeSoR) the CVaR-PG step is CeSoR's: threshold from the reference
+        episodes, strict selection, importance-weighted loss normalised by sum(s w).
+        """
         check_batch(episodes)
         cfg = self.config
         policy = self.policy
@@ -162,10 +176,19 @@ class EpisodicPGLearner:
             returns = np.array([discounted_return(e.rewards, cfg.gamma) for e in episodes])
             log_prob_sums = torch.zeros(len(episodes), dtype=log_probs.dtype).index_add(
                 0, episode_index, log_probs)
-            surrogate = cvar_pg_surrogate(returns, log_prob_sums, cfg.alpha)
-            loss = surrogate.loss
-            q_alpha, n_tail = surrogate.q_alpha, surrogate.n_tail
-            n_contributing, objective = surrogate.n_contributing, surrogate.cvar
+            if risk is None:
+                surrogate = cvar_pg_surrogate(returns, log_prob_sums, cfg.alpha)
+                loss = surrogate.loss
+                q_alpha, n_tail = surrogate.q_alpha, surrogate.n_tail
+                n_contributing, objective = surrogate.n_contributing, surrogate.cvar
+            else:
+                threshold = cvar_threshold_and_selection(returns, risk.alpha, risk.weights,
+                                                         risk.n_reference)
+                loss = weighted_cvar_pg_loss(returns, log_prob_sums, risk.weights,
+                                             threshold.q, threshold.selected)
+                q_alpha = threshold.q
+                n_tail = n_contributing = int(np.count_nonzero(threshold.selected))
+                objective = cvar(returns, risk.alpha)
 
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()

@@ -21,8 +21,8 @@ from torch.nn import functional as F
 
 from mixcvar_ros.core.errors import CoreInputError
 from mixcvar_ros.core.networks import (
-    ArchModule, CategoricalActor, GaussianActor, LOG_STD_MAX, LOG_STD_MIN, gaussian_log_prob,
-    relu_trunk,
+    ArchModule, CategoricalActor, GaussianActor, LOG_STD_MAX, LOG_STD_MIN, arch_activation,
+    gaussian_log_prob, trunk,
 )
 
 
@@ -260,11 +260,12 @@ class TabularMixturePolicy(Policy):
 # --- function approximation -----------------------------------------------------------------
 
 class TwoHeadNet(nn.Module):
-    """A ReLU trunk with two linear heads: the adjustable policy's output and w's logit."""
+    """A shared trunk with two linear heads: the adjustable policy's output and w's logit."""
 
-    def __init__(self, obs_dim: int, hidden: Sequence[int], out_dim: int):
+    def __init__(self, obs_dim: int, hidden: Sequence[int], out_dim: int,
+                 activation: str = 'relu'):
         super().__init__()
-        self.trunk, last = relu_trunk(obs_dim, hidden)
+        self.trunk, last = trunk(obs_dim, hidden, activation)
         self.policy_head = nn.Linear(last, out_dim)
         self.weight_head = nn.Linear(last, 1)
 
@@ -277,9 +278,10 @@ class TwoHeadNet(nn.Module):
 class CategoricalMLPPolicy(Policy):
     """A categorical MLP policy (CVaR-PG and REINFORCE on discrete actions)."""
 
-    def __init__(self, obs_dim: int, n_actions: int, hidden: Sequence[int] = (128, 128)):
+    def __init__(self, obs_dim: int, n_actions: int, hidden: Sequence[int] = (128, 128),
+                 activation: str = 'relu'):
         super().__init__()
-        self.actor = CategoricalActor(obs_dim, n_actions, hidden)
+        self.actor = CategoricalActor(obs_dim, n_actions, hidden, activation)
         self.arch = self.actor.arch
 
     def log_prob(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
@@ -299,11 +301,13 @@ class CategoricalMLPPolicy(Policy):
 class CategoricalMixturePolicy(Policy):
     """MIX on discrete actions: pi_adj and w are two heads of one net; pi_neutral is separate."""
 
-    def __init__(self, obs_dim: int, n_actions: int, hidden: Sequence[int] = (128, 128)):
+    def __init__(self, obs_dim: int, n_actions: int, hidden: Sequence[int] = (128, 128),
+                 activation: str = 'relu'):
         super().__init__()
-        self.arch = {'obs_dim': obs_dim, 'n_actions': n_actions, 'hidden': list(hidden)}
-        self.adjustable = TwoHeadNet(obs_dim, hidden, n_actions)
-        self.neutral = CategoricalActor(obs_dim, n_actions, hidden)
+        self.arch = {'obs_dim': obs_dim, 'n_actions': n_actions, 'hidden': list(hidden),
+                     **arch_activation(activation)}
+        self.adjustable = TwoHeadNet(obs_dim, hidden, n_actions, activation)
+        self.neutral = CategoricalActor(obs_dim, n_actions, hidden, activation)
         self.neutral.requires_grad_(False)
 
     def _log_probs(self, obs: torch.Tensor) -> torch.Tensor:
@@ -351,10 +355,11 @@ class GaussianMLPPolicy(Policy):
 
     def __init__(self, obs_dim: int, act_dim: int, hidden: Sequence[int] = (128, 128),
                  action_low: Sequence[float] | None = None,
-                 action_high: Sequence[float] | None = None, init_log_std: float = 0.0):
+                 action_high: Sequence[float] | None = None, init_log_std: float = 0.0,
+                 activation: str = 'relu'):
         super().__init__()
         self.actor = GaussianActor(obs_dim, act_dim, hidden, action_low, action_high,
-                                   init_log_std)
+                                   init_log_std, activation)
         self.arch = self.actor.arch
 
     def log_prob(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
@@ -385,13 +390,14 @@ class GaussianMixturePolicy(Policy):
 
     def __init__(self, obs_dim: int, act_dim: int, hidden: Sequence[int] = (128, 128),
                  action_low: Sequence[float] | None = None,
-                 action_high: Sequence[float] | None = None, init_log_std: float = 0.0):
+                 action_high: Sequence[float] | None = None, init_log_std: float = 0.0,
+                 activation: str = 'relu'):
         super().__init__()
         self.neutral = GaussianActor(obs_dim, act_dim, hidden, action_low, action_high,
-                                     init_log_std)
+                                     init_log_std, activation)
         self.neutral.requires_grad_(False)
         self.arch = dict(self.neutral.arch)
-        self.adjustable = TwoHeadNet(obs_dim, hidden, act_dim)
+        self.adjustable = TwoHeadNet(obs_dim, hidden, act_dim, activation)
         self.log_std = nn.Parameter(torch.full((act_dim,), float(init_log_std)))
 
     def _adjustable(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

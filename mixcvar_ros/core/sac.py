@@ -20,7 +20,7 @@ from torch import nn
 
 from mixcvar_ros.core.errors import CoreInputError, NonFiniteUpdateError
 from mixcvar_ros.core.networks import (ArchModule, ContinuousQNet, LOG_STD_MAX, LOG_STD_MIN,
-                                       relu_trunk)
+                                       trunk)
 from mixcvar_ros.core.pg import make_optimizer
 from mixcvar_ros.core.replay import ReplayBatch
 
@@ -83,7 +83,7 @@ class SquashedGaussianActor(ArchModule):
             raise CoreInputError('action_low and action_high must be finite with low < high')
         self.arch = {'obs_dim': obs_dim, 'act_dim': act_dim, 'hidden': list(hidden),
                      'action_low': low.tolist(), 'action_high': high.tolist()}
-        self.trunk, last = relu_trunk(obs_dim, hidden)
+        self.trunk, last = trunk(obs_dim, hidden)
         self.mean_head = nn.Linear(last, act_dim)
         self.log_std_head = nn.Linear(last, act_dim)
         self.register_buffer('action_scale', (high - low) / 2.0)

@@ -26,7 +26,9 @@ from mixcvar_ros.core.errors import CheckpointError, CoreInputError
 from mixcvar_ros.core.iql import IQL
 from mixcvar_ros.core.metrics import EVAL_COLUMNS, MetricsWriter, TensorBoardWriter
 from mixcvar_ros.core.networks import TabularValue, ValueNet
-from mixcvar_ros.core.pg import EpisodicPGLearner
+from mixcvar_ros.core.cesor import (LEADER_COUNT_KEYS, CESamplerConfig, CrossEntropySampler,
+                                    SoftRiskConfig, counts_from_infos)
+from mixcvar_ros.core.pg import EpisodicPGLearner, RiskBatch
 from mixcvar_ros.core.plots import plot_evaluations, plot_run
 from mixcvar_ros.core.risk import cvar
 from mixcvar_ros.core.runstate import (RunDirError, check_new_run_dir, checkpoint_updates,
@@ -40,6 +42,52 @@ from mixcvar_ros.core.policies import (
 
 # The seed stream of the evaluation envs (core.collect / sim_bridge.vector): never a training one.
 EVAL_STREAM = 999
+# The seed of the fixed test set every evaluation of every run rolls out (one episode per slot).
+TEST_SET_SEED = 1_000_003
+# The context tag of CeSoR's reference episodes, drawn from the original distribution.
+REFERENCE_TAG = 1
+# keep_best's checkpoint: the evaluated policy with the highest test-set CVaR so far.
+BEST_POLICY = 'best_policy.safetensors'
+
+
+class TestSet:
+    """A fixed set of evaluation episodes: the same worlds for every policy, update and run.
+
+    Each slot plays exactly one episode from its own seed (TEST_SET_SEED, stream EVAL_STREAM),
+    in chunks of at most `chunk` slots, with the domain's test_env_kwargs; the envs go back to
+    their snapshot before every rollout, so only the policy differs between rollouts.
+    """
+
+    def __init__(self, cfg: ExperimentConfig, episodes: int, chunk: int = 100,
+                 seed: int = TEST_SET_SEED):
+        from sim_bridge.vector import VectorEnv
+
+        kwargs = {**cfg.env_kwargs(), **cfg.domain.test_env_kwargs}
+        sizes = [min(chunk, episodes - start) for start in range(0, episodes, chunk)]
+        self.envs = []
+        try:
+            for k, size in enumerate(sizes):
+                self.envs.append(VectorEnv(cfg.env_id, size, seed + k, kwargs,
+                                           stream=EVAL_STREAM))
+        except BaseException:
+            self.close()
+            raise
+        self.snapshots = [env.snapshot() for env in self.envs]
+
+    def rollout(self, policy: Policy, deterministic: bool = False,
+                seed: int = 0) -> list[Episode]:
+        """Return the policy's episodes on the test set (actions sampled from `seed`)."""
+        episodes: list[Episode] = []
+        for k, (env, snapshot) in enumerate(zip(self.envs, self.snapshots)):
+            env.restore(snapshot)
+            collector = EpisodeCollector(env, policy, seed * 1_000_003 + k, deterministic)
+            episodes += collector.collect(env.num_envs)
+        return episodes
+
+    def close(self) -> None:
+        """Close the envs."""
+        for env in self.envs:
+            env.close()
 
 
 def build_policy(cfg: ExperimentConfig, obs_space: gymnasium.Space,
@@ -54,14 +102,15 @@ def build_policy(cfg: ExperimentConfig, obs_space: gymnasium.Space,
         value = TabularValue(n_states)
     else:
         obs_dim = int(np.prod(obs_space.shape))
-        value = ValueNet(obs_dim, hidden)
+        value = ValueNet(obs_dim, hidden, cfg.activation)
         if isinstance(act_space, gymnasium.spaces.Discrete):
             kind = CategoricalMixturePolicy if mix else CategoricalMLPPolicy
-            policy = kind(obs_dim, int(act_space.n), hidden)
+            policy = kind(obs_dim, int(act_space.n), hidden, cfg.activation)
         else:
             kind = GaussianMixturePolicy if mix else GaussianMLPPolicy
             policy = kind(obs_dim, int(np.prod(act_space.shape)), hidden,
-                          act_space.low.tolist(), act_space.high.tolist(), cfg.init_log_std)
+                          act_space.low.tolist(), act_space.high.tolist(), cfg.init_log_std,
+                          cfg.activation)
     return policy, (value if cfg.algorithm == 'reinforce' else None)
 
 
@@ -123,7 +172,16 @@ class TrainingRun:
         self.neutral_version = -1     # the pi_neutral version inside the policy (-1: fixed)
         self.iql_updates = 0
         install_fixed_neutral(self.policy, cfg)
+        # SoR's level schedule and CeSoR's sampler of each episode's world (None: off).
+        self.soft_risk = (SoftRiskConfig(cfg.alpha, cfg.max_updates, cfg.soft_risk_start,
+                                         cfg.soft_risk_fraction)
+                          if cfg.risk_schedule == 'soft' else None)
+        self.sampler = (CrossEntropySampler(CESamplerConfig(
+            ce_alpha=cfg.ce_alpha, w_clip=cfg.ce_w_clip,
+            reference_fraction=cfg.ce_reference_fraction), seed=cfg.seed)
+            if cfg.episode_sampler == 'cross_entropy' else None)
         self.updates = 0
+        self.best_eval_cvar = -float('inf')     # keep_best: the best evaluation's CVaR
         self.episodes = 0
         self.env_steps = 0
         self.wasted = 0               # episodes that arrived from an older policy version
@@ -146,7 +204,7 @@ class TrainingRun:
         self.evaluations = (MetricsWriter(self.run_dir, keep_until=self.resumed_from,
                                           name='eval', columns=EVAL_COLUMNS)
                             if cfg.eval_every else None)
-        self.eval_env = None          # the evaluation envs, made at the first evaluation
+        self.eval_env: TestSet | None = None    # made at the first evaluation
         self.tensorboard = (TensorBoardWriter(self.run_dir / 'tb', purge_step=(
             self.resumed_from + 1 if self.resumed_from is not None else None))
             if tensorboard else None)
@@ -207,9 +265,11 @@ class TrainingRun:
             'counters': {'updates': self.updates, 'episodes': self.episodes,
                          'env_steps': self.env_steps, 'wasted': self.wasted,
                          'iql_updates': self.iql_updates,
-                         'neutral_version': self.neutral_version},
+                         'neutral_version': self.neutral_version,
+                         'best_eval_cvar': self.best_eval_cvar},
             'wall_time_s': time.monotonic() - self.started,
             'torch_rng': torch.get_rng_state(),
+            'sampler': self.sampler.state() if self.sampler is not None else None,
         }
 
     def load_state(self, state: dict) -> None:
@@ -242,6 +302,8 @@ class TrainingRun:
             setattr(self, name, value)
         self.started = time.monotonic() - state['wall_time_s']
         torch.set_rng_state(state['torch_rng'])
+        if self.sampler is not None:
+            self.sampler.load_state(state['sampler'])
 
     def required_states(self, update: int) -> list[str]:
         """Return the state files a checkpoint at this update needs besides this run's own."""
@@ -284,10 +346,64 @@ class TrainingRun:
         return self.updates >= cfg.max_updates or bool(
             cfg.max_env_steps and self.env_steps >= cfg.max_env_steps)
 
+    def contexts(self, count: int | None = None,
+                 present: list[Episode] | tuple = ()) -> list[dict] | None:
+        """Return the reset options of the episodes a request starts (None: the env's own).
+
+        A whole batch is n_orig reference episodes (tag REFERENCE_TAG, original p) and the
+        rest from the sampler's p; given the episodes already `present`, the missing ones.
+        """
+        cfg = self.cfg
+        if self.sampler is None and cfg.episode_len_curriculum == 'off':
+            return None
+        if self.sampler is None:
+            from sim_bridge.envs.driving import LAB_LEADER_PROBS
+            wanted = [{'leader_probs': LAB_LEADER_PROBS, 'tag': 0}] * cfg.batch_size
+        else:
+            wanted = [{**c, 'tag': REFERENCE_TAG if reference else 0} for c, reference in zip(
+                self.sampler.contexts(cfg.batch_size),
+                self.sampler.reference_mask(cfg.batch_size))]
+        if cfg.episode_len_curriculum == 'cesor':
+            from sim_bridge.envs.driving import curriculum_episode_len
+            length = curriculum_episode_len(self.episodes, cfg.max_updates * cfg.batch_size)
+            wanted = [{**c, 'episode_len': float(length)} for c in wanted]
+        have = [e.info.get('context_tag') == REFERENCE_TAG for e in present]
+        for reference in (True, False):
+            for _ in range(have.count(reference)):
+                match = next((c for c in wanted if (c['tag'] == REFERENCE_TAG) == reference),
+                             None)
+                if match is not None:
+                    wanted.remove(match)
+        return wanted[:count] if count is not None else wanted
+
+    def risk_batch(self, batch: list[Episode]) -> tuple[list[Episode], RiskBatch | None]:
+        """Return the batch (reference episodes first) and how its update weighs it."""
+        if self.soft_risk is None and self.sampler is None:
+            return batch, None
+        alpha = self.soft_risk.alpha(self.updates) if self.soft_risk else self.cfg.alpha
+        if self.sampler is None:
+            return batch, RiskBatch(alpha, np.ones(len(batch)), 0)
+        missing = [i for i, e in enumerate(batch)
+                   if any(k not in e.info for k in (*LEADER_COUNT_KEYS, 'context_tag'))]
+        if missing:
+            raise CoreInputError(f'episode {missing[0]} of the batch lacks its leader counts or '
+                                 f'context tag: the cross-entropy sampler needs the Driving Game')
+        reference = np.array([e.info['context_tag'] == REFERENCE_TAG for e in batch])
+        order = np.argsort(~reference, kind='stable')
+        batch = [batch[i] for i in order]
+        reference = reference[order]
+        weights = self.sampler.weights(counts_from_infos([e.info for e in batch]), reference)
+        return batch, RiskBatch(alpha, weights, int(reference.sum()))
+
     def update(self, batch: list[Episode], wasted: int = 0) -> dict:
         """Apply one update to a single-version batch; record and return its metrics row."""
         cfg = self.cfg
-        stats = self.learner.update(batch)
+        batch, risk = self.risk_batch(batch)
+        stats = self.learner.update(batch, risk)
+        if self.sampler is not None:
+            self.sampler.update([e.total_reward for e in batch],
+                                counts_from_infos([e.info for e in batch]),
+                                np.arange(len(batch)) < risk.n_reference, cfg.alpha)
         self.updates += 1
         self.episodes += len(batch)
         self.env_steps += sum(e.length for e in batch)
@@ -309,8 +425,15 @@ class TrainingRun:
             'policy_version': self.updates, 'w_min': stats.w_min, 'w_max': stats.w_max,
             'adj_share': stats.adj_share, 'entropy_adj': stats.entropy_adj,
             'entropy_neutral': stats.entropy_neutral,
+            'risk_alpha': risk.alpha if risk is not None else cfg.alpha,
+            'is_weight_mean': float(np.mean(risk.weights)) if risk is not None else 1.0,
+            **{f'ce_p_{key.removeprefix("leader_")}': float(p) for key, p in zip(
+                LEADER_COUNT_KEYS, self.sampler.probs if self.sampler is not None
+                else [float('nan')] * len(LEADER_COUNT_KEYS))},
         }
         self.metrics.write(row)
+        if cfg.lr_decay_every and self.updates % cfg.lr_decay_every == 0:
+            self.learner.set_learning_rate(self.learner.config.lr * cfg.lr_decay_factor)
         if self.tensorboard is not None:
             self.tensorboard.row(row, self.updates)
             w = self.batch_weights(batch)
@@ -323,26 +446,24 @@ class TrainingRun:
         return row
 
     def evaluate(self) -> list[dict]:
-        """Roll out eval_episodes of the policy (and of each MIX component alone); record them.
+        """Roll out the fixed test set with the policy and record the rows in eval.csv.
 
-        On envs of their own (seed stream EVAL_STREAM) with a generator seeded by the update,
-        so training draws nothing from them; the episodes are never learned from.
+        The policy sampled and greedy and, for MIX, each component alone (sampled). The test
+        set is fixed (TestSet), so evaluations differ only by the policy; its episodes are
+        never learned from. keep_best keeps the policy with the best sampled CVaR.
         """
-        from sim_bridge.vector import VectorEnv
-
         cfg = self.cfg
         if self.eval_env is None:
-            self.eval_env = VectorEnv(cfg.env_id, min(cfg.eval_episodes, cfg.slots), cfg.seed,
-                                      cfg.env_kwargs(), stream=EVAL_STREAM)
-        policies: dict[str, Policy] = {'policy': self.policy}
+            self.eval_env = TestSet(cfg, cfg.eval_episodes)
+        main = 'mixture' if cfg.algorithm == 'mix' else 'policy'
+        policies: list[tuple[str, Policy, bool]] = [(main, self.policy, False),
+                                                    (f'{main}_greedy', self.policy, True)]
         if cfg.algorithm == 'mix':
-            policies = {'mixture': self.policy,
-                        'neutral': ComponentPolicy(self.policy, 'neutral'),
-                        'adjustable': ComponentPolicy(self.policy, 'adjustable')}
+            policies += [('neutral', ComponentPolicy(self.policy, 'neutral'), False),
+                         ('adjustable', ComponentPolicy(self.policy, 'adjustable'), False)]
         rows = []
-        for index, (name, policy) in enumerate(policies.items()):
-            seed = cfg.seed * 1_000_003 + self.updates * 7 + index
-            batch = EpisodeCollector(self.eval_env, policy, seed).collect(cfg.eval_episodes)
+        for index, (name, policy, greedy) in enumerate(policies):
+            batch = self.eval_env.rollout(policy, greedy, seed=cfg.seed * 7 + index)
             returns = np.array([e.total_reward for e in batch])
             final_x = [e.info['final_x'] for e in batch if 'final_x' in e.info]
             rows.append({
@@ -353,6 +474,10 @@ class TrainingRun:
                 'final_x': float(np.mean(final_x)) if final_x else float('nan'),
                 'mean_length': float(np.mean([e.length for e in batch]))})
             self.evaluations.write(rows[-1])
+        if cfg.keep_best != 'off' and rows[0]['cvar_return'] > self.best_eval_cvar:
+            self.best_eval_cvar = rows[0]['cvar_return']
+            save_checkpoint(self.run_dir / 'checkpoints' / BEST_POLICY, self.policy, 'policy',
+                            self.updates)
         return rows
 
     def batch_weights(self, batch: list[Episode]) -> np.ndarray | None:
@@ -482,7 +607,8 @@ class LocalTrainer(TrainingRun):
 
     def step(self) -> dict:
         """Collect one batch, apply one update (and IQL every C updates); return the row."""
-        batch = self.collector.collect(self.cfg.batch_size, version=self.updates)
+        batch = self.collector.collect(self.cfg.batch_size, version=self.updates,
+                                       contexts=self.contexts())
         row = self.update(batch)
         if self.buffer is not None:
             for episode in batch:

@@ -57,39 +57,52 @@ def outcomes(domain: str, episodes: Sequence[Episode]) -> dict[str, float]:
 
 
 def evaluate_run(spec: RunSpec, episodes: int, seed: int = EVALUATION_SEED) -> dict:
-    """Roll out a finished run's final policy on `episodes` episodes; return the numbers."""
+    """Roll out a finished run's final policy on `episodes` test episodes; return the numbers.
+
+    Episodic policies play the fixed test set (core.trainer.TestSet) sampled and greedy;
+    with keep_best the run's best_policy.safetensors is the one evaluated.
+    """
     from mixcvar_ros.core.checkpoint import load_checkpoint
-    from mixcvar_ros.core.collect import EpisodeCollector
-    from mixcvar_ros.core.trainer import build_policy
+    from mixcvar_ros.core.trainer import BEST_POLICY, TestSet, build_policy
     from sim_bridge.vector import VectorEnv
 
-    overrides = {name: yaml.safe_load(value) for name, value in spec.overrides}
-    cfg = load_experiment(spec.domain, {'algorithm': spec.method, 'seed': spec.seed,
-                                        **overrides})
-    env = VectorEnv(cfg.env_id, cfg.slots, seed, cfg.env_kwargs())
-    checkpoint = spec.run_dir / 'checkpoints' / 'policy.safetensors'
-    try:
-        if cfg.off_policy:
-            from mixcvar_ros.core.offpolicy import OffPolicyActor, rollout_actor
+    cfg = spec.config()
+    folder = spec.run_dir / 'checkpoints'
+    checkpoint = folder / (BEST_POLICY if cfg.keep_best != 'off'
+                           and (folder / BEST_POLICY).is_file() else 'policy.safetensors')
+    greedy: dict = {}
+    if cfg.off_policy:
+        from mixcvar_ros.core.offpolicy import OffPolicyActor, rollout_actor
+        env = VectorEnv(cfg.env_id, cfg.slots, seed, cfg.env_kwargs())
+        try:
             actor = OffPolicyActor(cfg, env.single_observation_space, env.single_action_space)
             info = actor.load_file(str(checkpoint))
             batch = rollout_actor(actor, env, episodes, info.version, seed)
-        else:
-            policy, _ = build_policy(cfg, env.single_observation_space,
-                                     env.single_action_space)
+        finally:
+            env.close()
+    else:
+        test = TestSet(cfg, episodes, seed=seed)
+        try:
+            env = test.envs[0]
+            policy, _ = build_policy(cfg, env.single_observation_space, env.single_action_space)
             info = load_checkpoint(checkpoint, policy, 'policy')
-            batch = EpisodeCollector(env, policy, seed).collect(episodes)
-    finally:
-        env.close()
+            batch = test.rollout(policy, seed=seed)
+            best = test.rollout(policy, deterministic=True, seed=seed)
+        finally:
+            test.close()
+        returns = [e.total_reward for e in best]
+        greedy = {'mean_return': float(np.mean(returns)), 'cvar_return': cvar(returns, cfg.alpha),
+                  'risk_averse_rate': cfg.domain.risk_averse_rate(best)}
     returns = [e.total_reward for e in batch]
     return {
         'run': spec.name, 'method': spec.method, 'seed': spec.seed, 'episodes': episodes,
-        'evaluation_seed': seed, 'policy_version': info.version,
+        'evaluation_seed': seed, 'policy_version': info.version, 'checkpoint': checkpoint.name,
         'mean_return': float(np.mean(returns)),
         'cvar_return': cvar(returns, cfg.alpha),
         'risk_averse_rate': cfg.domain.risk_averse_rate(batch),
         'mean_length': float(np.mean([e.length for e in batch])),
         'outcomes': outcomes(spec.domain, batch),
+        **({'greedy_' + k: v for k, v in greedy.items()}),
     }
 
 
@@ -132,10 +145,12 @@ def summary_by_method(results: Sequence[dict]) -> dict[str, dict]:
     table: dict[str, dict] = {}
     for method in dict.fromkeys(r['method'] for r in results):
         runs = [r for r in results if r['method'] == method]
-        keys = ['mean_return', 'cvar_return', 'risk_averse_rate', 'mean_length']
+        keys = ['mean_return', 'cvar_return', 'risk_averse_rate', 'mean_length',
+                'greedy_mean_return', 'greedy_cvar_return', 'greedy_risk_averse_rate']
         row = {'seeds': [r['seed'] for r in runs]}
         for key in keys:
-            row[key] = mean_se([r[key] for r in runs])
+            if any(key in r for r in runs):
+                row[key] = mean_se([r.get(key, math.nan) for r in runs])
         for key in dict.fromkeys(k for r in runs for k in r['outcomes']):
             row[key] = mean_se([r['outcomes'].get(key, math.nan) for r in runs])
         table[method] = row
@@ -152,7 +167,8 @@ def render(table: dict[str, dict], episodes: int, seed: int) -> str:
     for method, row in table.items():
         cells = []
         for key in keys:
-            digits = 1 if key in ('mean_return', 'cvar_return', 'mean_length') else 3
+            digits = 1 if key.removeprefix('greedy_') in ('mean_return', 'cvar_return',
+                                                          'mean_length') else 3
             cells.append(mean_se_text(row.get(key, (math.nan, math.nan)), digits))
         lines.append(f'| {method} | {len(row["seeds"])} | ' + ' | '.join(cells) + ' |')
     return '\n'.join(lines) + '\n'

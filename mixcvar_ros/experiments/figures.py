@@ -5,6 +5,8 @@
   figures show); each method has its colour and its line style.
 - grad_norm.png: the policy-gradient norm per update (appendix Fig. 6); exactly-zero gradients
   are drawn at the bottom of the symlog axis and counted in the legend.
+- test_set.png (runs with eval_every): mean return and CVaR_alpha on the fixed test set vs
+  training episodes, sampled and greedy (the Driving Game's figure); eval_curves.csv its data.
 - maze only: w_map.png, w(s) of the trained MIX policies averaged over seeds (Fig. 2b), and
   quantile_function.png, the empirical quantile function of G_0 for the initial (random)
   policy vs the initial mixture policy (Fig. 2c), sampled here without ROS.
@@ -21,12 +23,14 @@ from mixcvar_ros.core.experiment import DOMAINS, OFF_POLICY
 from mixcvar_ros.experiments.runner import RunSpec, finished
 
 COLOURS = {'mix': 'tab:red', 'cvar_pg': 'tab:blue', 'reinforce': 'tab:green',
-           'sac': 'tab:purple', 'drl_mkv': 'tab:orange', 'drl_lim': 'tab:brown'}
+           'sac': 'tab:purple', 'drl_mkv': 'tab:orange', 'drl_lim': 'tab:brown',
+           'cesor': 'tab:cyan', 'mix_sor': 'tab:pink', 'mix_cesor': 'tab:olive'}
 # Line styles too: curves that overlap (two methods at 0) stay told apart.
 STYLES = {'mix': '-', 'cvar_pg': '--', 'reinforce': ':', 'sac': ':', 'drl_mkv': '-',
-          'drl_lim': '--'}
+          'drl_lim': '--', 'cesor': '-.', 'mix_sor': '--', 'mix_cesor': '-.'}
 LABELS = {'mix': 'MIX', 'cvar_pg': 'CVaR-PG', 'reinforce': 'REINFORCE', 'sac': 'SAC',
-          'drl_mkv': 'DRL-mkv', 'drl_lim': 'DRL-lim'}
+          'drl_mkv': 'DRL-mkv', 'drl_lim': 'DRL-lim', 'cesor': 'CeSoR', 'mix_sor': 'MIX+SoR',
+          'mix_cesor': 'MIX+CeSoR'}
 
 
 def _figure(rows: int = 1, cols: int = 1, **kwargs):
@@ -220,6 +224,75 @@ def maze_quantile_function(path: Path, episodes: int = 2000, seed: int = 0,
     return _save(fig, path)
 
 
+def evaluation_curves(specs: Sequence[RunSpec]) -> dict[str, dict[str, np.ndarray]]:
+    """Return per method the test-set curves of its finished runs' eval.csv, by update.
+
+    Keys: episodes, and (seeds, evaluations) matrices of mean_return / cvar_return of the
+    policy sampled ('sampled_') and greedy ('greedy_'); runs cut to the shortest.
+    """
+    import csv
+
+    by_method: dict[str, list[dict[str, list[float]]]] = {}
+    for spec in specs:
+        path = spec.run_dir / 'eval.csv'
+        if not finished(spec) or not path.is_file():
+            continue
+        with path.open(newline='') as fh:
+            rows = [r for r in csv.DictReader(fh)
+                    if r['policy'] in ('policy', 'mixture', 'policy_greedy', 'mixture_greedy')]
+        run: dict[str, list[float]] = {}
+        for r in rows:
+            kind = 'greedy_' if r['policy'].endswith('_greedy') else 'sampled_'
+            if kind == 'sampled_':
+                run.setdefault('episodes', []).append(float(r['episodes']))
+            for key in ('mean_return', 'cvar_return'):
+                run.setdefault(kind + key, []).append(float(r[key]))
+        if run:
+            by_method.setdefault(spec.method, []).append(run)
+    out: dict[str, dict[str, np.ndarray]] = {}
+    for method, runs in by_method.items():
+        n = min(len(r['episodes']) for r in runs)
+        out[method] = {key: np.array([r[key][:n] for r in runs]) for key in runs[0]}
+        out[method]['episodes'] = out[method]['episodes'][0]
+    return out
+
+
+def test_set_figure(domain: str, by_method: dict[str, dict[str, np.ndarray]],
+                    path: Path) -> Path:
+    """Draw mean return and CVaR_alpha on the fixed test set, sampled and greedy policies."""
+    panels = [('sampled_mean_return', 'mean return, sampled policy'),
+              ('sampled_cvar_return', 'CVaR_alpha of the returns, sampled policy'),
+              ('greedy_mean_return', 'mean return, greedy policy'),
+              ('greedy_cvar_return', 'CVaR_alpha of the returns, greedy policy')]
+    fig, axes = _figure(1, len(panels), figsize=(5.0 * len(panels), 3.8), squeeze=False)
+    for ax, (key, title) in zip(axes[0], panels):
+        for method, c in by_method.items():
+            _band(ax, c['episodes'], c[key], method)
+        ax.set_xlabel('training episodes')
+        ax.set_title(title, fontsize=10)
+        ax.grid(alpha=0.3)
+    axes[0][0].legend(fontsize=8)
+    fig.suptitle(f'{domain}: the fixed test set, mean ± standard error over seeds', fontsize=11)
+    return _save(fig, path)
+
+
+def write_evaluation_curves(path: Path, by_method: dict[str, dict[str, np.ndarray]]) -> None:
+    """Write eval_curves.csv: method, episodes, then mean and SE over seeds of every curve."""
+    keys = ('sampled_mean_return', 'sampled_cvar_return', 'greedy_mean_return',
+            'greedy_cvar_return')
+    lines = ['method,seeds,episodes,' + ','.join(f'{k},{k}_se' for k in keys)]
+    for method, c in by_method.items():
+        seeds = c[keys[0]].shape[0]
+        for j, episodes in enumerate(c['episodes']):
+            cells = []
+            for key in keys:
+                column = c[key][:, j]
+                se = column.std(ddof=1) / np.sqrt(seeds) if seeds > 1 else 0.0
+                cells += [repr(float(column.mean())), repr(float(se))]
+            lines.append(f'{method},{seeds},{int(episodes)},' + ','.join(cells))
+    path.write_text('\n'.join(lines) + '\n')
+
+
 def draw_figures(specs: Sequence[RunSpec], by_method: dict[str, dict[str, np.ndarray]],
                  out: Path, x_axis: str = 'split') -> list[Path]:
     """Draw every figure of the experiment under out; return their paths."""
@@ -228,6 +301,10 @@ def draw_figures(specs: Sequence[RunSpec], by_method: dict[str, dict[str, np.nda
     domain = specs[0].domain
     paths = [learning_curves(domain, by_method, out / 'learning_curves.png', x_axis),
              grad_norm(domain, by_method, out / 'grad_norm.png')]
+    tested = evaluation_curves(specs)
+    if tested:
+        write_evaluation_curves(out / 'eval_curves.csv', tested)
+        paths.append(test_set_figure(domain, tested, out / 'test_set.png'))
     if domain == 'maze':
         w_map = maze_w_map(specs, out / 'w_map.png')
         if w_map is not None:

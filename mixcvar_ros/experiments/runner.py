@@ -28,7 +28,20 @@ from mixcvar_ros.core.experiment import (DOMAINS, OFF_POLICY, ExperimentConfig, 
                                          load_experiment)
 from mixcvar_ros.core.runstate import checkpoint_updates, node_state_path, state_dir
 
-METHODS = ('mix', 'cvar_pg', 'reinforce', *OFF_POLICY)
+# The methods that are an algorithm with SoR and / or CeSoR's sampler (the Driving Game's).
+COMPOSED = {
+    'cesor': {'algorithm': 'cvar_pg', 'risk_schedule': 'soft', 'episode_sampler': 'cross_entropy'},
+    'mix_sor': {'algorithm': 'mix', 'risk_schedule': 'soft'},
+    'mix_cesor': {'algorithm': 'mix', 'risk_schedule': 'soft', 'episode_sampler': 'cross_entropy'},
+}
+METHODS = ('mix', 'cvar_pg', 'reinforce', *OFF_POLICY, *COMPOSED)
+
+
+def method_settings(method: str) -> dict[str, str]:
+    """Return the parameters a method sets: its algorithm, and SoR / CeSoR for the composed."""
+    return dict(COMPOSED.get(method, {'algorithm': method}))
+
+
 ENGINES = ('graph', 'local')
 RUN_FILE = 'run.json'
 
@@ -57,7 +70,7 @@ class RunSpec:
     def parameters(self) -> list[tuple[str, str]]:
         """Return every `-p name:=value` of the run, overrides last (they win)."""
         board = [('tensorboard', 'true')] if self.tensorboard else []
-        return [('experiment', self.domain), ('algorithm', self.method),
+        return [('experiment', self.domain), *method_settings(self.method).items(),
                 ('seed', str(self.seed)), ('run_dir', str(self.run_dir)), *board,
                 *self.overrides]
 
@@ -83,7 +96,7 @@ class RunSpec:
     def config(self) -> ExperimentConfig:
         """Return the run's config: the domain YAML, the method, then the overrides."""
         values = {name: yaml.safe_load(value) for name, value in self.overrides}
-        return load_experiment(self.domain, {**values, 'algorithm': self.method})
+        return load_experiment(self.domain, {**values, **method_settings(self.method)})
 
     def max_updates(self) -> int:
         """Return the metrics rows of a finished run.

@@ -53,8 +53,8 @@ STORE_WAIT_S = 5.0
 KEEP_VERSIONS = 3
 
 SHARED = ('env', 'noise_mode', 'seed', 'gamma', 'algorithm', 'neutral_source',
-          'neutral_checkpoint', 'hidden_sizes', 'iql_every', 'iql_lr', 'iql_expectile',
-          'iql_beta', 'iql_batch_size', 'iql_transitions', 'run_dir')
+          'neutral_checkpoint', 'hidden_sizes', 'activation', 'iql_every', 'iql_lr',
+          'iql_expectile', 'iql_beta', 'iql_batch_size', 'iql_transitions', 'run_dir')
 
 
 class IQLNode(Node):

@@ -39,7 +39,7 @@ from mixcvar_ros.nodes.params import (NodeParam, declare_experiment, declare_nod
 from mixcvar_ros.nodes.policy import env_spaces
 from msg_schemas.records import (INFO_FIELDS, MAX_EPOCH, ActionBatch, CollectRequest,
                                  EpisodeRecord, IQLRequest, MetricsRecord, RewardBatch,
-                                 ShutdownNotice, StateBatch)
+                                 ShutdownNotice, StateBatch, context_rows)
 
 HOSTED_BY_DEFAULT = ('sim_bridge', 'policy', 'rollout', 'iql')
 HOSTABLE = (*HOSTED_BY_DEFAULT, 'live_view')
@@ -233,11 +233,13 @@ class LearnerNode(Node):
         if checkpoint:
             self.save_state()
         self.request_id += 1
+        count = episodes or self.config.batch_size
+        contexts = self.run.contexts(count, self.batch)
         self.io.publish('collect', CollectRequest(
             request_id=self.request_id, version=self.run.updates,
-            neutral_version=self.run.neutral_version,
-            episodes=episodes or self.config.batch_size, epoch=self.epoch,
-            checkpoint=int(checkpoint)))
+            neutral_version=self.run.neutral_version, episodes=count, epoch=self.epoch,
+            checkpoint=int(checkpoint),
+            contexts=context_rows(contexts) if contexts is not None else None))
 
     def save_state(self) -> None:
         """Save the learner's state for a checkpoint at the current update, then its manifest."""

@@ -43,7 +43,8 @@ def draw_seed(seed: int, stream: int) -> int:
     return (z ^ (z >> 31)) & 0x7FFFFFFFFFFFFFFF
 
 
-SHARED = ('env', 'noise_mode', 'seed', 'algorithm', 'hidden_sizes', 'init_log_std',
+SHARED = ('env', 'noise_mode', 'seed', 'algorithm', 'hidden_sizes', 'activation',
+          'init_log_std',
           'neutral_source', 'neutral_temperature', 'neutral_checkpoint', 'gamma',
           # what the off-policy learners' acting modules are built from (core.offpolicy)
           'alpha', 'weights_every_steps', 'sac_lr', 'drl_mkv_lr', 'drl_lim_lr', 'drl_actor_lr',

@@ -160,6 +160,7 @@ class DrivingContext:
     mid_ratio: float = TRAIN_MID_RATIO
     episode_len: float = EPISODE_LEN
     p_oil: float = 0.0
+    tag: int = 0        # the sampler's label of the episode (CeSoR: 1 = reference); no physics
 
     @property
     def sim_steps(self) -> int:
@@ -243,6 +244,15 @@ def _check_actions(key: str, value: Any) -> tuple[int, ...] | None:
     return tuple(int(item) for item in items)
 
 
+def _check_tag(key: str, value: Any) -> int:
+    """Validate an integer label in [0, 2**31)."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)) \
+            or not 0 <= value < 2 ** 31:
+        raise InvalidParameterError(f"options['{key}'] must be an integer in [0, 2**31), "
+                                    f"got {value!r}")
+    return int(value)
+
+
 def _check_nonnegative(key: str, value: Any) -> float:
     """Validate a finite number >= 0."""
     number = _number(key, value)
@@ -271,7 +281,7 @@ def _check_length(key: str, value: Any) -> float:
 
 _CHECKS = {'leader_probs': _check_probs, 'leader_actions': _check_actions,
            'x0_scale': _check_nonnegative, 'v0_shift': _number, 'mid_ratio': _check_fraction,
-           'episode_len': _check_length, 'p_oil': _check_fraction}
+           'episode_len': _check_length, 'p_oil': _check_fraction, 'tag': _check_tag}
 
 
 class DrivingBatch:
@@ -583,6 +593,91 @@ class DrivingBatch:
                 float(self.y[game] - self.leader_y[game, i]))
 
 
+def game_info(core: DrivingBatch, game: int, context: DrivingContext) -> dict[str, Any]:
+    """Return a game's step info: leader counts, its context, collisions, cause, distances.
+
+    The context is reported so that a recorded episode keeps its importance weight's inputs.
+    """
+    dx, dy = core.distances(game)
+    counts = core.leader_counts[game].tolist()
+    info: dict[str, Any] = {f'leader_{name}': count
+                            for name, count in zip(LEADER_ACTION_NAMES, counts)}
+    info.update({f'context_p_{name}': p
+                 for name, p in zip(LEADER_ACTION_NAMES, context.leader_probs)})
+    info.update(context_tag=context.tag, leader_action_counts=tuple(counts),
+                leader_forced=int(core.leader_forced[game]),
+                collisions=int(core.collisions[game]), termination=core.termination(game),
+                no_return=bool(core.cause[game] == 2), dx=dx, dy=dy,
+                time_s=round(int(core.index[game]) * SIM_DT, 6))
+    return info
+
+
+class DrivingSlots:
+    """The slots of a VectorEnv of Driving Games as one DrivingBatch (sim_bridge.vector).
+
+    Each slot keeps its own generator, seeded as DrivingGameEnv.reset seeds its np_random, and
+    draws in the same order, so the episodes are those of per-slot envs, stepped at once.
+    """
+
+    def __init__(self, num_envs: int, env_kwargs: dict[str, Any]) -> None:
+        """Build the games from DrivingGameEnv's constructor arguments."""
+        self.template = DrivingGameEnv(**env_kwargs)
+        core = self.template.core
+        self.core = DrivingBatch(num_envs, self.template.default_context, core.rc,
+                                 core.max_steer)
+        self.rngs: list[np.random.Generator | None] = [None] * num_envs
+        self.contexts = [self.template.default_context] * num_envs
+
+    def reset(self, slots: Sequence[int], seeds: Sequence[int | None],
+              options: Sequence[dict[str, Any] | None] | None = None
+              ) -> list[tuple[np.ndarray, dict[str, Any]]]:
+        """Start episodes in ``slots`` (seeded where a seed is given); return (obs, info)."""
+        options = options if options is not None else [None] * len(slots)
+        contexts = [self.template.default_context.replace(o) for o in options]
+        for i, seed, context in zip(slots, seeds, contexts):
+            if seed is not None or self.rngs[i] is None:
+                self.rngs[i] = gymnasium.utils.seeding.np_random(seed)[0]
+            self.contexts[i] = context
+        obs = self.core.reset(list(slots), [self.rngs[i] for i in slots], contexts)
+        results = []
+        for row, (i, context) in enumerate(zip(slots, contexts)):
+            info = game_info(self.core, i, context)
+            info['leader_actions'] = self.core.leader_actions(i)
+            info['episode_len'] = context.episode_len
+            results.append((obs[row], info))
+        return results
+
+    def step(self, actions: np.ndarray, active: np.ndarray
+             ) -> list[tuple[np.ndarray, float, bool, bool, dict[str, Any]] | None]:
+        """Step the active slots together; None for the others."""
+        obs, reward, terminated, truncated = self.core.step(
+            np.asarray(actions, dtype=np.int64).reshape(-1), active)
+        results: list = [None] * len(active)
+        for i in np.flatnonzero(active).tolist():
+            results[i] = (obs[i], float(reward[i]), bool(terminated[i]), bool(truncated[i]),
+                          game_info(self.core, i, self.contexts[i]))
+        return results
+
+    def rng_states(self) -> list[dict[str, Any]]:
+        """Return each slot's generator state in rng_state()'s layout (for snapshots)."""
+        return [{'np_random': None if rng is None else rng.bit_generator.state, 'inner': {},
+                 'started': None} for rng in self.rngs]
+
+    def set_rng_states(self, states: Sequence[dict[str, Any]]) -> None:
+        """Put each slot's generator back (restore)."""
+        for i, state in enumerate(states):
+            saved = state['np_random']
+            if saved is None:
+                self.rngs[i] = None
+                continue
+            rng = np.random.Generator(getattr(np.random, saved['bit_generator'])())
+            rng.bit_generator.state = saved
+            self.rngs[i] = rng
+
+    def close(self) -> None:
+        """Nothing to release (numpy arrays only)."""
+
+
 class DrivingGameEnv(gymnasium.Env[np.ndarray, np.int64]):
     """CeSoR's Driving Game: 5 scaled features, 5 actions, 0.5 s per step, T = 30 s.
 
@@ -641,16 +736,8 @@ class DrivingGameEnv(gymnasium.Env[np.ndarray, np.int64]):
         return obs[0], float(reward[0]), bool(terminated[0]), bool(truncated[0]), self._info()
 
     def _info(self) -> dict[str, Any]:
-        """Describe the episode so far: leader counts, collisions, cause, distances."""
-        core = self.core
-        dx, dy = core.distances(0)
-        counts = core.leader_counts[0].tolist()
-        info = {f'leader_{name}': count for name, count in zip(LEADER_ACTION_NAMES, counts)}
-        info.update(leader_action_counts=tuple(counts), leader_forced=int(core.leader_forced[0]),
-                    collisions=int(core.collisions[0]), termination=core.termination(0),
-                    no_return=bool(core.cause[0] == 2), dx=dx, dy=dy,
-                    time_s=round(int(core.index[0]) * SIM_DT, 6))
-        return info
+        """Describe the episode so far: leader counts, context, collisions, cause, distances."""
+        return game_info(self.core, 0, self.context)
 
     def render(self) -> np.ndarray | None:
         """Draw a top-down frame: road, lanes, leader (red) and agent (blue) as rectangles."""

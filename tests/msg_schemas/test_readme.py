@@ -107,7 +107,7 @@ def test_hand_built_reward_collect_and_episode_decode():
     msg.layout.dim = [MultiArrayDimension(label='request_id,version,neutral_version,episodes',
                                           size=4, stride=4)]
     msg.data = array.array('q', [12, 3, 1, 16])
-    assert tuple(codec.decode_collect(msg)) == (12, 3, 1, 16, 0, 0)   # the older layout
+    assert tuple(codec.decode_collect(msg)) == (12, 3, 1, 16, 0, 0, None)   # older layout
 
     tensors = {'observations': np.zeros((2, 3)), 'actions': np.ones((2, 1)),
                'rewards': np.array([1.0, 2.0]), 'final_observation': np.zeros(3)}

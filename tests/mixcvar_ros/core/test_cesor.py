@@ -215,7 +215,9 @@ def test_sampler_update_by_hand():
     p_hat = (w[:, None] * f).sum(axis=0) / w.sum()
     expected = np.append(0.9 * p_hat[:4] + 0.1 / 5, 0.0)
     expected[4] = 1.0 - expected[:4].sum()
-    np.testing.assert_allclose(new, expected, rtol=1e-12)
+    # The new p is kept in parts per 1e9 (what the graph carries and the envs draw from).
+    np.testing.assert_allclose(new, expected, rtol=0, atol=1e-9)
+    assert np.all(np.rint(new * 1e9) == new * 1e9) and new.sum() == pytest.approx(1.0, abs=1e-15)
     np.testing.assert_allclose(expected[4], 0.9 * p_hat[4] + 0.02, rtol=1e-12)
     assert new.sum() == pytest.approx(1.0) and np.all(new >= 0.02 - 1e-15)
     assert new[3] == pytest.approx(0.9 * p_hat[3] + 0.02) and new[3] > 0.02

@@ -88,6 +88,7 @@ def test_evaluation_episodes_are_recorded_and_change_nothing_learned(tmp_path):
     with (tmp_path / 'evaluated' / 'eval.csv').open() as fh:
         rows = list(csv.DictReader(fh))
     assert [(r['update'], r['policy']) for r in rows] == [
-        (u, p) for u in ('2', '4') for p in ('mixture', 'neutral', 'adjustable')]
+        (u, p) for u in ('2', '4')
+        for p in ('mixture', 'mixture_greedy', 'neutral', 'adjustable')]
     assert all(r['eval_episodes'] == '3' and float(r['mean_length']) >= 1 for r in rows)
     assert (tmp_path / 'evaluated' / 'plots' / 'evaluation.png').stat().st_size > 0
