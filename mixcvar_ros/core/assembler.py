@@ -31,7 +31,7 @@ def info_from_row(names: Sequence[str], row: np.ndarray) -> dict[str, Any]:
             continue
         if name == 'landing_side':
             info[name] = LANDING_SIDES.get(float(value))
-        elif name in ('in_noisy_region', 'risk_averse'):
+        elif name in ('in_noisy_region', 'risk_averse', 'no_return'):
             info[name] = bool(value)
         else:
             info[name] = float(value)

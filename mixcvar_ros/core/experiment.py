@@ -265,8 +265,8 @@ class ExperimentConfig:
         'selection; the paper never mentions it): off | eval_cvar',
         choices=('off', 'eval_cvar'), read_only=True))
     eval_every: int = field(default=0, metadata=meta(
-        'episodic learners: every this many updates, roll out eval_episodes episodes of the '
-        'policy and, for MIX, of pi_neutral alone and pi_adj alone, on envs of their own, '
+        'episodic learners: every this many updates, roll out the fixed test set with the '
+        'policy sampled and greedy and, for MIX, with pi_neutral alone and pi_adj alone, '
         'never learned from (eval.csv); 0 = off', min=0, max=10**9, read_only=True))
     eval_episodes: int = field(default=10, metadata=meta(
         'episodes per policy of each evaluation: the same fixed test set every time',
@@ -363,10 +363,10 @@ def check_fields(config: ExperimentConfig) -> None:
         raise CoreInputError(f'episode_sampler {config.episode_sampler} chooses each '
                              f'episode\'s world through reset options, which only the driving '
                              f'domain has (experiment is {config.experiment})')
-    if config.off_policy and (config.episode_sampler != 'original'
-                              or config.risk_schedule != 'none'):
-        raise CoreInputError(f'risk_schedule and episode_sampler apply to episodic learners, '
-                             f'not to {config.algorithm}')
+    shaped = config.episode_sampler != 'original' or config.risk_schedule != 'none'
+    if shaped and config.algorithm not in ('mix', 'cvar_pg'):
+        raise CoreInputError(f'risk_schedule and episode_sampler shape the CVaR-PG step of '
+                             f'mix and cvar_pg, not {config.algorithm}')
     if config.episode_len_curriculum != 'off' and not config.domain.contexts:
         raise CoreInputError(f'episode_len_curriculum sets each episode\'s length through reset '
                              f'options, which only the driving domain has (experiment is '

@@ -18,6 +18,8 @@ import numpy as np
 import torch
 
 from mixcvar_ros.core.buffer import TransitionBuffer
+from mixcvar_ros.core.cesor import (LEADER_COUNT_KEYS, CESamplerConfig, CrossEntropySampler,
+                                    SoftRiskConfig, counts_from_infos)
 from mixcvar_ros.core.checkpoint import load_checkpoint, load_into, save_checkpoint, to_bytes
 from mixcvar_ros.core.collect import EpisodeCollector
 from mixcvar_ros.core.episodes import Episode
@@ -26,8 +28,6 @@ from mixcvar_ros.core.errors import CheckpointError, CoreInputError
 from mixcvar_ros.core.iql import IQL
 from mixcvar_ros.core.metrics import EVAL_COLUMNS, MetricsWriter, TensorBoardWriter
 from mixcvar_ros.core.networks import TabularValue, ValueNet
-from mixcvar_ros.core.cesor import (LEADER_COUNT_KEYS, CESamplerConfig, CrossEntropySampler,
-                                    SoftRiskConfig, counts_from_infos)
 from mixcvar_ros.core.pg import EpisodicPGLearner, RiskBatch
 from mixcvar_ros.core.plots import plot_evaluations, plot_run
 from mixcvar_ros.core.risk import cvar

@@ -96,7 +96,7 @@ class RunSpec:
     def config(self) -> ExperimentConfig:
         """Return the run's config: the domain YAML, the method, then the overrides."""
         values = {name: yaml.safe_load(value) for name, value in self.overrides}
-        return load_experiment(self.domain, {**values, **method_settings(self.method)})
+        return load_experiment(self.domain, {**method_settings(self.method), **values})
 
     def max_updates(self) -> int:
         """Return the metrics rows of a finished run.

@@ -101,8 +101,10 @@ def _leader_response() -> tuple[np.ndarray, np.ndarray]:
 
 _PHI, _G = _leader_response()
 _INTERVAL_END = _G[:, -1]
-# Maps an interval-start state (5,) to x, vx, y after each of its 15 sub-steps (5, 45).
-_PHI_XVY = np.ascontiguousarray(_PHI[:, :3, :].transpose(2, 0, 1).reshape(5, -1))
+# Per coordinate (x, vx, y): the map from an interval-start state (5,) to its value after
+# each of the 15 sub-steps (5, 15), and each manoeuvre's offsets (6, 15).
+_PHI_BY = [np.ascontiguousarray(_PHI[:, c, :].T) for c in range(3)]
+_G_BY = [np.ascontiguousarray(_G[:, :, c]) for c in range(3)]
 
 
 def softplus(z: np.ndarray | float) -> np.ndarray:
@@ -447,13 +449,14 @@ class DrivingBatch:
         step_y = span * starts[:, :, 3] + end[:, :, 2]
         starts[:, :, 0] = state[:, 0, None] + np.cumsum(step_x, axis=1) - step_x
         starts[:, :, 2] = state[:, 2, None] + np.cumsum(step_y, axis=1) - step_y
-        inner = (starts.reshape(-1, 5) @ _PHI_XVY).reshape(count, intervals, LEADER_ACTION_FREQ,
-                                                           3) + _G[kind][..., :3]
+        flat = starts.reshape(-1, 5)
         width = intervals * LEADER_ACTION_FREQ + 1
-        for m, (array, column) in enumerate(((self.leader_x, 0), (self.leader_vx, 1),
-                                             (self.leader_y, 2))):
+        # One contiguous (count, 15 K) block per coordinate: x, vx, y after every sub-step.
+        for array, column in ((self.leader_x, 0), (self.leader_vx, 1), (self.leader_y, 2)):
+            inner = (flat @ _PHI_BY[column]).reshape(count, intervals, LEADER_ACTION_FREQ)
+            inner += _G_BY[column][kind]
             array[games, 0] = state[:, column]
-            array[games, 1:width] = inner[..., m].reshape(count, -1)
+            array[games, 1:width] = inner.reshape(count, -1)
 
     def features(self, games: np.ndarray | slice = slice(None)) -> np.ndarray:
         """Return the scaled policy inputs [dx/5, dvx/2, a_x/2, dy/2, 10 theta] of ``games``."""
@@ -661,7 +664,7 @@ class DrivingSlots:
     def rng_states(self) -> list[dict[str, Any]]:
         """Return each slot's generator state in rng_state()'s layout (for snapshots)."""
         return [{'np_random': None if rng is None else rng.bit_generator.state, 'inner': {},
-                 'started': None} for rng in self.rngs]
+                 'started': rng is not None} for rng in self.rngs]
 
     def set_rng_states(self, states: Sequence[dict[str, Any]]) -> None:
         """Put each slot's generator back (restore)."""

@@ -629,3 +629,73 @@ def test_an_action_with_drl_lims_k_round_trips_and_stays_optional():
     assert plain.k is None and plain.actions.tolist() == [[2.0], [0.0]]
     with pytest.raises(NonFiniteError, match='k'):
         codec.encode_action(record._replace(k=np.array([np.nan, 0.0])))
+
+
+# ------------------------------------------------------- per-episode contexts, driving info
+
+def contexts_of(rng: np.random.Generator, episodes: int) -> np.ndarray:
+    """Return valid collect contexts: leader probabilities in parts per 1e9, tag, length."""
+    from msg_schemas.records import CONTEXT_SCALE
+    parts = rng.multinomial(CONTEXT_SCALE, [0.35, 0.3, 0.248, 0.002, 0.1], size=episodes)
+    tags = rng.integers(0, 2, (episodes, 1))
+    lengths = rng.integers(0, 300, (episodes, 1)) * 100
+    return np.hstack([parts, tags, lengths]).astype(np.int64)
+
+
+def test_collect_contexts_round_trip_and_the_label_names_them(rng):
+    record = CollectRequest(7, 3, -1, 5, epoch=1, contexts=contexts_of(rng, 5))
+    msg = codec.encode_collect(record)
+    assert [d.label for d in msg.layout.dim] == [
+        'request_id,version,neutral_version,episodes,epoch,checkpoint',
+        'context|p_nothing,p_accelerate,p_decelerate,p_hard_brake,p_turn,tag,episode_len_ms']
+    got = codec.decode_collect(msg)
+    assert got[:6] == record[:6]
+    np.testing.assert_array_equal(got.contexts, record.contexts)
+    assert got.contexts.dtype == np.int64
+    plain = codec.decode_collect(codec.encode_collect(record._replace(contexts=None)))
+    assert plain.contexts is None
+
+
+@pytest.mark.parametrize('change, error, words', [
+    (lambda c: c[:4], SizeMismatchError, 'one row of'),
+    (lambda c: c.astype(np.float64), DTypeError, 'must be integers'),
+    (lambda c: np.where(np.arange(7) == 0, -c, c), ValueRangeError, 'is negative'),
+    (lambda c: c * np.array([2, 1, 1, 1, 1, 1, 1]), ValueRangeError, 'sum to'),
+    (lambda c: c + np.array([0, 0, 0, 0, 0, 2 ** 31, 0]), ValueRangeError, 'tag'),
+    (lambda c: c + np.array([0, 0, 0, 0, 0, 0, 50]), ValueRangeError, 'multiple of 100'),
+])
+def test_malformed_contexts_are_refused_naming_what_is_wrong(rng, change, error, words):
+    record = CollectRequest(7, 3, -1, 5, contexts=change(contexts_of(rng, 5)))
+    with pytest.raises(error, match=words):
+        codec.encode_collect(record)
+
+
+def test_malformed_context_messages_are_refused(rng):
+    msg = codec.encode_collect(CollectRequest(7, 3, -1, 5, contexts=contexts_of(rng, 5)))
+    wrong_label = Int64MultiArray(layout=msg.layout, data=msg.data)
+    wrong_label.layout.dim[1].label = 'context|p'
+    with pytest.raises(LayoutError, match='dim\\[1\\].label'):
+        codec.decode_collect(wrong_label)
+    short = codec.encode_collect(CollectRequest(7, 3, -1, 5, contexts=contexts_of(rng, 5)))
+    short.data = short.data[:-1]
+    with pytest.raises(SizeMismatchError, match='values'):
+        codec.decode_collect(short)
+    rows = codec.encode_collect(CollectRequest(7, 3, -1, 5, contexts=contexts_of(rng, 5)))
+    rows.layout.dim[1].size = 4                     # 4 contexts for 5 episodes
+    rows.data = rows.data[:-7]
+    with pytest.raises(SizeMismatchError, match='one row of'):
+        codec.decode_collect(rows)
+
+
+def test_reward_info_has_the_base_or_the_driving_layout(rng):
+    from msg_schemas.records import BASE_INFO_FIELDS
+    full = make_reward(rng, 4)
+    base = full._replace(info=full.info[:, :len(BASE_INFO_FIELDS)])
+    for record, last in ((full, 'info.dx'), (base, 'info.landing_side')):
+        msg = codec.encode_reward(record)
+        assert msg.layout.dim[1].label.endswith(last)
+        got = codec.decode_reward(msg)
+        assert_records_equal(got, record)
+        assert codec.encode_reward_cdr(record) == codec.trusted_reward_cdr(record)
+    with pytest.raises(SizeMismatchError, match='base or all'):
+        codec.encode_reward(full._replace(info=full.info[:, :6]))

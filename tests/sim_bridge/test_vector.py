@@ -328,3 +328,49 @@ def test_a_worker_shard_raises_its_error_here_and_bad_shards_are_refused() -> No
             VectorEnv(envs.MAZE_ID, 4, seed=1, shards=bad)
     with pytest.raises(InvalidParameterError, match='loop backend'):
         VectorEnv(envs.MAZE_ID, 4, seed=1, backend='gym_sync', shards=2)
+
+
+def driving_run(vec: VectorEnv, calls: int, contexts: list[dict]) -> list[Any]:
+    """Step random actions, resetting each finished slot with its context; log everything."""
+    rng = np.random.default_rng(0)
+    log: list[Any] = [vec.reset(options=contexts)]
+    for _ in range(calls):
+        step = vec.step(rng.integers(0, 5, vec.num_envs))
+        log.append((step.obs, step.reward, step.terminated, step.truncated, step.stepped,
+                    step.infos))
+        done = np.flatnonzero(~vec.active).tolist()
+        if done:
+            log.append(vec.reset(done, [contexts[i] for i in done]))
+    return log
+
+
+def test_driving_slots_are_the_per_slot_games_batched_with_their_contexts() -> None:
+    """One DrivingBatch for all slots gives the episodes of per-slot envs (sharded: per slot)."""
+    contexts = [{'leader_probs': [0.2] * 5, 'tag': i % 2} if i % 3 else None for i in range(6)]
+    with VectorEnv(envs.DRIVING_ID, 6, seed=4) as batched, \
+            VectorEnv(envs.DRIVING_ID, 6, seed=4, shards=2) as per_slot:
+        assert type(batched._backend).__name__ == 'DrivingSlots'
+        expected = driving_run(per_slot, 70, contexts)
+        assert_logs_equal(expected, driving_run(batched, 70, contexts))
+        batched.active[:] = False
+        per_slot.active[:] = False
+        assert batched.snapshot()['slots'] == per_slot.snapshot()['slots']
+        snapshot = batched.snapshot()
+        again = driving_run(batched, 30, contexts)
+        batched.restore(snapshot)
+        assert_logs_equal(again, driving_run(batched, 30, contexts))
+    infos = expected[1][5]
+    assert infos[1]['context_tag'] == 1 and infos[1]['context_p_turn'] == 0.2
+    assert infos[0]['context_tag'] == 0 and infos[0]['context_p_turn'] == 0.1   # the default
+
+
+def test_reset_options_are_one_per_slot_and_need_the_loop_backend() -> None:
+    with VectorEnv(envs.DRIVING_ID, 2, seed=1) as vec:
+        with pytest.raises(InvalidParameterError, match='one entry per slot'):
+            vec.reset([0, 1], [None])
+        with pytest.raises(InvalidParameterError, match='must sum to 1'):
+            vec.reset([0], [{'leader_probs': [0.5] * 5}])
+    with VectorEnv(envs.MAZE_ID, 2, seed=1, backend='gym_sync') as vec:
+        with pytest.raises(InvalidParameterError, match='loop backend'):
+            vec.reset([0], [{'tag': 1}])
+        vec.reset()                             # no options: fine

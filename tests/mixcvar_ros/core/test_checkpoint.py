@@ -90,3 +90,19 @@ def test_loading_writes_into_the_parameters_in_place():
     for name, p in target.named_parameters():
         assert p is params[name] and p.requires_grad
         assert torch.equal(p, source.state_dict()[name])
+
+
+def test_the_activation_is_part_of_the_architecture(tmp_path):
+    """A ReLU net keeps the older layout; a Tanh net is a different architecture."""
+    from mixcvar_ros.core.networks import CategoricalActor
+    relu, tanh = CategoricalActor(5, 5, (32, 32)), CategoricalActor(5, 5, (32, 32), 'tanh')
+    assert 'activation' not in relu.architecture()
+    assert tanh.architecture()['activation'] == 'tanh'
+    assert isinstance(tanh.net[1], torch.nn.Tanh) and isinstance(relu.net[1], torch.nn.ReLU)
+    assert [n for n, _ in relu.named_parameters()] == [n for n, _ in tanh.named_parameters()]
+    path = save_checkpoint(tmp_path / 'tanh.safetensors', tanh, 'pi_neutral', 1)
+    with pytest.raises(CheckpointError, match='architecture mismatch'):
+        load_checkpoint(path, relu, 'pi_neutral')
+    load_checkpoint(path, CategoricalActor(5, 5, (32, 32), 'tanh'), 'pi_neutral')
+    with pytest.raises(ValueError, match='activation must be one of'):
+        CategoricalActor(5, 5, (8,), 'gelu')

@@ -94,3 +94,34 @@ def test_live_learning_rate_change_applies_to_the_optimizer():
     learner = EpisodicPGLearner(TabularSoftmaxPolicy(1, 2), PGConfig('cvar_pg', lr=0.1))
     learner.set_learning_rate(0.05)
     assert learner.optimizer.param_groups[0]['lr'] == 0.05
+
+
+def test_a_risk_batch_steps_along_cesors_weighted_gradient():
+    """With RiskBatch the step is minus the gradient of CeSoR's loss (plain SGD, lr 1)."""
+    from mixcvar_ros.core.cesor import cvar_threshold_and_selection, weighted_cvar_pg_loss
+    from mixcvar_ros.core.pg import RiskBatch
+    rng = np.random.default_rng(3)
+    gen = torch.Generator().manual_seed(3)
+    policy = TabularSoftmaxPolicy(1, 2)
+    with torch.no_grad():
+        policy.theta.copy_(torch.tensor([[0.3, -0.2]], dtype=policy.theta.dtype))
+    batch = bandit_batch(policy, rng, gen, n=20)
+    returns = np.array([e.total_reward for e in batch])
+    weights = np.concatenate([np.ones(4), rng.uniform(0.2, 5.0, 16)])
+    risk = RiskBatch(alpha=0.3, weights=weights, n_reference=4)
+    threshold = cvar_threshold_and_selection(returns, 0.3, weights, 4)
+    log_probs = policy.log_prob(torch.zeros(20, dtype=torch.long),
+                                torch.as_tensor([int(e.actions[0]) for e in batch]))
+    expected = torch.autograd.grad(weighted_cvar_pg_loss(
+        returns, log_probs, weights, threshold.q, threshold.selected), policy.theta)[0]
+    before = policy.theta.detach().clone()
+    learner = EpisodicPGLearner(policy, PGConfig(algorithm='cvar_pg', alpha=0.05, lr=1.0,
+                                                 optimizer='sgd', gamma=1.0))
+    stats = learner.update(batch, risk)
+    torch.testing.assert_close(policy.theta.detach() - before, -expected)
+    assert stats.q_alpha == threshold.q
+    assert stats.n_tail == int(threshold.selected.sum()) == int((returns < threshold.q).sum())
+    # The plain update (no RiskBatch) is Eq. 5 at the config's alpha, a different step.
+    policy.theta.data.copy_(before)
+    learner.update(batch)
+    assert not torch.allclose(policy.theta.detach() - before, -expected)

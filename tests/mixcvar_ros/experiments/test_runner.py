@@ -202,3 +202,19 @@ def test_local_engine_refuses_bad_arguments(argument, message):
                             text=True, timeout=60)
     assert result.returncode == 2
     assert message in result.stderr
+
+
+def test_composed_methods_are_their_algorithm_with_sor_and_the_sampler(tmp_path):
+    specs = plan('driving', ['cesor', 'mix_sor', 'mix_cesor'], [0], tmp_path,
+                 (('risk_schedule', 'none'),))
+    cesor, mix_sor, mix_cesor = specs
+    assert cesor.name == 'cesor-seed0' and cesor.run_dir == tmp_path / 'cesor-seed0'
+    command = cesor.command('python')
+    assert 'algorithm:=cvar_pg' in command and 'episode_sampler:=cross_entropy' in command
+    assert command.index('risk_schedule:=none') > command.index('risk_schedule:=soft')
+    cfg = mix_cesor.config()
+    assert (cfg.algorithm, cfg.episode_sampler) == ('mix', 'cross_entropy')
+    assert cfg.risk_schedule == 'none'                   # the override wins
+    assert mix_sor.config().episode_sampler == 'original'
+    assert (cfg.activation, cfg.hidden_sizes, cfg.batch_size, cfg.alpha) == (
+        'tanh', [32, 32], 80, 0.05)

@@ -70,7 +70,7 @@ def test_params_files_are_checked_key_by_key(tmp_path):
     check_command_line('sim_bridge', ['sim_bridge', '--ros-args', '--params-file', str(good)])
     cases = {
         'typo.yaml': ('/**:\n  ros__parameters:\n    alhpa: 0.2\n', "no parameter 'alhpa'; "
-                      'did you mean alpha?'),
+                      'did you mean alpha'),
         'section.yaml': ('lerner:\n  ros__parameters:\n    alpha: 0.2\n',
                          "no node section 'lerner'; did you mean learner?"),
         'int.yaml': ('learner:\n  ros__parameters:\n    lr: 1\n', 'lr is a floating-point '

@@ -9,10 +9,12 @@ from rclpy.node import Node
 from rclpy.serialization import deserialize_message
 from std_msgs.msg import Float64MultiArray, Int64MultiArray
 
+from mixcvar_ros.core.assembler import EpisodeAssembler
 from mixcvar_ros.core.cesor import LAB_LEADER_PROBS
 from mixcvar_ros.experiments.runner import method_settings
 from mixcvar_ros.store.reader import BagReader
-from msg_schemas.codec import decode_collect, decode_reward, encode_collect
+from msg_schemas.codec import (decode_action, decode_collect, decode_reward, decode_state,
+                               encode_collect)
 from msg_schemas.qos import qos_for
 from msg_schemas.records import CONTEXT_SCALE, INFO_FIELDS, CollectRequest, context_rows
 
@@ -61,15 +63,26 @@ def test_each_episode_gets_its_context_and_the_bag_keeps_it(graph, tmp_path):
     g = graph(*SMALL, *parameters('cesor'), '-p', 'max_updates:=2', '-p', f'run_dir:={tmp_path}')
     run_dir = g.run(timeout=300)
     g.close()
-    requests, rewards = [], []
+    requests, rewards, replayed = [], [], []
+    assembler = EpisodeAssembler(INFO_FIELDS)
+    decoders = {'/state': decode_state, '/action': decode_action, '/reward': decode_reward}
     with BagReader(Path(run_dir) / 'bag') as bag:
         for message in bag:
             if message.topic == '/collect':
                 requests.append(decode_collect(deserialize_message(message.data,
                                                                    Int64MultiArray)))
-            elif message.topic == '/reward':
-                rewards.append(decode_reward(deserialize_message(message.data,
-                                                                 Float64MultiArray)))
+            elif message.topic in decoders:
+                record = decoders[message.topic](deserialize_message(message.data,
+                                                                     Float64MultiArray))
+                replayed += assembler.add(message.topic[1:], record)
+                if message.topic == '/reward':
+                    rewards.append(record)
+    # Episodes assembled again from the bag, as an offline replay does, keep their context.
+    assert len(replayed) == 40
+    assert sorted(e.data.info['context_tag'] for e in replayed) == [0.0] * 32 + [1.0] * 8
+    assert all(sum(e.data.info[f'leader_{k}'] for k in ('nothing', 'accelerate', 'decelerate',
+                                                        'hard_brake', 'turn')) == 20
+               for e in replayed)
     # Each request: int(0.2 * 20) = 4 reference episodes from p0 (tag 1), 16 from p (tag 0).
     assert len(requests) == 2
     for request in requests:

@@ -178,7 +178,8 @@ def test_the_graph_learner_writes_evaluation_episodes(graph, tmp_path):
     with (tmp_path / 'eval.csv').open() as fh:
         table = list(csv.DictReader(fh))
     assert [(r['update'], r['policy']) for r in table] == [
-        (u, p) for u in ('2', '4') for p in ('mixture', 'neutral', 'adjustable')]
+        (u, p) for u in ('2', '4')
+        for p in ('mixture', 'mixture_greedy', 'neutral', 'adjustable')]
     assert all(0.0 <= float(r['risk_averse_rate']) <= 1.0 and r['eval_episodes'] == '5'
                for r in table)
     assert len(rows(tmp_path)) == 4
