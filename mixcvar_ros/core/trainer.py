@@ -18,8 +18,8 @@ import numpy as np
 import torch
 
 from mixcvar_ros.core.buffer import TransitionBuffer
-from mixcvar_ros.core.cesor import (LEADER_COUNT_KEYS, CESamplerConfig, CrossEntropySampler,
-                                    SoftRiskConfig, counts_from_infos)
+from mixcvar_ros.core.cesor import (LAB_LEADER_PROBS, LEADER_COUNT_KEYS, CESamplerConfig,
+                                    CrossEntropySampler, SoftRiskConfig, counts_from_infos)
 from mixcvar_ros.core.checkpoint import load_checkpoint, load_into, save_checkpoint, to_bytes
 from mixcvar_ros.core.collect import EpisodeCollector
 from mixcvar_ros.core.episodes import Episode
@@ -357,7 +357,6 @@ class TrainingRun:
         if self.sampler is None and cfg.episode_len_curriculum == 'off':
             return None
         if self.sampler is None:
-            from sim_bridge.envs.driving import LAB_LEADER_PROBS
             wanted = [{'leader_probs': LAB_LEADER_PROBS, 'tag': 0}] * cfg.batch_size
         else:
             wanted = [{**c, 'tag': REFERENCE_TAG if reference else 0} for c, reference in zip(
@@ -376,33 +375,36 @@ class TrainingRun:
                     wanted.remove(match)
         return wanted[:count] if count is not None else wanted
 
-    def risk_batch(self, batch: list[Episode]) -> tuple[list[Episode], RiskBatch | None]:
-        """Return the batch (reference episodes first) and how its update weighs it."""
+    def risk_batch(self, batch: list[Episode]
+                   ) -> tuple[list[Episode], RiskBatch | None, np.ndarray | None]:
+        """Return the batch (reference episodes first), its RiskBatch and its leader counts.
+
+        The counts (in the batch's new order) are None without the sampler, the RiskBatch
+        None without SoR and the sampler.
+        """
         if self.soft_risk is None and self.sampler is None:
-            return batch, None
+            return batch, None, None
         alpha = self.soft_risk.alpha(self.updates) if self.soft_risk else self.cfg.alpha
         if self.sampler is None:
-            return batch, RiskBatch(alpha, np.ones(len(batch)), 0)
-        missing = [i for i, e in enumerate(batch)
-                   if any(k not in e.info for k in (*LEADER_COUNT_KEYS, 'context_tag'))]
-        if missing:
-            raise CoreInputError(f'episode {missing[0]} of the batch lacks its leader counts or '
-                                 f'context tag: the cross-entropy sampler needs the Driving Game')
+            return batch, RiskBatch(alpha, np.ones(len(batch)), 0), None
+        counts = counts_from_infos([e.info for e in batch])     # names a missing count
+        if any('context_tag' not in e.info for e in batch):
+            raise CoreInputError('an episode of the batch lacks its context tag: the '
+                                 'cross-entropy sampler needs the Driving Game')
         reference = np.array([e.info['context_tag'] == REFERENCE_TAG for e in batch])
         order = np.argsort(~reference, kind='stable')
-        batch = [batch[i] for i in order]
-        reference = reference[order]
-        weights = self.sampler.weights(counts_from_infos([e.info for e in batch]), reference)
-        return batch, RiskBatch(alpha, weights, int(reference.sum()))
+        counts, reference = counts[order], reference[order]
+        return ([batch[i] for i in order],
+                RiskBatch(alpha, self.sampler.weights(counts, reference), int(reference.sum())),
+                counts)
 
     def update(self, batch: list[Episode], wasted: int = 0) -> dict:
         """Apply one update to a single-version batch; record and return its metrics row."""
         cfg = self.cfg
-        batch, risk = self.risk_batch(batch)
+        batch, risk, counts = self.risk_batch(batch)
         stats = self.learner.update(batch, risk)
         if self.sampler is not None:
-            self.sampler.update([e.total_reward for e in batch],
-                                counts_from_infos([e.info for e in batch]),
+            self.sampler.update([e.total_reward for e in batch], counts,
                                 np.arange(len(batch)) < risk.n_reference, cfg.alpha)
         self.updates += 1
         self.episodes += len(batch)

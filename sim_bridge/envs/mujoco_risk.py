@@ -1,16 +1,15 @@
 """MuJoCo environments with a noisy region on the X axis (the paper's MuJoCo domains).
 
-Each one wraps gymnasium's v5 environment (created directly, without gymnasium.make's
-wrappers) and changes only what the paper changes:
-
+Each wraps gymnasium's v5 env (made directly, without gymnasium.make's wrappers) and
+changes only what the paper changes:
 - InvertedPendulum: 300 steps, terminate at |angle| > 0.2, reward 1 per balanced step,
   plus 10*N(0,1) in the region cart X > 0.04.
 - HalfCheetah, Ant: the X position kept in the observation, the forward reward replaced
   by the distance reward (|x_t| - |x_{t-1}|) / dt so both directions pay alike, the v5
   control/contact costs (and Ant's healthy reward), 500 steps, plus 50*N(0,1) in X < -3.
 
-``noise_mode``: ``"entry"`` (once per episode; the pendulum's default) or ``"per_step"``
-(every step inside; HalfCheetah's and Ant's): docs/environments.md says why.
+``noise_mode``: ``"entry"`` (once per episode; the pendulum's) or ``"per_step"`` (every
+step inside; HalfCheetah's and Ant's default), docs/environments.md says why.
 """
 
 from __future__ import annotations

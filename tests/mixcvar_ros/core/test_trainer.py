@@ -128,7 +128,7 @@ def test_cesor_requests_reference_and_sampled_episodes_and_weighs_them(tmp_path)
     assert len(reference) == 2 and len(sampled) == 8
     rest = trainer.contexts(3, present=[reference[0], sampled[0]])
     assert [c['tag'] for c in rest] == [REFERENCE_TAG, 0, 0]
-    ordered, risk = trainer.risk_batch(batch)
+    ordered, risk, _ = trainer.risk_batch(batch)
     assert [e.info['context_tag'] for e in ordered[:2]] == [REFERENCE_TAG] * 2
     assert risk.n_reference == 2 and risk.weights[:2].tolist() == [1.0, 1.0]
     from mixcvar_ros.core.cesor import counts_from_infos, importance_weight
