@@ -22,7 +22,7 @@ from torch import nn
 
 from mixcvar_ros.core.errors import CheckpointError, CoreInputError, NonFiniteUpdateError
 from mixcvar_ros.core.networks import ArchModule, GaussianActor, gaussian_log_prob, mlp
-from mixcvar_ros.core.pg import make_optimizer
+from mixcvar_ros.core.optim import make_optimizer
 from mixcvar_ros.core.quantile import (
     ContinuousQuantileNet, DiscreteQuantileNet, cvar_from_quantiles, cvar_unsorted,
     quantile_huber_loss, quantile_levels, var_from_quantiles, w_value,

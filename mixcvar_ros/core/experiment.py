@@ -20,12 +20,18 @@ import yaml
 
 from mixcvar_ros.core.episodes import Episode
 from mixcvar_ros.core.errors import CoreInputError
+from mixcvar_ros.core.dqn import DQNConfig
 from mixcvar_ros.core.drl import ACTOR_GRADIENTS, K0_MODES
 from mixcvar_ros.core.iql import IQLConfig
 from mixcvar_ros.core.networks import ACTIVATIONS
-from mixcvar_ros.core.pg import ALGORITHMS, OPTIMIZERS, PGConfig
+from mixcvar_ros.core.optim import OPTIMIZERS
+from mixcvar_ros.core.pg import ALGORITHMS, PGConfig
 
-NEUTRAL_SOURCES = ('maze_precomputed', 'iql', 'checkpoint')
+NEUTRAL_SOURCES = ('maze_precomputed', 'iql', 'dqn', 'checkpoint')
+# pi_neutral learned from the run's own transitions by the iql node (core.iql, core.dqn).
+LEARNED_NEUTRAL = ('iql', 'dqn')
+# Domains with discrete actions and feature observations: DQN's softmax(Q/T) fits them.
+DQN_DOMAINS = ('lunar_lander', 'driving')
 # Learners that take a gradient step per env step from a replay buffer (core.offpolicy).
 OFF_POLICY = ('sac', 'drl_mkv', 'drl_lim')
 
@@ -151,11 +157,16 @@ class ExperimentConfig:
         'ones after the update that reaches it); 0 = none (off-policy: the paper\'s budget)',
         min=0, max=10**12, read_only=True))
     neutral_source: str = field(default='maze_precomputed', metadata=meta(
-        'where pi_neutral comes from: maze_precomputed | iql | checkpoint',
+        'where pi_neutral comes from: maze_precomputed | iql | dqn | checkpoint',
         choices=NEUTRAL_SOURCES, read_only=True))
     neutral_temperature: float = field(default=0.1, metadata=meta(
-        'temperature of the maze\'s softmax(Q*/T) pi_neutral', min=1e-4, max=100.0,
-        read_only=True))
+        'temperature T of a softmax(Q/T) pi_neutral: the maze\'s Q* or DQN\'s Q',
+        min=1e-4, max=100.0, read_only=True))
+    neutral_pretrain_episodes: int = field(default=0, metadata=meta(
+        'a learned pi_neutral is trained after every batch of the first K episodes while '
+        'pi_adj and w stay fixed, then fixed itself while they learn (appendix: 3000 with '
+        'dqn); 0 = off: trained every iql_every updates throughout',
+        min=0, max=10**9, read_only=True))
     neutral_checkpoint: str = field(default='', metadata=meta(
         'safetensors file of a pre-trained pi_neutral (neutral_source: checkpoint)',
         read_only=True))
@@ -323,6 +334,18 @@ class ExperimentConfig:
                          batch_size=self.iql_batch_size,
                          transitions_per_update=self.iql_transitions)
 
+    def dqn_config(self) -> DQNConfig:
+        """Return DQN's config: IQL's learning rate, minibatch and transitions per update."""
+        return DQNConfig(gamma=self.gamma, temperature=self.neutral_temperature,
+                         lr=self.iql_lr, hidden=tuple(self.hidden_sizes),
+                         activation=self.activation, batch_size=self.iql_batch_size,
+                         transitions_per_update=self.iql_transitions)
+
+    @property
+    def learns_neutral(self) -> bool:
+        """Return True if pi_neutral is learned from this run's transitions (IQL or DQN)."""
+        return self.algorithm == 'mix' and self.neutral_source in LEARNED_NEUTRAL
+
     def env_kwargs(self) -> dict[str, Any]:
         """Return constructor arguments for the environment."""
         return {'noise_mode': self.noise_mode} if self.noise_mode else {}
@@ -371,6 +394,13 @@ def check_fields(config: ExperimentConfig) -> None:
         raise CoreInputError(f'episode_len_curriculum sets each episode\'s length through reset '
                              f'options, which only the driving domain has (experiment is '
                              f'{config.experiment})')
+    if config.neutral_source == 'dqn' and config.experiment not in DQN_DOMAINS:
+        raise CoreInputError(f'neutral_source dqn needs discrete actions and feature '
+                             f'observations {DQN_DOMAINS}, not {config.experiment}')
+    if config.neutral_pretrain_episodes and not config.learns_neutral:
+        raise CoreInputError(f'neutral_pretrain_episodes trains a learned pi_neutral: it needs '
+                             f'algorithm mix with neutral_source iql or dqn (got '
+                             f'{config.algorithm}, {config.neutral_source})')
     if config.keep_best != 'off' and not config.eval_every:
         raise CoreInputError('keep_best selects among the evaluations: set eval_every too')
     if config.risk_schedule == 'soft' and config.soft_risk_start < config.alpha:

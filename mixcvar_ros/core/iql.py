@@ -25,7 +25,7 @@ from mixcvar_ros.core.errors import CoreInputError, NonFiniteUpdateError
 from mixcvar_ros.core.networks import (
     CategoricalActor, ContinuousQNet, DiscreteQNet, GaussianActor, ValueNet,
 )
-from mixcvar_ros.core.pg import make_optimizer
+from mixcvar_ros.core.optim import make_optimizer
 
 
 class TransitionBatch(NamedTuple):

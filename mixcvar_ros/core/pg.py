@@ -19,11 +19,11 @@ from mixcvar_ros.core.cesor import cvar_threshold_and_selection, weighted_cvar_p
 from mixcvar_ros.core.cvar_pg import cvar_pg_surrogate
 from mixcvar_ros.core.episodes import Episode, check_batch, discounted_return, reward_to_go
 from mixcvar_ros.core.errors import CoreInputError, NonFiniteUpdateError
+from mixcvar_ros.core.optim import OPTIMIZERS, make_optimizer
 from mixcvar_ros.core.policies import Policy
 from mixcvar_ros.core.risk import check_alpha, cvar
 
 ALGORITHMS = ('mix', 'cvar_pg', 'reinforce')
-OPTIMIZERS = ('adam', 'sgd')
 
 
 @dataclass
@@ -87,18 +87,6 @@ class RiskBatch(NamedTuple):
     n_reference: int        # leading episodes drawn from the original distribution (0: none)
 
 
-def make_optimizer(kind: str, params: Sequence[nn.Parameter], lr: float) -> torch.optim.Optimizer:
-    """Return an Adam or plain SGD optimizer.
-
-    Adam is torch's fused CPU kernel: the same update as the default implementation (to float
-    rounding), in one pass over the parameters instead of one op per tensor and moment. On
-    IQL's 256-256 networks its step took 1.3-1.6 ms against 3.5-5 ms (docs/performance.md).
-    """
-    if kind == 'sgd':
-        return torch.optim.SGD(params, lr=lr)
-    return torch.optim.Adam(params, lr=lr, fused=True)
-
-
 def grad_norm(params: Sequence[nn.Parameter]) -> float:
     """Return the Euclidean norm of all gradients together (numpy.linalg.norm in the paper)."""
     grads = [p.grad.detach().reshape(-1).double() for p in params if p.grad is not None]
@@ -142,11 +130,13 @@ class EpisodicPGLearner:
         """Change the CVaR level from the next update on."""
         self.config.alpha = check_alpha(alpha)
 
-    def update(self, episodes: Sequence[Episode], risk: RiskBatch | None = None) -> PGStats:
+    def update(self, episodes: Sequence[Episode], risk: RiskBatch | None = None,
+               apply: bool = True) -> PGStats:
         """Apply one policy-gradient step on a batch of complete episodes.
 
         With `risk` (SoR or CeSoR) the CVaR-PG step is CeSoR's: threshold from the reference
-        episodes, strict selection, importance-weighted loss normalised by sum(s w).
+        episodes, strict selection, importance-weighted loss normalised by sum(s w). With
+        apply=False the step is computed and reported but not taken (nor counted).
         """
         check_batch(episodes)
         cfg = self.config
@@ -197,15 +187,18 @@ class EpisodicPGLearner:
             self.optimizer.zero_grad(set_to_none=True)
             raise NonFiniteUpdateError(f'update {self.updates}: non-finite loss or gradient '
                                        f'(loss={float(loss.detach())}, grad_norm={norm}); skipped')
-        if cfg.max_grad_norm > 0:
-            nn.utils.clip_grad_norm_(self.params, cfg.max_grad_norm)
-        self.optimizer.step()
-        if self.value_optimizer is not None:
-            self.value_optimizer.zero_grad(set_to_none=True)
-            v_loss.backward()
-            self.value_optimizer.step()
-            value_loss = float(v_loss.detach())
-        self.updates += 1
+        if not apply:
+            self.optimizer.zero_grad(set_to_none=True)
+        else:
+            if cfg.max_grad_norm > 0:
+                nn.utils.clip_grad_norm_(self.params, cfg.max_grad_norm)
+            self.optimizer.step()
+            if self.value_optimizer is not None:
+                self.value_optimizer.zero_grad(set_to_none=True)
+                v_loss.backward()
+                self.value_optimizer.step()
+                value_loss = float(v_loss.detach())
+            self.updates += 1
 
         with torch.no_grad():
             w = policy.mixture_weight(obs)

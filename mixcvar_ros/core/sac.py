@@ -21,7 +21,7 @@ from torch import nn
 from mixcvar_ros.core.errors import CoreInputError, NonFiniteUpdateError
 from mixcvar_ros.core.networks import (ArchModule, ContinuousQNet, LOG_STD_MAX, LOG_STD_MIN,
                                        trunk)
-from mixcvar_ros.core.pg import make_optimizer
+from mixcvar_ros.core.optim import make_optimizer
 from mixcvar_ros.core.replay import ReplayBatch
 
 _HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)

@@ -25,7 +25,8 @@ from mixcvar_ros.core.collect import EpisodeCollector
 from mixcvar_ros.core.episodes import Episode
 from mixcvar_ros.core.experiment import LIVE_PARAMETERS, ExperimentConfig, check_value
 from mixcvar_ros.core.errors import CheckpointError, CoreInputError
-from mixcvar_ros.core.iql import IQL
+from mixcvar_ros.core.dqn import DQN, DQNStats
+from mixcvar_ros.core.iql import IQL, IQLStats
 from mixcvar_ros.core.metrics import EVAL_COLUMNS, MetricsWriter, TensorBoardWriter
 from mixcvar_ros.core.networks import TabularValue, ValueNet
 from mixcvar_ros.core.pg import EpisodicPGLearner, RiskBatch
@@ -134,10 +135,17 @@ def default_run_dir(cfg: ExperimentConfig) -> Path:
     return Path('runs') / f'{cfg.experiment}-{cfg.algorithm}-s{cfg.seed}-{stamp}'
 
 
+def loss_text(stats: IQLStats | DQNStats) -> str:
+    """Return one line of a pi_neutral update's step count and mean losses."""
+    return ', '.join(f'{k} {v:.4g}' for k, v in dataclasses.asdict(stats).items())
+
+
 def make_iql(cfg: ExperimentConfig, obs_space: gymnasium.Space,
-             act_space: gymnasium.Space) -> IQL:
-    """Return IQL for the spaces, with the config's hyperparameters."""
+             act_space: gymnasium.Space) -> IQL | DQN:
+    """Return pi_neutral's learner for the spaces: IQL, or DQN for neutral_source dqn."""
     obs_dim = int(np.prod(obs_space.shape))
+    if cfg.neutral_source == 'dqn':
+        return DQN(obs_dim, int(act_space.n), cfg.dqn_config())
     if isinstance(act_space, gymnasium.spaces.Discrete):
         return IQL(obs_dim, cfg.iql_config(), n_actions=int(act_space.n))
     return IQL(obs_dim, cfg.iql_config(), act_dim=int(np.prod(act_space.shape)),
@@ -171,6 +179,7 @@ class TrainingRun:
         self.learner = EpisodicPGLearner(self.policy, cfg.pg_config(), value)
         self.neutral_version = -1     # the pi_neutral version inside the policy (-1: fixed)
         self.iql_updates = 0
+        self.pretrain_updates = 0     # leading updates that only trained pi_neutral
         install_fixed_neutral(self.policy, cfg)
         # SoR's level schedule and CeSoR's sampler of each episode's world (None: off).
         self.soft_risk = (SoftRiskConfig(cfg.alpha, cfg.max_updates, cfg.soft_risk_start,
@@ -211,13 +220,26 @@ class TrainingRun:
 
     @property
     def uses_iql(self) -> bool:
-        """Return True when pi_neutral is trained by IQL during the run."""
-        return self.cfg.algorithm == 'mix' and self.cfg.neutral_source == 'iql'
+        """Return True when pi_neutral is learned during the run (by IQL or DQN)."""
+        return self.cfg.learns_neutral
+
+    @property
+    def pretraining(self) -> bool:
+        """Return True while batches only train pi_neutral (neutral_pretrain_episodes)."""
+        return self.uses_iql and self.episodes < self.cfg.neutral_pretrain_episodes
 
     @property
     def iql_due(self) -> bool:
-        """Return True when IQL must run before the next batch (every C updates)."""
-        return self.uses_iql and self.updates > 0 and self.updates % self.cfg.iql_every == 0
+        """Return True when pi_neutral must learn before the next batch.
+
+        Every C updates; with neutral_pretrain_episodes after each pretraining batch, then
+        never again (pi_neutral stays fixed).
+        """
+        if not self.uses_iql or self.updates == 0:
+            return False
+        if self.cfg.neutral_pretrain_episodes:
+            return self.updates == self.pretrain_updates
+        return self.updates % self.cfg.iql_every == 0
 
     def policy_blob(self) -> bytes:
         """Return the weights the policy node needs from the learner (pi_adj and w for MIX)."""
@@ -265,6 +287,7 @@ class TrainingRun:
             'counters': {'updates': self.updates, 'episodes': self.episodes,
                          'env_steps': self.env_steps, 'wasted': self.wasted,
                          'iql_updates': self.iql_updates,
+                         'pretrain_updates': self.pretrain_updates,
                          'neutral_version': self.neutral_version,
                          'best_eval_cvar': self.best_eval_cvar},
             'wall_time_s': time.monotonic() - self.started,
@@ -402,7 +425,9 @@ class TrainingRun:
         """Apply one update to a single-version batch; record and return its metrics row."""
         cfg = self.cfg
         batch, risk, counts = self.risk_batch(batch)
-        stats = self.learner.update(batch, risk)
+        neutral_only = self.pretraining     # the appendix's pre-training: pi_adj, w unchanged
+        stats = self.learner.update(batch, risk, apply=not neutral_only)
+        self.pretrain_updates += neutral_only
         if self.sampler is not None:
             self.sampler.update([e.total_reward for e in batch], counts,
                                 np.arange(len(batch)) < risk.n_reference, cfg.alpha)
@@ -432,6 +457,7 @@ class TrainingRun:
             **{f'ce_p_{key.removeprefix("leader_")}': float(p) for key, p in zip(
                 LEADER_COUNT_KEYS, self.sampler.probs if self.sampler is not None
                 else [float('nan')] * len(LEADER_COUNT_KEYS))},
+            'neutral_only': int(neutral_only),
         }
         self.metrics.write(row)
         if cfg.lr_decay_every and self.updates % cfg.lr_decay_every == 0:
@@ -555,7 +581,7 @@ class LocalTrainer(TrainingRun):
             self.env.close()
             raise
         self.collector = EpisodeCollector(self.env, self.policy, cfg.seed)
-        self.iql: IQL | None = None
+        self.iql: IQL | DQN | None = None
         self.buffer: TransitionBuffer | None = None
         # (start, stop) of the buffer's transitions in each part file written so far.
         self.buffer_parts: list[tuple[int, int]] = []
@@ -619,8 +645,8 @@ class LocalTrainer(TrainingRun):
                 stats = self.iql.train(self.buffer.sample)
                 self.iql_updates += 1
                 self.load_neutral(to_bytes(self.iql.actor, 'pi_neutral', self.iql_updates))
-                self.log(f'iql update {self.iql_updates}: {stats.steps} steps, '
-                         f'q_loss {stats.q_loss:.3f}, v_loss {stats.v_loss:.3f}')
+                self.log(f'{self.cfg.neutral_source} update {self.iql_updates}: '
+                         f'{loss_text(stats)}')
                 if self.tensorboard is not None:
                     self.tensorboard.scalars('iql', dataclasses.asdict(stats), self.iql_updates)
         if self.checkpoint_due:

@@ -34,7 +34,8 @@ def outcomes(domain: str, episodes: Sequence[Episode]) -> dict[str, float]:
 
     Every domain: `terminated` (a terminal state) vs `truncated` (the horizon). LunarLander:
     `landed` (both legs touched down at some step), `landed_left` / `landed_right` of all
-    episodes, `left_of_landed`, and `no_touchdown` (e.g. hovering until the horizon).
+    episodes, `left_of_landed`, `no_touchdown` (e.g. hovering until the horizon), and the
+    mean return split into `return_shaping`, `return_fuel`, `return_terminal`, `return_noise`.
     MuJoCo domains: the mean final X.
     """
     n = len(episodes)
@@ -50,6 +51,12 @@ def outcomes(domain: str, episodes: Sequence[Episode]) -> dict[str, float]:
         out['landed_right'] = sides.count('right') / n
         out['left_of_landed'] = sides.count('left') / landed if landed else math.nan
         out['no_touchdown'] = 1.0 - out['landed']
+        from sim_bridge.envs.lunar_lander import RETURN_PARTS, return_parts
+        parts = [return_parts(e.observations, e.final_observation, e.actions, e.rewards,
+                              e.terminated, float(e.info.get('reward_noise', 0.0)))
+                 for e in episodes]
+        for name in RETURN_PARTS:
+            out['return_' + name] = float(np.mean([p[name] for p in parts]))
     if any('final_x' in e.info for e in episodes):
         out['final_x'] = float(np.mean([float(e.info.get('final_x', math.nan))
                                         for e in episodes]))
@@ -168,7 +175,8 @@ def render(table: dict[str, dict], episodes: int, seed: int) -> str:
         cells = []
         for key in keys:
             digits = 1 if key.removeprefix('greedy_') in ('mean_return', 'cvar_return',
-                                                          'mean_length') else 3
+                                                          'mean_length') \
+                or key.startswith('return_') else 3
             cells.append(mean_se_text(row.get(key, (math.nan, math.nan)), digits))
         lines.append(f'| {method} | {len(row["seeds"])} | ' + ' | '.join(cells) + ' |')
     return '\n'.join(lines) + '\n'

@@ -28,17 +28,21 @@ from mixcvar_ros.core.experiment import (DOMAINS, OFF_POLICY, ExperimentConfig, 
                                          load_experiment)
 from mixcvar_ros.core.runstate import checkpoint_updates, node_state_path, state_dir
 
-# The methods that are an algorithm with SoR and / or CeSoR's sampler (the Driving Game's).
-COMPOSED = {
+# The methods that are an algorithm with settings: SoR and / or CeSoR's sampler (the Driving
+# Game's), and the appendix's pre-trained pi_neutral (DQN for 3k episodes, then fixed; T = 1
+# is our choice, docs/algorithms.md).
+COMPOSED: dict[str, dict[str, object]] = {
     'cesor': {'algorithm': 'cvar_pg', 'risk_schedule': 'soft', 'episode_sampler': 'cross_entropy'},
     'mix_sor': {'algorithm': 'mix', 'risk_schedule': 'soft'},
     'mix_cesor': {'algorithm': 'mix', 'risk_schedule': 'soft', 'episode_sampler': 'cross_entropy'},
+    'mix_dqn': {'algorithm': 'mix', 'neutral_source': 'dqn', 'neutral_pretrain_episodes': 3000,
+                'neutral_temperature': 1.0},
 }
 METHODS = ('mix', 'cvar_pg', 'reinforce', *OFF_POLICY, *COMPOSED)
 
 
-def method_settings(method: str) -> dict[str, str]:
-    """Return the parameters a method sets: its algorithm, and SoR / CeSoR for the composed."""
+def method_settings(method: str) -> dict[str, object]:
+    """Return the parameters a method sets: its algorithm, and the composed ones' settings."""
     return dict(COMPOSED.get(method, {'algorithm': method}))
 
 
@@ -70,7 +74,8 @@ class RunSpec:
     def parameters(self) -> list[tuple[str, str]]:
         """Return every `-p name:=value` of the run, overrides last (they win)."""
         board = [('tensorboard', 'true')] if self.tensorboard else []
-        return [('experiment', self.domain), *method_settings(self.method).items(),
+        return [('experiment', self.domain),
+                *((name, str(value)) for name, value in method_settings(self.method).items()),
                 ('seed', str(self.seed)), ('run_dir', str(self.run_dir)), *board,
                 *self.overrides]
 

@@ -1,5 +1,7 @@
 """The iql node: learns the risk-neutral pi_neutral off-policy from every transition stored.
 
+By IQL, or by DQN with `-p neutral_source:=dqn` (pi_neutral = softmax(Q/T), core.dqn).
+
 Online (default): on the learner's `iql_request`, once the run's MCAP store holds every episode
 the request counts, it samples the store (store.transitions.TransitionIndex), runs one IQL
 update, saves its state for that version and publishes the actor on `weights/pi_neutral`. It
@@ -27,7 +29,7 @@ from mixcvar_ros.core.checkpoint import save_checkpoint, to_bytes
 from mixcvar_ros.core.iql import TransitionBatch
 from mixcvar_ros.core.runstate import (generator_state, load_state, read_json,
                                        restore_generator, save_state, state_dir)
-from mixcvar_ros.core.trainer import make_iql
+from mixcvar_ros.core.trainer import loss_text, make_iql
 from mixcvar_ros.nodes.common import (PeerWatch, RecordIO, add_status_service,
                                       declare_peer_timeout)
 from mixcvar_ros.nodes.launch import EXIT_FAILED, Stop
@@ -53,8 +55,9 @@ STORE_WAIT_S = 5.0
 KEEP_VERSIONS = 3
 
 SHARED = ('env', 'noise_mode', 'seed', 'gamma', 'algorithm', 'neutral_source',
-          'neutral_checkpoint', 'hidden_sizes', 'activation', 'iql_every', 'iql_lr',
-          'iql_expectile', 'iql_beta', 'iql_batch_size', 'iql_transitions', 'run_dir')
+          'neutral_checkpoint', 'neutral_temperature', 'hidden_sizes', 'activation',
+          'iql_every', 'iql_lr', 'iql_expectile', 'iql_beta', 'iql_batch_size',
+          'iql_transitions', 'run_dir')
 
 
 class IQLNode(Node):
@@ -70,7 +73,8 @@ class IQLNode(Node):
         self._tensorboard_wanted = own['tensorboard'] and bool(cfg.run_dir)
         self.finished = False
         self.io = RecordIO(self)
-        self.active = self.offline or (cfg.algorithm == 'mix' and cfg.neutral_source == 'iql')
+        self.active = self.offline or cfg.learns_neutral
+        self.learner_name = 'DQN' if cfg.neutral_source == 'dqn' else 'IQL'
         if not self.active:
             self.get_logger().info(f'pi_neutral comes from {cfg.neutral_source!r} for '
                                    f'{cfg.algorithm}: idle')
@@ -203,8 +207,8 @@ class IQLNode(Node):
         if self.tensorboard is not None:
             self.tensorboard.scalars('iql', dataclasses.asdict(stats), self.version + 1)
         self.get_logger().info(
-            f'IQL update {self.version + 1}: {stats.steps} steps on {stored} stored '
-            f'transitions, q_loss {stats.q_loss:.3f}, v_loss {stats.v_loss:.4f}')
+            f'{self.learner_name} update {self.version + 1} on {stored} stored transitions: '
+            f'{loss_text(stats)}')
         return True
 
     # --- online -----------------------------------------------------------------------------

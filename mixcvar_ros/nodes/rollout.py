@@ -57,9 +57,9 @@ class RolloutNode(Node):
                              f'got {compression!r}')
         self.record = own['record']
         cfg = self.config
-        if not self.record and cfg.algorithm == 'mix' and cfg.neutral_source == 'iql':
-            raise ValueError('record:=false: MIX with neutral_source iql trains pi_neutral on '
-                             'the store, which would stay empty')
+        if not self.record and cfg.learns_neutral:
+            raise ValueError(f'record:=false: MIX with neutral_source {cfg.neutral_source} '
+                             'trains pi_neutral on the store, which would stay empty')
         if self.record and not cfg.run_dir:
             raise ValueError('run_dir must be set for the rollout node (the store goes to '
                              'run_dir/bag)')

@@ -20,6 +20,36 @@ from sim_bridge.envs.common import (
     ResetNeededError)
 
 LANDING_SIDES = ('left', 'right')
+MAIN_ENGINE_COST, SIDE_ENGINE_COST = 0.30, 0.03       # gymnasium's fuel cost per frame (discrete)
+RETURN_PARTS = ('shaping', 'fuel', 'terminal', 'noise')
+
+
+def shaping(obs: np.ndarray) -> np.ndarray:
+    """Return gymnasium's potential of each observation row: distance, speed, tilt, legs."""
+    obs = np.asarray(obs, dtype=np.float64)
+    return (-100 * np.hypot(obs[..., 0], obs[..., 1]) - 100 * np.hypot(obs[..., 2], obs[..., 3])
+            - 100 * np.abs(obs[..., 4]) + 10 * obs[..., 6] + 10 * obs[..., 7])
+
+
+def return_parts(observations: np.ndarray, final_observation: np.ndarray, actions: np.ndarray,
+                 rewards: np.ndarray, terminated: bool, last_noise: float) -> dict[str, float]:
+    """Split an episode's return into gymnasium's terms and our landing noise.
+
+    Each step pays the change of `shaping` minus the fuel, except a terminal step, which pays
+    +100 (at rest) or -100 (crash, out of view) instead; `last_noise` is the last step's
+    `info['reward_noise']`. The noise part is what remains (it holds float32 rounding too).
+    """
+    obs = np.concatenate([np.asarray(observations), np.asarray(final_observation)[None]])
+    actions = np.asarray(actions).reshape(-1)
+    steps = len(actions) - int(terminated)         # steps that pay shaping and fuel
+    potential = shaping(obs)
+    parts = {'shaping': float(potential[steps] - potential[0]),
+             'fuel': -float(MAIN_ENGINE_COST * np.count_nonzero(actions[:steps] == 2)
+                            + SIDE_ENGINE_COST * np.count_nonzero(np.isin(actions[:steps],
+                                                                          (1, 3)))),
+             'terminal': float(rewards[-1] - last_noise) if terminated else 0.0}
+    parts['noise'] = float(np.sum(rewards)) - sum(parts.values())
+    return parts
 
 
 class RiskyLunarLanderEnv(gymnasium.Env[np.ndarray, np.int64]):

@@ -166,3 +166,38 @@ def test_bad_parameters() -> None:
         RiskyLunarLanderEnv(noise_scale=float('nan'))
     with pytest.raises(envs.InvalidParameterError):
         RiskyLunarLanderEnv(horizon=-5)
+
+
+@pytest.mark.parametrize('noise_scale', [0.0, 100.0])
+def test_return_parts_add_up_to_gymnasiums_reward_terms(noise_scale):
+    from sim_bridge.envs.lunar_lander import return_parts
+
+    env = RiskyLunarLanderEnv(noise_scale=noise_scale, horizon=150)
+    rng = np.random.default_rng(3)
+    seen = {'terminated': 0, 'truncated': 0, 'noisy': 0}
+    for seed in range(12):
+        obs, info = env.reset(seed=seed)
+        observations, actions, rewards, noise = [], [], [], 0.0
+        done = False
+        while not done:
+            # mostly the main engine: some episodes hover to the horizon, some crash
+            action = int(rng.choice(4, p=[0.2, 0.1, 0.6, 0.1]))
+            observations.append(obs)
+            actions.append(action)
+            obs, reward, terminated, truncated, info = env.step(action)
+            rewards.append(reward)
+            noise += info['reward_noise']
+            done = terminated or truncated
+        seen['terminated' if terminated else 'truncated'] += 1
+        seen['noisy'] += noise != 0.0
+        parts = return_parts(np.array(observations), obs, np.array(actions), np.array(rewards),
+                             terminated, info['reward_noise'])
+        assert sum(parts.values()) == pytest.approx(sum(rewards), abs=1e-9)
+        assert parts['noise'] == pytest.approx(noise, abs=1e-3)    # float32 obs: ~1e-5
+        assert parts['terminal'] in ((-100.0, 100.0) if terminated else (0.0,))
+        assert parts['fuel'] == pytest.approx(
+            -0.3 * actions[:len(actions) - terminated].count(2)
+            - 0.03 * sum(a in (1, 3) for a in actions[:len(actions) - terminated]))
+    assert seen['terminated'] and seen['truncated']
+    assert bool(seen['noisy']) == (noise_scale > 0)                # a right landing, paid
+    env.close()

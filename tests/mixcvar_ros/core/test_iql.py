@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 import torch
 
+from mixcvar_ros.core.episodes import Episode, episode_transitions
 from mixcvar_ros.core.errors import CoreInputError
 from mixcvar_ros.core.iql import IQL, IQLConfig, TransitionBatch, expectile_loss
 
@@ -78,3 +79,16 @@ def test_steps_per_update_follows_the_docstring_reading():
 def test_bad_config_names_the_field(field, value):
     with pytest.raises(CoreInputError, match=field):
         IQLConfig(**{field: value})
+
+
+def test_only_a_terminal_state_stops_the_bootstrap_not_the_horizon():
+    # LunarLander's hovering policies end at the 500-step horizon: their last transition must
+    # bootstrap V(s') in IQL's target (Eq. 6), a crash's or a landing's must not.
+    obs = np.arange(12.0).reshape(3, 4)
+    for terminated in (True, False):
+        episode = Episode(obs, np.zeros(3, dtype=np.int64), np.ones(3), np.full(4, 9.0),
+                          terminated)
+        got = episode_transitions(episode)
+        assert got['terminals'].tolist() == [False, False, terminated]
+        assert got['next_obs'][-1].tolist() == [9.0] * 4
+    # A transition with terminals 0 bootstraps in Eq. 6: the chain test above checks it.

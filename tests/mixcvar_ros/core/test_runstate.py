@@ -11,7 +11,7 @@ from safetensors.numpy import load_file
 
 from mixcvar_ros.core.errors import CheckpointError
 from mixcvar_ros.core.metrics import MetricsWriter, read_metrics
-from mixcvar_ros.core.pg import make_optimizer
+from mixcvar_ros.core.optim import make_optimizer
 from mixcvar_ros.core.runstate import (RunDirError, check_new_run_dir, generator_state,
                                        load_state, pack, restore_generator, save_state,
                                        unpack)

@@ -12,6 +12,8 @@ from mixcvar_ros.core.experiment import load_experiment
 from mixcvar_ros.core.runstate import RunDirError
 from mixcvar_ros.core.trainer import LocalTrainer
 
+pytestmark = pytest.mark.usefixtures('one_torch_thread')
+
 PENDULUM = {'batch_size': 6, 'iql_every': 2, 'iql_transitions': 512, 'iql_batch_size': 32,
             'hidden_sizes': [32, 32], 'checkpoint_every': 3, 'max_updates': 8}
 MAZE = {'batch_size': 10, 'num_envs': 4, 'checkpoint_every': 3, 'max_updates': 8}
@@ -19,6 +21,10 @@ MAZE = {'batch_size': 10, 'num_envs': 4, 'checkpoint_every': 3, 'max_updates': 8
 DRIVING = {'batch_size': 10, 'risk_schedule': 'soft', 'episode_sampler': 'cross_entropy',
            'iql_every': 2, 'iql_transitions': 512, 'iql_batch_size': 32, 'checkpoint_every': 3,
            'max_updates': 8}
+# The appendix's pre-trained pi_neutral: DQN alone for 3 batches, then fixed while MIX learns.
+LUNAR_DQN = {'batch_size': 20, 'neutral_source': 'dqn', 'neutral_pretrain_episodes': 60,
+             'neutral_temperature': 1.0, 'iql_transitions': 256, 'iql_batch_size': 32,
+             'hidden_sizes': [32, 32], 'checkpoint_every': 3, 'max_updates': 6}
 
 
 def rows(run_dir):
@@ -28,7 +34,8 @@ def rows(run_dir):
 
 
 @pytest.mark.parametrize('domain, values', [
-    ('maze', MAZE), ('inverted_pendulum', PENDULUM), ('driving', DRIVING)])
+    ('maze', MAZE), ('inverted_pendulum', PENDULUM), ('driving', DRIVING),
+    ('lunar_lander', LUNAR_DQN)])
 def test_a_stopped_run_resumes_exactly(tmp_path, domain, values):
     whole = LocalTrainer(load_experiment(domain, {**values, 'run_dir': str(tmp_path / 'a')}),
                          log=lambda line: None)
@@ -53,6 +60,36 @@ def test_a_stopped_run_resumes_exactly(tmp_path, domain, values):
         assert int(rows(tmp_path / 'b')[-1]['iql_updates']) == 3    # IQL ran past the stop
     if domain == 'driving':
         assert float(rows(tmp_path / 'b')[-1]['ce_p_turn']) != 0.1   # the sampler moved p
+    if domain == 'lunar_lander':
+        assert [r['neutral_only'] for r in rows(tmp_path / 'b')] == ['1'] * 3 + ['0'] * 3
+
+
+def test_a_pretrained_pi_neutral_learns_first_alone_then_stays_fixed(tmp_path):
+    import torch
+    values = {**LUNAR_DQN, 'max_updates': 5, 'run_dir': str(tmp_path)}
+    run = LocalTrainer(load_experiment('lunar_lander', values), log=lambda line: None)
+    adjustable = {k: v.clone() for k, v in run.policy.state_dict().items()
+                  if not k.startswith('neutral')}
+    for _ in range(3):
+        run.step()
+    # pi_adj and w as they started; pi_neutral is DQN's softmax(Q / T) after its 3rd update
+    assert all(torch.equal(v, run.policy.state_dict()[k]) for k, v in adjustable.items())
+    assert run.learner.updates == 0 and run.iql_updates == 3
+    obs = torch.randn(20, 8)
+    with torch.no_grad():
+        assert torch.allclose(run.policy.neutral.log_probs(obs),
+                              torch.log_softmax(run.iql.q_net.net(obs), dim=-1), atol=1e-6)
+    neutral = {k: v.clone() for k, v in run.policy.state_dict().items() if k.startswith('neutral')}
+    while not run.done:
+        run.step()
+    run.finish()
+    assert run.learner.updates == 2 and run.iql_updates == 3
+    assert all(torch.equal(v, run.policy.state_dict()[k]) for k, v in neutral.items())
+    assert any(not torch.equal(v, run.policy.state_dict()[k]) for k, v in adjustable.items())
+    got = rows(tmp_path)
+    assert [int(r['iql_updates']) for r in got] == [0, 1, 2, 3, 3]
+    assert [int(r['neutral_only']) for r in got] == [1, 1, 1, 0, 0]
+    assert all(float(r['grad_norm']) > 0 for r in got)    # computed, applied from update 4
 
 
 def test_a_resume_may_extend_the_budget_but_not_change_the_run(tmp_path):
@@ -195,6 +232,11 @@ def test_cesor_code_options_lr_decay_and_best_policy(tmp_path):
     ({'algorithm': 'sac', 'risk_schedule': 'soft'}, 'not sac'),
     ({'algorithm': 'reinforce', 'episode_sampler': 'cross_entropy'}, 'not reinforce'),
     ({'risk_schedule': 'soft', 'soft_risk_start': 0.01}, 'must be >= alpha'),
+    ({'experiment': 'half_cheetah', 'neutral_source': 'dqn'}, 'not half_cheetah'),
+    ({'experiment': 'maze', 'neutral_source': 'dqn'}, 'not maze'),
+    ({'algorithm': 'cvar_pg', 'neutral_pretrain_episodes': 30}, 'got cvar_pg'),
+    ({'neutral_source': 'checkpoint', 'neutral_checkpoint': 'x.safetensors',
+      'neutral_pretrain_episodes': 30}, 'got mix, checkpoint'),
 ])
 def test_driving_options_that_cannot_apply_are_refused(values, words):
     from mixcvar_ros.core.errors import CoreInputError

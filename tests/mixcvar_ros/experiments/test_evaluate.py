@@ -32,7 +32,11 @@ def test_lunar_outcomes_count_touchdowns_by_side_and_hovering():
     got = outcomes('lunar_lander', batch)
     assert got == pytest.approx({'terminated': 0.6, 'truncated': 0.4, 'landed': 0.8,
                                  'landed_left': 0.4, 'landed_right': 0.4,
-                                 'left_of_landed': 0.5, 'no_touchdown': 0.2})
+                                 'left_of_landed': 0.5, 'no_touchdown': 0.2,
+                                 # still obs, no engine: a terminal step pays its reward,
+                                 # every other reward is left over as noise
+                                 'return_shaping': 0.0, 'return_fuel': 0.0,
+                                 'return_terminal': 0.6, 'return_noise': 1.4})
     assert math.isnan(outcomes('lunar_lander', [episode(False)])['left_of_landed'])
     cheetah = outcomes('half_cheetah', [episode(False, final_x=2.0), episode(False, final_x=-1.0)])
     assert cheetah == {'terminated': 0.0, 'truncated': 1.0, 'final_x': 0.5}

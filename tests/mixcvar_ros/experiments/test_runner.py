@@ -218,3 +218,13 @@ def test_composed_methods_are_their_algorithm_with_sor_and_the_sampler(tmp_path)
     assert mix_sor.config().episode_sampler == 'original'
     assert (cfg.activation, cfg.hidden_sizes, cfg.batch_size, cfg.alpha) == (
         'tanh', [32, 32], 80, 0.05)
+
+
+def test_mix_dqn_is_mix_with_the_appendixs_pretrained_pi_neutral(tmp_path):
+    spec, = plan('lunar_lander', ['mix_dqn'], [0], tmp_path, ())
+    command = spec.command('python')
+    assert 'neutral_source:=dqn' in command and 'neutral_pretrain_episodes:=3000' in command
+    cfg = spec.config()
+    assert (cfg.algorithm, cfg.neutral_source, cfg.neutral_pretrain_episodes,
+            cfg.neutral_temperature) == ('mix', 'dqn', 3000, 1.0)
+    assert cfg.learns_neutral and cfg.dqn_config().temperature == 1.0

@@ -1,5 +1,6 @@
 """The iql node offline: train pi_neutral from a bag, then use it as a fixed pre-trained one."""
 
+import csv
 import os
 import subprocess
 import sys
@@ -48,3 +49,26 @@ def test_offline_iql_on_a_missing_bag_exits_2_naming_it(tmp_path):
         cwd=REPO, env=dict(os.environ), capture_output=True, text=True, timeout=120)
     assert run.returncode == 2
     assert 'nothing' in run.stderr
+
+
+def test_a_dqn_pi_neutral_trains_alone_first_then_stays_fixed_in_the_graph(graph, tmp_path):
+    # The appendix's pre-trained pi_neutral through the graph: the iql node runs DQN after
+    # each of the first 2 batches (40 episodes); then MIX learns with pi_neutral fixed.
+    g = graph('-p', 'experiment:=lunar_lander', '-p', 'hidden_sizes:=[32, 32]',
+              '-p', 'batch_size:=20', '-p', 'max_updates:=4', '-p', 'neutral_source:=dqn',
+              '-p', 'neutral_pretrain_episodes:=40', '-p', 'neutral_temperature:=1.0',
+              '-p', 'iql_batch_size:=32', '-p', 'iql_transitions:=256',
+              '-p', f'run_dir:={tmp_path}')
+    run_dir = g.run()
+    with (run_dir / 'metrics.csv').open() as fh:
+        rows = list(csv.DictReader(fh))
+    assert [int(r['neutral_only']) for r in rows] == [1, 1, 0, 0]
+    assert [int(r['iql_updates']) for r in rows] == [0, 1, 2, 2]
+    iql, policy = g.node('iql'), g.node('policy')
+    assert iql.version == 2 and policy.neutral_version == 2
+    assert g.learner.run.learner.updates == 2              # policy-gradient steps taken
+    obs = torch.randn(16, 8)
+    with torch.no_grad():                                   # pi_neutral = softmax(Q / T)
+        expected = torch.log_softmax(iql.iql.q_net.net(obs), dim=-1)
+        for mixture in (g.learner.run.policy, policy.policy):
+            assert torch.allclose(mixture.neutral.log_probs(obs), expected, atol=1e-6)
