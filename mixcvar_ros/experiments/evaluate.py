@@ -191,9 +191,10 @@ USAGE = '''usage: python -m mixcvar_ros evaluate --checkpoint DIR [--episodes K]
 
 Roll out a saved policy on K fresh seeded episodes (default 100, from the evaluation seed)
 and report the mean return, CVaR_alpha of the returns, the domain's risk-averse rate and how
-the episodes ended. DIR is a run directory (or its checkpoints/, or a policy.safetensors);
-the run's settings come from its checkpoints (a learner's or the local engine's run state),
-else give --experiment and --algorithm. --deterministic acts by each policy's mode (the
+the episodes ended. DIR is a run directory (or its checkpoints/, or a policy.safetensors;
+a MIX run's pi_neutral.safetensors rolls out pi_neutral alone); the run's settings come from
+its checkpoints (a learner's or the local engine's run state), else give --experiment and
+--algorithm. --deterministic acts by each policy's mode (the
 mixture's: its most probable action, or the mean of its heavier Gaussian component) instead
 of sampling. --video draws the first M episodes (default 3) to a GIF (or an MP4 where
 imageio-ffmpeg is installed); without a display, MuJoCo renders through EGL (MUJOCO_GL=egl).
@@ -230,8 +231,9 @@ def load_saved_policy(checkpoint: Path, experiment: str | None = None,
     The settings come from the run's newest run state; `experiment` (and `algorithm`,
     `--set`-style overrides) give or replace them.
     """
-    from mixcvar_ros.core.checkpoint import load_checkpoint
+    from mixcvar_ros.core.checkpoint import load_checkpoint, read_info
     from mixcvar_ros.core.experiment import ExperimentConfig
+    from mixcvar_ros.core.policies import ComponentPolicy
     from mixcvar_ros.core.trainer import build_policy, install_fixed_neutral
     from mixcvar_ros.experiments.runner import parse_overrides
     from sim_bridge.envs import make
@@ -254,6 +256,13 @@ def load_saved_policy(checkpoint: Path, experiment: str | None = None,
     finally:
         probe.close()
     install_fixed_neutral(policy, cfg)
+    if read_info(policy_file.read_bytes())[0].component == 'pi_neutral':
+        # A MIX run's pi_neutral (IQL's or DQN's) acts alone: the appendix's pre-trained one.
+        if cfg.algorithm != 'mix':
+            raise CoreInputError(f'{policy_file} holds a pi_neutral: evaluate it with '
+                                 f'--algorithm mix, not {cfg.algorithm}')
+        info = load_checkpoint(policy_file, policy.neutral, 'pi_neutral')
+        return cfg, ComponentPolicy(policy, 'neutral'), info, policy_file
     info = load_checkpoint(policy_file, policy, 'policy')
     return cfg, policy, info, policy_file
 

@@ -133,3 +133,27 @@ def test_evaluate_command_on_a_saved_checkpoint(tmp_path):
                               str(tmp_path / 'nothing')], cwd=REPO, capture_output=True,
                              text=True, timeout=60)
     assert missing.returncode == 2 and 'no policy.safetensors' in missing.stderr
+
+
+def test_a_pi_neutral_checkpoint_is_rolled_out_alone(tmp_path, capsys):
+    from mixcvar_ros.core.networks import CategoricalActor
+    from mixcvar_ros.experiments.evaluate import main
+    torch.manual_seed(0)
+    actor = CategoricalActor(8, 4, (128, 128))
+    with torch.no_grad():                   # a pi_neutral that always fires the main engine
+        actor.net[-1].weight.zero_()
+        actor.net[-1].bias.copy_(torch.tensor([-50.0, -50.0, 50.0, -50.0]))
+    path = tmp_path / 'checkpoints' / 'pi_neutral.safetensors'
+    path.parent.mkdir()
+    save_checkpoint(path, actor, 'pi_neutral', 7)
+    json_path = tmp_path / 'e.json'
+    assert main(['--checkpoint', str(path), '--experiment', 'lunar_lander', '--algorithm',
+                 'mix', '--episodes', '4', '--json', str(json_path)]) == 0
+    numbers = json.loads(json_path.read_text())
+    assert numbers['policy_version'] == 7 and 'version 7' in capsys.readouterr().out
+    # every frame on the main engine: -0.3 fuel per paying step, and up out of view
+    length = numbers['mean_length']
+    assert numbers['outcomes']['return_fuel'] == pytest.approx(-0.3 * (length - 1), abs=1e-6)
+    assert main(['--checkpoint', str(path), '--experiment', 'lunar_lander', '--algorithm',
+                 'cvar_pg', '--episodes', '4']) == 2
+    assert 'holds a pi_neutral: evaluate it with --algorithm mix' in capsys.readouterr().err
