@@ -641,7 +641,8 @@ class LocalTrainer(TrainingRun):
         if self.buffer is not None:
             for episode in batch:
                 self.buffer.add_episode(episode)
-            if self.iql_due and len(self.buffer) >= self.cfg.iql_batch_size:
+            # Not after the last update, as in the graph: no batch would use that pi_neutral.
+            if self.iql_due and not self.done and len(self.buffer) >= self.cfg.iql_batch_size:
                 stats = self.iql.train(self.buffer.sample)
                 self.iql_updates += 1
                 self.load_neutral(to_bytes(self.iql.actor, 'pi_neutral', self.iql_updates))

@@ -58,6 +58,7 @@ def test_a_stopped_run_resumes_exactly(tmp_path, domain, values):
     assert rows(tmp_path / 'b') == rows(tmp_path / 'a')
     if domain == 'inverted_pendulum':
         assert int(rows(tmp_path / 'b')[-1]['iql_updates']) == 3    # IQL ran past the stop
+        assert whole.iql_updates == resumed.iql_updates == 3    # none after the last update
     if domain == 'driving':
         assert float(rows(tmp_path / 'b')[-1]['ce_p_turn']) != 0.1   # the sampler moved p
     if domain == 'lunar_lander':
