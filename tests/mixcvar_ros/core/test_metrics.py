@@ -49,7 +49,7 @@ def test_every_metrics_column_is_a_scalar_and_w_a_histogram(tmp_path):
 
 def test_iql_losses_and_a_resume_that_hides_what_the_stopped_run_logged(tmp_path):
     values = {'batch_size': 6, 'iql_every': 2, 'iql_transitions': 512, 'iql_batch_size': 32,
-              'hidden_sizes': [32, 32], 'checkpoint_every': 2, 'max_updates': 4}
+              'hidden_sizes': [32, 32], 'checkpoint_every': 2, 'max_updates': 5}
     stopped = LocalTrainer(load_experiment('inverted_pendulum', {**values,
                                                                  'run_dir': str(tmp_path)}),
                            log=lambda line: None, tensorboard=True)
@@ -60,8 +60,8 @@ def test_iql_losses_and_a_resume_that_hides_what_the_stopped_run_logged(tmp_path
     train(tmp_path, 'inverted_pendulum', values, resume=True)
     found = events(tmp_path / 'tb')
     # purge_step: TensorBoard drops the stopped run's update 3, which the resumed run redid.
-    assert [p.step for p in found.Scalars('metrics/cvar_return')] == [1, 2, 3, 4]
+    assert [p.step for p in found.Scalars('metrics/cvar_return')] == [1, 2, 3, 4, 5]
     losses = found.Scalars('iql/q_loss')
-    assert [p.step for p in losses] == [1, 2]
+    assert [p.step for p in losses] == [1, 2]             # after updates 2 and 4, not after 5
     assert all(math.isfinite(p.value) and p.value >= 0 for p in losses)
     assert {'iql/v_loss', 'iql/actor_loss'} <= set(found.Tags()['scalars'])
