@@ -254,7 +254,9 @@ class IQLNode(Node):
         while self.requests:
             request = self.requests[0]
             self.refresh_index()
-            if self.index.episodes_ended < request.episodes:
+            # A resumed run's store holds the stopped run's later steps until the new epoch's
+            # collect request is indexed; counting them would train on the wrong transitions.
+            if self.index.episodes_ended < request.episodes or self.index.epoch < request.epoch:
                 now = time.monotonic()
                 self.waiting_since = self.waiting_since or now
                 if now - self.waiting_since < STORE_WAIT_S:

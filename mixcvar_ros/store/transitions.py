@@ -327,6 +327,11 @@ class TransitionIndex:
         return len(self._trans_step)
 
     @property
+    def epoch(self) -> int:
+        """Return the newest learner epoch whose collect request is indexed."""
+        return self._epoch
+
+    @property
     def episodes_ended(self) -> int:
         """Return how many episode ends (terminated or truncated) the indexed steps hold."""
         return int(self._step_ends.sum())
