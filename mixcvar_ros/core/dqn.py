@@ -11,7 +11,6 @@ Polyak target (tau 0.005), and the same step count per update as IQL (docs/algor
 from __future__ import annotations
 
 import copy
-import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -20,7 +19,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from mixcvar_ros.core.errors import CoreInputError, NonFiniteUpdateError
-from mixcvar_ros.core.iql import TransitionBatch
+from mixcvar_ros.core.iql import TransitionBatch, minibatch_pass
 from mixcvar_ros.core.networks import CategoricalActor, DiscreteQNet
 from mixcvar_ros.core.optim import make_optimizer
 
@@ -133,15 +132,5 @@ class DQN:
               num_transitions: int | None = None) -> DQNStats:
         """Run one update: draw num_transitions transitions, one pass in minibatches."""
         total = self.config.transitions_per_update if num_transitions is None else num_transitions
-        if int(total) < 1:
-            raise CoreInputError(f'num_transitions must be >= 1, got {total}')
-        data = sample(int(total))
-        size = self.config.batch_size
-        steps = math.ceil(int(total) / size)
-        sums = {'q_loss': 0.0, 'mean_q': 0.0}
-        for step in range(steps):
-            rows = slice(step * size, (step + 1) * size)
-            minibatch = TransitionBatch(*[t[rows] for t in data])
-            for key, value in self.gradient_step(minibatch).items():
-                sums[key] += value
-        return DQNStats(steps=steps, **{k: v / steps for k, v in sums.items()})
+        steps, means = minibatch_pass(sample, total, self.config.batch_size, self.gradient_step)
+        return DQNStats(steps=steps, **means)

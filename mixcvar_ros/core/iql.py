@@ -103,6 +103,22 @@ def expectile_loss(diff: torch.Tensor, expectile: float) -> torch.Tensor:
     return (weight * diff.pow(2)).mean()
 
 
+def minibatch_pass(sample: Callable[[int], TransitionBatch], total: int, batch_size: int,
+                   gradient_step: Callable[[TransitionBatch], dict[str, float]]
+                   ) -> tuple[int, dict[str, float]]:
+    """Draw `total` transitions, step once per consecutive minibatch; return steps, mean stats."""
+    if int(total) < 1:
+        raise CoreInputError(f'num_transitions must be >= 1, got {total}')
+    data = sample(int(total))
+    steps = math.ceil(int(total) / batch_size)
+    sums: dict[str, float] = {}
+    for step in range(steps):
+        rows = slice(step * batch_size, (step + 1) * batch_size)
+        for key, value in gradient_step(TransitionBatch(*[t[rows] for t in data])).items():
+            sums[key] = sums.get(key, 0.0) + value
+    return steps, {k: v / steps for k, v in sums.items()}
+
+
 class IQL:
     """IQL's twin Q, V and actor; `train` runs one IQL update of the mixture's pi_neutral."""
 
@@ -206,15 +222,5 @@ class IQL:
         replacement) from the buffer or store.
         """
         total = self.config.transitions_per_update if num_transitions is None else num_transitions
-        if int(total) < 1:
-            raise CoreInputError(f'num_transitions must be >= 1, got {total}')
-        data = sample(int(total))
-        size = self.config.batch_size
-        steps = math.ceil(int(total) / size)
-        sums = {'q_loss': 0.0, 'v_loss': 0.0, 'actor_loss': 0.0, 'mean_advantage': 0.0}
-        for step in range(steps):
-            rows = slice(step * size, (step + 1) * size)
-            minibatch = TransitionBatch(*[t[rows] for t in data])
-            for key, value in self.gradient_step(minibatch).items():
-                sums[key] += value
-        return IQLStats(steps=steps, **{k: v / steps for k, v in sums.items()})
+        steps, means = minibatch_pass(sample, total, self.config.batch_size, self.gradient_step)
+        return IQLStats(steps=steps, **means)

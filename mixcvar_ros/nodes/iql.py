@@ -1,6 +1,4 @@
-"""The iql node: learns the risk-neutral pi_neutral off-policy from every transition stored.
-
-By IQL, or by DQN with `-p neutral_source:=dqn` (pi_neutral = softmax(Q/T), core.dqn).
+"""The iql node: learns pi_neutral off-policy (IQL, or DQN for neutral_source dqn) from the store.
 
 Online (default): on the learner's `iql_request`, once the run's MCAP store holds every episode
 the request counts, it samples the store (store.transitions.TransitionIndex), runs one IQL
