@@ -9,6 +9,7 @@ explicit overrides win.
 from __future__ import annotations
 
 import dataclasses
+import re
 import sys
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -349,6 +350,19 @@ class ExperimentConfig:
     def env_kwargs(self) -> dict[str, Any]:
         """Return constructor arguments for the environment."""
         return {'noise_mode': self.noise_mode} if self.noise_mode else {}
+
+
+# A decimal exponent without a dot ('3e-4'), which YAML 1.1 reads as a string and ROS's
+# `-p NAME:=VALUE` reads as a double.
+_EXPONENT = re.compile(r'[-+]?(\d+\.?\d*|\.\d+)[eE][-+]?\d+')
+
+
+def parse_value(text: str) -> Any:
+    """Read a command-line value as ROS reads `-p NAME:=VALUE`: YAML, and 3e-4 as a float."""
+    value = yaml.safe_load(text)
+    if isinstance(value, str) and _EXPONENT.fullmatch(value.strip()):
+        return float(value)
+    return value
 
 
 def check_value(name: str, value: Any) -> Any:

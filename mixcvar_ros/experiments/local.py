@@ -18,7 +18,7 @@ import sys
 import yaml
 
 from mixcvar_ros.core.errors import CheckpointError, CoreInputError
-from mixcvar_ros.core.experiment import load_experiment
+from mixcvar_ros.core.experiment import load_experiment, parse_value
 from mixcvar_ros.core.process import exit_now, limit_torch_threads
 
 
@@ -30,7 +30,7 @@ def parse_assignments(argv: list[str]) -> dict[str, object]:
         if not sep or not name:
             raise CoreInputError(f'expected NAME:=VALUE, got {item!r}')
         try:
-            values[name] = yaml.safe_load(text)
+            values[name] = parse_value(text)
         except yaml.YAMLError as exc:
             raise CoreInputError(f'{name}: cannot parse {text!r}: {exc}') from None
     return values

@@ -25,7 +25,7 @@ import yaml
 
 from mixcvar_ros.core.errors import CoreInputError
 from mixcvar_ros.core.experiment import (DOMAINS, OFF_POLICY, ExperimentConfig, check_value,
-                                         load_experiment)
+                                         load_experiment, parse_value)
 from mixcvar_ros.core.runstate import checkpoint_updates, node_state_path, state_dir
 
 # The methods that are an algorithm with settings: SoR and / or CeSoR's sampler (the Driving
@@ -156,7 +156,7 @@ def parse_overrides(items: Sequence[str]) -> tuple[tuple[str, str], ...]:
             hint = f'; did you mean {close[0]}?' if close else ''
             raise ExperimentError(f'--set {name}: no such parameter{hint}')
         try:
-            value = check_value(name, yaml.safe_load(text))
+            value = check_value(name, parse_value(text))
         except (yaml.YAMLError, CoreInputError) as exc:
             raise ExperimentError(f'--set {item}: {exc}') from None
         pairs.append((name, yaml.safe_dump(value, default_flow_style=True).strip()

@@ -242,6 +242,8 @@ class IQLNode(Node):
         """Queue an IQL update; it runs once the store holds all the episodes it counts."""
         if (request.epoch, request.neutral_version) <= self.served:
             return                    # transient-local redelivery of a request already served
+        if request.epoch < self.epoch:
+            return                    # from a learner that a resumed one has replaced
         if any(r[:4] == request[:4] for r in self.requests):
             return
         self.requests.append(request)

@@ -409,7 +409,7 @@ LOCAL_READERS = {'state': {'policy', 'rollout', 'live_view'},
                  'action': {'sim_bridge', 'rollout', 'live_view'},
                  'reward': {'rollout', 'live_view'}, 'episodes': {'learner', 'live_view'},
                  'collect': {'sim_bridge', 'rollout', 'iql'},
-                 'weights/policy': {'policy', 'live_view'}, 'iql_request': {'iql'},
+                 'weights/policy': {'policy', 'live_view'}, 'iql_request': {'iql', 'rollout'},
                  'metrics': {'rollout', 'live_view'}, 'weights/pi_neutral': {'policy', 'learner'}}
 # An off-policy learner reads the step topics itself; DRL-lim's policy reads the rewards (k).
 OFF_POLICY_READERS = {'state': {'learner'}, 'action': {'learner'}, 'reward': {'learner', 'policy'}}

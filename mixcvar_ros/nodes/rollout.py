@@ -90,6 +90,8 @@ class RolloutNode(Node):
         for name, topic in self.topics.items():
             self.io.subscribe(name, self._recorder(name, topic), raw=True)
         self.io.subscribe('shutdown', self.on_shutdown)
+        if self.record and self.config.learns_neutral:
+            self.io.subscribe('iql_request', self.on_iql_request)
         self.cut_logged = 0
         self.peers = PeerWatch(self, {'sim_bridge': lambda: 'states and rewards',
                                       'policy': lambda: 'actions',
@@ -180,6 +182,15 @@ class RolloutNode(Node):
             except (OSError, StoreError):
                 pass            # the open file stays as a crash leaves it: reindex repairs it
         self.stop = Stop(f'store write error: {exc}', EXIT_FAILED)
+
+    def on_iql_request(self, _request) -> None:
+        """Flush: iql reads the store now, and every step of the batch asked about is written.
+
+        The batch's last episode flushed already unless its collect request came after some of
+        its episodes had ended (a restarted learner that this node discovered late).
+        """
+        if self.writer is not None:
+            self._in_writer(self.writer.flush)
 
     def _on_repair(self, repaired) -> None:
         self.get_logger().warning(f'{repaired.path}: left incomplete by a crash; repaired '

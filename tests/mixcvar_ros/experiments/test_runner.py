@@ -12,6 +12,7 @@ from pathlib import Path
 import pytest
 
 from mixcvar_ros.core.metrics import read_metrics
+from mixcvar_ros.experiments.local import parse_assignments
 from mixcvar_ros.experiments.runner import (ExperimentError, Runner, RunRecord, is_done,
                                             keep_previous_attempt, parse_overrides, plan,
                                             read_record, write_record)
@@ -58,6 +59,9 @@ def test_plan_refuses_bad_arguments(tmp_path, args, message):
 def test_overrides_are_checked():
     assert parse_overrides(['max_updates=3', 'lr=0.1']) == (('max_updates', '3'), ('lr', '0.1'))
     assert parse_overrides(['lr=1']) == (('lr', '1.0'),)      # what both engines then accept
+    # 3e-4 is a float to ROS's `-p`, a string to YAML 1.1: the runner takes it as ROS does.
+    assert parse_overrides(['iql_lr=3e-4', 'lr=1E-3']) == (('iql_lr', '0.0003'), ('lr', '0.001'))
+    assert parse_assignments(['iql_lr:=3e-4', 'env:=1e3x']) == {'iql_lr': 3e-4, 'env': '1e3x'}
     for bad, message in (('max_updates', 'expects NAME=VALUE'), ('=3', 'expects NAME=VALUE'),
                          ('nonsense=1', 'no such parameter'),
                          ('max_update=5', 'no such parameter; did you mean max_updates?'),

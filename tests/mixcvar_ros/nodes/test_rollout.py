@@ -126,3 +126,28 @@ def test_record_false_is_refused_when_iql_needs_the_store(tmp_path):
         cwd=REPO, capture_output=True, text=True, timeout=120)
     assert result.returncode == 2
     assert 'record:=false' in result.stderr and 'neutral_source iql' in result.stderr
+
+
+def test_an_iql_request_finds_its_batch_in_the_store_though_the_batch_did_not_flush(
+        graph, tmp_path):
+    # A collect request that reaches the rollout after some of its episodes ended (a learner
+    # restarted in another process, discovered late) leaves batch_left above 0 when the batch
+    # ends, so its last episode does not flush; the IQL request must find the batch anyway.
+    g = graph('-p', 'experiment:=inverted_pendulum', '-p', 'hidden_sizes:=[32, 32]',
+              '-p', 'batch_size:=6', '-p', 'iql_every:=1', '-p', 'max_updates:=2',
+              '-p', 'iql_batch_size:=32', '-p', 'iql_transitions:=64',
+              '-p', f'run_dir:={tmp_path}')
+    rollout, iql = g.node('rollout'), g.node('iql')
+    found = []                                        # what each IQL update found stored
+    train_once = iql.train_once
+
+    def spied_train_once():
+        iql.refresh_index()
+        found.append(iql.index.episodes_ended)
+        return train_once()
+    iql.train_once = spied_train_once
+    g.spin_until(lambda: rollout.batch_left == 6)
+    assert rollout.episodes_published == 0            # the batch is still running
+    rollout.batch_left = 10**6
+    g.run()
+    assert found == [6]               # not the flushed part only, after a 5 s wait
