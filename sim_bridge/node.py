@@ -57,6 +57,10 @@ PARAMETERS = (
 # The bridge's own file in the resume state: its highest incarnation and the last epoch whose
 # first request it served (a bridge restarted in that epoch must not go back again).
 BRIDGE_FILE = 'sim_bridge.json'
+# Seconds between checks for late actions: often while a state waits for its subscribers (the
+# start), then at most TIMEOUT_CHECK_S; each check costs the hosting process an executor turn.
+DEFERRED_CHECK_S = 0.05
+TIMEOUT_CHECK_S = 0.5
 
 
 class InFlight(NamedTuple):
@@ -145,7 +149,7 @@ class SimBridgeNode(Node):
         self.create_service(Trigger, '~/reset', self.on_reset)
         self.create_service(SetBool, '~/pause', self.on_pause)
         self.create_service(Trigger, '~/step', self.on_step)
-        self.create_timer(0.05, self.check_timeout)
+        self.check_timer = self.create_timer(DEFERRED_CHECK_S, self.check_timeout)
         if self.autostart:
             self.epoch = 0
             self.to_start = sys.maxsize
@@ -162,6 +166,8 @@ class SimBridgeNode(Node):
         for param in parameters:
             if param.name == 'action_timeout':
                 self.action_timeout = float(param.value)
+                if self.peers_seen:
+                    self.check_timer.timer_period_ns = self.check_period_ns()
         return SetParametersResult(successful=True)
 
     # --- requests ---------------------------------------------------------------------------
@@ -304,7 +310,13 @@ class SimBridgeNode(Node):
             self.peers_seen = self.count_subscribers(self.resolve_topic_name('state')) > 0 and (
                 not self.require_recorder
                 or self.count_subscribers(self.resolve_topic_name('reward')) > 0)
+            if self.peers_seen:
+                self.check_timer.timer_period_ns = self.check_period_ns()
         return self.peers_seen
+
+    def check_period_ns(self) -> int:
+        """Return the period of the late-action check: a quarter of action_timeout, capped."""
+        return int(1e9 * min(TIMEOUT_CHECK_S, max(DEFERRED_CHECK_S, self.action_timeout / 4)))
 
     @property
     def seq(self) -> int:

@@ -490,6 +490,9 @@ class PeerWatch:
             self.alive[name] = True          # in this process: alive while this node is
             self.seen.add(name)
             del self.missing_since[name]
+        if self._local.issuperset(self.peers):
+            self._timer.cancel()             # all hosted here: nothing left to watch
+            return
         for name in self.peers:
             if name in self._local:
                 continue

@@ -7,6 +7,7 @@ import pytest
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
+from rclpy.parameter import Parameter
 from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import SetBool, Trigger
 
@@ -110,6 +111,29 @@ def test_missing_actions_are_reported_and_the_state_resent(context):
     try:
         spin_until(executor, lambda: bridge.timeouts >= 2, timeout=20)
         assert bridge.steps == 0 and bridge.seq == 0
+    finally:
+        for node in (listener, bridge):
+            executor.remove_node(node)
+            node.destroy_node()
+
+
+def test_the_late_action_check_slows_once_the_states_have_readers(context):
+    # Each check costs the hosting process an executor turn: 20 a second while a state waits
+    # for its readers, then a quarter of action_timeout (at most 2 a second).
+    executor, (bridge,) = start(context, ['-p', 'autostart:=true', '-p', 'num_envs:=2'],
+                                SimBridgeNode)
+    assert bridge.check_timer.timer_period_ns == 50_000_000
+    listener = Node('listener', context=context)
+    listener.create_subscription(Float64MultiArray, 'state', lambda msg: None, 10)
+    executor.add_node(listener)
+    try:
+        spin_until(executor, lambda: bridge.seq >= 0)             # a state went out
+        assert bridge.check_timer.timer_period_ns == 500_000_000  # action_timeout 10 s
+        bridge.set_parameters([Parameter('action_timeout', value=0.4)])
+        assert bridge.check_timer.timer_period_ns == 100_000_000
+        started = time.monotonic()
+        spin_until(executor, lambda: bridge.timeouts >= 1, timeout=20)
+        assert time.monotonic() - started < 2.0
     finally:
         for node in (listener, bridge):
             executor.remove_node(node)

@@ -146,8 +146,9 @@ ALL_BUT_SHUTDOWN = {'state', 'action', 'reward', 'episodes', 'collect', 'weights
 @pytest.mark.parametrize('hosted, local, shared', [
     (['sim_bridge', 'policy', 'rollout', 'iql'], ALL_BUT_SHUTDOWN, set()),
     (['sim_bridge', 'policy', 'rollout'],
-     {'state', 'action', 'reward', 'episodes', 'collect', 'weights/policy', 'metrics'},
-     {'collect'}),                                      # iql elsewhere reads collect
+     {'state', 'action', 'reward', 'episodes', 'collect', 'weights/policy', 'metrics',
+      'iql_request'},                                   # the rollout flushes on it
+     {'collect', 'iql_request'}),                       # iql elsewhere reads both
     (['sim_bridge', 'policy'], {'state', 'action', 'collect', 'weights/policy'},
      {'state', 'action', 'collect'}),
     (['policy', 'rollout', 'iql'],

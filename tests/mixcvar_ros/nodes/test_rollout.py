@@ -13,6 +13,7 @@ import yaml
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 from rosbags.highlevel import AnyReader
+from std_srvs.srv import SetBool
 
 from mixcvar_ros.store import BagReader
 
@@ -137,7 +138,7 @@ def test_an_iql_request_finds_its_batch_in_the_store_though_the_batch_did_not_fl
               '-p', 'batch_size:=6', '-p', 'iql_every:=1', '-p', 'max_updates:=2',
               '-p', 'iql_batch_size:=32', '-p', 'iql_transitions:=64',
               '-p', f'run_dir:={tmp_path}')
-    rollout, iql = g.node('rollout'), g.node('iql')
+    bridge, rollout, iql = g.node('sim_bridge'), g.node('rollout'), g.node('iql')
     found = []                                        # what each IQL update found stored
     train_once = iql.train_once
 
@@ -146,8 +147,9 @@ def test_an_iql_request_finds_its_batch_in_the_store_though_the_batch_did_not_fl
         found.append(iql.index.episodes_ended)
         return train_once()
     iql.train_once = spied_train_once
-    g.spin_until(lambda: rollout.batch_left == 6)
-    assert rollout.episodes_published == 0            # the batch is still running
+    bridge.on_pause(SetBool.Request(data=True), SetBool.Response())    # hold the first step
+    g.spin_until(lambda: rollout.batch_left == 6 and bridge.held)
     rollout.batch_left = 10**6
+    bridge.on_pause(SetBool.Request(data=False), SetBool.Response())
     g.run()
     assert found == [6]               # not the flushed part only, after a 5 s wait
