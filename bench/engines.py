@@ -6,6 +6,8 @@ mixcvar_ros.experiments.local`), on the same experiment, seed and budget. Rows o
 alternate engines, so each round's ratio is taken between runs minutes apart; the verdict is
 the median over rounds. With --runner, the experiment runner runs one run per engine and the
 time it spends outside training (start-up, shutdown, aggregation, figures) is reported.
+With --before DIR, each round also runs the graph from another checkout (a clone of an older
+commit), for before/after ratios of the graph's training time.
 
     ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST .venv/bin/python bench/engines.py --rounds 3 \
         --domain 150 --out engines.json
@@ -63,12 +65,13 @@ def command(engine: str, domain: str, run_dir: Path, extra: dict[str, str]) -> l
 
 
 def run_row(engine: str, domain: str, run_dir: Path, extra: dict[str, str],
-            env: dict[str, str], timeout: float) -> dict:
-    """Run one engine once; return its rates, times and last metrics row."""
+            env: dict[str, str], timeout: float, tree: Path | None = None) -> dict:
+    """Run one engine once (from another checkout's sources if tree); return its rates."""
     steal0, total0 = steal_jiffies()
     started = time.perf_counter()
     done = subprocess.run(command(engine, domain, run_dir, extra), env=env, timeout=timeout,
-                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                          cwd=tree)
     wall = time.perf_counter() - started
     steal1, total1 = steal_jiffies()
     if done.returncode != 0:
@@ -146,6 +149,9 @@ def main(argv: list[str] | None = None) -> int:
                    help='instead: the graph with sim_bridge shards:=K against shards:=1 on '
                         'these domains (default both) at B = 16')
     p.add_argument('--shards', type=int, default=2, help='K for --sharding (default 2)')
+    p.add_argument('--before', type=Path, default=None, metavar='DIR',
+                   help='also run the graph from this checkout (e.g. a clone of an older '
+                        'commit) in each round, for before/after ratios')
     p.add_argument('--runner', action='store_true',
                    help='also time the experiment runner outside training, per engine')
     p.add_argument('--domain', type=int, default=150, help='ROS_DOMAIN_ID of the graph rows')
@@ -163,11 +169,14 @@ def main(argv: list[str] | None = None) -> int:
     for domain in args.domains:
         for k in range(args.rounds):
             order = ('graph', 'local') if k % 2 == 0 else ('local', 'graph')
+            if args.before:
+                order = ('before', *order) if k % 2 == 0 else (*order, 'before')
             for engine in order:
-                run_dir = work / f'{domain}-{engine}-{k}'
-                row = run_row(engine, domain, run_dir, {**BUDGETS[domain], **extra}, env,
-                              args.timeout)
-                row['round'] = k
+                run_dir = (work / f'{domain}-{engine}-{k}').resolve()
+                row = run_row('graph' if engine == 'before' else engine, domain, run_dir,
+                              {**BUDGETS[domain], **extra}, env, args.timeout,
+                              args.before.resolve() if engine == 'before' else None)
+                row['engine'], row['round'] = engine, k
                 rows.append(row)
                 print(f'{domain:18s} round {k} {engine:5s}: {row["steps_per_s"]:9,.0f} env '
                       f'steps/s, train {row["train_s"]:6.2f} s, outside {row["outside_s"]:5.2f} '
@@ -196,6 +205,13 @@ def main(argv: list[str] | None = None) -> int:
     for domain, ratio in verdicts.items():
         print(f'target graph >= 0.8x local on {domain}: {ratio:.2f}x '
               f'{"met" if ratio >= 0.8 else "NOT met"}')
+    for domain in args.domains if args.before else ():
+        pairs = [(r['train_s'], b['train_s']) for r in rows for b in rows
+                 if r['domain'] == b['domain'] == domain and r['round'] == b['round']
+                 and r['engine'] == 'graph' and b['engine'] == 'before']
+        print(f'{domain}: graph training s, now / before, per round: '
+              + ', '.join(f'{a:.2f} / {b:.2f}' for a, b in pairs)
+              + f'; median ratio before / now {statistics.median(b / a for a, b in pairs):.3f}')
     if args.out:
         args.out.write_text(json.dumps({'rows': rows, 'runner': runner,
                                         'ratios': verdicts}, indent=1))
