@@ -1,6 +1,7 @@
 """DQN for the appendix's pre-trained pi_neutral: pi_neutral(a|s) = softmax(Q(s, .) / T).
 
     L_Q = E[huber(r + gamma (1 - done) max_a' Q_target(s', a') - Q(s, a))]
+    double: Q_target(s', argmax_a' Q(s', a')) in place of the max (van Hasselt et al. 2016)
 
 The appendix ("Incorporate pre-trained risk-neutral policy") learns Q by DQN for the first 3k
 episodes and then fixes pi_neutral; it gives no DQN settings. Ours, restated from Mnih et al.
@@ -37,6 +38,7 @@ class DQNConfig:
     tau: float = 0.005                    # Polyak rate of the target Q
     max_grad_norm: float = 10.0           # gradient clip of each step
     transitions_per_update: int = 200_000  # transitions sampled per update (as IQL's)
+    target: str = 'max'                   # bootstrap: max | double (online Q picks a')
 
     def __post_init__(self) -> None:
         """Validate every field, naming the one that is wrong."""
@@ -49,6 +51,8 @@ class DQNConfig:
         for name in ('batch_size', 'transitions_per_update'):
             if int(getattr(self, name)) < 1:
                 raise CoreInputError(f'{name} must be >= 1, got {getattr(self, name)}')
+        if self.target not in ('max', 'double'):
+            raise CoreInputError(f"target must be 'max' or 'double', got {self.target!r}")
 
 
 @dataclass
@@ -111,7 +115,12 @@ class DQN:
         """Apply one Q step on a minibatch, then move the target towards Q."""
         cfg = self.config
         with torch.no_grad():
-            next_q = self.q_target.net(batch.next_obs).max(dim=-1).values
+            next_all = self.q_target.net(batch.next_obs)
+            if cfg.target == 'double':
+                chosen = self.q_net.net(batch.next_obs).argmax(dim=-1, keepdim=True)
+                next_q = next_all.gather(-1, chosen).squeeze(-1)
+            else:
+                next_q = next_all.max(dim=-1).values
             target = batch.rewards + cfg.gamma * (1.0 - batch.terminals) * next_q
         q = self.q_net(batch.obs, batch.actions)
         loss = F.smooth_l1_loss(q, target)

@@ -33,6 +33,7 @@ NEUTRAL_SOURCES = ('maze_precomputed', 'iql', 'dqn', 'checkpoint')
 LEARNED_NEUTRAL = ('iql', 'dqn')
 # Domains with discrete actions and feature observations: DQN's softmax(Q/T) fits them.
 DQN_DOMAINS = ('lunar_lander', 'driving')
+DQN_TARGETS = ('max', 'double')
 # Learners that take a gradient step per env step from a replay buffer (core.offpolicy).
 OFF_POLICY = ('sac', 'drl_mkv', 'drl_lim')
 
@@ -163,6 +164,9 @@ class ExperimentConfig:
     neutral_temperature: float = field(default=0.1, metadata=meta(
         'temperature T of a softmax(Q/T) pi_neutral: the maze\'s Q* or DQN\'s Q',
         min=1e-4, max=100.0, read_only=True))
+    dqn_target: str = field(default='max', metadata=meta(
+        'DQN\'s bootstrap: max (Mnih et al. 2015) | double (van Hasselt et al. 2016: Q picks '
+        'the next action, the target Q values it)', choices=DQN_TARGETS, read_only=True))
     neutral_pretrain_episodes: int = field(default=0, metadata=meta(
         'a learned pi_neutral is trained after every batch of the first K episodes while '
         'pi_adj and w stay fixed, then fixed itself while they learn (appendix: 3000 with '
@@ -340,7 +344,7 @@ class ExperimentConfig:
         return DQNConfig(gamma=self.gamma, temperature=self.neutral_temperature,
                          lr=self.iql_lr, hidden=tuple(self.hidden_sizes),
                          activation=self.activation, batch_size=self.iql_batch_size,
-                         transitions_per_update=self.iql_transitions)
+                         transitions_per_update=self.iql_transitions, target=self.dqn_target)
 
     @property
     def learns_neutral(self) -> bool:

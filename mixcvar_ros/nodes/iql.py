@@ -53,7 +53,7 @@ STORE_WAIT_S = 5.0
 KEEP_VERSIONS = 3
 
 SHARED = ('env', 'noise_mode', 'seed', 'gamma', 'algorithm', 'neutral_source',
-          'neutral_checkpoint', 'neutral_temperature', 'hidden_sizes', 'activation',
+          'neutral_checkpoint', 'neutral_temperature', 'dqn_target', 'hidden_sizes', 'activation',
           'iql_every', 'iql_lr', 'iql_expectile', 'iql_beta', 'iql_batch_size',
           'iql_transitions', 'run_dir')
 
