@@ -3,11 +3,8 @@
 Each row runs the command a user runs: the learner (`python -m mixcvar_ros learner`, every
 node hosted in one process) and the ROS-free local engine (`python -m
 mixcvar_ros.experiments.local`), on the same experiment, seed and budget. Rows of one domain
-alternate engines, so each round's ratio is taken between runs minutes apart; the verdict is
-the median over rounds. With --runner, the experiment runner runs one run per engine and the
-time it spends outside training (start-up, shutdown, aggregation, figures) is reported.
-With --before DIR, each round also runs the graph from another checkout (a clone of an older
-commit), for before/after ratios of the graph's training time.
+alternate engines; the verdict is the median ratio over rounds. --runner also times the
+experiment runner outside training; --before DIR also runs the graph from an older checkout.
 
     ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST .venv/bin/python bench/engines.py --rounds 3 \
         --domain 150 --out engines.json

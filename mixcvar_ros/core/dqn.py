@@ -24,6 +24,8 @@ from mixcvar_ros.core.iql import TransitionBatch, minibatch_pass
 from mixcvar_ros.core.networks import CategoricalActor, DiscreteQNet
 from mixcvar_ros.core.optim import make_optimizer
 
+TARGETS = ('max', 'double')     # the bootstraps DQNConfig.target names
+
 
 @dataclass
 class DQNConfig:
@@ -51,8 +53,8 @@ class DQNConfig:
         for name in ('batch_size', 'transitions_per_update'):
             if int(getattr(self, name)) < 1:
                 raise CoreInputError(f'{name} must be >= 1, got {getattr(self, name)}')
-        if self.target not in ('max', 'double'):
-            raise CoreInputError(f"target must be 'max' or 'double', got {self.target!r}")
+        if self.target not in TARGETS:
+            raise CoreInputError(f'target must be one of {TARGETS}, got {self.target!r}')
 
 
 @dataclass

@@ -21,7 +21,7 @@ import yaml
 
 from mixcvar_ros.core.episodes import Episode
 from mixcvar_ros.core.errors import CoreInputError
-from mixcvar_ros.core.dqn import DQNConfig
+from mixcvar_ros.core.dqn import TARGETS as DQN_TARGETS, DQNConfig
 from mixcvar_ros.core.drl import ACTOR_GRADIENTS, K0_MODES
 from mixcvar_ros.core.iql import IQLConfig
 from mixcvar_ros.core.networks import ACTIVATIONS
@@ -33,7 +33,6 @@ NEUTRAL_SOURCES = ('maze_precomputed', 'iql', 'dqn', 'checkpoint')
 LEARNED_NEUTRAL = ('iql', 'dqn')
 # Domains with discrete actions and feature observations: DQN's softmax(Q/T) fits them.
 DQN_DOMAINS = ('lunar_lander', 'driving')
-DQN_TARGETS = ('max', 'double')
 # Learners that take a gradient step per env step from a replay buffer (core.offpolicy).
 OFF_POLICY = ('sac', 'drl_mkv', 'drl_lim')
 

@@ -180,8 +180,9 @@ def test_a_killed_node_started_again_rejoins_the_five_process_graph(tmp_path, vi
         one = tmp_path / 'one'
         reference = start('learner', [*PENDULUM, '-p', f'run_dir:={one}'])
         assert reference.wait(timeout=180) == 0
-        assert len(rows(one)) == len(table)
-        differ = [int(a['update']) for a, b in zip(table, rows(one)) if a != b]
+        reference_rows = rows(one)
+        assert len(reference_rows) == len(table)
+        differ = [int(a['update']) for a, b in zip(table, reference_rows) if a != b]
         warnings = [line for line in logs.splitlines() if '[WARN]' in line]
         assert not differ, (differ, warnings[-20:])   # an exact continuation
     if victim == 'iql':
