@@ -10,7 +10,9 @@ speeds (docs/environments.md).
 from __future__ import annotations
 
 import functools
+import os
 import pickle
+import time
 from typing import Any, Callable, NamedTuple, Sequence
 
 import gymnasium
@@ -26,6 +28,18 @@ DEFAULT_BACKEND = 'loop'
 # Key under which _IdleWrapper passes a slot's true step result through gymnasium's
 # vector info merging (an object array keeps each slot's dict and flags untouched).
 _SLOT_KEY = 'mixcvar_slot'
+# Seconds each end of a shard's socket polls for the next message before it blocks: a blocked
+# process's wake-up at every step is what it saves (docs/environments.md, "Shards").
+SHARD_SPIN_S = float(os.environ.get('MIXCVAR_SHARD_SPIN_S', '0.002'))
+
+
+def _await(conn: Any) -> None:
+    """Poll conn for up to SHARD_SPIN_S seconds; return early once a message is there."""
+    if SHARD_SPIN_S <= 0:
+        return
+    deadline = time.perf_counter() + SHARD_SPIN_S
+    while not conn.poll(0) and time.perf_counter() < deadline:
+        pass
 
 
 class VectorStep(NamedTuple):
@@ -156,6 +170,7 @@ def _shard_worker(conn: Any) -> None:
     obs_dtype = backend.envs[0].observation_space.dtype
     try:
         while True:
+            _await(conn)
             message = conn.recv_bytes()
             try:
                 if message[:1] == b'S':             # b'S', the actions' dtype char, ...
@@ -240,6 +255,7 @@ class _ShardedBackend:
     def _answer(self, k: int) -> bytes:
         """Return worker k's next answer (without its b'O'); raise the error it sent."""
         try:
+            _await(self.pipes[k - 1])
             message = self.pipes[k - 1].recv_bytes()
         except EOFError:
             raise RuntimeError(f'sim_bridge shard {k} (pid {self.workers[k - 1].pid}) '

@@ -330,6 +330,34 @@ def test_a_worker_shard_raises_its_error_here_and_bad_shards_are_refused() -> No
         VectorEnv(envs.MAZE_ID, 4, seed=1, backend='gym_sync', shards=2)
 
 
+def test_a_shard_socket_is_polled_for_a_while_then_left_to_block(monkeypatch) -> None:
+    """_await returns once a message is there, else after SHARD_SPIN_S (0: at once)."""
+    import socket
+    import time
+    from multiprocessing.connection import Connection
+
+    import sim_bridge.vector as vector
+
+    ours, theirs = (Connection(s.detach()) for s in socket.socketpair())
+    try:
+        monkeypatch.setattr(vector, 'SHARD_SPIN_S', 5.0)
+        theirs.send_bytes(b'S')
+        started = time.perf_counter()
+        vector._await(ours)
+        assert time.perf_counter() - started < 1.0          # did not spin the 5 s
+        assert ours.recv_bytes() == b'S'
+        monkeypatch.setattr(vector, 'SHARD_SPIN_S', 0.05)
+        started = time.perf_counter()
+        vector._await(ours)                                 # nothing comes: gives up
+        assert time.perf_counter() - started >= 0.05
+        monkeypatch.setattr(vector, 'SHARD_SPIN_S', 0.0)
+        monkeypatch.setattr(Connection, 'poll', lambda *_: pytest.fail('polled'))
+        vector._await(ours)
+    finally:
+        ours.close()
+        theirs.close()
+
+
 def driving_run(vec: VectorEnv, calls: int, contexts: list[dict]) -> list[Any]:
     """Step random actions, resetting each finished slot with its context; log everything."""
     rng = np.random.default_rng(0)
