@@ -30,14 +30,27 @@ DEFAULT_BACKEND = 'loop'
 _SLOT_KEY = 'mixcvar_slot'
 # Seconds each end of a shard's socket polls for the next message before it blocks: a blocked
 # process's wake-up at every step is what it saves (docs/environments.md, "Shards").
-SHARD_SPIN_S = float(os.environ.get('MIXCVAR_SHARD_SPIN_S', '0.002'))
+SPIN_ENV = 'MIXCVAR_SHARD_SPIN_S'
+DEFAULT_SPIN_S = 0.002
 
 
-def _await(conn: Any) -> None:
-    """Poll conn for up to SHARD_SPIN_S seconds; return early once a message is there."""
-    if SHARD_SPIN_S <= 0:
+def shard_spin_seconds(environ: dict[str, str] | None = None) -> float:
+    """Return the shard sockets' poll time from MIXCVAR_SHARD_SPIN_S (0 blocks at once)."""
+    text = (os.environ if environ is None else environ).get(SPIN_ENV, '').strip()
+    try:
+        seconds = float(text) if text else DEFAULT_SPIN_S
+    except ValueError:
+        seconds = -1.0
+    if not 0.0 <= seconds <= 1.0:
+        raise InvalidParameterError(f'{SPIN_ENV} must be seconds in [0, 1], got {text!r}')
+    return seconds
+
+
+def _await(conn: Any, seconds: float) -> None:
+    """Poll conn for up to seconds; return early once a message is there."""
+    if seconds <= 0:
         return
-    deadline = time.perf_counter() + SHARD_SPIN_S
+    deadline = time.perf_counter() + seconds
     while not conn.poll(0) and time.perf_counter() < deadline:
         pass
 
@@ -164,13 +177,13 @@ def _shard_worker(conn: Any) -> None:
     import signal
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)    # Ctrl-C is the parent's; it closes us
-    env_id, count, env_kwargs = pickle.loads(conn.recv_bytes())
+    env_id, count, env_kwargs, spin_s = pickle.loads(conn.recv_bytes())
     backend = _LoopBackend(env_id, count, env_kwargs)
     space = backend.envs[0].action_space
     obs_dtype = backend.envs[0].observation_space.dtype
     try:
         while True:
-            _await(conn)
+            _await(conn, spin_s)
             message = conn.recv_bytes()
             try:
                 if message[:1] == b'S':             # b'S', the actions' dtype char, ...
@@ -227,6 +240,7 @@ class _ShardedBackend:
         if not 2 <= shards <= num_envs:
             raise InvalidParameterError(f'shards must be in [2, num_envs={num_envs}], got '
                                         f'{shards}')
+        self.spin_s = shard_spin_seconds()
         bounds = np.linspace(0, num_envs, shards + 1).round().astype(int)
         self.ranges = [range(a, b) for a, b in zip(bounds[:-1], bounds[1:])]
         self.local = _LoopBackend(env_id, len(self.ranges[0]), env_kwargs)
@@ -242,7 +256,7 @@ class _ShardedBackend:
                                        str(theirs.fileno())], pass_fds=(theirs.fileno(),))
             theirs.close()
             pipe = Connection(ours.detach())
-            pipe.send_bytes(pickle.dumps((env_id, len(shard), env_kwargs)))
+            pipe.send_bytes(pickle.dumps((env_id, len(shard), env_kwargs, self.spin_s)))
             self.pipes.append(pipe)
             self.workers.append(worker)
 
@@ -255,7 +269,7 @@ class _ShardedBackend:
     def _answer(self, k: int) -> bytes:
         """Return worker k's next answer (without its b'O'); raise the error it sent."""
         try:
-            _await(self.pipes[k - 1])
+            _await(self.pipes[k - 1], self.spin_s)
             message = self.pipes[k - 1].recv_bytes()
         except EOFError:
             raise RuntimeError(f'sim_bridge shard {k} (pid {self.workers[k - 1].pid}) '

@@ -331,31 +331,33 @@ def test_a_worker_shard_raises_its_error_here_and_bad_shards_are_refused() -> No
 
 
 def test_a_shard_socket_is_polled_for_a_while_then_left_to_block(monkeypatch) -> None:
-    """_await returns once a message is there, else after SHARD_SPIN_S (0: at once)."""
+    """_await returns once a message is there, else after its seconds (0: at once)."""
     import socket
     import time
     from multiprocessing.connection import Connection
 
-    import sim_bridge.vector as vector
+    from sim_bridge.vector import _await, shard_spin_seconds
 
     ours, theirs = (Connection(s.detach()) for s in socket.socketpair())
     try:
-        monkeypatch.setattr(vector, 'SHARD_SPIN_S', 5.0)
         theirs.send_bytes(b'S')
         started = time.perf_counter()
-        vector._await(ours)
+        _await(ours, 5.0)
         assert time.perf_counter() - started < 1.0          # did not spin the 5 s
         assert ours.recv_bytes() == b'S'
-        monkeypatch.setattr(vector, 'SHARD_SPIN_S', 0.05)
         started = time.perf_counter()
-        vector._await(ours)                                 # nothing comes: gives up
+        _await(ours, 0.05)                                  # nothing comes: gives up
         assert time.perf_counter() - started >= 0.05
-        monkeypatch.setattr(vector, 'SHARD_SPIN_S', 0.0)
         monkeypatch.setattr(Connection, 'poll', lambda *_: pytest.fail('polled'))
-        vector._await(ours)
+        _await(ours, 0.0)
     finally:
         ours.close()
         theirs.close()
+    assert shard_spin_seconds({}) == 0.002
+    assert shard_spin_seconds({'MIXCVAR_SHARD_SPIN_S': '0'}) == 0.0
+    for bad in ('fast', '-1', '2', 'nan'):
+        with pytest.raises(InvalidParameterError, match='MIXCVAR_SHARD_SPIN_S'):
+            shard_spin_seconds({'MIXCVAR_SHARD_SPIN_S': bad})
 
 
 def driving_run(vec: VectorEnv, calls: int, contexts: list[dict]) -> list[Any]:
