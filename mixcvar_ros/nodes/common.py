@@ -129,7 +129,7 @@ class LocalBus:
     """In-process delivery of record topics for the nodes of one rclpy context."""
 
     MAX_ECHOES = 1024      # DDS copies awaited; a copy that never arrives is forgotten
-    TURN_S = 0.2           # seconds of deliveries per executor turn (docs/performance.md)
+    TURN_S = 0.05          # seconds of deliveries per executor turn (docs/performance.md)
 
     def __init__(self, topics: frozenset[str] = frozenset(TRUSTED_CDR_ENCODERS),
                  shared: frozenset[str] = frozenset()) -> None:
