@@ -128,7 +128,7 @@ CHECK_RECORDS = os.environ.get('MIXCVAR_CHECK_RECORDS', '') not in ('', '0')
 class LocalBus:
     """In-process delivery of record topics for the nodes of one rclpy context."""
 
-    MAX_ECHOES = 1024      # DDS copies awaited; a copy that never arrives is forgotten
+    MAX_ECHOES = 1024      # DDS copies awaited per topic; a copy that never arrives is forgotten
     TURN_S = 0.05          # seconds of deliveries per executor turn (docs/performance.md)
 
     def __init__(self, topics: frozenset[str] = frozenset(TRUSTED_CDR_ENCODERS),
@@ -142,7 +142,9 @@ class LocalBus:
         # The latest publications per topic (its QoS depth; all are transient-local): what a
         # reader created later gets first, as from DDS, and what the first outside reader gets.
         self.history: dict[str, deque[Payload]] = {}
-        self.echoes: OrderedDict[tuple[str, bytes], int] = OrderedDict()
+        # Per topic, so a burst of states cannot push a weights echo out of the window: its
+        # late DDS copy would then arrive as new (old weights over newer ones).
+        self.echoes: dict[str, OrderedDict[bytes, int]] = {}
         self.dds_readers: Counter[str] = Counter()    # local readers' DDS subscriptions
         self.delivered = 0
         self._node: Node | None = None      # whose executor runs the deliveries
@@ -187,21 +189,23 @@ class LocalBus:
 
     def expect_echo(self, topic: str, data: bytes) -> None:
         """Expect the DDS copy of data at each local reader of the topic (to drop it)."""
-        key = (topic, data)
-        self.echoes[key] = self.echoes.get(key, 0) + self.dds_readers[topic]
-        while len(self.echoes) > self.MAX_ECHOES:
-            self.echoes.popitem(last=False)
+        window = self.echoes.setdefault(topic, OrderedDict())
+        window[data] = window.get(data, 0) + self.dds_readers[topic]
+        while len(window) > self.MAX_ECHOES:
+            window.popitem(last=False)
 
     def is_echo(self, topic: str, data: bytes) -> bool:
         """Return True (once per local reader) for the DDS copy of a local publication."""
-        key = (topic, data)
-        left = self.echoes.get(key)
+        window = self.echoes.get(topic)
+        left = window.get(data) if window is not None else None
         if left is None:
             return False
-        if left <= 1:
-            del self.echoes[key]
+        if left > 1:
+            window[data] = left - 1
+        elif len(window) > 1:
+            del window[data]
         else:
-            self.echoes[key] = left - 1
+            del self.echoes[topic]      # empty: `not echoes` means nothing is awaited
         return True
 
     def _deliver(self, seconds: float) -> None:

@@ -142,3 +142,17 @@ def test_a_reader_outside_that_comes_late_gets_the_latest_weights(graph, tmp_pat
         late.destroy_node()
     policy = g.node('policy')
     assert load_learner_weights(policy.policy, got[-1], mix=True).version == 3
+
+
+def test_a_burst_on_one_topic_does_not_forget_another_topics_echo():
+    bus = common.LocalBus()
+    bus.dds_readers.update({'/weights/policy': 1, '/state': 1})
+    bus.expect_echo('/weights/policy', b'weights v3')
+    for i in range(bus.MAX_ECHOES + 10):
+        bus.expect_echo('/state', b'state %d' % i)
+    assert not bus.is_echo('/state', b'state 0')     # the oldest states' copies are forgotten
+    assert bus.is_echo('/state', b'state 10')
+    # The weights' late copy is still known as an echo, not taken as new (older) weights.
+    assert bus.is_echo('/weights/policy', b'weights v3')
+    assert not bus.is_echo('/weights/policy', b'weights v3')     # once per local reader
+    assert set(bus.echoes) == {'/state'}
