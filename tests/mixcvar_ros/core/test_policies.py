@@ -188,6 +188,6 @@ def test_the_share_of_actions_pi_adj_drew_is_w_on_average():
             policy.adjustable.weight_head.bias.fill_(-1.0)      # w about 0.27
         obs = torch.full((20000, 2), 0.5)
         actions = policy.sample(obs, torch.Generator().manual_seed(5))
-        w = float(policy.mixture_weight(obs[:1]))
+        w = float(policy.mixture_weight(obs[:1]).detach())
         share = policy.mixture_parts(obs, actions).stats()['adj_share']
         assert share == pytest.approx(w, abs=0.01)
