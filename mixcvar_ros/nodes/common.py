@@ -202,10 +202,10 @@ class LocalBus:
             return False
         if left > 1:
             window[data] = left - 1
-        elif len(window) > 1:
-            del window[data]
-        else:
-            del self.echoes[topic]      # empty: `not echoes` means nothing is awaited
+            return True
+        del window[data]
+        if not window:
+            del self.echoes[topic]      # so that `not echoes` means nothing is awaited
         return True
 
     def _deliver(self, seconds: float) -> None:
