@@ -92,13 +92,18 @@ def learning_curves(domain: str, by_method: dict[str, dict[str, np.ndarray]],
     return _save(fig, path)
 
 
-def grad_norm(domain: str, by_method: dict[str, dict[str, np.ndarray]], path: Path) -> Path:
-    """Draw the policy-gradient norm per update, mean over seeds, on a symlog axis."""
+def grad_norm(domain: str, by_method: dict[str, dict[str, np.ndarray]],
+              path: Path) -> Path | None:
+    """Draw the policy-gradient norm per update, mean over seeds, on a symlog axis.
+
+    None when no method has one (off-policy learners only): an empty figure says nothing.
+    """
+    with_gradient = {m: c for m, c in by_method.items() if np.isfinite(c['grad_norm']).any()}
+    if not with_gradient:
+        return None
     fig, ax = _figure(figsize=(6.4, 3.8))
-    for method, c in by_method.items():
+    for method, c in with_gradient.items():
         g = c['grad_norm']
-        if not np.isfinite(g).any():
-            continue            # an off-policy learner: no policy-gradient norm
         zero = float(np.mean(g == 0.0))
         ax.plot(c['episodes'], np.nanmean(g, axis=0), color=COLOURS.get(method),
                 ls=STYLES.get(method, '-'), lw=1.0,
@@ -299,8 +304,10 @@ def draw_figures(specs: Sequence[RunSpec], by_method: dict[str, dict[str, np.nda
     if not by_method:
         return []
     domain = specs[0].domain
-    paths = [learning_curves(domain, by_method, out / 'learning_curves.png', x_axis),
-             grad_norm(domain, by_method, out / 'grad_norm.png')]
+    paths = [learning_curves(domain, by_method, out / 'learning_curves.png', x_axis)]
+    gradient = grad_norm(domain, by_method, out / 'grad_norm.png')
+    if gradient is not None:
+        paths.append(gradient)
     tested = evaluation_curves(specs)
     if tested:
         write_evaluation_curves(out / 'eval_curves.csv', tested)

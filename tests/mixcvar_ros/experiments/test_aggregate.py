@@ -81,6 +81,17 @@ def test_aggregate_numbers_and_files(tmp_path):
         assert (out / name).stat().st_size > 10_000
 
 
+def test_off_policy_runs_alone_get_no_gradient_figure(tmp_path, recwarn):
+    """SAC logs no policy-gradient norm: no empty grad_norm.png, and no matplotlib warning."""
+    specs = plan('inverted_pendulum', ['sac'], [0, 1], tmp_path)
+    for spec in specs:
+        fake_run(spec, [0.1, 0.2, 0.3], [1, 2, 3], [float('nan')] * 3)
+    aggregate(specs, tmp_path / 'aggregate', window=1, final_window=2)
+    assert (tmp_path / 'aggregate' / 'learning_curves.png').stat().st_size > 10_000
+    assert not (tmp_path / 'aggregate' / 'grad_norm.png').exists()
+    assert not [w for w in recwarn if 'legend' in str(w.message)]
+
+
 def test_the_quantile_function_is_sampled_once_per_setting(tmp_path, monkeypatch):
     """Fig. 2c does not depend on the runs: its returns are kept and reused while they fit."""
     from mixcvar_ros.experiments import figures
