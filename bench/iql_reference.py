@@ -4,7 +4,7 @@ This is the IQL a user would copy from CORL (Tarasov et al., `algorithms/offline
 plain MLPs, twin Q with a Polyak target, an expectile-regressed V and an advantage-weighted
 Gaussian actor with a state-independent log-std and a tanh-squashed mean, three Adam
 optimisers, one V, actor and Q step per minibatch. It shares nothing with
-`mixcvar_ros.core.iql` except the sizes, so `bench/throughput.py` can compare gradient
+`mixcvar_ros.core.algorithms.iql` except the sizes, so `bench/throughput.py` can compare gradient
 steps/s of the two on the same networks (hidden sizes) and batch size.
 
 Run alone: ``.venv/bin/python bench/iql_reference.py [--hidden 256 256] [--batch 256]``

@@ -13,7 +13,7 @@ import tempfile
 import time
 
 from mixcvar_ros.core.experiment import load_experiment
-from mixcvar_ros.core.trainer import LocalTrainer
+from mixcvar_ros.core.runs.episodic import LocalTrainer
 
 
 def first_episode(rows: list[dict], threshold: float) -> int | None:

@@ -1,7 +1,7 @@
 """The off-policy learners' speed next to the scripts a user would write (issue 15's targets).
 
-Side by side, interleaved in rounds: gradient updates/s of `core.sac.SAC` and
-`core.drl.DRLAgent` against bench/sac_reference.py and bench/quantile_reference.py (same
+Side by side, interleaved in rounds: gradient updates/s of `core.algorithms.sac.SAC` and
+`core.algorithms.drl.DRLAgent` against bench/sac_reference.py and bench/quantile_reference.py (same
 networks and batch; target >= 1.0x), and env steps/s of the graph's SAC run on HalfCheetah
 (one env, one update per step, from metrics.csv after learning_starts) against the
 reference's own training loop (target >= 0.85x). What each side does: docs/performance.md.

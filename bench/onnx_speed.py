@@ -23,8 +23,9 @@ import torch
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from mixcvar_ros.core.export import OnnxPolicy, export_onnx  # noqa: E402
-from mixcvar_ros.core.policies import GaussianMixturePolicy, TabularMixturePolicy  # noqa: E402
+from mixcvar_ros.core.models.export import OnnxPolicy, export_onnx  # noqa: E402
+from mixcvar_ros.core.models.policies import (  # noqa: E402
+    GaussianMixturePolicy, TabularMixturePolicy)
 
 CASES = {
     'maze (tabular mixture)': lambda: TabularMixturePolicy(36, 4),

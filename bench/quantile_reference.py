@@ -167,8 +167,8 @@ def rate(step: Callable[..., object], data: tuple[torch.Tensor, ...], batch: int
 
 def main() -> None:
     """Print updates/s of the reference and of DRLAgent.update, interleaved in rounds."""
-    from mixcvar_ros.core.drl import DRLAgent, DRLConfig
-    from mixcvar_ros.core.replay import ReplayBatch
+    from mixcvar_ros.core.algorithms.drl import DRLAgent, DRLConfig
+    from mixcvar_ros.core.data.ring_buffer import ReplayBatch
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument('--seconds', type=float, default=2.0, help='per measurement')

@@ -4,11 +4,12 @@ This is the SAC a user would write from CleanRL's `sac_continuous_action.py`: pl
 twin Q nets with Polyak targets, a tanh-squashed Gaussian actor (torch.distributions), the
 temperature learnt towards entropy -act_dim, default torch.optim.Adam, the actor and
 temperature stepped policy_frequency times every policy_frequency updates. It shares nothing
-with `mixcvar_ros.core.sac` but the sizes.
+with `mixcvar_ros.core.algorithms.sac` but the sizes.
 
 Run: ``.venv/bin/python bench/sac_reference.py`` compares gradient updates/s of the reference
-and of mixcvar_ros.core.sac.SAC on random data, interleaved in rounds; ``--env-loop --steps N
---learning-starts L`` runs the reference's whole training loop on RiskyHalfCheetah instead.
+and of mixcvar_ros.core.algorithms.sac.SAC on random data, interleaved in rounds;
+``--env-loop --steps N --learning-starts L`` runs the reference's whole training loop on
+RiskyHalfCheetah instead.
 """
 
 from __future__ import annotations
@@ -184,9 +185,9 @@ def updates_per_second(update, batches: list, updates: int) -> float:
 
 
 def compare_updates(args: argparse.Namespace) -> None:
-    """Print updates/s of the reference and of core.sac.SAC, interleaved in rounds."""
-    from mixcvar_ros.core.replay import ReplayBatch
-    from mixcvar_ros.core.sac import SAC, SACConfig
+    """Print updates/s of the reference and of core.algorithms.sac.SAC, interleaved in rounds."""
+    from mixcvar_ros.core.data.ring_buffer import ReplayBatch
+    from mixcvar_ros.core.algorithms.sac import SAC, SACConfig
 
     low, high = -np.ones(args.act_dim), np.ones(args.act_dim)
     torch.manual_seed(0)
@@ -196,18 +197,18 @@ def compare_updates(args: argparse.Namespace) -> None:
     plain = random_batches(8, args.batch, args.obs_dim, args.act_dim)
     ours_batches = [ReplayBatch(*b, torch.zeros(args.batch)) for b in plain]
     runners = {'reference': (lambda b: ref.train_step(*b), plain),
-               'core.sac': (ours.update, ours_batches)}
+               'core.algorithms.sac': (ours.update, ours_batches)}
     for update, batches in runners.values():
         updates_per_second(update, batches, 10)   # warm-up
     rows = []
     print(f'SAC gradient updates/s: obs {args.obs_dim}, act {args.act_dim}, hidden '
           f'{args.hidden}, batch {args.batch}, {torch.get_num_threads()} torch thread(s)')
-    print(f'{"round":>5} {"reference":>10} {"core.sac":>10} {"ratio":>7}')
+    print(f'{"round":>5} {"reference":>10} {"core.algorithms.sac":>10} {"ratio":>7}')
     for r in range(args.rounds):
         rates = {name: updates_per_second(update, batches, args.updates)
                  for name, (update, batches) in runners.items()}
-        rows.append(rates['core.sac'] / rates['reference'])
-        print(f'{r + 1:>5} {rates["reference"]:>10.1f} {rates["core.sac"]:>10.1f} '
+        rows.append(rates['core.algorithms.sac'] / rates['reference'])
+        print(f'{r + 1:>5} {rates["reference"]:>10.1f} {rates["core.algorithms.sac"]:>10.1f} '
               f'{rows[-1]:>7.3f}')
     print(f'ours/reference: median {statistics.median(rows):.3f} '
           f'(min {min(rows):.3f}, max {max(rows):.3f})')
@@ -267,7 +268,7 @@ def env_loop(args: argparse.Namespace) -> None:
 
 
 def main() -> None:
-    """Compare updates/s with core.sac (default) or run the reference env loop."""
+    """Compare updates/s with core.algorithms.sac (default) or run the reference env loop."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument('--obs-dim', type=int, default=18)
     parser.add_argument('--act-dim', type=int, default=6)

@@ -20,7 +20,7 @@ docs/performance.md for what each column means and how to read the targets):
 - targets: the rows the targets compare (plain B=1, plain vec and graph 1 proc at B = N;
   graph 1 proc, 5 procs and the split at each B >= 16), all in turn, ``--target-rounds``
   times: each ratio is taken inside one round, and its verdict is the median over rounds;
-- IQL: gradient steps/s of mixcvar_ros.core.iql next to bench/iql_reference.py;
+- IQL: gradient steps/s of mixcvar_ros.core.algorithms.iql next to bench/iql_reference.py;
 - store: index and sampling memory vs the number of stored episodes (bench/store_sampling.py
   writes the bags).
 
@@ -224,9 +224,9 @@ def worker_plain(args: argparse.Namespace) -> dict[str, Any]:
     import torch
 
     import sim_bridge.envs
-    from mixcvar_ros.core.episodes import Episode
-    from mixcvar_ros.core.pg import EpisodicPGLearner
-    from mixcvar_ros.core.trainer import build_policy
+    from mixcvar_ros.core.data.episodes import Episode
+    from mixcvar_ros.core.algorithms.pg import EpisodicPGLearner
+    from mixcvar_ros.core.runs.episodic import build_policy
     from mixcvar_ros.nodes.launch import limit_torch_threads
     from msg_schemas.records import INFO_FIELDS
 
@@ -321,14 +321,14 @@ def worker_plain(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def worker_iql(args: argparse.Namespace) -> dict[str, Any]:
-    """Return gradient steps/s of core.iql.IQL and of bench/iql_reference.py, interleaved."""
+    """Return gradient steps/s of core.algorithms.iql.IQL and bench/iql_reference.py in turns."""
     import numpy as np
     import torch
 
     import iql_reference
     import sim_bridge.envs
-    from mixcvar_ros.core.iql import TransitionBatch
-    from mixcvar_ros.core.trainer import make_iql
+    from mixcvar_ros.core.algorithms.iql import TransitionBatch
+    from mixcvar_ros.core.runs.episodic import make_iql
     from mixcvar_ros.nodes.launch import limit_torch_threads
 
     limit_torch_threads()

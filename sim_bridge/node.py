@@ -23,11 +23,11 @@ from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 from std_srvs.srv import SetBool, Trigger
 
-from mixcvar_ros.core.assembler import info_rows
-from mixcvar_ros.core.collect import env_action
+from mixcvar_ros.core.data.assembler import info_rows
+from mixcvar_ros.core.data.collect import env_action
 from mixcvar_ros.core.errors import CheckpointError
-from mixcvar_ros.core.runstate import (load_state, node_state_path, read_json, save_state,
-                                       state_dir, write_json)
+from mixcvar_ros.core.runs.runstate import (load_state, node_state_path, read_json, save_state,
+                                            state_dir, write_json)
 from mixcvar_ros.nodes.common import (PeerWatch, RecordIO, add_status_service,
                                       declare_peer_timeout)
 from mixcvar_ros.nodes.launch import EXIT_FAILED, Stop
@@ -85,7 +85,7 @@ class SimBridgeNode(Node):
         self.add_on_set_parameters_callback(self._on_set_parameters)
         cfg = self.config
         # Off-policy learners: one request runs episodes continuously, each state requiring
-        # the weights of the env steps stepped so far (core.offpolicy).
+        # the weights of the env steps stepped so far (core.runs.offpolicy).
         self.streaming = cfg.off_policy and not self.autostart
         if self.streaming and self.lanes > 1:
             raise ValueError(f'lanes:={self.lanes}: {cfg.algorithm} acts on every state with the '

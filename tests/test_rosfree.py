@@ -10,9 +10,10 @@ class BlockRos:
         if name == 'rclpy' or name.startswith(('rclpy.', 'rcl_interfaces', 'std_msgs')):
             raise ImportError(f'blocked: {name}')
 sys.meta_path.insert(0, BlockRos())
-import mixcvar_ros.core.trainer, mixcvar_ros.core.iql, sim_bridge.envs, sim_bridge.vector
+import mixcvar_ros.core.runs.episodic, mixcvar_ros.core.algorithms.iql
+import sim_bridge.envs, sim_bridge.vector
 from mixcvar_ros.core.experiment import load_experiment
-from mixcvar_ros.core.trainer import LocalTrainer
+from mixcvar_ros.core.runs.episodic import LocalTrainer
 trainer = LocalTrainer(load_experiment('maze', {'max_updates': 1, 'run_dir': sys.argv[1]}))
 trainer.step()
 print('rclpy' in sys.modules)

@@ -19,21 +19,22 @@ from typing import Any
 import numpy as np
 import yaml
 
-from mixcvar_ros.core.episodes import Episode
+from mixcvar_ros.core.data.episodes import Episode
 from mixcvar_ros.core.errors import CoreInputError
-from mixcvar_ros.core.dqn import TARGETS as DQN_TARGETS, DQNConfig
-from mixcvar_ros.core.drl import ACTOR_GRADIENTS, K0_MODES
-from mixcvar_ros.core.iql import IQLConfig
-from mixcvar_ros.core.networks import ACTIVATIONS
-from mixcvar_ros.core.optim import OPTIMIZERS
-from mixcvar_ros.core.pg import ALGORITHMS, PGConfig
+from mixcvar_ros.core.algorithms.dqn import TARGETS as DQN_TARGETS, DQNConfig
+from mixcvar_ros.core.algorithms.drl import ACTOR_GRADIENTS, K0_MODES
+from mixcvar_ros.core.algorithms.iql import IQLConfig
+from mixcvar_ros.core.models.networks import ACTIVATIONS
+from mixcvar_ros.core.algorithms.optim import OPTIMIZERS
+from mixcvar_ros.core.algorithms.pg import ALGORITHMS, PGConfig
 
 NEUTRAL_SOURCES = ('maze_precomputed', 'iql', 'dqn', 'checkpoint')
-# pi_neutral learned from the run's own transitions by the iql node (core.iql, core.dqn).
+# pi_neutral learned from the run's own transitions by the iql node (core.algorithms.iql,
+# core.algorithms.dqn).
 LEARNED_NEUTRAL = ('iql', 'dqn')
 # Domains with discrete actions and feature observations: DQN's softmax(Q/T) fits them.
 DQN_DOMAINS = ('lunar_lander', 'driving')
-# Learners that take a gradient step per env step from a replay buffer (core.offpolicy).
+# Learners that take a gradient step per env step from a replay buffer (core.runs.offpolicy).
 OFF_POLICY = ('sac', 'drl_mkv', 'drl_lim')
 
 # Parameters a running learner applies from its next update on; every other one is read-only.

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mixcvar_ros.core.metrics import read_metrics
+from mixcvar_ros.core.runs.metrics import read_metrics
 from mixcvar_ros.experiments.runner import RunSpec, finished, read_record
 
 CURVE_KEYS = ('mean_return', 'cvar_return', 'risk_averse_rate', 'grad_norm', 'mean_w',

@@ -18,10 +18,10 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from mixcvar_ros.core.episodes import Episode
+from mixcvar_ros.core.data.episodes import Episode
 from mixcvar_ros.core.errors import CoreInputError
 from mixcvar_ros.core.experiment import load_experiment
-from mixcvar_ros.core.risk import cvar
+from mixcvar_ros.core.algorithms.risk import cvar
 from mixcvar_ros.experiments.aggregate import mean_se, mean_se_text, strict_json
 from mixcvar_ros.experiments.runner import RunSpec, finished
 
@@ -66,11 +66,11 @@ def outcomes(domain: str, episodes: Sequence[Episode]) -> dict[str, float]:
 def evaluate_run(spec: RunSpec, episodes: int, seed: int = EVALUATION_SEED) -> dict:
     """Roll out a finished run's final policy on `episodes` test episodes; return the numbers.
 
-    Episodic policies play the fixed test set (core.trainer.TestSet) sampled and greedy;
+    Episodic policies play the fixed test set (core.runs.episodic.TestSet) sampled and greedy;
     with keep_best the run's best_policy.safetensors is the one evaluated.
     """
-    from mixcvar_ros.core.checkpoint import load_checkpoint
-    from mixcvar_ros.core.trainer import BEST_POLICY, TestSet, build_policy
+    from mixcvar_ros.core.runs.checkpoint import load_checkpoint
+    from mixcvar_ros.core.runs.episodic import BEST_POLICY, TestSet, build_policy
     from sim_bridge.vector import VectorEnv
 
     cfg = spec.config()
@@ -79,7 +79,7 @@ def evaluate_run(spec: RunSpec, episodes: int, seed: int = EVALUATION_SEED) -> d
                            and (folder / BEST_POLICY).is_file() else 'policy.safetensors')
     greedy: dict = {}
     if cfg.off_policy:
-        from mixcvar_ros.core.offpolicy import OffPolicyActor, rollout_actor
+        from mixcvar_ros.core.runs.offpolicy import OffPolicyActor, rollout_actor
         env = VectorEnv(cfg.env_id, cfg.slots, seed, cfg.env_kwargs())
         try:
             actor = OffPolicyActor(cfg, env.single_observation_space, env.single_action_space)
@@ -215,7 +215,7 @@ def find_policy(path: Path) -> tuple[Path, Path]:
 
 def run_settings(run_dir: Path) -> dict | None:
     """Return the settings a run's newest run state was made with (None if it has none)."""
-    from mixcvar_ros.core.runstate import checkpoint_updates, load_state, node_state_path
+    from mixcvar_ros.core.runs.runstate import checkpoint_updates, load_state, node_state_path
     for update in reversed(checkpoint_updates(run_dir)):
         for name in ('learner', 'local'):
             path = node_state_path(run_dir, update, name)
@@ -231,10 +231,10 @@ def load_saved_policy(checkpoint: Path, experiment: str | None = None,
     The settings come from the run's newest run state; `experiment` (and `algorithm`,
     `--set`-style overrides) give or replace them.
     """
-    from mixcvar_ros.core.checkpoint import load_checkpoint, read_info
+    from mixcvar_ros.core.runs.checkpoint import load_checkpoint, read_info
     from mixcvar_ros.core.experiment import ExperimentConfig
-    from mixcvar_ros.core.policies import ComponentPolicy
-    from mixcvar_ros.core.trainer import build_policy, install_fixed_neutral
+    from mixcvar_ros.core.models.policies import ComponentPolicy
+    from mixcvar_ros.core.runs.episodic import build_policy, install_fixed_neutral
     from mixcvar_ros.experiments.runner import parse_overrides
     from sim_bridge.envs import make
 
@@ -273,7 +273,7 @@ def episode_frames(cfg, policy, episodes: int, seed: int, deterministic: bool) -
     import torch
 
     import sim_bridge.envs  # noqa: F401  (registers the ids)
-    from mixcvar_ros.core.collect import env_action
+    from mixcvar_ros.core.data.collect import env_action
 
     env = gymnasium.make(cfg.env_id, render_mode='rgb_array', **cfg.env_kwargs())
     generator = torch.Generator().manual_seed(seed)
@@ -331,7 +331,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
     if args.video is not None and 'DISPLAY' not in os.environ:
         os.environ.setdefault('MUJOCO_GL', 'egl')       # before MuJoCo is imported
-    from mixcvar_ros.core.collect import EpisodeCollector
+    from mixcvar_ros.core.data.collect import EpisodeCollector
     from mixcvar_ros.core.errors import CheckpointError
     from sim_bridge.vector import VectorEnv
 

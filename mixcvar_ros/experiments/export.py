@@ -1,6 +1,6 @@
 """`python -m mixcvar_ros export --checkpoint DIR --format onnx --out FILE`: a policy elsewhere.
 
-Writes the run's policy (for MIX both components and w, see mixcvar_ros.core.export for the
+Writes the run's policy (for MIX both components and w, see mixcvar_ros.core.models.export for the
 outputs and the action rules) as an ONNX model, then checks it: onnxruntime's outputs against
 torch's on --check seeded observations (default 1000, from episodes of the policy in its
 environment), printing the largest difference of each output. Fails (exit 1) when the
@@ -22,7 +22,7 @@ from mixcvar_ros.core.errors import CheckpointError, CoreInputError
 
 def observations(cfg, policy, count: int, seed: int) -> np.ndarray:
     """Return `count` observations from seeded episodes of the policy (sampled actions)."""
-    from mixcvar_ros.core.collect import EpisodeCollector
+    from mixcvar_ros.core.data.collect import EpisodeCollector
     from sim_bridge.vector import VectorEnv
 
     env = VectorEnv(cfg.env_id, 8, seed, cfg.env_kwargs())
@@ -52,7 +52,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--algorithm')
     parser.add_argument('--set', dest='overrides', action='append', default=[])
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
-    from mixcvar_ros.core.export import compare, export_onnx
+    from mixcvar_ros.core.models.export import compare, export_onnx
     from mixcvar_ros.experiments.evaluate import load_saved_policy
 
     try:

@@ -121,8 +121,8 @@ def maze_w_map(specs: Sequence[RunSpec], path: Path) -> Path | None:
     """Draw w(s) of the trained MIX maze policies, averaged over seeds (Fig. 2b)."""
     import torch
 
-    from mixcvar_ros.core.checkpoint import load_checkpoint
-    from mixcvar_ros.core.policies import TabularMixturePolicy
+    from mixcvar_ros.core.runs.checkpoint import load_checkpoint
+    from mixcvar_ros.core.models.policies import TabularMixturePolicy
     from sim_bridge.envs.maze import MAZE_LAYOUT, MazeGrid
 
     grid = MazeGrid.parse(MAZE_LAYOUT)
@@ -168,10 +168,10 @@ def initial_returns(method: str, episodes: int, seed: int,
     """Return the sorted discounted returns of the initial maze policy of a method."""
     import torch
 
-    from mixcvar_ros.core.collect import EpisodeCollector
-    from mixcvar_ros.core.episodes import discounted_return
+    from mixcvar_ros.core.data.collect import EpisodeCollector
+    from mixcvar_ros.core.data.episodes import discounted_return
     from mixcvar_ros.core.experiment import load_experiment
-    from mixcvar_ros.core.trainer import build_policy, install_fixed_neutral
+    from mixcvar_ros.core.runs.episodic import build_policy, install_fixed_neutral
     from sim_bridge.vector import VectorEnv
 
     overrides = {'algorithm': method, 'seed': seed}

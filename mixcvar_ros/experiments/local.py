@@ -2,8 +2,9 @@
 
 The experiment runner's `--engine local`: the same TrainingRun as the learner node (the same
 update, metrics.csv, checkpoints and plots), with episodes collected in this process by
-core.collect.EpisodeCollector and IQL trained in this process (core.trainer.LocalTrainer)
-instead of by the sim_bridge / policy / rollout / iql nodes. Nothing is recorded to MCAP.
+core.data.collect.EpisodeCollector and IQL trained in this process
+(core.runs.episodic.LocalTrainer) instead of by the sim_bridge / policy / rollout / iql nodes.
+Nothing is recorded to MCAP.
 Values are parsed as YAML, as `-p NAME:=VALUE` is by ROS. SIGINT / SIGTERM stop after the
 current update and still write the checkpoints. `resume:=true` continues the run in run_dir
 from its last checkpoint (a run_dir that holds a run is refused without it);
@@ -38,7 +39,7 @@ def parse_assignments(argv: list[str]) -> dict[str, object]:
 
 def main(argv: list[str] | None = None) -> int:
     """Train one run to max_updates (or until a signal); 2 on bad arguments."""
-    from mixcvar_ros.core.trainer import LocalTrainer
+    from mixcvar_ros.core.runs.episodic import LocalTrainer
 
     argv = list(sys.argv[1:] if argv is None else argv)
     if any(a in ('-h', '--help') for a in argv):

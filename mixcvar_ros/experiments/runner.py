@@ -26,7 +26,7 @@ import yaml
 from mixcvar_ros.core.errors import CoreInputError
 from mixcvar_ros.core.experiment import (DOMAINS, OFF_POLICY, ExperimentConfig, check_value,
                                          load_experiment, parse_value)
-from mixcvar_ros.core.runstate import checkpoint_updates, node_state_path, state_dir
+from mixcvar_ros.core.runs.runstate import checkpoint_updates, node_state_path, state_dir
 
 # The methods that are an algorithm with settings: SoR and / or CeSoR's sampler (the Driving
 # Game's), and the appendix's pre-trained pi_neutral (DQN for 3k episodes, then fixed; T = 1
@@ -181,7 +181,7 @@ def plan(domain: str, methods: Sequence[str], seeds: Sequence[int], out: Path,
     if off_policy and engine == 'local':
         raise ExperimentError(f'{", ".join(off_policy)} run in the graph only (engine graph)')
     if off_policy:
-        from mixcvar_ros.core.offpolicy import supported_algorithms
+        from mixcvar_ros.core.runs.offpolicy import supported_algorithms
         from mixcvar_ros.nodes.policy import env_spaces
         cfg = load_experiment(domain)
         supported = supported_algorithms(*env_spaces(cfg.env_id, cfg.env_kwargs()))

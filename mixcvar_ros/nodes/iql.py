@@ -23,11 +23,11 @@ import numpy as np
 import torch
 from rclpy.node import Node
 
-from mixcvar_ros.core.checkpoint import save_checkpoint, to_bytes
-from mixcvar_ros.core.iql import TransitionBatch
-from mixcvar_ros.core.runstate import (generator_state, load_state, read_json,
-                                       restore_generator, save_state, state_dir)
-from mixcvar_ros.core.trainer import loss_text, make_iql
+from mixcvar_ros.core.runs.checkpoint import save_checkpoint, to_bytes
+from mixcvar_ros.core.algorithms.iql import TransitionBatch
+from mixcvar_ros.core.runs.runstate import (generator_state, load_state, read_json,
+                                            restore_generator, save_state, state_dir)
+from mixcvar_ros.core.runs.episodic import loss_text, make_iql
 from mixcvar_ros.nodes.common import (PeerWatch, RecordIO, add_status_service,
                                       declare_peer_timeout)
 from mixcvar_ros.nodes.launch import EXIT_FAILED, Stop
@@ -200,7 +200,7 @@ class IQLNode(Node):
             return False
         stats = self.iql.train(self.sample)
         if self._tensorboard_wanted and self.tensorboard is None:
-            from mixcvar_ros.core.metrics import TensorBoardWriter
+            from mixcvar_ros.core.runs.metrics import TensorBoardWriter
             self.tensorboard = TensorBoardWriter(Path(self.config.run_dir) / 'tb' / 'iql')
         if self.tensorboard is not None:
             self.tensorboard.scalars('iql', dataclasses.asdict(stats), self.version + 1)

@@ -4,7 +4,7 @@ One update of Algorithm 1 over the graph: `collect` (N episodes of version v) ->
 version v (older ones are counted as wasted) -> update (pi_adj, w) -> `weights/policy` v + 1 ->
 every C updates `iql_request` and wait for `weights/pi_neutral`. It writes metrics.csv (and the
 `metrics` topic), checkpoints and plots. Off-policy learners (sac, drl_mkv, drl_lim) read the
-step topics and learn from each step as it completes (core.offpolicy).
+step topics and learn from each step as it completes (core.runs.offpolicy).
 
 `nodes` lists the nodes this process hosts (default: all); with `nodes:=[]` each runs as its own
 process in the same namespace. A run_dir holding a run is refused unless `resume:=true`
@@ -21,15 +21,15 @@ from pathlib import Path
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
-from mixcvar_ros.core.assembler import EpisodeAssembler
-from mixcvar_ros.core.checkpoint import read_info
-from mixcvar_ros.core.episodes import Episode
+from mixcvar_ros.core.data.assembler import EpisodeAssembler
+from mixcvar_ros.core.runs.checkpoint import read_info
+from mixcvar_ros.core.data.episodes import Episode
 from mixcvar_ros.core.errors import CheckpointError, CoreInputError
 from mixcvar_ros.core.experiment import LIVE_PARAMETERS
-from mixcvar_ros.core.runstate import (node_state_path, read_json, state_dir, update_dir,
-                                       write_json)
-from mixcvar_ros.core.offpolicy import OffPolicyRun
-from mixcvar_ros.core.trainer import TrainingRun, default_run_dir
+from mixcvar_ros.core.runs.runstate import (node_state_path, read_json, state_dir, update_dir,
+                                            write_json)
+from mixcvar_ros.core.runs.offpolicy import OffPolicyRun
+from mixcvar_ros.core.runs.episodic import TrainingRun, default_run_dir
 from mixcvar_ros.nodes.common import (PeerWatch, RecordIO, add_status_service,
                                       declare_peer_timeout, disable_local_delivery,
                                       enable_local_delivery, local_bus)

@@ -23,11 +23,11 @@ import numpy as np
 import torch
 from rclpy.node import Node
 
-from mixcvar_ros.core.checkpoint import load_checkpoint, load_into
+from mixcvar_ros.core.runs.checkpoint import load_checkpoint, load_into
 from mixcvar_ros.core.errors import CheckpointError
-from mixcvar_ros.core.export import OnnxPolicy
-from mixcvar_ros.core.offpolicy import OffPolicyActor
-from mixcvar_ros.core.trainer import build_policy, install_fixed_neutral
+from mixcvar_ros.core.models.export import OnnxPolicy
+from mixcvar_ros.core.runs.offpolicy import OffPolicyActor
+from mixcvar_ros.core.runs.episodic import build_policy, install_fixed_neutral
 from mixcvar_ros.nodes.common import (PeerWatch, RecordIO, add_status_service,
                                       declare_peer_timeout)
 from mixcvar_ros.nodes.launch import Stop
@@ -46,7 +46,7 @@ def draw_seed(seed: int, stream: int) -> int:
 SHARED = ('env', 'noise_mode', 'seed', 'algorithm', 'hidden_sizes', 'activation',
           'init_log_std',
           'neutral_source', 'neutral_temperature', 'neutral_checkpoint', 'gamma',
-          # what the off-policy learners' acting modules are built from (core.offpolicy)
+          # what the off-policy learners' acting modules are built from (core.runs.offpolicy)
           'alpha', 'weights_every_steps', 'sac_lr', 'drl_mkv_lr', 'drl_lim_lr', 'drl_actor_lr',
           'n_quantiles', 'replay_batch_size', 'target_tau', 'target_every', 'eps_start',
           'eps_end', 'eps_steps', 'k0_mode', 'actor_gradient')

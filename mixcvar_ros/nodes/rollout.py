@@ -16,7 +16,7 @@ from pathlib import Path
 
 from rclpy.node import Node
 
-from mixcvar_ros.core.assembler import EpisodeAssembler
+from mixcvar_ros.core.data.assembler import EpisodeAssembler
 from mixcvar_ros.nodes.common import (PeerWatch, RecordIO, add_status_service,
                                       declare_peer_timeout)
 from mixcvar_ros.nodes.launch import EXIT_FAILED, Stop

@@ -56,7 +56,7 @@ def describe(value: Any) -> Any:
         head = value.reshape(-1)[:6].tolist()
         return f'array{list(value.shape)} {head}{" ..." if value.size > 6 else ""}'
     if isinstance(value, bytes):
-        from mixcvar_ros.core.checkpoint import read_info
+        from mixcvar_ros.core.runs.checkpoint import read_info
         try:
             info, tensors = read_info(value)
             return {'component': info.component, 'version': info.version,

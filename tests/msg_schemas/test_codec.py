@@ -141,7 +141,7 @@ def test_episode_round_trip(rng, steps):
 
 def test_weights_round_trip_is_a_checkpoint_blob():
     torch = pytest.importorskip('torch')
-    from mixcvar_ros.core.checkpoint import read_info, to_bytes
+    from mixcvar_ros.core.runs.checkpoint import read_info, to_bytes
     blob = to_bytes(torch.nn.Linear(3, 2), 'pi_neutral', version=4)
     msg = codec.encode_weights(blob)
     assert msg.layout.dim[0].label == 'safetensors' and msg.layout.dim[0].size == len(blob)

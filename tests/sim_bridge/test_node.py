@@ -12,7 +12,7 @@ from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import SetBool, Trigger
 
 from mixcvar_ros.core.experiment import load_experiment
-from mixcvar_ros.core.trainer import LocalTrainer
+from mixcvar_ros.core.runs.episodic import LocalTrainer
 from mixcvar_ros.nodes.policy import PolicyNode
 from sim_bridge.node import SimBridgeNode
 

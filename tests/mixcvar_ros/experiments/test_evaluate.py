@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 import torch
 
-from mixcvar_ros.core.checkpoint import save_checkpoint
-from mixcvar_ros.core.episodes import Episode
-from mixcvar_ros.core.policies import TabularSoftmaxPolicy
+from mixcvar_ros.core.runs.checkpoint import save_checkpoint
+from mixcvar_ros.core.data.episodes import Episode
+from mixcvar_ros.core.models.policies import TabularSoftmaxPolicy
 from mixcvar_ros.experiments.evaluate import evaluate, evaluate_run, outcomes
 from mixcvar_ros.experiments.runner import RunRecord, plan, write_record
 from sim_bridge.envs import risk_neutral_policy
@@ -136,7 +136,7 @@ def test_evaluate_command_on_a_saved_checkpoint(tmp_path):
 
 
 def test_a_pi_neutral_checkpoint_is_rolled_out_alone(tmp_path, capsys):
-    from mixcvar_ros.core.networks import CategoricalActor
+    from mixcvar_ros.core.models.networks import CategoricalActor
     from mixcvar_ros.experiments.evaluate import main
     torch.manual_seed(0)
     actor = CategoricalActor(8, 4, (128, 128))

@@ -14,11 +14,10 @@ import rclpy
 import torch
 from rclpy.executors import SingleThreadedExecutor
 
-from mixcvar_ros.core.export import ExportedPolicy, OnnxPolicy, compare, export_onnx
-from mixcvar_ros.core.policies import (
-    CategoricalMixturePolicy, CategoricalMLPPolicy, GaussianMixturePolicy, GaussianMLPPolicy,
-    TabularMixturePolicy, TabularSoftmaxPolicy,
-)
+from mixcvar_ros.core.models.export import ExportedPolicy, OnnxPolicy, compare, export_onnx
+from mixcvar_ros.core.models.policies import (CategoricalMixturePolicy, CategoricalMLPPolicy,
+                                              GaussianMixturePolicy, GaussianMLPPolicy,
+                                              TabularMixturePolicy, TabularSoftmaxPolicy)
 from mixcvar_ros.experiments.local import main as local_main
 
 REPO = Path(__file__).resolve().parents[3]

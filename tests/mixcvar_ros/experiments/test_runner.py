@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from mixcvar_ros.core.metrics import read_metrics
+from mixcvar_ros.core.runs.metrics import read_metrics
 from mixcvar_ros.experiments.local import parse_assignments
 from mixcvar_ros.experiments.runner import (ExperimentError, Runner, RunRecord, is_done,
                                             keep_previous_attempt, parse_overrides, plan,

@@ -9,8 +9,8 @@ from rclpy.node import Node
 from rclpy.serialization import deserialize_message
 from std_msgs.msg import Float64MultiArray, Int64MultiArray
 
-from mixcvar_ros.core.assembler import EpisodeAssembler
-from mixcvar_ros.core.cesor import LAB_LEADER_PROBS
+from mixcvar_ros.core.data.assembler import EpisodeAssembler
+from mixcvar_ros.core.algorithms.cesor import LAB_LEADER_PROBS
 from mixcvar_ros.experiments.runner import method_settings
 from mixcvar_ros.store.reader import BagReader
 from msg_schemas.codec import (decode_action, decode_collect, decode_reward, decode_state,

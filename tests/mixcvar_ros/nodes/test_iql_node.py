@@ -8,7 +8,7 @@ from pathlib import Path
 
 import torch
 
-from mixcvar_ros.core.checkpoint import read_info
+from mixcvar_ros.core.runs.checkpoint import read_info
 
 REPO = Path(__file__).resolve().parents[3]
 SMALL = ['-p', 'experiment:=inverted_pendulum', '-p', 'hidden_sizes:=[32, 32]',

@@ -16,7 +16,7 @@ from pathlib import Path
 
 from websockets.sync.client import connect
 
-from mixcvar_ros.core.metrics import read_metrics
+from mixcvar_ros.core.runs.metrics import read_metrics
 from mixcvar_ros.nodes.live_view import Throttle, live_layout
 
 REPO = Path(__file__).resolve().parents[3]

@@ -8,7 +8,7 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray
 
-from mixcvar_ros.core.checkpoint import to_bytes
+from mixcvar_ros.core.runs.checkpoint import to_bytes
 from mixcvar_ros.nodes.policy import PolicyNode
 from msg_schemas.codec import decode_action
 from msg_schemas.qos import qos_for

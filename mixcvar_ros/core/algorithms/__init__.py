@@ -1,0 +1,1 @@
+"""The algorithms: risk measures, CVaR-PG, IQL, DQN, SAC, the quantile critics, CeSoR."""

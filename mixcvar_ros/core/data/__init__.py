@@ -1,0 +1,1 @@
+"""Episodes and transitions: collection, assembly from step records, buffers."""

@@ -1,0 +1,1 @@
+"""The networks and policies, and their ONNX export."""
