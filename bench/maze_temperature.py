@@ -13,7 +13,8 @@ import tempfile
 import time
 
 from mixcvar_ros.core.experiment import load_experiment
-from mixcvar_ros.core.runs.episodic import LocalTrainer
+from mixcvar_ros.core.runs.local import LocalTrainer
+from sim_bridge.hooks import ENV_HOOKS
 
 
 def first_episode(rows: list[dict], threshold: float) -> int | None:
@@ -34,7 +35,7 @@ def main() -> None:
                 cfg = load_experiment('maze', {'max_updates': args.updates, 'seed': seed,
                                                'neutral_temperature': temperature,
                                                'run_dir': f'{tmp}/T{temperature}-s{seed}'})
-                trainer = LocalTrainer(cfg, log=lambda line: None)
+                trainer = LocalTrainer(cfg, ENV_HOOKS, log=lambda line: None)
                 start = time.monotonic()
                 rows = []
                 while not trainer.done:

@@ -226,7 +226,7 @@ def worker_plain(args: argparse.Namespace) -> dict[str, Any]:
     import sim_bridge.envs
     from mixcvar_ros.core.data.episodes import Episode
     from mixcvar_ros.core.algorithms.pg import EpisodicPGLearner
-    from mixcvar_ros.core.runs.episodic import build_policy
+    from mixcvar_ros.core.runs.build import build_policy
     from mixcvar_ros.nodes.launch import limit_torch_threads
     from msg_schemas.records import INFO_FIELDS
 
@@ -328,7 +328,7 @@ def worker_iql(args: argparse.Namespace) -> dict[str, Any]:
     import iql_reference
     import sim_bridge.envs
     from mixcvar_ros.core.algorithms.iql import TransitionBatch
-    from mixcvar_ros.core.runs.episodic import make_iql
+    from mixcvar_ros.core.runs.build import make_neutral_learner
     from mixcvar_ros.nodes.launch import limit_torch_threads
 
     limit_torch_threads()
@@ -336,7 +336,7 @@ def worker_iql(args: argparse.Namespace) -> dict[str, Any]:
     env = sim_bridge.envs.make(cfg.env_id, **cfg.env_kwargs())
     obs_space, act_space = env.observation_space, env.action_space
     env.close()
-    ours = make_iql(cfg, obs_space, act_space)
+    ours = make_neutral_learner(cfg, obs_space, act_space)
     obs_dim, act_dim = int(np.prod(obs_space.shape)), int(np.prod(act_space.shape))
     size = cfg.iql_batch_size
     reference = iql_reference.ReferenceIQL(obs_dim, act_dim, list(cfg.hidden_sizes),

@@ -10,11 +10,13 @@ class BlockRos:
         if name == 'rclpy' or name.startswith(('rclpy.', 'rcl_interfaces', 'std_msgs')):
             raise ImportError(f'blocked: {name}')
 sys.meta_path.insert(0, BlockRos())
-import mixcvar_ros.core.runs.episodic, mixcvar_ros.core.algorithms.iql
+import mixcvar_ros.core.runs.local, mixcvar_ros.core.algorithms.iql
 import sim_bridge.envs, sim_bridge.vector
 from mixcvar_ros.core.experiment import load_experiment
-from mixcvar_ros.core.runs.episodic import LocalTrainer
-trainer = LocalTrainer(load_experiment('maze', {'max_updates': 1, 'run_dir': sys.argv[1]}))
+from mixcvar_ros.core.runs.local import LocalTrainer
+from sim_bridge.hooks import ENV_HOOKS
+trainer = LocalTrainer(load_experiment('maze', {'max_updates': 1, 'run_dir': sys.argv[1]}),
+                       ENV_HOOKS)
 trainer.step()
 print('rclpy' in sys.modules)
 """

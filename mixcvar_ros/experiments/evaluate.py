@@ -70,7 +70,9 @@ def evaluate_run(spec: RunSpec, episodes: int, seed: int = EVALUATION_SEED) -> d
     with keep_best the run's best_policy.safetensors is the one evaluated.
     """
     from mixcvar_ros.core.runs.checkpoint import load_checkpoint
-    from mixcvar_ros.core.runs.episodic import BEST_POLICY, TestSet, build_policy
+    from mixcvar_ros.core.runs.build import build_policy
+    from mixcvar_ros.core.runs.episodic import BEST_POLICY, TestSet
+    from sim_bridge.hooks import ENV_HOOKS
     from sim_bridge.vector import VectorEnv
 
     cfg = spec.config()
@@ -79,7 +81,8 @@ def evaluate_run(spec: RunSpec, episodes: int, seed: int = EVALUATION_SEED) -> d
                            and (folder / BEST_POLICY).is_file() else 'policy.safetensors')
     greedy: dict = {}
     if cfg.off_policy:
-        from mixcvar_ros.core.runs.offpolicy import OffPolicyActor, rollout_actor
+        from mixcvar_ros.core.data.collect import rollout_actor
+        from mixcvar_ros.core.models.actor import OffPolicyActor
         env = VectorEnv(cfg.env_id, cfg.slots, seed, cfg.env_kwargs())
         try:
             actor = OffPolicyActor(cfg, env.single_observation_space, env.single_action_space)
@@ -88,7 +91,7 @@ def evaluate_run(spec: RunSpec, episodes: int, seed: int = EVALUATION_SEED) -> d
         finally:
             env.close()
     else:
-        test = TestSet(cfg, episodes, seed=seed)
+        test = TestSet(cfg, ENV_HOOKS, episodes, seed=seed)
         try:
             env = test.envs[0]
             policy, _ = build_policy(cfg, env.single_observation_space, env.single_action_space)
@@ -234,7 +237,8 @@ def load_saved_policy(checkpoint: Path, experiment: str | None = None,
     from mixcvar_ros.core.runs.checkpoint import load_checkpoint, read_info
     from mixcvar_ros.core.experiment import ExperimentConfig
     from mixcvar_ros.core.models.policies import ComponentPolicy
-    from mixcvar_ros.core.runs.episodic import build_policy, install_fixed_neutral
+    from mixcvar_ros.core.runs.build import build_policy, install_fixed_neutral
+    from sim_bridge.hooks import ENV_HOOKS
     from mixcvar_ros.experiments.runner import parse_overrides
     from sim_bridge.envs import make
 
@@ -255,7 +259,7 @@ def load_saved_policy(checkpoint: Path, experiment: str | None = None,
         policy, _ = build_policy(cfg, probe.observation_space, probe.action_space)
     finally:
         probe.close()
-    install_fixed_neutral(policy, cfg)
+    install_fixed_neutral(policy, cfg, ENV_HOOKS)
     if read_info(policy_file.read_bytes())[0].component == 'pi_neutral':
         # A MIX run's pi_neutral (IQL's or DQN's) acts alone: the appendix's pre-trained one.
         if cfg.algorithm != 'mix':

@@ -171,7 +171,8 @@ def initial_returns(method: str, episodes: int, seed: int,
     from mixcvar_ros.core.data.collect import EpisodeCollector
     from mixcvar_ros.core.data.episodes import discounted_return
     from mixcvar_ros.core.experiment import load_experiment
-    from mixcvar_ros.core.runs.episodic import build_policy, install_fixed_neutral
+    from mixcvar_ros.core.runs.build import build_policy, install_fixed_neutral
+    from sim_bridge.hooks import ENV_HOOKS
     from sim_bridge.vector import VectorEnv
 
     overrides = {'algorithm': method, 'seed': seed}
@@ -182,7 +183,7 @@ def initial_returns(method: str, episodes: int, seed: int,
     env = VectorEnv(cfg.env_id, 50, seed)
     try:
         policy, _ = build_policy(cfg, env.single_observation_space, env.single_action_space)
-        install_fixed_neutral(policy, cfg)
+        install_fixed_neutral(policy, cfg, ENV_HOOKS)
         batch = EpisodeCollector(env, policy, seed).collect(episodes)
     finally:
         env.close()

@@ -3,7 +3,7 @@
 The experiment runner's `--engine local`: the same TrainingRun as the learner node (the same
 update, metrics.csv, checkpoints and plots), with episodes collected in this process by
 core.data.collect.EpisodeCollector and IQL trained in this process
-(core.runs.episodic.LocalTrainer) instead of by the sim_bridge / policy / rollout / iql nodes.
+(core.runs.local.LocalTrainer) instead of by the sim_bridge / policy / rollout / iql nodes.
 Nothing is recorded to MCAP.
 Values are parsed as YAML, as `-p NAME:=VALUE` is by ROS. SIGINT / SIGTERM stop after the
 current update and still write the checkpoints. `resume:=true` continues the run in run_dir
@@ -39,7 +39,8 @@ def parse_assignments(argv: list[str]) -> dict[str, object]:
 
 def main(argv: list[str] | None = None) -> int:
     """Train one run to max_updates (or until a signal); 2 on bad arguments."""
-    from mixcvar_ros.core.runs.episodic import LocalTrainer
+    from mixcvar_ros.core.runs.local import LocalTrainer
+    from sim_bridge.hooks import ENV_HOOKS
 
     argv = list(sys.argv[1:] if argv is None else argv)
     if any(a in ('-h', '--help') for a in argv):
@@ -51,7 +52,7 @@ def main(argv: list[str] | None = None) -> int:
         experiment = str(values.pop('experiment', 'maze'))
         resume = bool(values.pop('resume', False))
         tensorboard = bool(values.pop('tensorboard', False))
-        trainer = LocalTrainer(load_experiment(experiment, values),
+        trainer = LocalTrainer(load_experiment(experiment, values), ENV_HOOKS,
                                log=lambda line: print(line, flush=True), resume=resume,
                                tensorboard=tensorboard)
     except (CoreInputError, CheckpointError, ValueError) as exc:
@@ -62,7 +63,8 @@ def main(argv: list[str] | None = None) -> int:
                 for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         while not trainer.done and not stop:
-            print(trainer.progress_line(trainer.step()), flush=True)
+            trainer.step()
+            print(trainer.progress_line(), flush=True)
     finally:
         for s, handler in previous.items():
             signal.signal(s, handler)

@@ -181,7 +181,7 @@ def plan(domain: str, methods: Sequence[str], seeds: Sequence[int], out: Path,
     if off_policy and engine == 'local':
         raise ExperimentError(f'{", ".join(off_policy)} run in the graph only (engine graph)')
     if off_policy:
-        from mixcvar_ros.core.runs.offpolicy import supported_algorithms
+        from mixcvar_ros.core.runs.build import supported_algorithms
         from mixcvar_ros.nodes.policy import env_spaces
         cfg = load_experiment(domain)
         supported = supported_algorithms(*env_spaces(cfg.env_id, cfg.env_kwargs()))

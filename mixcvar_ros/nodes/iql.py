@@ -27,7 +27,7 @@ from mixcvar_ros.core.runs.checkpoint import save_checkpoint, to_bytes
 from mixcvar_ros.core.algorithms.iql import TransitionBatch
 from mixcvar_ros.core.runs.runstate import (generator_state, load_state, read_json,
                                             restore_generator, save_state, state_dir)
-from mixcvar_ros.core.runs.episodic import loss_text, make_iql
+from mixcvar_ros.core.runs.build import loss_text, make_neutral_learner
 from mixcvar_ros.nodes.common import (PeerWatch, RecordIO, add_status_service,
                                       declare_peer_timeout)
 from mixcvar_ros.nodes.launch import EXIT_FAILED, Stop
@@ -85,7 +85,7 @@ class IQLNode(Node):
         # Seeded here, not by whoever built a network before us in this process: the actor's
         # initial weights (pi_neutral version 0) must not depend on how nodes are hosted.
         torch.manual_seed(cfg.seed)
-        self.iql = make_iql(cfg, obs_space, self.action_space)
+        self.iql = make_neutral_learner(cfg, obs_space, self.action_space)
         self.obs_dim = int(np.prod(obs_space.shape) or 1)
         self.act_dim = int(np.prod(self.action_space.shape) or 1)
         self.index: TransitionIndex | None = None
@@ -150,7 +150,7 @@ class IQLNode(Node):
         """Go back to the state after IQL update `version` (0: the untrained start)."""
         if version == 0:
             torch.manual_seed(self.config.seed)
-            self.iql = make_iql(self.config, *self.spaces)
+            self.iql = make_neutral_learner(self.config, *self.spaces)
             self.rng = np.random.default_rng(self.config.seed)
         else:
             path = self.version_path(version)

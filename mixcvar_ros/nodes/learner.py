@@ -26,10 +26,8 @@ from mixcvar_ros.core.runs.checkpoint import read_info
 from mixcvar_ros.core.data.episodes import Episode
 from mixcvar_ros.core.errors import CheckpointError, CoreInputError
 from mixcvar_ros.core.experiment import LIVE_PARAMETERS
-from mixcvar_ros.core.runs.runstate import (node_state_path, read_json, state_dir, update_dir,
-                                            write_json)
-from mixcvar_ros.core.runs.offpolicy import OffPolicyRun
-from mixcvar_ros.core.runs.episodic import TrainingRun, default_run_dir
+from mixcvar_ros.core.runs.graph import graph_run
+from mixcvar_ros.core.runs.runstate import read_json, state_dir, update_dir, write_json
 from mixcvar_ros.nodes.common import (PeerWatch, RecordIO, add_status_service,
                                       declare_peer_timeout, disable_local_delivery,
                                       enable_local_delivery, local_bus)
@@ -40,6 +38,7 @@ from mixcvar_ros.nodes.policy import env_spaces
 from msg_schemas.records import (INFO_FIELDS, MAX_EPOCH, ActionBatch, CollectRequest,
                                  EpisodeRecord, IQLRequest, MetricsRecord, RewardBatch,
                                  ShutdownNotice, StateBatch, context_rows)
+from sim_bridge.hooks import ENV_HOOKS
 
 HOSTED_BY_DEFAULT = ('sim_bridge', 'policy', 'rollout', 'iql')
 HOSTABLE = (*HOSTED_BY_DEFAULT, 'live_view')
@@ -92,19 +91,6 @@ def node_class(name: str) -> type:
 PROGRESS_EVERY_S = 1.0
 
 
-class GraphRun(TrainingRun):
-    """The learner node's run: a checkpoint is complete once the bridge (and IQL) saved theirs."""
-
-    def required_states(self, update: int) -> list[Path]:
-        """Return the bridge's state at the update and, with IQL, that of its version."""
-        manifest = update_dir(self.run_dir, update) / 'learner.json'
-        paths = [manifest, node_state_path(self.run_dir, update, 'sim_bridge')]
-        neutral = int(read_json(manifest, {}).get('neutral_version', 0))
-        if self.uses_iql and neutral > 0:
-            paths.append(state_dir(self.run_dir) / 'iql' / f'v{neutral:06d}.safetensors')
-        return paths
-
-
 class LearnerNode(Node):
     """Drives the run: collect requests, CVaR-PG updates, weights, metrics."""
 
@@ -122,17 +108,11 @@ class LearnerNode(Node):
         topics, shared = (local_topics(self.hosted, self.config.off_policy)
                           if self.intra_process else ((), ()))
         obs_space, act_space = env_spaces(self.config.env_id, self.config.env_kwargs())
-        self.off_policy = self.config.off_policy
-        if self.off_policy:
-            self.run = OffPolicyRun(self.config, obs_space, act_space, Path(
-                self.config.run_dir or default_run_dir(self.config)),
-                log=self.get_logger().info, resume=resume, tensorboard=own['tensorboard'])
-            # Pairs the step topics by seq: each complete step is a vector step's
-            # transitions, each completed trace an episode for the metrics rows.
-            self.assembler = EpisodeAssembler(INFO_FIELDS)
-        else:
-            self.run = GraphRun(self.config, obs_space, act_space, log=self.get_logger().info,
-                                resume=resume, tensorboard=own['tensorboard'])
+        self.run = graph_run(self.config, obs_space, act_space, log=self.get_logger().info,
+                             resume=resume, tensorboard=own['tensorboard'], hooks=ENV_HOOKS)
+        # Pairs the step topics by seq (a run that learns from them): each complete step is a
+        # vector step's transitions, each completed trace an episode for the metrics rows.
+        self.assembler = EpisodeAssembler(INFO_FIELDS)
         if topics:      # before any RecordIO of this process exists, this node's included
             enable_local_delivery(self.context, topics, shared)
         self._pending: dict[str, object] = {}
@@ -155,25 +135,17 @@ class LearnerNode(Node):
             if self.epoch > MAX_EPOCH:
                 raise CheckpointError(f'{self.run_dir}: resumed more than {MAX_EPOCH} times')
         write_json(epoch_file, {'epoch': self.epoch})
-        if self.off_policy:
-            self.run.state_extra = {'epoch': self.epoch}
+        self.run.state_extra = {'epoch': self.epoch}
         self.io = RecordIO(self)
         for name in ('weights/policy', 'collect', 'iql_request', 'shutdown', 'metrics'):
             self.io.publisher(name)
         self.source = f'{self.config.experiment}/{self.config.algorithm}/seed{self.config.seed}'
-        if self.off_policy:
-            for kind in ('state', 'action', 'reward'):
-                self.io.subscribe(kind, lambda record, kind=kind: self.on_step(kind, record))
-        else:
-            self.io.subscribe('episodes', self.on_episode)
-            self.io.subscribe('weights/pi_neutral', self.on_neutral)
-        peers = ({'sim_bridge': lambda: f'states after env step {self.run.env_steps}',
-                  'policy': lambda: f'actions of version {self.run.weights_version}'}
-                 if self.off_policy else
-                 {'sim_bridge': lambda: f'the episodes of version {self.run.updates}',
-                  'policy': lambda: f'actions for version {self.run.updates}',
-                  'rollout': lambda: f'the episodes of version {self.run.updates}'})
-        if self.run.uses_iql:
+        handlers = {'episodes': self.on_episode, 'weights/pi_neutral': self.on_neutral}
+        for topic in self.run.INPUTS:
+            self.io.subscribe(topic, handlers.get(topic) or (
+                lambda record, kind=topic: self.on_step(kind, record)))
+        peers = self.run.peer_waits()
+        if self.run.learns_neutral:
             peers['iql'] = lambda: (f'pi_neutral version {self.awaiting_neutral}'
                                     if self.awaiting_neutral is not None else 'nothing now')
         self.peers = PeerWatch(self, peers, declare_peer_timeout(self), self.on_peer_back)
@@ -184,10 +156,8 @@ class LearnerNode(Node):
             'awaiting_pi_neutral': self.awaiting_neutral, 'missing_peers': self.peers.missing,
             'run_dir': str(self.run_dir)})
         cfg = self.config
-        budget = (f'{cfg.env_step_budget} env steps (updates from step {cfg.learning_starts})'
-                  if self.off_policy else f'N={cfg.batch_size}, {cfg.max_updates} updates')
         self.get_logger().info(f'{cfg.experiment}: {cfg.algorithm} on {cfg.env_id}, '
-                               f'B={cfg.slots}, alpha={cfg.alpha}, {budget} -> '
+                               f'B={cfg.slots}, alpha={cfg.alpha}, {self.run.budget_text()} -> '
                                f'{self.run.run_dir}')
 
     @property
@@ -203,21 +173,10 @@ class LearnerNode(Node):
     def start(self) -> None:
         """Publish the initial weights and the first collect request (or wait for pi_neutral)."""
         self.io.publish('weights/policy', self.run.policy_blob())
-        if self.off_policy:
-            # One request: the bridge runs episodes on until the env-step budget is stepped.
-            self.request_id += 1
-            if self.run.resumed_from is not None:
-                self.get_logger().info(f'resumed at {self.run.env_steps} env steps (epoch '
-                                       f'{self.epoch}); the episodes running then start anew')
-            # Its version: the env steps consumed, from which the bridge counts on.
-            self.io.publish('collect', CollectRequest(
-                request_id=self.request_id, version=self.run.env_steps, neutral_version=-1,
-                episodes=self.config.env_step_budget, epoch=self.epoch))
-        elif self.run.resumed_from is not None:
-            self.get_logger().info(f'resumed from the checkpoint at update '
-                                   f'{self.run.resumed_from} (epoch {self.epoch})')
+        if self.run.resumed_from is not None:
+            self.get_logger().info(self.run.resume_text(self.epoch))
             self.request()
-        elif self.run.uses_iql:
+        elif self.run.learns_neutral:
             self.awaiting_neutral = 0
         else:
             self.request()
@@ -226,20 +185,18 @@ class LearnerNode(Node):
         """Ask for N episodes (or the rest of a batch) of the current policy version.
 
         At a checkpoint boundary the learner first saves its state and flags the request,
-        so that the bridge saves its own before serving it.
+        so that the bridge saves its own before serving it. An off-policy run asks once, for
+        episodes on until its env-step budget.
         """
-        checkpoint = (episodes is None and self.run.updates % self.config.checkpoint_every == 0
-                      and self.run.state_saved_at != self.run.updates)
+        checkpoint = episodes is None and self.run.request_checkpoint
         if checkpoint:
             self.save_state()
         self.request_id += 1
-        count = episodes or self.config.batch_size
-        contexts = self.run.contexts(count, self.batch)
+        fields = self.run.collect_request(episodes, self.batch)
+        contexts = fields.pop('contexts')
         self.io.publish('collect', CollectRequest(
-            request_id=self.request_id, version=self.run.updates,
-            neutral_version=self.run.neutral_version, episodes=count, epoch=self.epoch,
-            checkpoint=int(checkpoint),
-            contexts=context_rows(contexts) if contexts is not None else None))
+            request_id=self.request_id, epoch=self.epoch, checkpoint=int(checkpoint),
+            contexts=context_rows(contexts) if contexts is not None else None, **fields))
 
     def save_state(self) -> None:
         """Save the learner's state for a checkpoint at the current update, then its manifest."""
@@ -275,10 +232,10 @@ class LearnerNode(Node):
     def _on_set_parameters(self, parameters):
         result = validate_parameters(parameters)
         live = sorted(p.name for p in parameters if p.name in LIVE_PARAMETERS)
-        if result.successful and live and self.off_policy:
+        refusal = self.run.live_refusal(live) if result.successful else None
+        if refusal is not None:
             result.successful = False
-            result.reason = (f'{", ".join(live)}: {self.config.algorithm} takes no live '
-                             f'changes (its settings are fixed for the run)')
+            result.reason = refusal
         if result.successful:
             for param in parameters:
                 if param.name in LIVE_PARAMETERS:
@@ -291,7 +248,7 @@ class LearnerNode(Node):
         Only an awaited version is taken: an iql node that restarts announces the version it
         holds, which is the learner's or older.
         """
-        if not self.run.uses_iql:
+        if not self.run.learns_neutral:
             self.io.dropped.drop('weights/pi_neutral', 'pi_neutral is not trained by IQL here')
             return
         if self.awaiting_neutral is None:
@@ -341,9 +298,8 @@ class LearnerNode(Node):
         except OSError as exc:
             self.fail(exc)
             return
-        for row in self.run.new_rows:
+        for row in self.run.take_rows():
             self.publish_row(row)
-        self.run.new_rows.clear()
         if changed and not self.finished and self.run.env_steps >= self.config.learning_starts:
             self.io.publish('weights/policy', self.run.policy_blob())
 
@@ -354,9 +310,7 @@ class LearnerNode(Node):
                 v, bool) and not (isinstance(v, float) and math.isinf(v))}))
         now = time.monotonic()
         if self.finished or now - self._progress_logged >= PROGRESS_EVERY_S:
-            line = (self.run.progress_line() if self.off_policy
-                    else self.run.progress_line(row))
-            self.get_logger().info(line)
+            self.get_logger().info(self.run.progress_line())
             self._progress_logged = now
 
     def on_episode(self, record: EpisodeRecord) -> None:
@@ -366,7 +320,7 @@ class LearnerNode(Node):
             return
         self.received += 1
         current = record.version == self.run.updates and (
-            not self.run.uses_iql or record.neutral_version == self.run.neutral_version)
+            not self.run.learns_neutral or record.neutral_version == self.run.neutral_version)
         if not current or self.finished or len(self.batch) >= self.config.batch_size:
             self.run.wasted += 1
             return
@@ -383,11 +337,12 @@ class LearnerNode(Node):
         self._pending.clear()
         batch, self.batch = self.batch, []
         try:
-            row = self.run.update(batch)
+            self.run.update(batch)
         except OSError as exc:
             self.fail(exc)
             return
-        self.publish_row(row)
+        for row in self.run.take_rows():
+            self.publish_row(row)
         self.io.publish('weights/policy', self.run.policy_blob())
         if self.finished:
             return

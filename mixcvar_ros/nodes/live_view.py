@@ -26,7 +26,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 
 from mixcvar_ros.core.errors import CheckpointError
 from mixcvar_ros.core.runs.metrics import COLUMNS
-from mixcvar_ros.core.runs.episodic import build_policy
+from mixcvar_ros.core.runs.build import build_policy
 from mixcvar_ros.nodes.common import RecordIO, add_status_service
 from mixcvar_ros.nodes.launch import Stop
 from mixcvar_ros.nodes.params import NodeParam, declare_experiment, declare_node_params

@@ -26,13 +26,14 @@ from rclpy.node import Node
 from mixcvar_ros.core.runs.checkpoint import load_checkpoint, load_into
 from mixcvar_ros.core.errors import CheckpointError
 from mixcvar_ros.core.models.export import OnnxPolicy
-from mixcvar_ros.core.runs.offpolicy import OffPolicyActor
-from mixcvar_ros.core.runs.episodic import build_policy, install_fixed_neutral
+from mixcvar_ros.core.models.actor import OffPolicyActor
+from mixcvar_ros.core.runs.build import build_policy, install_fixed_neutral
 from mixcvar_ros.nodes.common import (PeerWatch, RecordIO, add_status_service,
                                       declare_peer_timeout)
 from mixcvar_ros.nodes.launch import Stop
 from mixcvar_ros.nodes.params import NodeParam, declare_experiment, declare_node_params
 from msg_schemas.records import ActionBatch, RewardBatch, ShutdownNotice, StateBatch, seq_stream
+from sim_bridge.hooks import ENV_HOOKS
 
 
 def draw_seed(seed: int, stream: int) -> int:
@@ -105,7 +106,7 @@ class PolicyNode(Node):
                                        f'version {self.version})')
         else:
             self.policy, _ = build_policy(cfg, obs_space, self.action_space)
-            install_fixed_neutral(self.policy, cfg)
+            install_fixed_neutral(self.policy, cfg, ENV_HOOKS)
         if self.policy is not None and self.checkpoint.endswith('.onnx'):
             self.onnx = OnnxPolicy(self.checkpoint)
             expected = self.policy.architecture()

@@ -12,7 +12,8 @@ from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import SetBool, Trigger
 
 from mixcvar_ros.core.experiment import load_experiment
-from mixcvar_ros.core.runs.episodic import LocalTrainer
+from mixcvar_ros.core.runs.local import LocalTrainer
+from sim_bridge.hooks import ENV_HOOKS
 from mixcvar_ros.nodes.policy import PolicyNode
 from sim_bridge.node import SimBridgeNode
 
@@ -57,7 +58,8 @@ def call(executor, client_node, srv_type, name, request):
 def maze_checkpoint(tmp_path_factory):
     """Return a policy.safetensors trained for one update on the maze (no ROS)."""
     run_dir = tmp_path_factory.mktemp('maze-run')
-    trainer = LocalTrainer(load_experiment('maze', {'max_updates': 1, 'run_dir': str(run_dir)}))
+    trainer = LocalTrainer(load_experiment('maze', {'max_updates': 1, 'run_dir': str(run_dir)}),
+                           ENV_HOOKS)
     trainer.step()
     trainer.save_checkpoints()
     trainer.metrics.close()

@@ -105,3 +105,46 @@ class EpisodeCollector:
             policy_version=version,
             info=summarize_info(step.infos[i], trace.noisy_steps),
         )
+
+
+def rollout_actor(actor, vec_env, n: int, version: int, seed: int = 0,
+                  deterministic: bool = False) -> list[Episode]:
+    """Run n episodes of a loaded actor on a sim_bridge VectorEnv (DRL-lim's k included).
+
+    The loop of core.data.collect.EpisodeCollector, with k started at each reset and moved by
+    each reward; its traces and episode records are the collector's.
+    """
+    generator = torch.Generator().manual_seed(int(seed))
+    b = vec_env.num_envs
+    first = list(range(min(n, b)))
+    obs = vec_env.reset(first).reshape(b, -1)
+    k = np.zeros(b)
+    if actor.tracks_k:
+        k[first] = actor.initial_k(obs[first].astype(np.float32))
+    traces = [SlotTrace() for _ in range(b)]
+    started, done = len(first), []
+    while len(done) < n:
+        active = vec_env.active.copy()
+        actions = np.zeros((b, max(1, int(np.prod(actor.act_space.shape)))))
+        rows = np.flatnonzero(active)
+        actions[rows] = actor.act(obs[rows].astype(np.float32),
+                                  k[rows] if actor.tracks_k else None, version,
+                                  deterministic, generator)
+        shaped = (np.rint(actions[:, 0]).astype(np.int64) if actor.discrete
+                  else actions.reshape((b,) + actor.act_space.shape))
+        step = vec_env.step(env_action(actor.act_space, shaped), active)
+        for i in np.flatnonzero(step.stepped).tolist():
+            traces[i].add(obs[i], actions[i], step.reward[i], step.infos[i])
+            if actor.tracks_k:
+                k[i] = actor.agent.next_k(k[i], step.reward[i], actor.cfg.gamma)
+            if step.terminated[i] or step.truncated[i]:
+                done.append(EpisodeCollector.finish_episode(traces[i], step, i, version))
+                traces[i] = SlotTrace()
+                if started < n:
+                    vec_env.reset([i])
+                    started += 1
+                    if actor.tracks_k:
+                        k[i] = actor.initial_k(
+                            vec_env.observations.reshape(b, -1)[[i]].astype(np.float32))[0]
+        obs = vec_env.observations.reshape(b, -1)
+    return done[:n]

@@ -1,8 +1,8 @@
-"""The ROS-free training loop: collect N episodes, update, (every C updates) IQL, record.
+"""The episodic learners' run: batches of N single-version episodes, one update each.
 
-This is Algorithm 1 of the paper in one process, the loop a user would write by hand. The
-learner executable runs it until the node graph takes over the collection; it is also the
-reference that the graph's throughput is measured against.
+TrainingRun consumes batches however they were collected (the learner node receives them
+over topics; local.LocalTrainer collects them in this process); TestSet is the fixed set of
+evaluation episodes every evaluation rolls out.
 """
 
 from __future__ import annotations
@@ -17,30 +17,24 @@ import gymnasium
 import numpy as np
 import torch
 
-from mixcvar_ros.core.data.transition_buffer import TransitionBuffer
 from mixcvar_ros.core.algorithms.cesor import (LAB_LEADER_PROBS, LEADER_COUNT_KEYS,
                                                CESamplerConfig, CrossEntropySampler,
                                                SoftRiskConfig, counts_from_infos)
-from mixcvar_ros.core.runs.checkpoint import load_checkpoint, load_into, save_checkpoint, to_bytes
+from mixcvar_ros.core.algorithms.pg import EpisodicPGLearner, RiskBatch
+from mixcvar_ros.core.algorithms.risk import cvar
 from mixcvar_ros.core.data.collect import EpisodeCollector
 from mixcvar_ros.core.data.episodes import Episode
+from mixcvar_ros.core.errors import CoreInputError
 from mixcvar_ros.core.experiment import LIVE_PARAMETERS, ExperimentConfig, check_value
-from mixcvar_ros.core.errors import CheckpointError, CoreInputError
-from mixcvar_ros.core.algorithms.dqn import DQN, DQNStats
-from mixcvar_ros.core.algorithms.iql import IQL, IQLStats
-from mixcvar_ros.core.runs.metrics import EVAL_COLUMNS, MetricsWriter, TensorBoardWriter
-from mixcvar_ros.core.models.networks import TabularValue, ValueNet
-from mixcvar_ros.core.algorithms.pg import EpisodicPGLearner, RiskBatch
-from mixcvar_ros.core.runs.plots import plot_evaluations, plot_run
-from mixcvar_ros.core.algorithms.risk import cvar
-from mixcvar_ros.core.runs.runstate import (RunDirError, check_new_run_dir, checkpoint_updates,
-                                            generator_state, load_state, node_state_path,
-                                            restore_generator, run_contents, save_state, state_dir,
-                                            update_dir)
-from mixcvar_ros.core.models.policies import (CategoricalMixturePolicy, CategoricalMLPPolicy,
-                                              ComponentPolicy, GaussianMixturePolicy,
-                                              GaussianMLPPolicy, Policy, TabularMixturePolicy,
-                                              TabularSoftmaxPolicy)
+from mixcvar_ros.core.models.policies import ComponentPolicy, Policy
+from mixcvar_ros.core.runs.base import Run
+from mixcvar_ros.core.runs.build import build_policy, install_fixed_neutral
+from mixcvar_ros.core.runs.checkpoint import load_into, save_checkpoint, to_bytes
+from mixcvar_ros.core.runs.hooks import EnvHooks
+from mixcvar_ros.core.runs.metrics import EVAL_COLUMNS, MetricsWriter
+from mixcvar_ros.core.runs.plots import plot_evaluations
+from mixcvar_ros.core.runs.runstate import (RunDirError, checkpoint_updates, load_state,
+                                            node_state_path, save_state, update_dir)
 
 # The seed stream of the evaluation envs (core.data.collect, sim_bridge.vector): never a
 # training one.
@@ -61,17 +55,15 @@ class TestSet:
     their snapshot before every rollout, so only the policy differs between rollouts.
     """
 
-    def __init__(self, cfg: ExperimentConfig, episodes: int, chunk: int = 100,
-                 seed: int = TEST_SET_SEED):
-        from sim_bridge.vector import VectorEnv
-
+    def __init__(self, cfg: ExperimentConfig, hooks: EnvHooks, episodes: int,
+                 chunk: int = 100, seed: int = TEST_SET_SEED):
         kwargs = {**cfg.env_kwargs(), **cfg.domain.test_env_kwargs}
         sizes = [min(chunk, episodes - start) for start in range(0, episodes, chunk)]
         self.envs = []
         try:
             for k, size in enumerate(sizes):
-                self.envs.append(VectorEnv(cfg.env_id, size, seed + k, kwargs,
-                                           stream=EVAL_STREAM))
+                self.envs.append(hooks.vector_env(cfg.env_id, size, seed + k, kwargs,
+                                                  stream=EVAL_STREAM))
         except BaseException:
             self.close()
             raise
@@ -93,96 +85,32 @@ class TestSet:
             env.close()
 
 
-def build_policy(cfg: ExperimentConfig, obs_space: gymnasium.Space,
-                 act_space: gymnasium.Space) -> tuple[Policy, torch.nn.Module | None]:
-    """Return the policy for the config's algorithm and spaces, and REINFORCE's value net."""
-    mix = cfg.algorithm == 'mix'
-    hidden = tuple(cfg.hidden_sizes)
-    if isinstance(obs_space, gymnasium.spaces.Discrete):
-        n_states, n_actions = int(obs_space.n), int(act_space.n)
-        policy: Policy = (TabularMixturePolicy(n_states, n_actions) if mix
-                          else TabularSoftmaxPolicy(n_states, n_actions))
-        value = TabularValue(n_states)
-    else:
-        obs_dim = int(np.prod(obs_space.shape))
-        value = ValueNet(obs_dim, hidden, cfg.activation)
-        if isinstance(act_space, gymnasium.spaces.Discrete):
-            kind = CategoricalMixturePolicy if mix else CategoricalMLPPolicy
-            policy = kind(obs_dim, int(act_space.n), hidden, cfg.activation)
-        else:
-            kind = GaussianMixturePolicy if mix else GaussianMLPPolicy
-            policy = kind(obs_dim, int(np.prod(act_space.shape)), hidden,
-                          act_space.low.tolist(), act_space.high.tolist(), cfg.init_log_std,
-                          cfg.activation)
-    return policy, (value if cfg.algorithm == 'reinforce' else None)
-
-
-def install_fixed_neutral(policy: Policy, cfg: ExperimentConfig) -> None:
-    """Put a fixed pi_neutral into a MIX policy: the maze's precomputed one or a checkpoint.
-
-    With neutral_source 'iql' (or a plain policy) nothing happens: IQL's weights arrive later.
-    """
-    if cfg.algorithm != 'mix':
-        return
-    if cfg.neutral_source == 'maze_precomputed':
-        from sim_bridge.envs import risk_neutral_policy
-        policy.set_neutral(risk_neutral_policy(cfg.neutral_temperature, cfg.gamma))
-    elif cfg.neutral_source == 'checkpoint':
-        load_checkpoint(cfg.neutral_checkpoint, policy.neutral, 'pi_neutral')
-
-
-def default_run_dir(cfg: ExperimentConfig) -> Path:
-    """Return runs/<experiment>-<algorithm>-s<seed>-<timestamp> under the working directory."""
-    stamp = time.strftime('%Y%m%d-%H%M%S')
-    return Path('runs') / f'{cfg.experiment}-{cfg.algorithm}-s{cfg.seed}-{stamp}'
-
-
-def loss_text(stats: IQLStats | DQNStats) -> str:
-    """Return one line of a pi_neutral update's step count and mean losses."""
-    return ', '.join(f'{k} {v:.4g}' for k, v in dataclasses.asdict(stats).items())
-
-
-def make_iql(cfg: ExperimentConfig, obs_space: gymnasium.Space,
-             act_space: gymnasium.Space) -> IQL | DQN:
-    """Return pi_neutral's learner for the spaces: IQL, or DQN for neutral_source dqn."""
-    obs_dim = int(np.prod(obs_space.shape))
-    if cfg.neutral_source == 'dqn':
-        return DQN(obs_dim, int(act_space.n), cfg.dqn_config())
-    if isinstance(act_space, gymnasium.spaces.Discrete):
-        return IQL(obs_dim, cfg.iql_config(), n_actions=int(act_space.n))
-    return IQL(obs_dim, cfg.iql_config(), act_dim=int(np.prod(act_space.shape)),
-               action_low=act_space.low.tolist(), action_high=act_space.high.tolist())
-
-
-class TrainingRun:
-    """The learner's side of a run: policy, policy-gradient learner, metrics and checkpoints.
+class TrainingRun(Run):
+    """The episodic learner's run: policy, policy-gradient learner, evaluations, checkpoints.
 
     It consumes batches of episodes however they were collected: LocalTrainer collects them in
     this process, the learner node receives them over topics.
     """
 
-    # The name of this run's own state file in a checkpoint folder.
     STATE_NAME = 'learner'
+    INPUTS = ('episodes', 'weights/pi_neutral')
 
     def __init__(self, cfg: ExperimentConfig, obs_space: gymnasium.Space,
                  act_space: gymnasium.Space, log: Callable[[str], None] = print,
-                 resume: bool = False, tensorboard: bool = False):
+                 resume: bool = False, tensorboard: bool = False,
+                 hooks: EnvHooks | None = None):
         if cfg.off_policy:
             raise CoreInputError(f'{cfg.algorithm} learns every env step: it runs in the node '
                                  f'graph (python -m mixcvar_ros learner), not in an episodic '
                                  f'TrainingRun')
-        self.cfg = cfg
-        self.log = log
-        self.run_dir = Path(cfg.run_dir) if cfg.run_dir else default_run_dir(cfg)
-        check_new_run_dir(self.run_dir, resume)     # before anything in it is written
-        torch.manual_seed(cfg.seed)
+        super().__init__(cfg, log, resume, tensorboard, hooks)
         self.obs_space, self.act_space = obs_space, act_space
         self.policy, value = build_policy(cfg, obs_space, act_space)
         self.learner = EpisodicPGLearner(self.policy, cfg.pg_config(), value)
         self.neutral_version = -1     # the pi_neutral version inside the policy (-1: fixed)
         self.iql_updates = 0
         self.pretrain_updates = 0     # leading updates that only trained pi_neutral
-        install_fixed_neutral(self.policy, cfg)
+        install_fixed_neutral(self.policy, cfg, hooks)
         # SoR's level schedule and CeSoR's sampler of each episode's world (None: off).
         self.soft_risk = (SoftRiskConfig(cfg.alpha, cfg.max_updates, cfg.soft_risk_start,
                                          cfg.soft_risk_fraction)
@@ -191,17 +119,9 @@ class TrainingRun:
             ce_alpha=cfg.ce_alpha, w_clip=cfg.ce_w_clip,
             reference_fraction=cfg.ce_reference_fraction), seed=cfg.seed)
             if cfg.episode_sampler == 'cross_entropy' else None)
-        self.updates = 0
         self.best_eval_cvar = -float('inf')     # keep_best: the best evaluation's CVaR
-        self.episodes = 0
-        self.env_steps = 0
         self.wasted = 0               # episodes that arrived from an older policy version
-        self.started = time.monotonic()
-        # The resume point: the newest checkpoint whose every part is on disk.
-        self.resumed_from: int | None = None
-        self.resume_state: dict | None = None
-        self.state_saved_at: int | None = None      # update of the last run state written
-        if resume and run_contents(self.run_dir):
+        if self.resuming:       # from the newest checkpoint whose every part is on disk
             self.resumed_from = self.resume_point()
             if self.resumed_from is None:
                 raise RunDirError(f'run_dir {self.run_dir} holds a run but no complete '
@@ -211,24 +131,21 @@ class TrainingRun:
                 self.STATE_NAME)
             self.load_state(self.resume_state['run'])
             self.state_saved_at = self.resumed_from
-        self.metrics = MetricsWriter(self.run_dir, keep_until=self.resumed_from)
+        self.open_records()
         self.evaluations = (MetricsWriter(self.run_dir, keep_until=self.resumed_from,
                                           name='eval', columns=EVAL_COLUMNS)
                             if cfg.eval_every else None)
         self.eval_env: TestSet | None = None    # made at the first evaluation
-        self.tensorboard = (TensorBoardWriter(self.run_dir / 'tb', purge_step=(
-            self.resumed_from + 1 if self.resumed_from is not None else None))
-            if tensorboard else None)
 
     @property
-    def uses_iql(self) -> bool:
+    def learns_neutral(self) -> bool:
         """Return True when pi_neutral is learned during the run (by IQL or DQN)."""
         return self.cfg.learns_neutral
 
     @property
     def pretraining(self) -> bool:
         """Return True while batches only train pi_neutral (neutral_pretrain_episodes)."""
-        return self.uses_iql and self.episodes < self.cfg.neutral_pretrain_episodes
+        return self.learns_neutral and self.episodes < self.cfg.neutral_pretrain_episodes
 
     @property
     def iql_due(self) -> bool:
@@ -237,11 +154,42 @@ class TrainingRun:
         Every C updates; with neutral_pretrain_episodes after each pretraining batch, then
         never again (pi_neutral stays fixed).
         """
-        if not self.uses_iql or self.updates == 0:
+        if not self.learns_neutral or self.updates == 0:
             return False
         if self.cfg.neutral_pretrain_episodes:
             return self.updates == self.pretrain_updates
         return self.updates % self.cfg.iql_every == 0
+
+    @property
+    def weights_version(self) -> int:
+        """Return the policy version: the updates applied so far."""
+        return self.updates
+
+    def budget_text(self) -> str:
+        """Return the batch size and the update budget."""
+        return f'N={self.cfg.batch_size}, {self.cfg.max_updates} updates'
+
+    def peer_waits(self) -> dict[str, Callable[[], str]]:
+        """Return what the run waits for from the bridge, the policy and the rollout."""
+        return {'sim_bridge': lambda: f'the episodes of version {self.updates}',
+                'policy': lambda: f'actions for version {self.updates}',
+                'rollout': lambda: f'the episodes of version {self.updates}'}
+
+    def collect_request(self, count: int | None = None, present: list | tuple = ()) -> dict:
+        """Return a request for N episodes of the current version (or the batch's rest)."""
+        count = count or self.cfg.batch_size
+        return {'version': self.updates, 'neutral_version': self.neutral_version,
+                'episodes': count, 'contexts': self.contexts(count, present)}
+
+    @property
+    def request_checkpoint(self) -> bool:
+        """Return True at a checkpoint boundary whose state is not written yet."""
+        return (self.updates % self.cfg.checkpoint_every == 0
+                and self.state_saved_at != self.updates)
+
+    def resume_text(self, epoch: int) -> str:
+        """Return where the resumed run goes on from."""
+        return f'resumed from the checkpoint at update {self.resumed_from} (epoch {epoch})'
 
     def policy_blob(self) -> bytes:
         """Return the weights the policy node needs from the learner (pi_adj and w for MIX)."""
@@ -304,13 +252,7 @@ class TrainingRun:
         budget and the checkpoint interval, which are this invocation's: a run can be resumed
         to go on longer. A read-only value that differs from the run's is refused.
         """
-        saved = state.get('config', {})
-        differ = [f'{name} is {getattr(self.cfg, name)!r} here, {saved[name]!r} in the run'
-                  for name in sorted(saved) if name not in LIVE_PARAMETERS | {'run_dir'}
-                  and getattr(self.cfg, name, None) != saved[name]]
-        if differ:
-            raise CheckpointError(f'cannot resume {self.run_dir} with other settings: '
-                                  + '; '.join(differ))
+        self.check_same_config(state.get('config', {}), LIVE_PARAMETERS | {'run_dir'})
         learner = self.learner
         self.policy.load_state_dict(state['policy'])
         learner.optimizer.load_state_dict(state['optimizer'])
@@ -351,7 +293,8 @@ class TrainingRun:
         the other nodes have written their parts.
         """
         path = save_state(node_state_path(self.run_dir, self.updates, self.STATE_NAME),
-                          self.STATE_NAME, {'run': self.state(), **(extra or {})})
+                          self.STATE_NAME, {'run': self.state(), **self.state_extra,
+                                            **(extra or {})})
         self.state_saved_at = self.updates
         previous = self.resume_point(before=self.updates)
         for update in checkpoint_updates(self.run_dir):
@@ -388,8 +331,7 @@ class TrainingRun:
                 self.sampler.contexts(cfg.batch_size),
                 self.sampler.reference_mask(cfg.batch_size))]
         if cfg.episode_len_curriculum == 'cesor':
-            from sim_bridge.envs.driving import curriculum_episode_len
-            length = curriculum_episode_len(self.episodes, cfg.max_updates * cfg.batch_size)
+            length = self.hooks.episode_len(self.episodes, cfg.max_updates * cfg.batch_size)
             wanted = [{**c, 'episode_len': float(length)} for c in wanted]
         have = [e.info.get('context_tag') == REFERENCE_TAG for e in present]
         for reference in (True, False):
@@ -461,11 +403,10 @@ class TrainingRun:
                 else [float('nan')] * len(LEADER_COUNT_KEYS))},
             'neutral_only': int(neutral_only),
         }
-        self.metrics.write(row)
+        self.record(row)
         if cfg.lr_decay_every and self.updates % cfg.lr_decay_every == 0:
             self.learner.set_learning_rate(self.learner.config.lr * cfg.lr_decay_factor)
         if self.tensorboard is not None:
-            self.tensorboard.row(row, self.updates)
             w = self.batch_weights(batch)
             if w is not None:
                 self.tensorboard.histogram('w', w, self.updates)
@@ -484,7 +425,7 @@ class TrainingRun:
         """
         cfg = self.cfg
         if self.eval_env is None:
-            self.eval_env = TestSet(cfg, cfg.eval_episodes)
+            self.eval_env = TestSet(cfg, self.hooks, cfg.eval_episodes)
         main = 'mixture' if cfg.algorithm == 'mix' else 'policy'
         policies: list[tuple[str, Policy, bool]] = [(main, self.policy, False),
                                                     (f'{main}_greedy', self.policy, True)]
@@ -540,125 +481,19 @@ class TrainingRun:
     def finish(self) -> Path:
         """Write the final checkpoints and plots, close everything; return the run directory."""
         self.save_checkpoints()
-        self.metrics.close()
-        if self.tensorboard is not None:
-            self.tensorboard.close()
-        title = f'{self.cfg.experiment} / {self.cfg.algorithm} / seed {self.cfg.seed}'
-        if self.updates:
-            plot_run(self.run_dir, title, self.cfg.domain.risk_averse_meaning)
+        super().finish()
         if self.evaluations is not None:
             self.evaluations.close()
             if self.eval_env is not None:
                 self.eval_env.close()
-            plot_evaluations(self.run_dir, title, self.cfg.domain.risk_averse_meaning)
+            plot_evaluations(self.run_dir, self.title, self.cfg.domain.risk_averse_meaning)
         return self.run_dir
 
-    def progress_line(self, row: dict) -> str:
-        """Return the one-line progress report of an update."""
+    def progress_line(self) -> str:
+        """Return the one-line progress report of the latest update."""
+        row = self.last_row
         rate = row['env_steps'] / max(row['wall_time_s'], 1e-9)
         return (f'update {row["update"]}/{self.cfg.max_updates}  episodes {row["episodes"]}  '
                 f'steps/s {rate:,.0f}  return {row["mean_return"]:.2f}  '
                 f'CVaR {row["cvar_return"]:.2f}  risk-averse {row["risk_averse_rate"]:.2f}  '
                 f'w {row["mean_w"]:.2f}')
-
-
-class LocalTrainer(TrainingRun):
-    """Runs one experiment in this process: envs, episode collection and IQL on top of a run.
-
-    Its checkpoints hold the whole run (the envs' generators, the collector's, IQL and the
-    transition buffer, in parts written once each), so `resume=True` continues exactly.
-    """
-
-    STATE_NAME = 'local'
-
-    def __init__(self, cfg: ExperimentConfig, log: Callable[[str], None] = print,
-                 resume: bool = False, tensorboard: bool = False):
-        from sim_bridge.vector import VectorEnv
-
-        self.env = VectorEnv(cfg.env_id, cfg.slots, cfg.seed, cfg.env_kwargs())
-        try:
-            super().__init__(cfg, self.env.single_observation_space,
-                             self.env.single_action_space, log, resume, tensorboard)
-        except BaseException:
-            self.env.close()
-            raise
-        self.collector = EpisodeCollector(self.env, self.policy, cfg.seed)
-        self.iql: IQL | DQN | None = None
-        self.buffer: TransitionBuffer | None = None
-        # (start, stop) of the buffer's transitions in each part file written so far.
-        self.buffer_parts: list[tuple[int, int]] = []
-        if self.uses_iql:
-            self.iql = make_iql(cfg, self.obs_space, self.act_space)
-            self.buffer = TransitionBuffer(self.iql.discrete, cfg.seed)
-            if self.resume_state is None:
-                # Start the mixture from IQL's (untrained) actor so both hold the same weights.
-                self.load_neutral(to_bytes(self.iql.actor, 'pi_neutral', 0))
-        if self.resume_state is not None:
-            self._restore_local(self.resume_state)
-            log(f'resumed from the checkpoint at update {self.updates}')
-        else:
-            self.save_run_state()       # update 0: a run can always resume from its start
-
-    def _buffer_part(self, start: int, stop: int) -> Path:
-        return state_dir(self.run_dir) / 'buffer' / f'{start:012d}-{stop:012d}.safetensors'
-
-    def _restore_local(self, state: dict) -> None:
-        self.env.restore(state['env'])
-        self.collector.generator.set_state(state['collector']['generator'])
-        self.collector.total_steps = state['collector']['total_steps']
-        if self.iql is not None:
-            self.iql.load_state(state['iql'])
-            restore_generator(self.buffer.rng, state['buffer']['rng'])
-            self.buffer_parts = [tuple(p) for p in state['buffer']['parts']]
-            for start, stop in self.buffer_parts:
-                self.buffer.extend(load_state(self._buffer_part(start, stop), 'buffer'))
-
-    def save_run_state(self, extra: dict | None = None) -> Path:
-        """Write the whole run's state; the buffer's new transitions go to a part of their own."""
-        local = {'env': self.env.snapshot(),
-                 'collector': {'generator': self.collector.generator.get_state(),
-                               'total_steps': self.collector.total_steps}}
-        if self.iql is not None:
-            stored = self.buffer_parts[-1][1] if self.buffer_parts else 0
-            if len(self.buffer) > stored:
-                save_state(self._buffer_part(stored, len(self.buffer)), 'buffer',
-                           self.buffer.rows(stored, len(self.buffer)))
-                self.buffer_parts.append((stored, len(self.buffer)))
-            local['iql'] = self.iql.state()
-            local['buffer'] = {'rng': generator_state(self.buffer.rng),
-                               'parts': list(self.buffer_parts)}
-        return super().save_run_state({**local, **(extra or {})})
-
-    def apply_live(self, name: str, value: object) -> None:
-        """Change a live parameter, including IQL's learning rate."""
-        super().apply_live(name, value)
-        if name == 'iql_lr' and self.iql is not None:
-            self.iql.set_learning_rate(self.cfg.iql_lr)
-
-    def step(self) -> dict:
-        """Collect one batch, apply one update (and IQL every C updates); return the row."""
-        batch = self.collector.collect(self.cfg.batch_size, version=self.updates,
-                                       contexts=self.contexts())
-        row = self.update(batch)
-        if self.buffer is not None:
-            for episode in batch:
-                self.buffer.add_episode(episode)
-            # Not after the last update, as in the graph: no batch would use that pi_neutral.
-            if self.iql_due and not self.done and len(self.buffer) >= self.cfg.iql_batch_size:
-                stats = self.iql.train(self.buffer.sample)
-                self.iql_updates += 1
-                self.load_neutral(to_bytes(self.iql.actor, 'pi_neutral', self.iql_updates))
-                self.log(f'{self.cfg.neutral_source} update {self.iql_updates}: '
-                         f'{loss_text(stats)}')
-                if self.tensorboard is not None:
-                    self.tensorboard.scalars('iql', dataclasses.asdict(stats), self.iql_updates)
-        if self.checkpoint_due:
-            self.save_run_state()
-        return row
-
-    def finish(self) -> Path:
-        """Write the run's state (a stop between updates resumes there), close, plot."""
-        if self.state_saved_at != self.updates:
-            self.save_run_state()
-        self.env.close()
-        return super().finish()

@@ -9,7 +9,8 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 
 from mixcvar_ros.core.experiment import load_experiment
 from mixcvar_ros.core.runs.metrics import read_metrics
-from mixcvar_ros.core.runs.episodic import LocalTrainer
+from mixcvar_ros.core.runs.local import LocalTrainer
+from sim_bridge.hooks import ENV_HOOKS
 
 
 def events(folder):
@@ -20,7 +21,7 @@ def events(folder):
 
 
 def train(tmp_path, domain, values, **kwargs):
-    run = LocalTrainer(load_experiment(domain, {**values, 'run_dir': str(tmp_path)}),
+    run = LocalTrainer(load_experiment(domain, {**values, 'run_dir': str(tmp_path)}), ENV_HOOKS,
                        log=lambda line: None, tensorboard=True, **kwargs)
     while not run.done:
         run.step()
@@ -52,7 +53,7 @@ def test_iql_losses_and_a_resume_that_hides_what_the_stopped_run_logged(tmp_path
               'hidden_sizes': [32, 32], 'checkpoint_every': 2, 'max_updates': 5}
     stopped = LocalTrainer(load_experiment('inverted_pendulum', {**values,
                                                                  'run_dir': str(tmp_path)}),
-                           log=lambda line: None, tensorboard=True)
+                           ENV_HOOKS, log=lambda line: None, tensorboard=True)
     for _ in range(3):                  # past the checkpoint at 2, then gone without finishing
         stopped.step()
     stopped.tensorboard.close()

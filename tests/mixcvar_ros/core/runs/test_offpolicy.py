@@ -1,6 +1,7 @@
 """OffPolicyRun and OffPolicyActor: step accounting, rows, budgets, checkpoints, acting rules."""
 
 import csv
+import dataclasses
 
 import gymnasium
 import numpy as np
@@ -11,8 +12,9 @@ from mixcvar_ros.core.runs.checkpoint import read_info
 from mixcvar_ros.core.data.episodes import Episode
 from mixcvar_ros.core.errors import CheckpointError, CoreInputError
 from mixcvar_ros.core.experiment import load_experiment
-from mixcvar_ros.core.runs.offpolicy import (OffPolicyActor, OffPolicyRun, check_supported,
-                                             supported_algorithms)
+from mixcvar_ros.core.models.actor import OffPolicyActor
+from mixcvar_ros.core.runs.build import check_supported, supported_algorithms
+from mixcvar_ros.core.runs.offpolicy import OffPolicyRun
 
 PENDULUM = (gymnasium.spaces.Box(-np.inf, np.inf, (4,)), gymnasium.spaces.Box(-3.0, 3.0, (1,)))
 LANDER = (gymnasium.spaces.Box(-10.0, 10.0, (8,)), gymnasium.spaces.Discrete(4))
@@ -23,6 +25,11 @@ SMALL = {'learning_starts': 20, 'log_every_steps': 25, 'replay_batch_size': 8,
 def config(experiment, algorithm, **overrides):
     """Return a small config of a domain and algorithm."""
     return load_experiment(experiment, {'algorithm': algorithm, **SMALL, **overrides})
+
+
+def at(cfg, run_dir):
+    """Return the config with its run_dir set."""
+    return dataclasses.replace(cfg, run_dir=str(run_dir))
 
 
 def feed(run, steps, width=1, rng=None, k=False, discrete=False):
@@ -55,8 +62,8 @@ def test_what_each_kind_of_space_supports():
 
 
 def test_rows_updates_and_the_budget_follow_env_steps(tmp_path):
-    run = OffPolicyRun(config('inverted_pendulum', 'sac', max_env_steps=110), *PENDULUM,
-                       tmp_path / 'run', log=lambda _: None)
+    run = OffPolicyRun(config('inverted_pendulum', 'sac', max_env_steps=110,
+                              run_dir=str(tmp_path / 'run')), *PENDULUM, log=lambda _: None)
     feed(run, 60)
     assert run.updates == 40 and len(run.buffer) == 60 and not run.done
     episode = Episode(np.zeros((3, 4)), np.zeros((3, 1)), np.array([1.0, 2.0, 3.0]),
@@ -80,7 +87,7 @@ def test_rows_updates_and_the_budget_follow_env_steps(tmp_path):
 
 def test_updates_per_step_and_slots_multiply_updates(tmp_path):
     run = OffPolicyRun(config('inverted_pendulum', 'drl_mkv', max_env_steps=400,
-                              updates_per_step=2), *PENDULUM, tmp_path / 'run',
+                              updates_per_step=2, run_dir=str(tmp_path / 'run')), *PENDULUM,
                        log=lambda _: None)
     feed(run, 10, width=4)          # 40 env steps: 20 past learning_starts, 2 updates each
     assert run.env_steps == 40 and run.updates == 40
@@ -88,7 +95,7 @@ def test_updates_per_step_and_slots_multiply_updates(tmp_path):
 
 def test_the_weights_version_and_the_lag_seen(tmp_path):
     run = OffPolicyRun(config('inverted_pendulum', 'sac', max_env_steps=100,
-                              weights_every_steps=4), *PENDULUM, tmp_path / 'run',
+                              weights_every_steps=4, run_dir=str(tmp_path / 'run')), *PENDULUM,
                        log=lambda _: None)
     changed = [run.add_steps(np.zeros((1, 4)), np.zeros((1, 1)), np.zeros(1), np.zeros((1, 4)),
                              np.zeros(1, bool), None, np.array([run.weights_version]))
@@ -104,7 +111,7 @@ def test_the_weights_version_and_the_lag_seen(tmp_path):
 
 def test_checkpoints_hold_every_network_and_deploy(tmp_path):
     cfg = config('lunar_lander', 'drl_lim', max_env_steps=50)
-    run = OffPolicyRun(cfg, *LANDER, tmp_path / 'run', log=lambda _: None)
+    run = OffPolicyRun(at(cfg, tmp_path / 'run'), *LANDER, log=lambda _: None)
     feed(run, 50, k=True, discrete=True)
     run.finish()
     folder = tmp_path / 'run' / 'checkpoints'
@@ -152,15 +159,16 @@ def test_a_resumed_run_continues_exactly_from_its_state(tmp_path, algorithm):
     cfg = config('inverted_pendulum', algorithm, max_env_steps=110, state_every_steps=50,
                  replay_size=80)
     # The same transitions to a run that never stops and to one stopped at 75 and resumed.
-    whole = OffPolicyRun(cfg, *PENDULUM, tmp_path / 'whole', log=lambda _: None)
+    whole = OffPolicyRun(at(cfg, tmp_path / 'whole'), *PENDULUM, log=lambda _: None)
     feed_steps(whole, 0, 110)
     whole.finish()
-    stopped = OffPolicyRun(cfg, *PENDULUM, tmp_path / 'run', log=lambda _: None)
+    stopped = OffPolicyRun(at(cfg, tmp_path / 'run'), *PENDULUM, log=lambda _: None)
     feed_steps(stopped, 0, 75)      # a row at 75; the state is that of the row at 50
     stopped.metrics.close()         # the process dies here
     with pytest.raises(Exception, match='holds a run'):
-        OffPolicyRun(cfg, *PENDULUM, tmp_path / 'run', log=lambda _: None)
-    resumed = OffPolicyRun(cfg, *PENDULUM, tmp_path / 'run', log=lambda _: None, resume=True)
+        OffPolicyRun(at(cfg, tmp_path / 'run'), *PENDULUM, log=lambda _: None)
+    resumed = OffPolicyRun(at(cfg, tmp_path / 'run'), *PENDULUM, log=lambda _: None,
+                           resume=True)
     assert (resumed.env_steps, resumed.updates, len(resumed.buffer)) == (50, 30, 50)
     assert [int(r['env_steps']) for r in rows(tmp_path / 'run')] == [25, 50]
     feed_steps(resumed, 50, 110)    # past the ring's 80: the oldest rows are overwritten
@@ -176,20 +184,21 @@ def test_a_resumed_run_continues_exactly_from_its_state(tmp_path, algorithm):
 
 
 def test_resume_refuses_other_settings(tmp_path):
-    run = OffPolicyRun(config('inverted_pendulum', 'sac', max_env_steps=60), *PENDULUM,
-                       tmp_path / 'run', log=lambda _: None)
+    run = OffPolicyRun(config('inverted_pendulum', 'sac', max_env_steps=60,
+                              run_dir=str(tmp_path / 'run')), *PENDULUM, log=lambda _: None)
     feed_steps(run, 0, 30)
     run.finish()
     with pytest.raises(CheckpointError, match='sac_lr is 0.001 here, 0.0003 in the run'):
-        OffPolicyRun(config('inverted_pendulum', 'sac', max_env_steps=60, sac_lr=1e-3),
-                     *PENDULUM, tmp_path / 'run', log=lambda _: None, resume=True)
+        OffPolicyRun(config('inverted_pendulum', 'sac', max_env_steps=60, sac_lr=1e-3,
+                            run_dir=str(tmp_path / 'run')), *PENDULUM, log=lambda _: None,
+                     resume=True)
 
 
 def test_rollout_actor_runs_whole_episodes_with_k(tmp_path):
-    from mixcvar_ros.core.runs.offpolicy import rollout_actor
+    from mixcvar_ros.core.data.collect import rollout_actor
     from sim_bridge.vector import VectorEnv
     cfg = config('lunar_lander', 'drl_lim', max_env_steps=30)
-    run = OffPolicyRun(cfg, *LANDER, tmp_path / 'run', log=lambda _: None)
+    run = OffPolicyRun(at(cfg, tmp_path / 'run'), *LANDER, log=lambda _: None)
     feed(run, 30, k=True, discrete=True)
     run.finish()
     env = VectorEnv(cfg.env_id, 3, 7, cfg.env_kwargs())
@@ -207,8 +216,8 @@ def test_rollout_actor_runs_whole_episodes_with_k(tmp_path):
 def test_a_non_finite_update_is_skipped_and_the_run_goes_on(tmp_path):
     from mixcvar_ros.core.errors import NonFiniteUpdateError
     said = []
-    run = OffPolicyRun(config('inverted_pendulum', 'sac', max_env_steps=40), *PENDULUM,
-                       tmp_path / 'run', log=said.append)
+    run = OffPolicyRun(config('inverted_pendulum', 'sac', max_env_steps=40,
+                              run_dir=str(tmp_path / 'run')), *PENDULUM, log=said.append)
     update, calls = run.agent.update, []
 
     def sometimes_nan(batch):

@@ -10,7 +10,8 @@ import pytest
 from mixcvar_ros.core.errors import CheckpointError
 from mixcvar_ros.core.experiment import load_experiment
 from mixcvar_ros.core.runs.runstate import RunDirError
-from mixcvar_ros.core.runs.episodic import LocalTrainer
+from mixcvar_ros.core.runs.local import LocalTrainer
+from sim_bridge.hooks import ENV_HOOKS
 
 pytestmark = pytest.mark.usefixtures('one_torch_thread')
 
@@ -38,19 +39,20 @@ def rows(run_dir):
     ('lunar_lander', LUNAR_DQN)])
 def test_a_stopped_run_resumes_exactly(tmp_path, domain, values):
     whole = LocalTrainer(load_experiment(domain, {**values, 'run_dir': str(tmp_path / 'a')}),
-                         log=lambda line: None)
+                         ENV_HOOKS, log=lambda line: None)
     while not whole.done:
         whole.step()
     whole.finish()
     stopped = LocalTrainer(load_experiment(domain, {**values, 'run_dir': str(tmp_path / 'b')}),
-                           log=lambda line: None)
+                           ENV_HOOKS, log=lambda line: None)
     for _ in range(5):                 # past the checkpoint at 3, then gone without finishing
         stopped.step()
     stopped.env.close()
     with pytest.raises(RunDirError, match='already holds a run'):
-        LocalTrainer(load_experiment(domain, {**values, 'run_dir': str(tmp_path / 'b')}))
+        LocalTrainer(load_experiment(domain, {**values, 'run_dir': str(tmp_path / 'b')}),
+                     ENV_HOOKS)
     resumed = LocalTrainer(load_experiment(domain, {**values, 'run_dir': str(tmp_path / 'b')}),
-                           log=lambda line: None, resume=True)
+                           ENV_HOOKS, log=lambda line: None, resume=True)
     assert resumed.updates == 3 and len(rows(tmp_path / 'b')) == 3
     while not resumed.done:
         resumed.step()
@@ -68,7 +70,7 @@ def test_a_stopped_run_resumes_exactly(tmp_path, domain, values):
 def test_a_pretrained_pi_neutral_learns_first_alone_then_stays_fixed(tmp_path):
     import torch
     values = {**LUNAR_DQN, 'max_updates': 5, 'run_dir': str(tmp_path)}
-    run = LocalTrainer(load_experiment('lunar_lander', values), log=lambda line: None)
+    run = LocalTrainer(load_experiment('lunar_lander', values), ENV_HOOKS, log=lambda line: None)
     adjustable = {k: v.clone() for k, v in run.policy.state_dict().items()
                   if not k.startswith('neutral')}
     for _ in range(3):
@@ -95,13 +97,13 @@ def test_a_pretrained_pi_neutral_learns_first_alone_then_stays_fixed(tmp_path):
 
 def test_a_resume_may_extend_the_budget_but_not_change_the_run(tmp_path):
     values = {**MAZE, 'run_dir': str(tmp_path), 'max_updates': 3}
-    first = LocalTrainer(load_experiment('maze', values), log=lambda line: None)
+    first = LocalTrainer(load_experiment('maze', values), ENV_HOOKS, log=lambda line: None)
     while not first.done:
         first.step()
     first.finish()
     with pytest.raises(CheckpointError, match=r'seed is 1 here, 0 in the run'):
-        LocalTrainer(load_experiment('maze', {**values, 'seed': 1}), resume=True)
-    longer = LocalTrainer(load_experiment('maze', {**values, 'max_updates': 5}),
+        LocalTrainer(load_experiment('maze', {**values, 'seed': 1}), ENV_HOOKS, resume=True)
+    longer = LocalTrainer(load_experiment('maze', {**values, 'max_updates': 5}), ENV_HOOKS,
                           log=lambda line: None, resume=True)
     assert longer.updates == 3 and not longer.done
     while not longer.done:
@@ -115,13 +117,12 @@ def test_evaluation_episodes_are_recorded_and_change_nothing_learned(tmp_path):
     import csv
 
     from mixcvar_ros.core.experiment import load_experiment
-    from mixcvar_ros.core.runs.episodic import LocalTrainer
 
     def train(name, **extra):
         cfg = load_experiment('inverted_pendulum', {
             'max_updates': 4, 'batch_size': 4, 'hidden_sizes': [16, 16], 'iql_every': 2,
             'iql_transitions': 512, 'run_dir': str(tmp_path / name), **extra})
-        trainer = LocalTrainer(cfg, log=lambda _: None)
+        trainer = LocalTrainer(cfg, ENV_HOOKS, log=lambda _: None)
         while not trainer.done:
             trainer.step()
         trainer.finish()
@@ -144,7 +145,7 @@ def driving(tmp_path, name='run', **values):
     """Return a LocalTrainer of the Driving Game with small batches."""
     return LocalTrainer(load_experiment('driving', {
         'algorithm': 'cvar_pg', 'batch_size': 10, 'max_updates': 4,
-        'run_dir': str(tmp_path / name), **values}), log=lambda line: None)
+        'run_dir': str(tmp_path / name), **values}), ENV_HOOKS, log=lambda line: None)
 
 
 def test_cesor_requests_reference_and_sampled_episodes_and_weighs_them(tmp_path):
@@ -193,11 +194,11 @@ def test_without_the_sampler_contexts_only_for_the_curriculum(tmp_path):
 def test_the_test_set_is_the_same_episodes_for_every_rollout_and_seed(tmp_path):
     from mixcvar_ros.core.runs.episodic import TestSet
     trainer = driving(tmp_path, 'a')
-    test = TestSet(trainer.cfg, 7, chunk=3)
+    test = TestSet(trainer.cfg, ENV_HOOKS, 7, chunk=3)
     assert [env.num_envs for env in test.envs] == [3, 3, 1]
     first, again = test.rollout(trainer.policy, seed=1), test.rollout(trainer.policy, seed=1)
     assert [e.total_reward for e in first] == [e.total_reward for e in again]
-    other_run = TestSet(driving(tmp_path, 'b', seed=5).cfg, 7, chunk=3)
+    other_run = TestSet(driving(tmp_path, 'b', seed=5).cfg, ENV_HOOKS, 7, chunk=3)
     starts = sorted(e.observations[0].tolist() for e in other_run.rollout(trainer.policy))
     assert starts == sorted(e.observations[0].tolist() for e in first)   # same worlds
     greedy = test.rollout(trainer.policy, deterministic=True)
