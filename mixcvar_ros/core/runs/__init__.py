@@ -1,0 +1,1 @@
+"""A training run: its directory, metrics, checkpoints, resume state and plots."""
