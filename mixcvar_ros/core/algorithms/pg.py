@@ -20,6 +20,7 @@ from mixcvar_ros.core.algorithms.cvar_pg import cvar_pg_surrogate
 from mixcvar_ros.core.data.episodes import Episode, check_batch, discounted_return, reward_to_go
 from mixcvar_ros.core.errors import CoreInputError, NonFiniteUpdateError
 from mixcvar_ros.core.algorithms.optim import OPTIMIZERS, make_optimizer
+from mixcvar_ros.core.models.networks import LOG_STD_MAX, LOG_STD_MIN
 from mixcvar_ros.core.models.policies import Policy
 from mixcvar_ros.core.algorithms.risk import check_alpha, cvar
 
@@ -77,6 +78,12 @@ class PGStats:
     adj_share: float = float('nan')         # expected share of the actions pi_adj drew
     entropy_adj: float = float('nan')       # mean entropy of pi_adj(.|s)
     entropy_neutral: float = float('nan')   # mean entropy of pi_neutral(.|s)
+    # The trained Gaussian's exploration (nan without one): pi_adj's in MIX, else the policy's.
+    log_std_mean: float = float('nan')      # mean of its log-std over the action dimensions
+    log_std_min: float = float('nan')       # smallest log-std
+    log_std_max: float = float('nan')       # largest log-std
+    log_std_step: float = float('nan')      # mean |change| of the log-std this update made
+    entropy_policy: float = float('nan')    # its entropy (state-independent for a Gaussian)
 
 
 class RiskBatch(NamedTuple):
@@ -85,6 +92,22 @@ class RiskBatch(NamedTuple):
     alpha: float            # alpha' of this update (SoR's schedule, else the target alpha)
     weights: np.ndarray     # importance weight per episode (1 without the CE sampler)
     n_reference: int        # leading episodes drawn from the original distribution (0: none)
+
+
+def exploration_stats(before: torch.Tensor | None, log_std: nn.Parameter | None) -> dict:
+    """Return the log-std statistics (clamped, as sampled) of the policy that drew the batch.
+
+    log_std_step is the mean absolute change the update made to the raw parameter: Adam's
+    effective step on the exploration.
+    """
+    if before is None:
+        return {}
+    drawn = before.clamp(LOG_STD_MIN, LOG_STD_MAX).double()
+    return {'log_std_mean': float(drawn.mean()), 'log_std_min': float(drawn.min()),
+            'log_std_max': float(drawn.max()),
+            'log_std_step': float((log_std.detach() - before).abs().double().mean()),
+            'entropy_policy': float(drawn.sum() + 0.5 * drawn.numel()
+                                    * (1.0 + np.log(2.0 * np.pi)))}
 
 
 def grad_norm(params: Sequence[nn.Parameter]) -> float:
@@ -180,6 +203,8 @@ class EpisodicPGLearner:
                 n_tail = n_contributing = int(np.count_nonzero(threshold.selected))
                 objective = cvar(returns, risk.alpha)
 
+        log_std = policy.trained_log_std()
+        before = None if log_std is None else log_std.detach().clone()
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         norm = grad_norm(self.params)
@@ -210,4 +235,5 @@ class EpisodicPGLearner:
             n_contributing=n_contributing, grad_norm=norm,
             mean_w=float(w.mean()) if w is not None else float('nan'),
             loss=float(loss.detach()), value_loss=value_loss, **mechanics,
+            **exploration_stats(before, log_std),
         )

@@ -124,6 +124,10 @@ class Policy(ArchModule):
         """Return the parameters the policy-gradient step updates."""
         return [p for p in self.parameters() if p.requires_grad]
 
+    def trained_log_std(self) -> nn.Parameter | None:
+        """Return the log-std parameter CVaR-PG trains (pi_adj's in a mixture); None if none."""
+        return None
+
 
 class ComponentPolicy(Policy):
     """One component of a mixture policy acting alone ('adjustable' or 'neutral'): evaluation."""
@@ -375,6 +379,10 @@ class GaussianMLPPolicy(Policy):
         """Return the Gaussian's mean per row (unclipped)."""
         return self.actor.mean(obs)
 
+    def trained_log_std(self) -> nn.Parameter:
+        """Return the policy's state-independent log-std."""
+        return self.actor.log_std
+
 
 class GaussianMixturePolicy(Policy):
     """MIX on continuous actions: a mixture of two diagonal Gaussians.
@@ -437,6 +445,10 @@ class GaussianMixturePolicy(Policy):
         """
         mean, w_logit = self._adjustable(obs)
         return torch.where((w_logit >= 0).unsqueeze(-1), mean, self.neutral.mean(obs))
+
+    def trained_log_std(self) -> nn.Parameter:
+        """Return pi_adj's log-std (pi_neutral's is IQL's to train)."""
+        return self.log_std
 
     def mixture_weight(self, obs: torch.Tensor) -> torch.Tensor:
         """Return w(s), shape (B,)."""

@@ -43,6 +43,9 @@ EVAL_STREAM = 999
 TEST_SET_SEED = 1_000_003
 # The context tag of CeSoR's reference episodes, drawn from the original distribution.
 REFERENCE_TAG = 1
+# The trained Gaussian's log-std and entropy (PGStats; nan for categorical policies).
+EXPLORATION_COLUMNS = ('log_std_mean', 'log_std_min', 'log_std_max', 'log_std_step',
+                       'entropy_policy')
 # keep_best's checkpoint: the evaluated policy with the highest test-set CVaR so far.
 BEST_POLICY = 'best_policy.safetensors'
 
@@ -402,6 +405,7 @@ class TrainingRun(Run):
                 LEADER_COUNT_KEYS, self.sampler.probs if self.sampler is not None
                 else [float('nan')] * len(LEADER_COUNT_KEYS))},
             'neutral_only': int(neutral_only),
+            **{name: getattr(stats, name) for name in EXPLORATION_COLUMNS},
         }
         self.record(row)
         if cfg.lr_decay_every and self.updates % cfg.lr_decay_every == 0:

@@ -15,7 +15,8 @@ COLUMNS = ('update', 'episodes', 'env_steps', 'mean_return', 'cvar_return', 'ris
            'objective_cvar', 'final_x', 'wasted_fraction', 'iql_updates', 'lr', 'alpha',
            'policy_version', 'weights_lag', 'w_min', 'w_max', 'adj_share', 'entropy_adj',
            'entropy_neutral', 'risk_alpha', 'is_weight_mean', 'ce_p_nothing', 'ce_p_accelerate',
-           'ce_p_decelerate', 'ce_p_hard_brake', 'ce_p_turn', 'neutral_only')
+           'ce_p_decelerate', 'ce_p_hard_brake', 'ce_p_turn', 'neutral_only', 'log_std_mean',
+           'log_std_min', 'log_std_max', 'log_std_step', 'entropy_policy')
 # eval.csv: one row per (update, policy evaluated) of the evaluation episodes (issue 17).
 EVAL_COLUMNS = ('update', 'episodes', 'env_steps', 'policy', 'eval_episodes', 'mean_return',
                 'cvar_return', 'risk_averse_rate', 'final_x', 'mean_length')

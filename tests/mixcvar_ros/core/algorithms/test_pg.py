@@ -126,3 +126,40 @@ def test_a_risk_batch_steps_along_cesors_weighted_gradient():
     policy.theta.data.copy_(before)
     learner.update(batch)
     assert not torch.allclose(policy.theta.detach() - before, -expected)
+
+
+def gaussian_batch(policy, rng, n=20):
+    """Sample n one-step episodes of a 2-d Gaussian policy; reward -|a|^2 plus noise."""
+    with torch.no_grad():
+        actions = policy.sample(torch.zeros(n, 3)).numpy()
+    rewards = -(actions ** 2).sum(1) + rng.normal(size=n)
+    return [Episode(np.zeros((1, 3), dtype=np.float32), actions[i:i + 1], rewards[i:i + 1],
+                    np.zeros(3, dtype=np.float32), True) for i in range(n)]
+
+
+@pytest.mark.parametrize('kind', ['plain', 'mixture'])
+def test_the_trained_gaussian_reports_its_log_std_and_the_step_adam_took(kind):
+    from mixcvar_ros.core.models.policies import GaussianMixturePolicy, GaussianMLPPolicy
+    torch.manual_seed(0)
+    make = GaussianMLPPolicy if kind == 'plain' else GaussianMixturePolicy
+    policy = make(3, 2, (8,), [-1.0, -1.0], [1.0, 1.0], init_log_std=-0.5)
+    with torch.no_grad():
+        policy.trained_log_std().copy_(torch.tensor([-0.5, 0.25]))
+    learner = EpisodicPGLearner(policy, PGConfig('cvar_pg', alpha=0.5, lr=0.01))
+    stats = learner.update(gaussian_batch(policy, np.random.default_rng(0)))
+    after = policy.trained_log_std().detach().double()
+    assert (stats.log_std_mean, stats.log_std_min, stats.log_std_max) == \
+        pytest.approx((-0.125, -0.5, 0.25))
+    # Adam's first step moves every coordinate with a gradient by lr (1e-8 epsilon aside).
+    step = (after - torch.tensor([-0.5, 0.25], dtype=torch.float64)).abs()
+    assert stats.log_std_step == pytest.approx(float(step.mean())) == pytest.approx(0.01, rel=1e-4)
+    assert stats.entropy_policy == pytest.approx(-0.25 + 1.0 * (1.0 + np.log(2 * np.pi)))
+    if kind == 'mixture':
+        assert stats.entropy_policy == pytest.approx(stats.entropy_adj)
+
+
+def test_a_tabular_policy_has_no_log_std_statistics():
+    learner = EpisodicPGLearner(TabularSoftmaxPolicy(1, 2), PGConfig('cvar_pg', alpha=0.5))
+    stats = learner.update(bandit_batch(learner.policy, np.random.default_rng(0),
+                                        torch.Generator().manual_seed(0)))
+    assert np.isnan([stats.log_std_mean, stats.log_std_step, stats.entropy_policy]).all()

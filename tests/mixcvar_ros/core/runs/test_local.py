@@ -245,3 +245,20 @@ def test_driving_options_that_cannot_apply_are_refused(values, words):
     experiment = values.pop('experiment', 'driving')
     with pytest.raises(CoreInputError, match=words):
         load_experiment(experiment, values)
+
+
+def test_metrics_rows_carry_the_exploration_of_plain_gaussian_policies(tmp_path):
+    cfg = load_experiment('inverted_pendulum', {
+        'algorithm': 'cvar_pg', 'alpha': 0.5, 'max_updates': 2, 'batch_size': 10,
+        'hidden_sizes': [16, 16],
+        'init_log_std': -1.0, 'run_dir': str(tmp_path)})
+    trainer = LocalTrainer(cfg, ENV_HOOKS, log=lambda _: None)
+    while not trainer.done:
+        trainer.step()
+    trainer.finish()
+    first, second = rows(tmp_path)
+    # The first batch was drawn at the initial log-std; the update then moved it.
+    assert float(first['log_std_mean']) == float(first['log_std_max']) == -1.0
+    assert float(first['entropy_policy']) == pytest.approx(-1 + 0.5 * (1 + np.log(2 * np.pi)))
+    assert float(first['log_std_step']) > 0
+    assert float(second['log_std_mean']) == pytest.approx(-1.0, abs=float(first['log_std_step']))
