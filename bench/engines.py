@@ -17,13 +17,17 @@ from __future__ import annotations
 import argparse
 import csv
 import json
-import os
 import statistics
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from mixcvar_ros.core.process import ros_child_environment  # noqa: E402
 
 # Budgets per domain: the maze's default run, and fixed budgets for the MuJoCo domains.
 BUDGETS = {
@@ -157,8 +161,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument('--out', type=Path, default=None, help='write every row as JSON')
     args = p.parse_args(argv)
     extra = dict(item.split(':=', 1) for item in args.set)
-    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST',
-               ROS_DOMAIN_ID=str(args.domain))
+    env = ros_child_environment(args.domain)
     work = args.work or Path(tempfile.mkdtemp(prefix='engines-'))
     if args.sharding is not None:
         return sharding(args.sharding or list(SHARDING), args, work, env)

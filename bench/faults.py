@@ -14,7 +14,6 @@ from __future__ import annotations
 import argparse
 import csv
 import json
-import os
 import random
 import re
 import shutil
@@ -27,6 +26,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from mixcvar_ros.core.process import ros_child_environment  # noqa: E402
 from mixcvar_ros.store.transitions import TransitionIndex  # noqa: E402
 
 ARGS = ['-p', 'experiment:=inverted_pendulum', '-p', 'batch_size:=6', '-p', 'max_updates:=40',
@@ -56,8 +56,7 @@ class Scenario:
         self.folder.mkdir(parents=True)
         self.name = name
         self.run_dir = self.folder / 'run'
-        self.env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST',
-                        ROS_DOMAIN_ID=str(domain))
+        self.env = ros_child_environment(domain)
         self.procs: dict[str, list[subprocess.Popen]] = {}
         self.result: dict = {'scenario': name}
 

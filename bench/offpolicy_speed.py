@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import os
 import re
 import statistics
 import subprocess
@@ -23,13 +22,14 @@ import tempfile
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from mixcvar_ros.core.process import ros_child_environment  # noqa: E402
 
 
 def environment(domain_id: int) -> dict[str, str]:
     """Return a child's environment: loopback DDS in its own domain, one torch thread."""
-    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST',
-               ROS_DOMAIN_ID=str(domain_id), OMP_NUM_THREADS='1', PYTHONPATH=str(REPO))
-    return env
+    return ros_child_environment(domain_id, OMP_NUM_THREADS='1', PYTHONPATH=str(REPO))
 
 
 def run(command: list[str], domain_id: int) -> str:

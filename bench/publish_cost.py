@@ -34,6 +34,9 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))       # this tree's msg_schemas, not an installed one
+
+from mixcvar_ros.core.process import ros_child_environment  # noqa: E402
+
 WORK_ELEMENTS = 1 << 19          # 4 MiB of float64: more than this machine's L2 per core
 WARM_UP = 100                    # messages left out of both measurements (DDS's warm-up)
 
@@ -171,7 +174,7 @@ def main(argv: list[str] | None = None) -> int:
         reader(args)
         return 0
     # DDS on loopback, in a domain of its own, for the reader and for this process alike.
-    os.environ.update(ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST', ROS_DOMAIN_ID=str(args.domain))
+    os.environ.update(ros_child_environment(args.domain))
     seconds = 10.0 + args.messages * (args.gap + 2e-4)
     child = [sys.executable, __file__, '--role', 'sub', '--seconds', str(seconds),
              '--topic', args.topic] + [flag for flag, on in (

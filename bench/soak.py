@@ -24,6 +24,9 @@ import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from mixcvar_ros.core.process import ros_child_environment  # noqa: E402
 
 
 def rss_mib(pid: int) -> float:
@@ -54,8 +57,7 @@ def main() -> int:
     out = args.out.resolve()
     out.mkdir(parents=True, exist_ok=True)
     run_dir = out / time.strftime('run-%Y%m%d-%H%M%S')
-    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST',
-               ROS_DOMAIN_ID=str(random.Random(os.getpid()).randint(150, 200)))
+    env = ros_child_environment(random.Random(os.getpid()).randint(150, 200))
     if args.tracemalloc:
         env['MIXCVAR_TRACEMALLOC'] = str(out / 'tracemalloc.txt')
     command = [sys.executable, '-m', 'mixcvar_ros', 'learner', '--ros-args',

@@ -59,6 +59,8 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / 'bench'))
 
+from mixcvar_ros.core.process import ros_child_environment  # noqa: E402
+
 EXPERIMENTS = ('inverted_pendulum', 'half_cheetah')
 SECTIONS = ('raw', 'plain', 'graph', 'multi', 'bridges', 'mcap', 'targets', 'iql', 'store')
 # The multi-process layouts the targets compare with one process (lockstep, the default).
@@ -227,7 +229,7 @@ def worker_plain(args: argparse.Namespace) -> dict[str, Any]:
     from mixcvar_ros.core.data.episodes import Episode
     from mixcvar_ros.core.algorithms.pg import EpisodicPGLearner
     from mixcvar_ros.core.runs.episodic import build_policy
-    from mixcvar_ros.nodes.launch import limit_torch_threads
+    from mixcvar_ros.core.process import limit_torch_threads
     from msg_schemas.records import INFO_FIELDS
 
     limit_torch_threads()
@@ -329,7 +331,7 @@ def worker_iql(args: argparse.Namespace) -> dict[str, Any]:
     import sim_bridge.envs
     from mixcvar_ros.core.algorithms.iql import TransitionBatch
     from mixcvar_ros.core.runs.episodic import make_iql
-    from mixcvar_ros.nodes.launch import limit_torch_threads
+    from mixcvar_ros.core.process import limit_torch_threads
 
     limit_torch_threads()
     cfg = config(args.experiment, 1, 1)
@@ -412,11 +414,8 @@ WORKERS = {'raw': worker_raw, 'plain': worker_plain, 'iql': worker_iql,
 
 def ros_env(domain: int, root: Path) -> dict[str, str]:
     """Return the environment of a child: localhost-only DDS, its own domain, the source root."""
-    env = dict(os.environ)
-    env.update(ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST', ROS_DOMAIN_ID=str(domain),
-               PYTHONPATH=os.pathsep.join([str(root), env.get('PYTHONPATH', '')]).rstrip(
-                   os.pathsep), PYTHONUNBUFFERED='1')
-    return env
+    path = os.pathsep.join([str(root), os.environ.get('PYTHONPATH', '')]).rstrip(os.pathsep)
+    return ros_child_environment(domain, PYTHONPATH=path, PYTHONUNBUFFERED='1')
 
 
 def run_worker(kind: str, opts: argparse.Namespace, work: Path, **extra: Any) -> dict[str, Any]:

@@ -26,6 +26,7 @@ import yaml
 from mixcvar_ros.core.errors import CoreInputError
 from mixcvar_ros.core.experiment import (DOMAINS, OFF_POLICY, ExperimentConfig, check_value,
                                          load_experiment, parse_value)
+from mixcvar_ros.core.process import ros_child_environment
 from mixcvar_ros.core.runs.runstate import checkpoint_updates, node_state_path, state_dir
 
 # The methods that are an algorithm with settings: SoR and / or CeSoR's sampler (the Driving
@@ -182,7 +183,7 @@ def plan(domain: str, methods: Sequence[str], seeds: Sequence[int], out: Path,
         raise ExperimentError(f'{", ".join(off_policy)} run in the graph only (engine graph)')
     if off_policy:
         from mixcvar_ros.core.runs.offpolicy import supported_algorithms
-        from mixcvar_ros.nodes.policy import env_spaces
+        from sim_bridge.envs import env_spaces
         cfg = load_experiment(domain)
         supported = supported_algorithms(*env_spaces(cfg.env_id, cfg.env_kwargs()))
         cannot = [m for m in methods if m not in supported]
@@ -253,9 +254,7 @@ def last_update(run_dir: Path) -> int:
 
 def ros_environment(domain_id: int) -> dict[str, str]:
     """Return a run's environment: loopback discovery in its own domain, one torch thread."""
-    env = dict(os.environ)
-    env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
-    env['ROS_DOMAIN_ID'] = str(domain_id)
+    env = ros_child_environment(domain_id)
     # One process per core: torch's intra-op threads would oversubscribe the cores and spin
     # (measured: a maze run 3x slower with 2 threads while another run shares the 2 cores).
     env.setdefault('OMP_NUM_THREADS', '1')

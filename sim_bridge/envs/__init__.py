@@ -47,8 +47,8 @@ __all__ = [
     'InvalidActionError', 'InvalidParameterError', 'LONG_PATH', 'LUNAR_LANDER_ID', 'MAZE_ID',
     'MAZE_LAYOUT', 'NOISE_MODES', 'RegionNoise', 'ResetNeededError', 'RiskyAntEnv',
     'RiskyHalfCheetahEnv', 'RiskyInvertedPendulumEnv', 'RiskyLunarLanderEnv', 'RiskyMazeEnv',
-    'RiskyMujocoEnv', 'SHORT_PATH', 'UnknownEnvironmentError', 'check_env_id', 'make',
-    'optimal_q_values', 'register_envs', 'risk_neutral_policy',
+    'RiskyMujocoEnv', 'SHORT_PATH', 'UnknownEnvironmentError', 'check_env_id', 'env_spaces',
+    'make', 'optimal_q_values', 'register_envs', 'risk_neutral_policy',
 ]
 
 
@@ -74,6 +74,15 @@ def check_env_id(env_id: str) -> str:
 def make(env_id: str, **kwargs: Any) -> gymnasium.Env:
     """Create an environment like gymnasium.make, with UnknownEnvironmentError for bad ids."""
     return gymnasium.make(check_env_id(env_id), **kwargs)
+
+
+def env_spaces(env_id: str, env_kwargs: dict) -> tuple[gymnasium.Space, gymnasium.Space]:
+    """Return the observation and action spaces of an env id (a probe env, closed at once)."""
+    env = make(env_id, **env_kwargs)
+    try:
+        return env.observation_space, env.action_space
+    finally:
+        env.close()
 
 
 register_envs()

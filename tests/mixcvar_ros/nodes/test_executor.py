@@ -6,9 +6,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-import pytest
-
-from mixcvar_ros.core.process import limit_torch_threads
 from mixcvar_ros.nodes.launch import EXECUTORS
 
 REPO = Path(__file__).resolve().parents[3]
@@ -62,16 +59,3 @@ def test_bad_thread_count_is_refused(tmp_path):
     out = run_learner(tmp_path, env_extra={'MIXCVAR_TORCH_THREADS': 'many'})
     assert out.returncode == 2
     assert 'MIXCVAR_TORCH_THREADS' in out.stderr
-
-
-def test_limit_torch_threads():
-    import torch
-    before = torch.get_num_threads()
-    try:
-        assert limit_torch_threads({}) == 1
-        assert limit_torch_threads({'MIXCVAR_TORCH_THREADS': '2'}) == 2
-        assert limit_torch_threads({'MIXCVAR_TORCH_THREADS': '0'}) == 2   # 0: leave as is
-        with pytest.raises(ValueError, match='>= 0'):
-            limit_torch_threads({'MIXCVAR_TORCH_THREADS': '-1'})
-    finally:
-        torch.set_num_threads(before)
