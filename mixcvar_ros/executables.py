@@ -7,11 +7,11 @@ setup.py reads it without importing the package.
 
 EXECUTABLES = {
     'learner': 'mixcvar_ros.nodes.learner:main',
-    'sim_bridge': 'sim_bridge.node:main',
+    'sim_bridge': 'mixcvar_ros.nodes.sim_bridge:main',
     'policy': 'mixcvar_ros.nodes.policy:main',
     'rollout': 'mixcvar_ros.nodes.rollout:main',
     'iql': 'mixcvar_ros.nodes.iql:main',
-    'replay': 'mixcvar_ros.nodes.replay:main',
+    'replay': 'mixcvar_ros.nodes.bag_player:main',
     'reindex': 'mixcvar_ros.store.reindex:main',
     'evaluate': 'mixcvar_ros.experiments.evaluate:main',
     'live_view': 'mixcvar_ros.nodes.live_view:main',

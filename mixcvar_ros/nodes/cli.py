@@ -29,11 +29,11 @@ from mixcvar_ros.nodes.params import (EXECUTOR, FIELDS, PEER_TIMEOUT, NodeParam,
 # and whether it watches peers (peer_timeout).
 NODES = {
     'learner': ('mixcvar_ros.nodes.learner', None, True),
-    'sim_bridge': ('sim_bridge.node', 'SHARED', True),
+    'sim_bridge': ('mixcvar_ros.nodes.sim_bridge', 'SHARED', True),
     'policy': ('mixcvar_ros.nodes.policy', 'SHARED', True),
     'rollout': ('mixcvar_ros.nodes.rollout', 'SHARED', True),
     'iql': ('mixcvar_ros.nodes.iql', 'SHARED', True),
-    'replay': ('mixcvar_ros.nodes.replay', (), False),
+    'replay': ('mixcvar_ros.nodes.bag_player', (), False),
     'live_view': ('mixcvar_ros.nodes.live_view', 'SHARED', False),
 }
 HOSTED_BY_DEFAULT = ('sim_bridge', 'policy', 'rollout', 'iql')

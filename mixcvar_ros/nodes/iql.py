@@ -28,14 +28,14 @@ from mixcvar_ros.core.algorithms.iql import TransitionBatch
 from mixcvar_ros.core.runs.runstate import (generator_state, load_state, read_json,
                                             restore_generator, save_state, state_dir)
 from mixcvar_ros.core.runs.episodic import loss_text, make_iql
-from mixcvar_ros.nodes.common import (PeerWatch, RecordIO, add_status_service,
-                                      declare_peer_timeout)
-from mixcvar_ros.nodes.launch import EXIT_FAILED, Stop
+from mixcvar_ros.nodes.exits import EXIT_FAILED, Stop
 from mixcvar_ros.nodes.params import NodeParam, declare_experiment, declare_node_params
-from mixcvar_ros.nodes.policy import env_spaces
+from mixcvar_ros.nodes.peers import PeerWatch, add_status_service, declare_peer_timeout
+from mixcvar_ros.nodes.records import RecordIO
 from mixcvar_ros.store.reindex import reindex_hint
 from mixcvar_ros.store.transitions import TransitionIndex
 from msg_schemas.records import CollectRequest, IQLRequest, ShutdownNotice
+from sim_bridge.envs import env_spaces
 
 PARAMETERS = (
     NodeParam('offline', False, 'train from `bag` once, write `checkpoint` and exit'),
@@ -310,8 +310,8 @@ class IQLNode(Node):
 
 def main(args: list[str] | None = None) -> int:
     """Run the iql node alone (offline mode ends by itself)."""
-    from mixcvar_ros.nodes.launch import run_single
-    return run_single(IQLNode, args, 'iql', __doc__)
+    from mixcvar_ros.nodes.launch import run_node
+    return run_node(IQLNode, args, 'iql', __doc__)
 
 
 if __name__ == '__main__':

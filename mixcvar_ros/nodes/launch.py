@@ -1,8 +1,10 @@
-"""Running nodes: one per process (`ros2 run mixcvar_ros <node>`) or several on one executor.
+"""Running nodes: one primary node per process, with the nodes it hosts, on one executor.
 
-rclpy 7.1.6's MultiThreadedExecutor is unusable here (PLATFORM.md), so every process drives one
-executor with a spin_once loop; SIGINT/SIGTERM end the loop, and nodes are then destroyed in
-order (the rollout closes its store, the learner writes checkpoints and plots).
+`run_node` is every executable's `main` (`ros2 run mixcvar_ros <node>`). rclpy 7.1.6's
+MultiThreadedExecutor is unusable here (PLATFORM.md), so every process drives one executor
+with a spin_once loop; SIGINT/SIGTERM end the loop, the primary node concludes (the learner
+writes its checkpoints and plots), and the nodes are destroyed in order (the rollout closes
+its store).
 
 The executor is chosen per process with the `executor` parameter: `single` (default,
 rclpy's SingleThreadedExecutor) or `events` (rclpy.experimental.EventsExecutor, driven by
@@ -19,35 +21,17 @@ import signal
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import NamedTuple
 
 import rclpy
-from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
 from rclpy.executors import Executor, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
 
-from mixcvar_ros.core.errors import CheckpointError, CoreInputError
-from mixcvar_ros.core.process import limit_torch_threads  # noqa: F401 (for the nodes)
+from mixcvar_ros.core.process import limit_torch_threads
+from mixcvar_ros.nodes.bus import disable_local_delivery, local_bus
+from mixcvar_ros.nodes.exits import (EXIT_CANNOT_START, EXIT_FAILED, SETUP_ERRORS, Stop,
+                                     stop_requested)
 from mixcvar_ros.nodes.params import EXECUTOR, declare_node_params
-
-SETUP_ERRORS = (CoreInputError, CheckpointError, InvalidParameterValueException,
-                InvalidParameterTypeException, ValueError, OSError)
-# Exit codes besides 0 and 2 (cannot start): a run stopped by an error it cannot get past (a
-# full disk), and one stopped because a peer node stayed away longer than peer_timeout.
-EXIT_FAILED, EXIT_PEER_MISSING = 1, 3
-
-
-class Stop(NamedTuple):
-    """Why a node asks its process to stop, and the exit code that says so."""
-
-    reason: str
-    code: int
-
-
-def stop_requested(nodes: Sequence[Node]) -> Stop | None:
-    """Return the first Stop a node has set (its `stop` attribute), None if none has."""
-    return next((n.stop for n in nodes if getattr(n, 'stop', None) is not None), None)
 
 
 EXECUTORS = ('single', 'events')
@@ -110,7 +94,6 @@ def spin(nodes: Sequence[Node], stop: StopFlag,
     runner = make_executor(kind)
     for node in nodes:
         runner.add_node(node)
-    from mixcvar_ros.nodes.common import local_bus
     bus = local_bus(nodes[0].context)
     if bus is not None:
         bus.restart()       # what was published before this executor spun
@@ -170,8 +153,15 @@ class MemoryTrace:
         Path(self.path).write_text('\n'.join(lines) + '\n')
 
 
-def run_single(node_cls: type, args: list[str] | None, name: str, doc: str) -> int:
-    """Run one node in this process until SIGINT / SIGTERM; 2 on invalid parameters."""
+def run_node(node_cls: type, args: list[str] | None, name: str, doc: str) -> int:
+    """Run a primary node, and the nodes it hosts, until it is done or SIGINT / SIGTERM.
+
+    Returns the exit code: 2 for invalid arguments or parameters ("<name>: cannot start:
+    ..."), else that of the Stop a node set, else 0. Steps the primary node may define:
+    `host_nodes()` (create the nodes it hosts), `start()` (once they exist), `finished`
+    (it ended its own work), `wind_down(spin_until)` (after the spin loop: let what is in
+    flight arrive) and `conclude(ended, signalled)` (say how the run ended; return the code).
+    """
     from mixcvar_ros.nodes.cli import check_command_line, help_text
 
     argv = list(sys.argv if args is None else args)
@@ -183,27 +173,44 @@ def run_single(node_cls: type, args: list[str] | None, name: str, doc: str) -> i
         argv = check_command_line(name, argv)
     except ValueError as exc:
         sys.stderr.write(f'{name}: cannot start: {exc}\n')
-        return 2
+        return EXIT_CANNOT_START
     rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
-    node = None
+    node, hosted = None, []
+    memory = MemoryTrace()
     try:
         with StopFlag() as stop:
             try:
                 node = node_cls()
                 kind = declare_executor(node)
+                hosted = node.host_nodes() if hasattr(node, 'host_nodes') else []
             except SETUP_ERRORS as exc:
                 sys.stderr.write(f'{name}: cannot start: {exc}\n')
-                return 2
-            # A node that ends its own work (offline iql, replay) sets `finished`.
-            spin([node], stop, until=lambda: bool(getattr(node, 'finished', False)),
+                return EXIT_CANNOT_START
+            nodes = [node, *hosted]
+            if hasattr(node, 'start'):
+                node.start()
+            spin(nodes, stop, until=lambda: bool(getattr(node, 'finished', False)),
                  executor=kind)
-        ended = stop_requested([node])
-        if ended is not None:
+            if hasattr(node, 'wind_down'):
+                node.wind_down(lambda until: spin(nodes, stop, until=until, executor=kind))
+            bus = local_bus(node.context)
+            if bus is not None:
+                bus.flush()     # what the last callbacks published, for the hosted readers
+        ended = stop_requested(nodes)
+        if hasattr(node, 'conclude'):
+            code = node.conclude(ended, stop.requested)
+        elif ended is not None:
             node.get_logger().info(f'stopping: {ended.reason}')
-            return ended.code
-        return 0
+            code = ended.code
+        else:
+            code = 0
+        memory.finish()
+        return code
     finally:
+        for hosted_node in reversed(hosted):
+            hosted_node.destroy_node()
         if node is not None:
             node.destroy_node()
+            disable_local_delivery(node.context)
         if rclpy.ok():
             rclpy.shutdown()

@@ -16,6 +16,7 @@ from __future__ import annotations
 import math
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 from rclpy.node import Node
@@ -30,19 +31,18 @@ from mixcvar_ros.core.runs.runstate import (node_state_path, read_json, state_di
                                             write_json)
 from mixcvar_ros.core.runs.offpolicy import OffPolicyRun
 from mixcvar_ros.core.runs.episodic import TrainingRun, default_run_dir
-from mixcvar_ros.nodes.common import (PeerWatch, RecordIO, add_status_service,
-                                      declare_peer_timeout, disable_local_delivery,
-                                      enable_local_delivery, local_bus)
-from mixcvar_ros.nodes.launch import EXIT_FAILED, Stop
+from mixcvar_ros.nodes.bus import enable_local_delivery
+from mixcvar_ros.nodes.cli import HOSTABLE, HOSTED_BY_DEFAULT
+from mixcvar_ros.nodes.exits import EXIT_FAILED, Stop
 from mixcvar_ros.nodes.params import (NodeParam, declare_experiment, declare_node_params,
                                       validate_parameters)
-from mixcvar_ros.nodes.policy import env_spaces
+from mixcvar_ros.nodes.peers import PeerWatch, add_status_service, declare_peer_timeout
+from mixcvar_ros.nodes.records import RecordIO
 from msg_schemas.records import (INFO_FIELDS, MAX_EPOCH, ActionBatch, CollectRequest,
                                  EpisodeRecord, IQLRequest, MetricsRecord, RewardBatch,
                                  ShutdownNotice, StateBatch, context_rows)
+from sim_bridge.envs import env_spaces
 
-HOSTED_BY_DEFAULT = ('sim_bridge', 'policy', 'rollout', 'iql')
-HOSTABLE = (*HOSTED_BY_DEFAULT, 'live_view')
 PARAMETERS = (
     NodeParam('nodes', list(HOSTED_BY_DEFAULT), 'nodes hosted in this process (sim_bridge, '
               'policy, rollout, iql, live_view); [] = each runs as its own process'),
@@ -71,7 +71,7 @@ def record_to_episode(record: EpisodeRecord) -> Episode:
 def node_class(name: str) -> type:
     """Return the Node class of a hostable node name."""
     if name == 'sim_bridge':
-        from sim_bridge.node import SimBridgeNode
+        from mixcvar_ros.nodes.sim_bridge import SimBridgeNode
         return SimBridgeNode
     if name == 'policy':
         from mixcvar_ros.nodes.policy import PolicyNode
@@ -113,6 +113,7 @@ class LearnerNode(Node):
         self.config = declare_experiment(self, live=True)
         own = declare_node_params(self, PARAMETERS)
         self.hosted = list(own['nodes'])
+        self.hosted_nodes: list[Node] = []        # made by host_nodes()
         if own['live_view'] and 'live_view' not in self.hosted:
             self.hosted.append('live_view')
         unknown = sorted(set(self.hosted) - set(HOSTABLE))
@@ -267,10 +268,43 @@ class LearnerNode(Node):
                                    f'version {self.run.updates} still missing')
             self.request(episodes=rest)
 
+    def host_nodes(self) -> list[Node]:
+        """Create the nodes this process hosts (parameter `nodes`), on the learner's run_dir."""
+        self.hosted_nodes = host(self.hosted, self.run_dir, context=self.context)
+        return self.hosted_nodes
+
+    def wind_down(self, spin_until: Callable[[Callable[[], bool]], None]) -> None:
+        """Spin on (2 s at most) until a hosted rollout has stored the last metrics row."""
+        rollout = next((n for n in self.hosted_nodes if isinstance(n, node_class('rollout'))),
+                       None)
+        if rollout is not None and rollout.record and self.finished and rollout.stop is None:
+            deadline = time.monotonic() + 2.0
+            spin_until(lambda: rollout.metrics_update >= self.run.updates
+                       or time.monotonic() > deadline)
+
     def announce_end(self, reason: str) -> None:
         """Publish the shutdown notice and give it a moment to reach the other processes."""
         self.io.publish('shutdown', ShutdownNotice(reason, self.run.updates, self.epoch))
         self.io.wait_for_acks('shutdown', 2.0)
+
+    def conclude(self, ended: Stop | None, signalled: bool) -> int:
+        """Announce the end, write the final checkpoint and plots, print the run directory.
+
+        Returns the exit code: the Stop's (0 without one), EXIT_FAILED if those writes fail.
+        """
+        reason = (ended.reason if ended is not None else
+                  'stopped by signal' if signalled else 'budget reached')
+        code = ended.code if ended is not None else 0
+        self.announce_end(reason)
+        log = self.get_logger()
+        try:
+            run_dir = self.run.finish()
+        except OSError as exc:
+            log.error(f'could not write the final checkpoint and plots: {exc}')
+            run_dir, code = self.run_dir, code or EXIT_FAILED
+        log.info(f'{reason} after {self.run.updates} updates')
+        sys.stdout.write(f'run directory: {Path(run_dir).resolve()}\n')
+        return code
 
     def _on_set_parameters(self, parameters):
         result = validate_parameters(parameters)
@@ -442,73 +476,8 @@ def host(names: list[str], run_dir: str, **kwargs) -> list[Node]:
 
 def main(args: list[str] | None = None) -> int:
     """Run the learner (and the nodes it hosts) until max_updates or SIGINT / SIGTERM."""
-    import rclpy
-    from rclpy.signals import SignalHandlerOptions
-
-    from mixcvar_ros.nodes.launch import (SETUP_ERRORS, MemoryTrace, StopFlag,
-                                          declare_executor, limit_torch_threads, spin,
-                                          stop_requested, wants_help)
-
-    from mixcvar_ros.nodes.cli import check_command_line, help_text
-
-    argv = list(sys.argv if args is None else args)
-    if wants_help(argv):
-        sys.stdout.write(help_text('learner', __doc__, argv))
-        return 0
-    try:
-        limit_torch_threads()
-        argv = check_command_line('learner', argv)
-    except ValueError as exc:
-        sys.stderr.write(f'learner: cannot start: {exc}\n')
-        return 2
-    rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
-    learner, hosted = None, []
-    memory = MemoryTrace()
-    try:
-        with StopFlag() as stop:
-            try:
-                learner = LearnerNode()
-                kind = declare_executor(learner)
-                hosted = host(learner.hosted, learner.run_dir)
-            except SETUP_ERRORS as exc:
-                sys.stderr.write(f'learner: cannot start: {exc}\n')
-                return 2
-            learner.start()
-            spin([learner, *hosted], stop, until=lambda: learner.finished, executor=kind)
-            rollout = next((n for n in hosted if isinstance(n, node_class('rollout'))), None)
-            if rollout is not None and rollout.record and learner.finished and (
-                    rollout.stop is None):
-                # The last metrics row is still on its way to the hosted rollout: store it.
-                deadline = time.monotonic() + 2.0
-                spin([learner, *hosted], stop, executor=kind, until=lambda: (
-                    rollout.metrics_update >= learner.run.updates
-                    or time.monotonic() > deadline))
-            bus = local_bus(learner.context)
-            if bus is not None:
-                bus.flush()     # the last weights and metrics, for a hosted live view
-        ended = stop_requested([learner, *hosted])
-        reason = (ended.reason if ended is not None else
-                  'stopped by signal' if stop.requested else 'budget reached')
-        code = ended.code if ended is not None else 0
-        learner.announce_end(reason)
-        log = learner.get_logger()
-        try:
-            run_dir = learner.run.finish()
-        except OSError as exc:
-            log.error(f'could not write the final checkpoint and plots: {exc}')
-            run_dir, code = learner.run_dir, code or EXIT_FAILED
-        log.info(f'{reason} after {learner.run.updates} updates')
-        sys.stdout.write(f'run directory: {Path(run_dir).resolve()}\n')
-        memory.finish()
-        return code
-    finally:
-        for node in reversed(hosted):
-            node.destroy_node()
-        if learner is not None:
-            learner.destroy_node()
-            disable_local_delivery(learner.context)
-        if rclpy.ok():
-            rclpy.shutdown()
+    from mixcvar_ros.nodes.launch import run_node
+    return run_node(LearnerNode, args, 'learner', __doc__)
 
 
 if __name__ == '__main__':

@@ -27,10 +27,11 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from mixcvar_ros.core.errors import CheckpointError
 from mixcvar_ros.core.runs.metrics import COLUMNS
 from mixcvar_ros.core.runs.episodic import build_policy
-from mixcvar_ros.nodes.common import RecordIO, add_status_service
-from mixcvar_ros.nodes.launch import Stop
+from mixcvar_ros.nodes.exits import Stop
 from mixcvar_ros.nodes.params import NodeParam, declare_experiment, declare_node_params
+from mixcvar_ros.nodes.peers import add_status_service
 from mixcvar_ros.nodes.policy import SHARED, load_learner_weights
+from mixcvar_ros.nodes.records import RecordIO
 from msg_schemas.records import (INFO_FIELDS, ActionBatch, EpisodeRecord, MetricsRecord,
                                  RewardBatch, ShutdownNotice, StateBatch)
 
@@ -321,9 +322,6 @@ def live_layout() -> Any:
     ]))
 
 
-LAYOUT_FILE = Path('config') / 'foxglove_layout.json'
-
-
 def main(args: list[str] | None = None) -> int:
     """Run the live view until SIGINT / SIGTERM; --write-layout FILE writes the layout."""
     argv = list(sys.argv if args is None else args)
@@ -334,8 +332,8 @@ def main(args: list[str] | None = None) -> int:
             return 2
         Path(argv[at + 1]).write_text(live_layout().to_json() + '\n')
         return 0
-    from mixcvar_ros.nodes.launch import run_single
-    return run_single(LiveViewNode, argv, 'live_view', __doc__)
+    from mixcvar_ros.nodes.launch import run_node
+    return run_node(LiveViewNode, argv, 'live_view', __doc__)
 
 
 if __name__ == '__main__':

@@ -18,7 +18,6 @@ import math
 import sys
 from collections import deque
 
-import gymnasium
 import numpy as np
 import torch
 from rclpy.node import Node
@@ -28,11 +27,12 @@ from mixcvar_ros.core.errors import CheckpointError
 from mixcvar_ros.core.models.export import OnnxPolicy
 from mixcvar_ros.core.runs.offpolicy import OffPolicyActor
 from mixcvar_ros.core.runs.episodic import build_policy, install_fixed_neutral
-from mixcvar_ros.nodes.common import (PeerWatch, RecordIO, add_status_service,
-                                      declare_peer_timeout)
-from mixcvar_ros.nodes.launch import Stop
+from mixcvar_ros.nodes.exits import Stop
 from mixcvar_ros.nodes.params import NodeParam, declare_experiment, declare_node_params
+from mixcvar_ros.nodes.peers import PeerWatch, add_status_service, declare_peer_timeout
+from mixcvar_ros.nodes.records import RecordIO
 from msg_schemas.records import ActionBatch, RewardBatch, ShutdownNotice, StateBatch, seq_stream
+from sim_bridge.envs import env_spaces
 
 
 def draw_seed(seed: int, stream: int) -> int:
@@ -56,16 +56,6 @@ PARAMETERS = (
     NodeParam('deterministic', False, 'act by the policy\'s mode (the mixture\'s most probable '
               'action, or its heavier Gaussian\'s mean) instead of sampling'),
 )
-
-
-def env_spaces(env_id: str, env_kwargs: dict) -> tuple[gymnasium.Space, gymnasium.Space]:
-    """Return the observation and action spaces of an env id (a probe env, closed at once)."""
-    import sim_bridge.envs
-    env = sim_bridge.envs.make(env_id, **env_kwargs)
-    try:
-        return env.observation_space, env.action_space
-    finally:
-        env.close()
 
 
 def load_learner_weights(policy: torch.nn.Module, blob: bytes, mix: bool):
@@ -304,8 +294,8 @@ class PolicyNode(Node):
 
 def main(args: list[str] | None = None) -> int:
     """Run the policy node alone."""
-    from mixcvar_ros.nodes.launch import run_single
-    return run_single(PolicyNode, args, 'policy', __doc__)
+    from mixcvar_ros.nodes.launch import run_node
+    return run_node(PolicyNode, args, 'policy', __doc__)
 
 
 if __name__ == '__main__':

@@ -17,10 +17,10 @@ from pathlib import Path
 from rclpy.node import Node
 
 from mixcvar_ros.core.data.assembler import EpisodeAssembler
-from mixcvar_ros.nodes.common import (PeerWatch, RecordIO, add_status_service,
-                                      declare_peer_timeout)
-from mixcvar_ros.nodes.launch import EXIT_FAILED, Stop
+from mixcvar_ros.nodes.exits import EXIT_FAILED, Stop
 from mixcvar_ros.nodes.params import NodeParam, declare_experiment, declare_node_params
+from mixcvar_ros.nodes.peers import PeerWatch, add_status_service, declare_peer_timeout
+from mixcvar_ros.nodes.records import RecordIO
 from mixcvar_ros.store.errors import StoreError
 from mixcvar_ros.store.writer import BagWriter
 from msg_schemas.records import INFO_FIELDS, EpisodeRecord, ShutdownNotice, seq_epoch
@@ -236,8 +236,8 @@ class RolloutNode(Node):
 
 def main(args: list[str] | None = None) -> int:
     """Run the rollout node alone."""
-    from mixcvar_ros.nodes.launch import run_single
-    return run_single(RolloutNode, args, 'rollout', __doc__)
+    from mixcvar_ros.nodes.launch import run_node
+    return run_node(RolloutNode, args, 'rollout', __doc__)
 
 
 if __name__ == '__main__':

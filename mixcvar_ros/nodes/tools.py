@@ -76,7 +76,7 @@ def status(args) -> int:
 
     from msg_schemas.codec import DECODERS
     from msg_schemas.qos import TOPIC_TYPES
-    from mixcvar_ros.nodes.common import subscriber_qos
+    from mixcvar_ros.nodes.records import subscriber_qos
 
     node, executor = _start(args.ns)
     latest: dict[str, Any] = {}
@@ -176,7 +176,7 @@ def echo(args) -> int:
     """Print messages of a graph topic, decoded through msg_schemas."""
     from msg_schemas.codec import DECODERS
     from msg_schemas.qos import TOPIC_TYPES, topic_key
-    from mixcvar_ros.nodes.common import subscriber_qos
+    from mixcvar_ros.nodes.records import subscriber_qos
 
     try:
         key = topic_key(args.topic)

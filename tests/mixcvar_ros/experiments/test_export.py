@@ -87,7 +87,7 @@ def test_export_command_checks_and_the_policy_node_serves_the_file(tmp_path):
         assert f'  {output}: largest difference' in result.stdout
 
     from mixcvar_ros.nodes.policy import PolicyNode
-    from sim_bridge.node import SimBridgeNode
+    from mixcvar_ros.nodes.sim_bridge import SimBridgeNode
     context = rclpy.Context()
     rclpy.init(args=['test', '--ros-args', '-p', 'experiment:=inverted_pendulum',
                      '-p', 'hidden_sizes:=[32, 32]', '-p', 'autostart:=true',

@@ -6,7 +6,7 @@ import pytest
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
 
-from mixcvar_ros.nodes.common import disable_local_delivery
+from mixcvar_ros.nodes.bus import disable_local_delivery
 from mixcvar_ros.nodes.launch import make_executor
 from mixcvar_ros.nodes.learner import LearnerNode, host
 

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from mcap.reader import make_reader
-from mixcvar_ros.nodes.common import local_bus
+from mixcvar_ros.nodes.bus import local_bus
 from msg_schemas.codec import decode_reward, decode_state
 from rclpy.serialization import deserialize_message
 from std_msgs.msg import Float64MultiArray

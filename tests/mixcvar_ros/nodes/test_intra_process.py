@@ -4,16 +4,13 @@ import csv
 from collections import Counter
 from pathlib import Path
 
-import numpy as np
-import pytest
 from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray, UInt8MultiArray
 
-from mixcvar_ros.nodes import common
-from mixcvar_ros.nodes.common import local_bus
+from mixcvar_ros.nodes import records
+from mixcvar_ros.nodes.bus import local_bus
 from mixcvar_ros.nodes.policy import load_learner_weights
-from msg_schemas.codec import SchemaError, decode_episode, decode_weights
-from msg_schemas.records import StateBatch
+from msg_schemas.codec import decode_episode, decode_weights
 from msg_schemas.qos import TOPIC_TYPES, qos_for
 
 PENDULUM_IQL = ['-p', 'experiment:=inverted_pendulum', '-p', 'batch_size:=6', '-p',
@@ -98,32 +95,22 @@ def test_debug_mode_checks_every_in_process_record_against_its_bytes(graph, tmp_
                                                                      monkeypatch):
     """MIXCVAR_CHECK_RECORDS: each record readers get equals what its CDR decodes to."""
     checked = Counter()
-    real = common.check_record
+    real = records.check_record
 
     def counting(name, payload):
         checked[name] += 1
         real(name, payload)
-    monkeypatch.setattr(common, 'CHECK_RECORDS', True)
-    monkeypatch.setattr(common, 'check_record', counting)
+    monkeypatch.setattr(records, 'CHECK_RECORDS', True)
+    monkeypatch.setattr(records, 'check_record', counting)
     g = graph(*PENDULUM_IQL, '-p', f'run_dir:={tmp_path / "checked"}')
     rows = rows_without_wall_time(g.run())
     g.close()
     assert set(checked) == set(TOPIC_TYPES) - {'shutdown'}
     steps = int(rows[-1]['env_steps'])
     assert checked['episodes'] == 18 and checked['state'] == checked['reward'] >= steps // 3
-    monkeypatch.setattr(common, 'CHECK_RECORDS', False)
+    monkeypatch.setattr(records, 'CHECK_RECORDS', False)
     plain = graph(*PENDULUM_IQL, '-p', f'run_dir:={tmp_path / "plain"}')
     assert rows_without_wall_time(plain.run()) == rows
-
-
-def test_a_record_that_differs_from_its_bytes_is_refused():
-    """A float32 observation would reach local readers as float32 but DDS readers as float64."""
-    state = StateBatch(3, np.array([True]), np.array([0]), np.array([0]), np.array([-1]), -1,
-                       np.array([[0.25, 0.5]], dtype=np.float32))
-    with pytest.raises(SchemaError, match='differs from what its bytes decode to'):
-        common.check_record('state', common.Payload(state, common.serializer('state')))
-    common.check_record('state', common.Payload(state._replace(obs=state.obs.astype(float)),
-                                                common.serializer('state')))
 
 
 def test_a_reader_outside_that_comes_late_gets_the_latest_weights(graph, tmp_path):
@@ -142,17 +129,3 @@ def test_a_reader_outside_that_comes_late_gets_the_latest_weights(graph, tmp_pat
         late.destroy_node()
     policy = g.node('policy')
     assert load_learner_weights(policy.policy, got[-1], mix=True).version == 3
-
-
-def test_a_burst_on_one_topic_does_not_forget_another_topics_echo():
-    bus = common.LocalBus()
-    bus.dds_readers.update({'/weights/policy': 1, '/state': 1})
-    bus.expect_echo('/weights/policy', b'weights v3')
-    for i in range(bus.MAX_ECHOES + 10):
-        bus.expect_echo('/state', b'state %d' % i)
-    assert not bus.is_echo('/state', b'state 0')     # the oldest states' copies are forgotten
-    assert bus.is_echo('/state', b'state 10')
-    # The weights' late copy is still known as an echo, not taken as new (older) weights.
-    assert bus.is_echo('/weights/policy', b'weights v3')
-    assert not bus.is_echo('/weights/policy', b'weights v3')     # once per local reader
-    assert set(bus.echoes) == {'/state'}

@@ -28,10 +28,10 @@ from mixcvar_ros.core.data.collect import env_action
 from mixcvar_ros.core.errors import CheckpointError
 from mixcvar_ros.core.runs.runstate import (load_state, node_state_path, read_json, save_state,
                                             state_dir, write_json)
-from mixcvar_ros.nodes.common import (PeerWatch, RecordIO, add_status_service,
-                                      declare_peer_timeout)
-from mixcvar_ros.nodes.launch import EXIT_FAILED, Stop
+from mixcvar_ros.nodes.exits import EXIT_FAILED, Stop
 from mixcvar_ros.nodes.params import NodeParam, declare_experiment, declare_node_params
+from mixcvar_ros.nodes.peers import PeerWatch, add_status_service, declare_peer_timeout
+from mixcvar_ros.nodes.records import RecordIO
 from msg_schemas.records import (BASE_INFO_FIELDS, INFO_FIELDS, MAX_INCARNATION, ActionBatch,
                                  CollectRequest, RewardBatch, ShutdownNotice, StateBatch,
                                  make_seq, row_contexts)
@@ -480,8 +480,8 @@ class SimBridgeNode(Node):
 
 def main(args: list[str] | None = None) -> int:
     """Run the bridge alone (its peers run in other processes of the same namespace)."""
-    from mixcvar_ros.nodes.launch import run_single
-    return run_single(SimBridgeNode, args, 'sim_bridge', __doc__)
+    from mixcvar_ros.nodes.launch import run_node
+    return run_node(SimBridgeNode, args, 'sim_bridge', __doc__)
 
 
 if __name__ == '__main__':

@@ -1,4 +1,4 @@
-"""The replay node: order, bytes, namespaces, timing, QoS, damaged bags, parameters, the CLI."""
+"""The bag player: order, bytes, namespaces, timing, QoS, damaged bags, parameters, the CLI."""
 
 from __future__ import annotations
 
@@ -19,8 +19,9 @@ from rclpy.serialization import serialize_message
 from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Float64MultiArray, Int64MultiArray
 
-from mixcvar_ros.nodes.common import subscriber_qos
-from mixcvar_ros.nodes.replay import ReplayNode, offered_qos, recorded_namespace, replay_name
+from mixcvar_ros.nodes.bag_player import (BagPlayerNode, offered_qos, recorded_namespace,
+                                          replay_name)
+from mixcvar_ros.nodes.records import subscriber_qos
 from mixcvar_ros.store import BagReader, BagWriter, qos_profile_yaml
 from msg_schemas.qos import offered_qos_yaml, qos_for
 
@@ -47,12 +48,12 @@ class Harness:
         self.executor.add_node(node)
         return node
 
-    def replay(self, bag: Path, namespace: str = '/', **params) -> ReplayNode:
-        """Create a replay node of a bag with parameter values."""
+    def replay(self, bag: Path, namespace: str = '/', **params) -> BagPlayerNode:
+        """Create a bag player of a bag with parameter values."""
         overrides = [Parameter('bag', value=str(bag))]
         overrides += [Parameter(name, value=value) for name, value in params.items()]
-        return self.add(ReplayNode(context=self.context, namespace=namespace,
-                                   parameter_overrides=overrides))
+        return self.add(BagPlayerNode(context=self.context, namespace=namespace,
+                                      parameter_overrides=overrides))
 
     def recorder(self, namespace: str, topics: dict[str, tuple[type, QoSProfile]],
                  name: str = 'recorder') -> list[tuple[str, bytes, float]]:
@@ -281,8 +282,8 @@ def test_parameters_are_checked(harness, tmp_path):
 
 
 def run_cli(*args: str, timeout: float = 30.0) -> subprocess.CompletedProcess:
-    """Run `python -m mixcvar_ros.nodes.replay --ros-args ...`."""
-    return subprocess.run([sys.executable, '-m', 'mixcvar_ros.nodes.replay', '--ros-args',
+    """Run `python -m mixcvar_ros.nodes.bag_player --ros-args ...`."""
+    return subprocess.run([sys.executable, '-m', 'mixcvar_ros.nodes.bag_player', '--ros-args',
                            *args], cwd=REPO, capture_output=True, text=True, timeout=timeout,
                           env=dict(os.environ))
 

@@ -1,4 +1,4 @@
-"""The replay node: republishes a recorded bag's topics in log-time order, like `ros2 bag play`.
+"""The bag player (node `replay`): republishes a bag's topics in log-time order (`ros2 bag play`).
 
 `-p bag:=<dir or .mcap>` names any rosbag2 MCAP bag (damaged files are replayed as far as they
 are readable). Each message goes out as its recorded CDR bytes with the recorded type and QoS,
@@ -164,7 +164,7 @@ PARAMETERS = (
 
 
 @dataclass
-class ReplayTopic:
+class PlayedTopic:
     """One replayed topic: recorded name, where it goes, its publisher and counters."""
 
     recorded: str
@@ -178,7 +178,7 @@ class ReplayTopic:
     published: int = 0
 
 
-class ReplayNode(Node):
+class BagPlayerNode(Node):
     """Republishes a bag's recorded messages in log-time order, timed or as fast as possible."""
 
     def __init__(self, **kwargs: Any) -> None:
@@ -240,7 +240,7 @@ class ReplayNode(Node):
     # -- set-up ----------------------------------------------------------------------------
 
     def _make_topics(self, summaries: dict[str, TopicSummary], wanted: list[str],
-                     prefix: str) -> dict[str, ReplayTopic]:
+                     prefix: str) -> dict[str, PlayedTopic]:
         """Select, map and create publishers for the replayed topics (by recorded name)."""
         if prefix:
             if not prefix.startswith('/'):
@@ -264,7 +264,7 @@ class ReplayNode(Node):
         if prefix != '/' and selected and not any(names[t] != t for t in selected):
             raise ValueError(f'no replayed topic is under remap_namespace {prefix!r} '
                              f'(topics: {selected})')
-        topics: dict[str, ReplayTopic] = {}
+        topics: dict[str, PlayedTopic] = {}
         resolved: dict[str, str] = {}
         for topic in selected:
             summary = summaries[topic]
@@ -291,7 +291,7 @@ class ReplayNode(Node):
                 check_at = limit = 0
             else:
                 check_at, limit = max(1, qos.depth // 2), max(1, qos.depth - 1)
-            topics[topic] = ReplayTopic(topic, summary.type_name, publisher.topic_name,
+            topics[topic] = PlayedTopic(topic, summary.type_name, publisher.topic_name,
                                         publisher, qos, check_at, limit)
         if not topics:
             raise ValueError(f'nothing to replay in {str(self.bag_path)!r}: no readable topic '
@@ -443,7 +443,7 @@ class ReplayNode(Node):
         self._anchor_wall_ns = now
         self._anchor_log_ns = self._next.log_time_ns if self._next is not None else 0
 
-    def _acknowledged(self, topic: ReplayTopic, now: int) -> bool:
+    def _acknowledged(self, topic: PlayedTopic, now: int) -> bool:
         """Return False (and retry next cycle) while the topic has too many unacknowledged.
 
         From `check_at` unconfirmed messages on, each message first checks (without waiting)
@@ -518,9 +518,9 @@ class ReplayNode(Node):
 
 
 def main(args: list[str] | None = None) -> int:
-    """Run the replay node until the bag is exhausted or SIGINT / SIGTERM."""
-    from mixcvar_ros.nodes.launch import run_single
-    return run_single(ReplayNode, args, 'replay', __doc__)
+    """Run the bag player until the bag is exhausted or SIGINT / SIGTERM."""
+    from mixcvar_ros.nodes.launch import run_node
+    return run_node(BagPlayerNode, args, 'replay', __doc__)
 
 
 if __name__ == '__main__':

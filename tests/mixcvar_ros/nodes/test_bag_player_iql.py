@@ -8,7 +8,7 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
 
 from mixcvar_ros.nodes.iql import IQLNode
-from mixcvar_ros.nodes.replay import ReplayNode
+from mixcvar_ros.nodes.bag_player import BagPlayerNode
 from mixcvar_ros.nodes.rollout import RolloutNode
 from mixcvar_ros.store.transitions import TransitionIndex
 
@@ -31,7 +31,7 @@ def test_replayed_bag_gives_the_online_iql_the_offline_transitions(graph, tmp_pa
                      '-p', f'run_dir:={tmp_path / "replayed"}'], context=context)
     rollout = RolloutNode(context=context)
     iql = IQLNode(context=context)
-    replay = ReplayNode(context=context, parameter_overrides=[
+    replay = BagPlayerNode(context=context, parameter_overrides=[
         Parameter('bag', value=str(tmp_path / 'recorded' / 'bag')), Parameter('rate', value=0.0)])
     executor = SingleThreadedExecutor(context=context)
     nodes = (replay, rollout, iql)

@@ -14,7 +14,7 @@ from std_srvs.srv import SetBool, Trigger
 from mixcvar_ros.core.experiment import load_experiment
 from mixcvar_ros.core.runs.episodic import LocalTrainer
 from mixcvar_ros.nodes.policy import PolicyNode
-from sim_bridge.node import SimBridgeNode
+from mixcvar_ros.nodes.sim_bridge import SimBridgeNode
 
 
 @pytest.fixture

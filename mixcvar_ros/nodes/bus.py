@@ -1,0 +1,184 @@
+"""In-process delivery of record topics between the nodes one process hosts.
+
+`enable_local_delivery(context)` lets a process that hosts a topic's publisher and readers
+skip DDS between them (queued, FIFO, on the nodes' executor); the topic still goes out on DDS
+whenever a reader elsewhere is matched, and always when `shared` (nodes.records.RecordIO does
+both). Details and measurements: docs/performance.md.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import Counter, OrderedDict, deque
+from collections.abc import Callable, Sequence
+from typing import Any
+
+from rclpy.node import Node
+
+from msg_schemas.codec import TRUSTED_CDR_ENCODERS
+from msg_schemas.qos import TOPIC_TYPES
+
+
+class Payload:
+    """A record published in-process and its serialized CDR, made on first use (once)."""
+
+    __slots__ = ('record', '_encode', '_data')
+
+    def __init__(self, record: Any, encode: Callable[[Any], bytes]) -> None:
+        self.record = record
+        self._encode = encode
+        self._data: bytes | None = None
+
+    @property
+    def data(self) -> bytes:
+        """Return the record's serialized CDR (what a DDS reader gets, what a bag stores)."""
+        if self._data is None:
+            self._data = self._encode(self.record)
+        return self._data
+
+
+class LocalBus:
+    """In-process delivery of record topics for the nodes of one rclpy context."""
+
+    MAX_ECHOES = 1024      # DDS copies awaited per topic; a copy that never arrives is forgotten
+    TURN_S = 0.05          # seconds of deliveries per executor turn (docs/performance.md)
+
+    def __init__(self, topics: frozenset[str] = frozenset(TRUSTED_CDR_ENCODERS),
+                 shared: frozenset[str] = frozenset()) -> None:
+        self.topics = topics                 # record topics delivered in-process
+        # Of those, the topics with readers in other processes by construction: every
+        # publication also goes out on DDS, so their transient-local history is complete.
+        self.shared = shared
+        self.readers: dict[str, list[Callable[[Payload], None]]] = {}
+        self.pending: deque[tuple[Callable[[Payload], None], Payload]] = deque()
+        # The latest publications per topic (its QoS depth; all are transient-local): what a
+        # reader created later gets first, as from DDS, and what the first outside reader gets.
+        self.history: dict[str, deque[Payload]] = {}
+        # Per topic, so a burst of states cannot push a weights echo out of the window: its
+        # late DDS copy would then arrive as new (old weights over newer ones).
+        self.echoes: dict[str, OrderedDict[bytes, int]] = {}
+        self.dds_readers: Counter[str] = Counter()    # local readers' DDS subscriptions
+        self.delivered = 0
+        self._node: Node | None = None      # whose executor runs the deliveries
+        self._scheduled = False
+
+    def add_reader(self, node: Node, topic: str, deliver: Callable[[Payload], None]) -> None:
+        """Register a subscriber of the (resolved) topic in this process; give it the history."""
+        self._node = self._node or node
+        self.readers.setdefault(topic, []).append(deliver)
+        for payload in self.history.get(topic, ()):
+            self.pending.append((deliver, payload))
+        if self.pending:
+            self._schedule()
+
+    def _schedule(self) -> None:
+        executor = self._node.executor if self._node is not None else None
+        if executor is None or self._scheduled:
+            return      # not spun yet: spin() calls restart()
+        self._scheduled = True
+        executor.create_task(self.drain)
+
+    def restart(self) -> None:
+        """Schedule the queue on the executor now spinning the nodes (launch.spin)."""
+        self._scheduled = False
+        if self.pending:
+            self._schedule()
+
+    def publish(self, topic: str, payload: Payload, depth: int, echoed: bool) -> None:
+        """Queue the record for every local reader; echoed: it also went out on DDS."""
+        history = self.history.get(topic)
+        if history is None:
+            history = self.history[topic] = deque(maxlen=depth)
+        history.append(payload)
+        readers = self.readers.get(topic, ())
+        if not readers:
+            return
+        for deliver in readers:
+            self.pending.append((deliver, payload))
+        if echoed:
+            self.expect_echo(topic, payload.data)
+        self._schedule()
+
+    def expect_echo(self, topic: str, data: bytes) -> None:
+        """Expect the DDS copy of data at each local reader of the topic (to drop it)."""
+        window = self.echoes.setdefault(topic, OrderedDict())
+        window[data] = window.get(data, 0) + self.dds_readers[topic]
+        while len(window) > self.MAX_ECHOES:
+            window.popitem(last=False)
+
+    def is_echo(self, topic: str, data: bytes) -> bool:
+        """Return True (once per local reader) for the DDS copy of a local publication."""
+        window = self.echoes.get(topic)
+        left = window.get(data) if window is not None else None
+        if left is None:
+            return False
+        if left > 1:
+            window[data] = left - 1
+            return True
+        del window[data]
+        if not window:
+            del self.echoes[topic]      # so that `not echoes` means nothing is awaited
+        return True
+
+    def _deliver(self, seconds: float) -> None:
+        """Deliver the queue in order, with what the deliveries publish, for that long."""
+        pending = self.pending
+        deadline = time.perf_counter() + seconds
+        while pending:
+            deliver, payload = pending.popleft()
+            self.delivered += 1
+            deliver(payload)
+            if not self.delivered & 15 and time.perf_counter() > deadline:
+                break
+
+    def drain(self) -> None:
+        """Deliver for up to TURN_S seconds, then give the executor its turn.
+
+        The step loop of one process keeps its queue full, and the executor must get its
+        turn for timers, services and DDS messages (a turn costs more than a delivery).
+        """
+        try:
+            self._deliver(self.TURN_S)    # still marked scheduled: its publications run here
+        finally:
+            self._scheduled = False
+            if self.pending:
+                self._schedule()
+
+    def flush(self, seconds: float = 2.0) -> None:
+        """Deliver what is queued, without the executor (the run's last weights, say)."""
+        self._deliver(seconds)
+
+
+_BUSES: dict[int, tuple[Any, LocalBus]] = {}
+
+
+def enable_local_delivery(context: Any, topics: Sequence[str] = tuple(TRUSTED_CDR_ENCODERS),
+                          shared: Sequence[str] = ()) -> LocalBus:
+    """Turn on in-process delivery of these record topics for nodes created in context next.
+
+    Every publisher of a listed topic must live in this process. Its readers elsewhere must
+    be named in `shared`: those topics are published on DDS every time. The others go out on
+    DDS only while a reader outside is matched; the first such reader also gets the topic's
+    history (its QoS depth), later ones only what is published after they matched.
+    """
+    unknown = set(topics) - set(TOPIC_TYPES)
+    if unknown:
+        raise ValueError(f'no in-process delivery for {sorted(unknown)}')
+    if not set(shared) <= set(topics):
+        raise ValueError(f'shared topics {sorted(set(shared) - set(topics))} are not '
+                         f'delivered in-process')
+    _BUSES[id(context)] = (context, LocalBus(frozenset(topics), frozenset(shared)))
+    return _BUSES[id(context)][1]
+
+
+def local_bus(context: Any) -> LocalBus | None:
+    """Return the context's LocalBus, None if in-process delivery is off for it."""
+    entry = _BUSES.get(id(context))
+    return entry[1] if entry is not None and entry[0] is context else None
+
+
+def disable_local_delivery(context: Any) -> None:
+    """Forget the context's LocalBus (when its nodes are destroyed)."""
+    entry = _BUSES.get(id(context))
+    if entry is not None and entry[0] is context:
+        del _BUSES[id(context)]
