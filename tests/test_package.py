@@ -12,7 +12,16 @@ from mixcvar_ros.executables import EXECUTABLES
 
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
-SKIP = ('.venv', '.git', 'build', 'install', 'log', 'runs', '__pycache__', '.pytest_cache')
+# Left out of the workspace copy: the checkout's build trees and run outputs (top level only:
+# mixcvar_ros/core/runs is a package), and caches anywhere.
+TOP_LEVEL_SKIP = ('.venv', '.git', 'build', 'install', 'log', 'runs')
+CACHES = ('__pycache__', '.pytest_cache')
+
+
+def skipped(folder, names):
+    """Return the names in folder that the workspace copy leaves out."""
+    top = Path(folder).resolve() == REPO
+    return {n for n in names if n in CACHES or (top and n in TOP_LEVEL_SKIP)}
 
 
 @pytest.fixture(scope='module')
@@ -21,7 +30,7 @@ def workspace(tmp_path_factory):
     if not (BIN / 'colcon').exists():
         pytest.fail(f'colcon is not installed next to {sys.executable} (the [test] extra)')
     ws = tmp_path_factory.mktemp('ws')
-    shutil.copytree(REPO, ws / 'src' / 'mixcvar_ros', ignore=shutil.ignore_patterns(*SKIP))
+    shutil.copytree(REPO, ws / 'src' / 'mixcvar_ros', ignore=skipped)
     env = {k: v for k, v in os.environ.items() if k not in ('AMENT_PREFIX_PATH',)}
     env['PATH'] = f'{BIN}{os.pathsep}{env["PATH"]}'
     result = subprocess.run([str(BIN / 'colcon'), 'build', '--event-handlers', 'console_direct-'],
