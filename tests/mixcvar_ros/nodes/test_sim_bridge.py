@@ -15,7 +15,7 @@ from mixcvar_ros.core.experiment import load_experiment
 from mixcvar_ros.core.runs.local import LocalTrainer
 from sim_bridge.hooks import ENV_HOOKS
 from mixcvar_ros.nodes.policy import PolicyNode
-from sim_bridge.node import SimBridgeNode
+from mixcvar_ros.nodes.sim_bridge import SimBridgeNode
 
 
 @pytest.fixture
