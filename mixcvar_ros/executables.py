@@ -15,6 +15,8 @@ EXECUTABLES = {
     'reindex': 'mixcvar_ros.store.reindex:main',
     'evaluate': 'mixcvar_ros.experiments.evaluate:main',
     'live_view': 'mixcvar_ros.nodes.live_view:main',
+    'controller': 'mixcvar_ros.nodes.controller:main',
+    'robot_sim': 'mixcvar_ros.nodes.robot_sim:main',
 }
 
 # What `python -m mixcvar_ros` also runs, for the pip route that has no ros2 CLI: stand-ins for
@@ -25,4 +27,5 @@ TOOLS = {
     'echo': 'mixcvar_ros.nodes.tools:main',
     'export': 'mixcvar_ros.experiments.export:main',
     'foxglove': 'mixcvar_ros.nodes.live_view:main',      # the live view, by what it serves
+    'lifecycle': 'mixcvar_ros.nodes.controller:lifecycle_main',   # ros2 lifecycle get/set
 }
