@@ -165,7 +165,7 @@ class RobotSimNode(Node):
         """Publish JointState (and Odometry) of the current simulator state."""
         import mujoco
 
-        stamp = self.get_clock().now().to_msg()
+        stamp = self.last_stamp = self.get_clock().now().to_msg()
         msg = JointState()
         msg.header.stamp = stamp
         msg.name = self.joint_names
@@ -175,6 +175,11 @@ class RobotSimNode(Node):
         self.joint_pub.publish(msg)
         if self.odom_pub is None:
             return
+        # After mj_step the body poses and velocities are those before its integration:
+        # recompute them from the state (derived quantities only; the next step redoes them).
+        mujoco.mj_kinematics(self.model, self.data)
+        mujoco.mj_comPos(self.model, self.data)
+        mujoco.mj_comVel(self.model, self.data)
         b = self.odom_body
         odom = Odometry()
         odom.header.stamp = stamp
@@ -186,7 +191,7 @@ class RobotSimNode(Node):
         o = odom.pose.pose.orientation
         o.w, o.x, o.y, o.z = (float(v) for v in q)
         velocity = np.zeros(6)         # [angular, linear] in the body's frame (flg_local 1)
-        mujoco.mj_objectVelocity(self.model, self.data, mujoco.mjtObj.mjOBJ_BODY, b, velocity, 1)
+        mujoco.mj_objectVelocity(self.model, self.data, mujoco.mjtObj.mjOBJ_XBODY, b, velocity, 1)
         t = odom.twist.twist
         t.angular.x, t.angular.y, t.angular.z = (float(v) for v in velocity[:3])
         t.linear.x, t.linear.y, t.linear.z = (float(v) for v in velocity[3:])
