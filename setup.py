@@ -46,10 +46,15 @@ setup(
         ('share/' + PACKAGE, ['package.xml']),
         ('share/' + PACKAGE + '/config',
          sorted(glob('config/*.yaml')) + ['config/foxglove_layout.json']),
+        ('share/' + PACKAGE + '/config/deploy', sorted(glob('config/deploy/*.yaml'))),
     ],
     python_requires='>=3.10',
     install_requires=pins['core'],
-    extras_require={'ros-wheels': pins['ros-wheels'], 'test': pins['test']},
+    # deploy: the controller with onnxruntime and no torch; train: everything else (the
+    # suite needs it, so test includes it).
+    extras_require={'deploy': pins['deploy'], 'train': pins['train'] + pins['deploy'],
+                    'ros-wheels': pins['ros-wheels'],
+                    'test': pins['train'] + pins['deploy'] + pins['test']},
     zip_safe=True,
     maintainer='mixcvar_ros maintainers',
     maintainer_email='maintainers@mixcvar-ros.org',

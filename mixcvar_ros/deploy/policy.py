@@ -143,7 +143,7 @@ class DeployedPolicy:
                 noise: Mapping[str, np.ndarray] | None = None,
                 rng: np.random.Generator | None = None,
                 names: Sequence[str] | None = None) -> dict[str, np.ndarray]:
-        """Return the graph's outputs (all, or the named ones) for a batch of observations.
+        """Return the graph's results, all or the named ones, for a batch of observations.
 
         Noise inputs are `noise`'s arrays, else draws from rng, else zeros.
         """

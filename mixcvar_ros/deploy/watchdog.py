@@ -85,7 +85,7 @@ class Window:
         return float(np.percentile(self.samples, q)) if self.samples else float('nan')
 
     def mean(self) -> float:
-        """Return the window's mean (nan when empty)."""
+        """Return the average of the window, nan when empty."""
         return float(np.mean(self.samples)) if self.samples else float('nan')
 
     def __len__(self) -> int:

@@ -38,7 +38,7 @@ from std_msgs.msg import Float64, Float64MultiArray
 
 from mixcvar_ros.core.errors import CheckpointError, CoreInputError
 from mixcvar_ros.deploy.maps import (ARRAY, COMMAND_TYPES, JOINT_STATE, ODOMETRY, POSE,
-                                     TWIST, TWIST_STAMPED, ActionMap, MapError, ObservationMap)
+                                     TWIST_STAMPED, ActionMap, MapError, ObservationMap)
 from mixcvar_ros.deploy.policy import DeployedPolicy, OnnxPolicy
 from mixcvar_ros.deploy.watchdog import SAFE_ACTIONS, RateMeter, Watchdog, Window
 
@@ -282,7 +282,7 @@ class ControllerNode(LifecycleNode):
             f'{self.control_hz:g} Hz; safe action {self.safe_mode}')
 
     def value(self, name: str) -> Any:
-        """Return a parameter's value (arrays as lists, numbers of arrays as floats)."""
+        """Return a parameter's setting: arrays as lists, numbers of arrays as floats."""
         try:
             got = self.get_parameter(name).value
         except ParameterUninitializedException:     # an array declared empty, never set
@@ -467,7 +467,7 @@ class ControllerNode(LifecycleNode):
     # --- diagnostics ------------------------------------------------------------------------
 
     def status(self) -> DiagnosticStatus:
-        """Return the controller's diagnostic status (ROS's /diagnostics convention)."""
+        """Return the controller's diagnostic, as the /diagnostics convention has it."""
         state = self.lifecycle_state
         ms = 1000.0
         values: dict[str, Any] = {'lifecycle_state': state}

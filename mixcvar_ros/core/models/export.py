@@ -125,7 +125,7 @@ class ExportedPolicy(nn.Module):
                              + (['k0'] if self.tracks_k else []))
 
     def architecture(self) -> dict:
-        """Return the exported module's architecture (what checkpoints record)."""
+        """Return what checkpoints record of the exported module: its arch."""
         return self.policy.architecture()
 
     def _noise_widths(self) -> dict[str, int]:
@@ -337,4 +337,3 @@ def compare(path: str | Path, policy: Policy | ExportedPolicy, obs: np.ndarray,
     return {name: float(np.max(np.abs(got[name].astype(np.float64)
                                       - want[name].astype(np.float64)), initial=0.0))
             for name in twin.output_names}
-

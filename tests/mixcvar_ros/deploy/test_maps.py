@@ -71,7 +71,8 @@ def test_a_good_message_after_a_bad_one_reads_again():
 
 
 def test_odometry_pose_and_twist_fields_and_euler_angles():
-    sources = {'odom': ('odom', 'nav_msgs/Odometry'), 'pose': ('pose', 'geometry_msgs/PoseStamped'),
+    sources = {'odom': ('odom', 'nav_msgs/Odometry'),
+               'pose': ('pose', 'geometry_msgs/PoseStamped'),
                'twist': ('twist', 'geometry_msgs/TwistStamped'),
                'array': ('extra', 'std_msgs/Float64MultiArray')}
     fields = ['odom:pose.pose.position.x', 'odom:pose.pose.orientation.yaw',
@@ -107,7 +108,8 @@ def test_odometry_pose_and_twist_fields_and_euler_angles():
     (JOINTS, ['imu:hinge.position'], "no source 'imu'"),
     ({'odom': ('odom', 'nav_msgs/Odometry')}, ['odom:pose.position.x'],
      "nav_msgs/Odometry has no field 'pose.position.x' (it has pose.pose.position.x"),
-    ({'j': ('j', 'sensor_msgs/Imu')}, ['j:a.position'], 'it must be one of sensor_msgs/JointState'),
+    ({'j': ('j', 'sensor_msgs/Imu')}, ['j:a.position'],
+     'it must be one of sensor_msgs/JointState'),
     ({**JOINTS, 'odom': ('odom', 'nav_msgs/Odometry')}, FIELDS, "source 'odom' has no entry"),
     ({'a': ('x', 'std_msgs/Float64MultiArray')}, ['a:data[x]'], 'data[<index>]'),
 ])
@@ -123,7 +125,8 @@ def test_a_size_mismatch_lists_both_sides():
         obs_map.check(PENDULUM)
     text = str(caught.value)
     assert 'the observation map gives 3 values, the policy takes 4' in text
-    assert '3: hinge.velocity <- (none)' in text and '0: slider.position <- joints:slider.position' in text
+    assert '3: hinge.velocity <- (none)' in text
+    assert '0: slider.position <- joints:slider.position' in text
     with pytest.raises(MapError, match='has 2 values for 4 fields'):
         ObservationMap.from_params(JOINTS, FIELDS, [1.0, 1.0])
 
@@ -144,7 +147,7 @@ def test_action_map_orders_scales_and_clips_to_the_box():
     twist = ActionMap(layout, 'geometry_msgs/Twist', ['0', '1'], fields=['linear.x',
                                                                          'angular.z'])
     assert twist.size == 2 and twist.index == [0, 1]
-    with pytest.raises(MapError, match="command.order names 'd'; the policy's actions are a, b, c"):
+    with pytest.raises(MapError, match="names 'd'; the policy's actions are a, b, c"):
         ActionMap(layout, order=['d'])
     with pytest.raises(MapError, match='each must be one of linear.x'):
         ActionMap(layout, 'geometry_msgs/Twist', ['a'], fields=['linear.w'])
