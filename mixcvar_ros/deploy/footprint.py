@@ -3,7 +3,8 @@
 `closure` follows the requirements (extras and markers included) through this environment's
 distributions' metadata, as pip would resolve them here; `install_size` adds up their files;
 `link_venv` makes a venv holding exactly those distributions, as links to this environment's
-files: a venv without torch in a second, with no download (the deploy test and bench use it).
+files: a venv without torch in a second, with no download. `checkout_requirements` reads a
+checkout's requirements per extra from its setup.py (what pip would install).
 """
 
 from __future__ import annotations
@@ -75,3 +76,33 @@ def link_venv(dists: Iterable[metadata.Distribution], target: Path) -> Path:
             if not dest.exists():
                 os.symlink(path.resolve(), dest)
     return target / 'bin' / 'python'
+
+
+def checkout_requirements(repo: Path, tmp: Path) -> dict[str, list[str]]:
+    """Return a checkout's requirements by extra ('' for the base), from setup.py egg_info."""
+    subprocess.run([sys.executable, 'setup.py', '-q', 'egg_info', '--egg-base', str(tmp)],
+                   cwd=repo, check=True, capture_output=True, timeout=300)
+    sections: dict[str, list[str]] = {'': []}
+    current = ''
+    for line in (Path(tmp) / 'mixcvar_ros.egg-info' / 'requires.txt').read_text().splitlines():
+        if line.startswith('['):
+            current = line.strip('[]')
+            sections[current] = []
+        elif line.strip():
+            sections[current].append(line.strip())
+    return sections
+
+
+def checkout_venv(repo: Path, dists: Iterable[metadata.Distribution], target: Path) -> Path:
+    """Return the python of a linked venv of the distributions that imports repo's code."""
+    python = link_venv(dists, target)
+    site = next((Path(target) / 'lib').glob('python3*')) / 'site-packages'
+    (site / 'mixcvar_checkout.pth').write_text(f'{Path(repo).resolve()}\n')
+    return python
+
+
+def child_environment() -> dict[str, str]:
+    """Return os.environ less what ties a child process to this venv's libraries."""
+    drop = ('LD_LIBRARY_PATH', '_ROS_WHEELS_BOOTSTRAP_COMPLETE', 'PYTHONPATH', 'VIRTUAL_ENV',
+            'AMENT_PREFIX_PATH')
+    return {k: v for k, v in os.environ.items() if k not in drop}

@@ -92,8 +92,8 @@ PARAMETERS = (
     Param('seed', 0, 'seed of the noise of sampled actions', 0, 2 ** 31 - 1),
     Param('max_obs_age_s', 0.1, 'an observation older than this (since it arrived) gives the '
           'safe action', 0.001, 3600.0),
-    Param('safe_action', 'zero', 'what the watchdog sends: zero, hold (the last command), '
-          "neutral (pi_neutral's mean at the last good observation)", choices=SAFE_ACTIONS),
+    Param('safe_action', 'zero', 'what the watchdog sends: hold is the last command, neutral '
+          "pi_neutral's mean at the last good observation", choices=SAFE_ACTIONS),
     Param('observation.sources', [], 'names of the observation sources; each has '
           'observation.<name>.topic and observation.<name>.type'),
     Param('observation.fields', [], "the policy's observation in its order, as "
@@ -535,7 +535,7 @@ def help_text(name: str, doc: str, params: Sequence[Param]) -> str:
              f'--params-file FILE]', '', doc.strip(), '', 'parameters:']
     for p in params:
         default = '[]' if p.default in ([], NUMBERS) else repr(p.default)
-        span = f' [{p.low:g}, {p.high:g}]' if p.low is not None else ''
+        span = f' [{p.low:.10g}, {p.high:.10g}]' if p.low is not None else ''
         lines.append(f'  {p.name} (default {default}{span}): {p.description}'
                      + (f' (one of: {", ".join(p.choices)})' if p.choices else ''))
     return '\n'.join(lines) + '\n'

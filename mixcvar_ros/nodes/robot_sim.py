@@ -30,8 +30,8 @@ from mixcvar_ros.nodes.controller import Param, help_text, spin_until_signal
 
 PARAMETERS = (
     Param('env', 'mixcvar/RiskyInvertedPendulum-v0', 'the environment id (a MuJoCo one)'),
-    Param('env_kwargs', '{}', 'the environment\'s arguments, a YAML mapping '
-          '(e.g. "{noise_mode: entry}")'),
+    Param('env_kwargs', '{}', 'the environment\'s arguments, a YAML mapping; quoted on a '
+          'command line: -p \'env_kwargs:="{noise_mode: per_step}"\''),
     Param('seed', 0, 'seed of the episodes: the first is evaluate\'s first episode from it',
           0, 2 ** 31 - 1),
     Param('real_time_factor', 1.0, 'simulated seconds per wall-clock second (1: real time)',

@@ -2,10 +2,8 @@
 
 from __future__ import annotations
 
-import os
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -19,47 +17,24 @@ from std_msgs.msg import Float64MultiArray
 
 from mixcvar_ros.core.models.export import ExportedPolicy, export_onnx
 from mixcvar_ros.core.models.policies import GaussianMixturePolicy
-from mixcvar_ros.deploy.footprint import closure, install_size, link_venv
+from mixcvar_ros.deploy.footprint import (checkout_requirements, checkout_venv,
+                                          child_environment, closure, install_size)
 from mixcvar_ros.deploy.policy import Layout
 
 REPO = Path(__file__).resolve().parents[3]
 HEAVY = ('torch', 'gymnasium', 'mujoco', 'tensorboard', 'matplotlib', 'onnx')
 
 
-def extras(tmp: Path) -> dict[str, list[str]]:
-    """Return this checkout's requirements by extra ('' for the base), from setup.py's egg_info."""
-    subprocess.run([sys.executable, 'setup.py', '-q', 'egg_info', '--egg-base', str(tmp)],
-                   cwd=REPO, check=True, capture_output=True, timeout=120)
-    sections: dict[str, list[str]] = {'': []}
-    current = ''
-    for line in (tmp / 'mixcvar_ros.egg-info' / 'requires.txt').read_text().splitlines():
-        if line.startswith('['):
-            current = line.strip('[]')
-            sections[current] = []
-        elif line.strip():
-            sections[current].append(line.strip())
-    return sections
-
-
 @pytest.fixture(scope='module')
 def deploy_venv(tmp_path_factory):
     """Return (python of a venv holding only mixcvar_ros[deploy,ros-wheels]'s closure, sizes)."""
     tmp = tmp_path_factory.mktemp('deploy')
-    reqs = extras(tmp)
+    reqs = checkout_requirements(REPO, tmp)
     deploy = closure(reqs[''] + reqs['deploy'] + reqs['ros-wheels'])
     full = closure(reqs[''] + reqs['train'] + reqs['ros-wheels'])
-    python = link_venv(deploy.values(), tmp / 'venv')
-    site = next((tmp / 'venv' / 'lib').glob('python3*')) / 'site-packages'
-    (site / 'mixcvar_checkout.pth').write_text(str(REPO) + '\n')     # this checkout's code
+    python = checkout_venv(REPO, deploy.values(), tmp / 'venv')
     sizes = (install_size(deploy.values()), install_size(full.values()))
     return python, set(deploy), sizes
-
-
-def clean_env() -> dict[str, str]:
-    """Return this process's environment less what ties a child to this venv's libraries."""
-    drop = ('LD_LIBRARY_PATH', '_ROS_WHEELS_BOOTSTRAP_COMPLETE', 'PYTHONPATH', 'VIRTUAL_ENV',
-            'AMENT_PREFIX_PATH')
-    return {k: v for k, v in os.environ.items() if k not in drop}
 
 
 def test_the_deploy_extra_pulls_in_no_torch(deploy_venv):
@@ -73,7 +48,7 @@ def test_the_deploy_extra_pulls_in_no_torch(deploy_venv):
         'import sys, importlib.util\n'
         'import mixcvar_ros.nodes.controller, mixcvar_ros.deploy.policy\n'
         'print(importlib.util.find_spec("torch") is None, "torch" in sys.modules,'
-        ' "gymnasium" in sys.modules)')], env=clean_env(), capture_output=True, text=True,
+        ' "gymnasium" in sys.modules)')], env=child_environment(), capture_output=True, text=True,
         timeout=120, cwd=REPO)
     assert probe.returncode == 0, probe.stderr
     assert probe.stdout.split() == ['True', 'False', 'False']
@@ -103,7 +78,7 @@ def test_the_controller_runs_in_the_venv_without_torch(deploy_venv, tmp_path):
         [str(python), '-m', 'mixcvar_ros', 'controller', '--ros-args', '--params-file',
          str(REPO / 'config' / 'deploy' / 'inverted_pendulum.yaml'), '-p', f'policy:={onnx}',
          '-p', 'autostart:=true', '-p', 'diagnostics_hz:=5.0'], cwd=tmp_path,
-        env=clean_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        env=child_environment(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         deadline = time.monotonic() + 60
         while sim.steps < 50 or 'acting on the policy' not in statuses:
