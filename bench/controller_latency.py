@@ -75,7 +75,7 @@ def run_path(python: Path, policy: Path, seconds: float, hz: float, extra: list[
     controller = subprocess.Popen(
         [str(python), '-m', 'mixcvar_ros', 'controller', '--ros-args', '--params-file',
          str(CONFIG), '-p', f'policy:={policy}', '-p', f'control_hz:={hz}',
-         '-p', 'autostart:=true', '-p', f'stats_window_s:={seconds + 10}', *extra],
+         '-p', 'autostart:=true', '-p', f'stats_window_s:={float(seconds)}', *extra],
         cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     context = rclpy.Context()
     rclpy.init(args=['bench'], context=context)
