@@ -65,18 +65,26 @@ def policy_files(tmp: Path) -> tuple[Path, Path]:
     return onnx, tensors
 
 
-def run_path(python: Path, policy: Path, seconds: float, hz: float, extra: list[str]) -> dict:
+def acting(status) -> bool:
+    """Return True for a status of a controller acting on its policy (OK or a rate WARN)."""
+    values = {kv.key: kv.value for kv in status.values}
+    return values.get('lifecycle_state') == 'active' and values.get('watchdog') == 'ok'
+
+
+def run_path(python: Path, policy: Path, seconds: float, hz: float, extra: list[str],
+             nice: int = 0) -> dict:
     """Run robot_sim and a controller for `seconds`; return the controller's last status."""
     env = child_environment()
     sim = subprocess.Popen([sys.executable, '-m', 'mixcvar_ros', 'robot_sim', '--ros-args',
                             '-p', f'env:={ENV}', '-p', 'start_on_command:=false'], cwd=REPO,
                            env=dict(os.environ), stdout=subprocess.DEVNULL,
                            stderr=subprocess.DEVNULL)
-    controller = subprocess.Popen(
-        [str(python), '-m', 'mixcvar_ros', 'controller', '--ros-args', '--params-file',
-         str(CONFIG), '-p', f'policy:={policy}', '-p', f'control_hz:={hz}',
-         '-p', 'autostart:=true', '-p', f'stats_window_s:={float(seconds)}', *extra],
-        cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    command = [str(python), '-m', 'mixcvar_ros', 'controller', '--ros-args', '--params-file',
+               str(CONFIG), '-p', f'policy:={policy}', '-p', f'control_hz:={hz}',
+               '-p', 'autostart:=true', '-p', f'stats_window_s:={float(seconds)}', *extra]
+    controller = subprocess.Popen((['nice', '-n', str(nice)] if nice else []) + command,
+                                  cwd=REPO, env=env, stdout=subprocess.DEVNULL,
+                                  stderr=subprocess.PIPE, text=True)
     context = rclpy.Context()
     rclpy.init(args=['bench'], context=context)
     node = rclpy.create_node('bench_observer', context=context)
@@ -90,7 +98,7 @@ def run_path(python: Path, policy: Path, seconds: float, hz: float, extra: list[
         deadline = time.monotonic() + 120
         while time.monotonic() < deadline:
             executor.spin_once(timeout_sec=0.1)
-            if start is None and any(s.message == 'acting on the policy' for s in statuses):
+            if start is None and any(acting(s) for s in statuses):
                 start = time.monotonic()
             if start is not None and time.monotonic() - start > seconds + 1.5:
                 break
@@ -144,6 +152,9 @@ def main() -> int:
     parser.add_argument('--seconds', type=float, default=30.0)
     parser.add_argument('--hz', type=float, default=100.0)
     parser.add_argument('--pip', action='store_true', help='also pip-install both into venvs')
+    parser.add_argument('--nice', type=int, default=0,
+                        help='run the controller at this niceness (negative: a higher priority, '
+                             'as a robot runs its control loop; needs root)')
     args = parser.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix='controller-bench-'))
     try:
@@ -153,14 +164,16 @@ def main() -> int:
         full = closure(reqs[''] + reqs['train'] + reqs['ros-wheels'])
         python = checkout_venv(REPO, deploy.values(), tmp / 'deploy-venv')
         rows = {
-            'onnx (deploy venv, no torch)': run_path(python, onnx, args.seconds, args.hz, []),
+            'onnx (deploy venv, no torch)': run_path(python, onnx, args.seconds, args.hz, [],
+                                                     args.nice),
             'torch (policy.safetensors)': run_path(
                 Path(sys.executable), tensors, args.seconds, args.hz,
-                ['-p', 'experiment:=half_cheetah', '-p', 'algorithm:=mix']),
+                ['-p', 'experiment:=half_cheetah', '-p', 'algorithm:=mix'], args.nice),
         }
         print(f'\ncontroller at {args.hz:g} Hz, HalfCheetah MIX 2x256 (untrained), robot_sim in '
-              f'real time (20 Hz), {args.seconds:g} s per path; times in ms; load average '
-              f'{os.getloadavg()[0]:.1f} on {os.cpu_count()} cores')
+              f'real time (20 Hz), {args.seconds:g} s per path, controller niceness '
+              f'{args.nice}; times in ms; load average {os.getloadavg()[0]:.1f} on '
+              f'{os.cpu_count()} cores')
         print('| path | loop rate (Hz) | inference p50 | p99 | tick to command p50 | p99 | '
               'observation to command p50 | p99 | ticks | safe ticks |')
         print('|---|---|---|---|---|---|---|---|---|---|')

@@ -256,6 +256,12 @@ class ControllerNode(LifecycleNode):
         if not self.deterministic and not policy.sampling:
             raise MapError('deterministic is false but the policy was exported without '
                            'sampling: re-export without --no-sampling, or act deterministically')
+        # One call of each kind now: onnxruntime's first run allocates, and must not be a tick's.
+        warm = np.zeros(policy.layout.obs_size)
+        policy.decide(warm, True, k=0.0 if policy.tracks_k else None)
+        if policy.sampling:
+            policy.decide(warm, False, np.random.default_rng(0),
+                          k=0.0 if policy.tracks_k else None)
         self.policy = policy
         self.gamma = float(policy.metadata.get('gamma', 1.0))
         self.watchdog = Watchdog(list(sources), value('max_obs_age_s'))

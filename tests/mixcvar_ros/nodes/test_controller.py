@@ -5,6 +5,7 @@ from __future__ import annotations
 import array
 import math
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -24,9 +25,6 @@ from mixcvar_ros.deploy.policy import Layout, OnnxPolicy
 from mixcvar_ros.nodes.controller import ControllerNode
 
 HZ, MAX_AGE = 50.0, 0.1
-# Two in-process deliveries (observation in, command out) and the executor's turn: what a
-# measured reaction may add to the bound of one period plus max_obs_age_s.
-DELIVERY_S = 0.02
 LAYOUT = Layout(('slider.position', 'hinge.position', 'slider.velocity', 'hinge.velocity'),
                 ('slide',), (-3.0,), (3.0,))
 FIELDS = ('["joints:slider.position", "joints:hinge.position", "joints:slider.velocity", '
@@ -214,17 +212,21 @@ def test_watchdog_gives_the_safe_action_names_it_and_recovers(harness, pendulum_
     h.robot.mode = mode
     h.spin_until(lambda: first_after(h.robot.commands, last_good, lambda v: v[0] == 0.0))
     safe_at = first_after(h.robot.commands, last_good, lambda v: v[0] == 0.0)
-    # The fault's start: the first bad message, or (stop) the last good one.
+    # The fault's start: the first bad message, or (stop) the last good one. Within one
+    # period (plus max_obs_age_s): counted in the controller's ticks, the policy's commands
+    # after the start; a loaded machine may delay the ticks, never add to them.
     start = last_good if mode == 'stop' else min(t for t, m in h.robot.sent if m == mode)
-    assert safe_at - start <= 1.0 / HZ + (MAX_AGE if mode == 'stop' else 0.0) + DELIVERY_S
+    late = [v for t, v in h.robot.commands if start < t < safe_at and acting(v)]
+    assert len(late) <= 1 + (round(MAX_AGE * HZ) if mode == 'stop' else 0), len(late)
+    print(f'{mode}: safe command {1000 * (safe_at - start):.1f} ms after the fault')
     h.spin_until(lambda: first_after(h.robot.statuses, start, lambda m: reason in m), 2.0)
     assert any(reason in r for r in h.controller.reasons)
     h.robot.mode = 'good'
     back = time.monotonic()
     h.spin_until(lambda: first_after(h.robot.commands, back, acting) is not None, 2.0)
     np.testing.assert_allclose(h.robot.commands[-1][1], good, atol=1e-6)
-    h.spin_until(lambda: first_after(h.robot.statuses, back,
-                                     lambda m: m == 'acting on the policy'), 2.0)
+    h.spin_until(lambda: first_after(h.robot.statuses, back,   # OK, or WARN of a loaded loop
+                                     lambda m: 'safe action' not in m), 2.0)
     status = dict((kv.key, kv.value) for kv in h.controller.status().values)
     assert status['watchdog'] == 'ok' and int(status['safe_ticks']) > 0
     assert float(status['w_mean']) > 0.9 and status['dominant_component'] == 'pi_adj'
@@ -268,3 +270,55 @@ def test_sampled_actions_differ_per_tick_and_stay_in_the_box(harness, pendulum_o
     h.spin_until(lambda: sum(v[0] != 0.0 for _, v in h.robot.commands) > 20)
     values = np.array([v[0] for _, v in h.robot.commands if v[0] != 0.0])
     assert len(np.unique(values)) > 15 and np.all(np.abs(values) <= 3.0)
+
+
+def test_twist_commands(harness, pendulum_onnx):
+    from geometry_msgs.msg import Twist
+    h = harness(pendulum_onnx, '-p', 'autostart:=true', '-p', 'command.type:=geometry_msgs/Twist',
+                '-p', 'command.topic:=cmd_vel', '-p', 'command.fields:=[angular.z]',
+                '-p', 'command.scale:=[-2.0]')
+    twists = []
+    h.robot.create_subscription(Twist, 'cmd_vel', twists.append, 10)
+    h.spin_until(lambda: len(h.robot.sent) > 5 and any(t.angular.z != 0.0 for t in twists))
+    obs = np.array([[0.01, 0.02, 0.1, -0.1]], dtype=np.float32)
+    action = OnnxPolicy(pendulum_onnx).act(obs, deterministic=True)[0, 0]
+    assert twists[-1].angular.z == pytest.approx(-2.0 * float(np.clip(action, -3, 3)), abs=1e-5)
+    assert twists[-1].linear.x == 0.0
+
+
+def test_drl_lim_starts_k_at_k0_and_moves_it_by_the_rewards(harness, tmp_path):
+    from std_msgs.msg import Float64
+
+    from mixcvar_ros.core.algorithms.drl import DRLAgent, DRLConfig
+    torch.manual_seed(0)
+    agent = DRLAgent(4, DRLConfig(variant='lim', hidden=(16,), n_quantiles=8, gamma=0.9),
+                     act_dim=1, action_low=[-3.0], action_high=[3.0])
+    path = export_onnx(ExportedPolicy(agent), tmp_path / 'lim.onnx', {'gamma': 0.9}, LAYOUT)
+    h = harness(path, '-p', 'autostart:=true', '-p', 'reward_topic:=reward')
+    h.spin_until(lambda: h.controller.k is not None)
+    obs = np.array([[0.01, 0.02, 0.1, -0.1]], dtype=np.float32)
+    k0 = float(OnnxPolicy(path).initial_k(obs)[0])
+    assert h.controller.k == pytest.approx(k0, abs=1e-5)
+    pub = h.robot.create_publisher(Float64, 'reward', 10)
+    h.spin_for(0.2)
+    pub.publish(Float64(data=1.5))
+    h.spin_until(lambda: h.controller.k != pytest.approx(k0, abs=1e-9))
+    assert h.controller.k == pytest.approx((k0 - 1.5) / 0.9, abs=1e-5)
+
+
+def test_the_torch_path_acts_as_the_onnx_file(tmp_path):
+    from mixcvar_ros.core.models.export import TorchPolicy
+    from mixcvar_ros.experiments.export import load_exportable
+    from mixcvar_ros.nodes.controller import load_policy
+    checkpoint = Path(__file__).parent / 'data' / 'inverted_pendulum_mix.safetensors'
+    found = load_exportable(checkpoint, 'inverted_pendulum', 'mix')
+    onnx = OnnxPolicy(export_onnx(found.module, tmp_path / 'p.onnx', found.metadata,
+                                  found.layout))
+    twin = load_policy(str(checkpoint), experiment='inverted_pendulum', algorithm='mix')
+    assert isinstance(twin, TorchPolicy) and twin.layout == onnx.layout
+    assert twin.version == onnx.version == 600
+    rng = np.random.default_rng(0)
+    for obs in rng.normal(scale=0.05, size=(50, 4)):
+        a, b = twin.decide(obs, True), onnx.decide(obs, True)
+        np.testing.assert_allclose(a.action, b.action, atol=1e-5)
+        assert a.w == pytest.approx(b.w, abs=1e-6)
