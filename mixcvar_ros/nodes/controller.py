@@ -12,6 +12,7 @@ the safe action (zero | hold | neutral) instead. Status on /diagnostics. docs/de
 from __future__ import annotations
 
 import array
+import difflib
 import signal
 import sys
 import time
@@ -241,6 +242,7 @@ class ControllerNode(LifecycleNode):
                     self.declare_parameter(full, '', ParameterDescriptor(description=text))
             sources[name] = (value(f'observation.{name}.topic'),
                              value(f'observation.{name}.type'))
+        self.check_overrides()
         self.obs_map = ObservationMap.from_params(sources, value('observation.fields'),
                                                   value('observation.scale'),
                                                   value('observation.offset'))
@@ -286,6 +288,15 @@ class ControllerNode(LifecycleNode):
             f'{", ".join(f"{n} ({t})" for n, (t, _) in sources.items())}; {self.action_map.size}'
             f' command values on {value("command.topic")} ({self.command_type}) at '
             f'{self.control_hz:g} Hz; safe action {self.safe_mode}')
+
+    def check_overrides(self) -> None:
+        """Refuse a -p or params-file name the controller does not have (rclpy ignores it)."""
+        unknown = sorted(n for n in self._parameter_overrides if not self.has_parameter(n))
+        if unknown:
+            known = [p.name for p in PARAMETERS]
+            hints = [f'{n} (did you mean {", ".join(close)}?)' if close else n for n, close in
+                     ((n, difflib.get_close_matches(n, known, n=2)) for n in unknown)]
+            raise MapError(f'unknown parameters: {"; ".join(hints)}')
 
     def value(self, name: str) -> Any:
         """Return a parameter's setting: arrays as lists, numbers of arrays as floats."""

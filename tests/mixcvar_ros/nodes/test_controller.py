@@ -184,6 +184,10 @@ def test_configure_refuses_a_map_that_does_not_fit_the_policy(harness, pendulum_
     h.spin_until(lambda: any('configure failed' in m for _, m in h.robot.statuses))
     h2 = harness('/no/such/file.onnx')
     assert not h2.change('configure') and 'not an ONNX model' in h2.controller.error
+    h4 = harness(pendulum_onnx, '-p', 'control_hzz:=5.0', '-p', 'observation.imu.topic:=imu')
+    assert not h4.change('configure')
+    assert 'unknown parameters: control_hzz (did you mean control_hz?); observation.imu.topic' \
+        in h4.controller.error
     h3 = harness(pendulum_onnx, '-p', 'command.order:=[cart]')
     assert not h3.change('configure')
     assert "command.order names 'cart'; the policy's actions are slide" in h3.controller.error

@@ -16,6 +16,7 @@ import rclpy
 import yaml
 from nav_msgs.msg import Odometry
 from rclpy.executors import SingleThreadedExecutor
+from rclpy.parameter import Parameter
 from rclpy.qos import qos_profile_sensor_data
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
@@ -125,12 +126,12 @@ def test_closed_loop_the_learners_policy_balances_as_evaluate_says(tmp_path):
     context = rclpy.Context()
     rclpy.init(args=['test', '--ros-args', '--params-file',
                      str(REPO / 'config' / 'deploy' / 'inverted_pendulum.yaml'),
-                     '-p', f'policy:={onnx}', '-p', 'autostart:=true', '-p', 'episodes:=1',
-                     '-p', f'seed:={EVALUATION_SEED}'], context=context)
+                     '-p', f'policy:={onnx}', '-p', 'autostart:=true'], context=context)
     executor = SingleThreadedExecutor(context=context)
     controller = ControllerNode(context=context)
     assert controller.lifecycle_state == 'active', controller.error
-    sim = RobotSimNode(context=context)
+    sim = RobotSimNode(context=context, parameter_overrides=[
+        Parameter('episodes', value=1), Parameter('seed', value=EVALUATION_SEED)])
     for node in (controller, sim):
         executor.add_node(node)
     try:
