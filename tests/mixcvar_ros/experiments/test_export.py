@@ -115,3 +115,24 @@ def test_export_command_checks_and_the_policy_node_serves_the_file(tmp_path):
                          cwd=REPO, capture_output=True, text=True, timeout=60,
                          env=dict(os.environ))     # 128x128 here, the file's are 32x32
     assert bad.returncode == 2 and 'this experiment needs' in bad.stderr
+
+
+def test_export_command_takes_an_off_policy_run(tmp_path):
+    run = tmp_path / 'lim'
+    trained = subprocess.run([sys.executable, '-m', 'mixcvar_ros', 'learner', '--ros-args',
+                              '-p', 'experiment:=inverted_pendulum', '-p', 'algorithm:=drl_lim',
+                              '-p', 'max_env_steps:=300', '-p', 'learning_starts:=100',
+                              '-p', 'log_every_steps:=100', '-p', 'replay_batch_size:=32',
+                              '-p', 'hidden_sizes:=[32,32]', '-p', f'run_dir:={run}'],
+                             cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert trained.returncode == 0, trained.stderr
+    out = tmp_path / 'lim.onnx'
+    result = subprocess.run([sys.executable, '-m', 'mixcvar_ros', 'export', '--checkpoint',
+                             str(run), '--out', str(out), '--check', '200'], cwd=REPO,
+                            capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    assert 'inputs obs, k, normal' in result.stdout and '  k0: largest difference' in result.stdout
+    runtime = OnnxPolicy(out)
+    assert runtime.kind == 'quantile_continuous' and runtime.tracks_k
+    assert runtime.layout.action == ('slide',) and runtime.metadata['algorithm'] == 'drl_lim'
+    assert runtime.metadata['run'] == str(run.resolve()) and runtime.version == 300
