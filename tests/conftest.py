@@ -8,7 +8,7 @@ import random
 os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
 os.environ.setdefault('ROS_DOMAIN_ID', str(random.Random(os.getpid()).randint(1, 100)))
 
-# Third-party DeprecationWarnings that PLATFORM.md lists (lark via rclpy's first Node(),
+# Third-party DeprecationWarnings of the ROS wheels and Box2D (lark via rclpy's first Node(),
 # Box2D's SWIG types); they are not ours and would fail a -W error run.
 KNOWN_WARNINGS = (
     'ignore:module .sre_parse. is deprecated:DeprecationWarning',

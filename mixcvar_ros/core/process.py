@@ -16,7 +16,7 @@ from typing import NoReturn
 
 THREADS_ENV = 'MIXCVAR_TORCH_THREADS'
 # The ROS wheels' .pth re-executes Python once with LD_LIBRARY_PATH set and this mark; a child
-# that has the mark but not the path skips that and cannot import rclpy (PLATFORM.md).
+# that has the mark but not the path skips that and cannot import rclpy.
 ROS_BOOTSTRAP_MARK = '_ROS_WHEELS_BOOTSTRAP_COMPLETE'
 MAX_DOMAIN_ID = 232             # the largest ROS_DOMAIN_ID whose DDS ports exist
 

@@ -3,7 +3,8 @@
 SoR anneals the CVaR level alpha' of CVaR-PG from a start value to the target; CeSoR also
 draws each batch's leader manoeuvres (Driving Game) from a distribution p adapted by the
 cross-entropy method toward bad episodes, and reweights the episodes by importance weights.
-Facts and both readings: shared/specs/baselines-and-driving.md, sections 1.9 and 2.1-2.4.
+Facts and both readings of the paper: docs/algorithms.md, "Soft risk and CeSoR's sampler"
+(CeSoR's code at github.com/ido90/CeSoR, 7fd7327: GCVaR.py, CEM.py, DrivingLab.py).
 The leader-action order is (nothing, accelerate, decelerate, hard brake, turn) throughout.
 """
 
@@ -93,7 +94,7 @@ def _check_mask(is_reference: Any, m: int) -> np.ndarray:
 
 @dataclass
 class SoftRiskConfig:
-    """The soft-risk schedule alpha'(update) of SoR (spec 2.2); defaults are CeSoR's code.
+    """SoR's soft-risk schedule alpha'(update) (GCVaR.alpha_scheduler); defaults: CeSoR's code.
 
     Two readings of the paper's "the starting value for CVaR alpha is 0.8": CeSoR's code
     starts at 1.0 and reaches the target after 80 % of the updates (start_alpha 1.0,
@@ -231,7 +232,7 @@ class CVaRThreshold(NamedTuple):
 
 def cvar_threshold_and_selection(returns: Any, alpha: float, weights: Any = None,
                                  n_reference: int = 0) -> CVaRThreshold:
-    """Return (q, s) of spec 2.1 steps 2-3 for one batch at the current level alpha'.
+    """Return (q, s) of CeSoR's select_samples for one batch at the current level alpha'.
 
     alpha' = 1: q = mean(R) (unweighted) and every episode is selected (REINFORCE with a mean
     baseline). Otherwise q is the underlying quantile at alpha' of the first n_reference
@@ -256,7 +257,7 @@ def cvar_threshold_and_selection(returns: Any, alpha: float, weights: Any = None
 def weighted_cvar_pg_loss(returns: torch.Tensor, log_probs: torch.Tensor,
                           weights: torch.Tensor, q: float,
                           selected: torch.Tensor | np.ndarray | None = None) -> torch.Tensor:
-    """Return L = -mean(s w (R - q) logP) / mean(s w), CeSoR's CVaR-PG loss (spec 2.1).
+    """Return L = -mean(s w (R - q) logP) / mean(s w), CeSoR's CVaR-PG loss (GCVaR.optimize).
 
     log_probs: (M,) per-episode sums of log pi over its decisions, with grad; returns,
     weights and q are constants. selected: the s of cvar_threshold_and_selection (pass it
@@ -291,7 +292,7 @@ def weighted_cvar_pg_loss(returns: torch.Tensor, log_probs: torch.Tensor,
 
 @dataclass
 class CESamplerConfig:
-    """CeSoR's cross-entropy sampler over the 5 leader-action probabilities (spec 2.3)."""
+    """CeSoR's cross-entropy sampler over the 5 leader-action probabilities (CEM_Driving)."""
 
     original_probs: tuple[float, ...] = LAB_LEADER_PROBS    # p0: the original distribution
     ce_alpha: float = 0.2               # CE level before the reference share is taken out
@@ -392,7 +393,7 @@ class CrossEntropySampler:
 
     def update(self, returns: Any, counts: np.ndarray, is_reference: np.ndarray,
                target_alpha: float) -> np.ndarray:
-        """Apply the CE step of spec 2.3 to a batch drawn from the current p; return the new p.
+        """Apply CeSoR's CE step (CEM.update) to a batch drawn from p; return the new p.
 
         alpha_int = ce_alpha (1 - n_orig / batch); q = max(q_int, q_ref); episodes with
         R < q are selected, filled with random ties R == q up to int(alpha_int * batch);

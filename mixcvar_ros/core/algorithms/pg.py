@@ -87,7 +87,7 @@ class PGStats:
 
 
 class RiskBatch(NamedTuple):
-    """How a batch was drawn and the level its update applies: CeSoR's update (spec 2.1)."""
+    """How a batch was drawn and the level its update applies: CeSoR's update (GCVaR)."""
 
     alpha: float            # alpha' of this update (SoR's schedule, else the target alpha)
     weights: np.ndarray     # importance weight per episode (1 without the CE sampler)
