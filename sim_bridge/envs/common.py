@@ -139,11 +139,6 @@ class BoxActionChecker:
             f'[{self.space.low.tolist()}, {self.space.high.tolist()}] at index {bad}')
 
 
-def check_box_action(space: spaces.Box, action: Any) -> np.ndarray:
-    """Return ``action`` as an array if it lies inside ``space``, else raise."""
-    return BoxActionChecker(space)(action)
-
-
 def action_checker(space: spaces.Space) -> Callable[[Any], Any]:
     """Return a function that validates one action for ``space`` and normalises it."""
     if isinstance(space, spaces.Discrete):
@@ -151,11 +146,6 @@ def action_checker(space: spaces.Space) -> Callable[[Any], Any]:
     if isinstance(space, spaces.Box):
         return BoxActionChecker(space)
     raise TypeError(f'unsupported action space {space}')
-
-
-def check_action(space: spaces.Space, action: Any) -> Any:
-    """Validate one action against a Discrete or Box space; return it normalised."""
-    return action_checker(space)(action)
 
 
 def derive_seed(rng: np.random.Generator) -> int:
