@@ -2,9 +2,10 @@
 
 No autoreset: a finished slot idles until ``reset([i])``, so a caller can collect batches of
 one policy version. Slot ``i`` is seeded once with ``slot_seed(seed, i)``, independent of B.
-Backends ``loop`` (default), ``gym_sync`` and ``gym_async``, and ``shards`` K > 1 (the loop
-backend over K groups of slots, K - 1 in worker processes) give the same results at different
-speeds (docs/environments.md).
+Backends give the same results at different speeds (docs/environments.md): ``batched`` (the
+default: one object steps all slots where the id has one, BATCHED_ENTRY_POINTS, else as
+``loop``), ``loop`` (per-slot gym envs), ``gym_sync`` and ``gym_async``; ``shards`` K > 1 runs
+batched or loop over K groups of slots, K - 1 in worker processes.
 """
 
 from __future__ import annotations
@@ -19,12 +20,14 @@ import gymnasium
 from gymnasium import spaces
 import numpy as np
 
-from sim_bridge.envs import DRIVING_ID, check_env_id
+from sim_bridge.envs import batched_slots, check_env_id
 from sim_bridge.envs.common import (InvalidActionError, InvalidParameterError, rng_state,
-                                    set_rng_state)
+                                    set_rng_state, SlotBackend, SlotSteps)
 
-BACKENDS = ('loop', 'gym_sync', 'gym_async')
-DEFAULT_BACKEND = 'loop'
+BACKENDS = ('batched', 'loop', 'gym_sync', 'gym_async')
+DEFAULT_BACKEND = 'batched'
+IN_PROCESS_BACKENDS = ('batched', 'loop')
+"""The backends that step any subset of the active slots, and can be sharded."""
 # Key under which _IdleWrapper passes a slot's true step result through gymnasium's
 # vector info merging (an object array keeps each slot's dict and flags untouched).
 _SLOT_KEY = 'mixcvar_slot'
@@ -141,12 +144,23 @@ def _wrapped_env(env_id: str, env_kwargs: dict[str, Any]) -> gymnasium.Env:
     return _IdleWrapper(_make_env(env_id, env_kwargs))
 
 
+def _slot_arrays(space: spaces.Space, count: int) -> SlotSteps:
+    """Return a SlotSteps of ``count`` slots that did not step (zeros, no infos)."""
+    return SlotSteps(np.zeros((count, *space.shape), dtype=space.dtype), np.zeros(count),
+                     np.zeros(count, dtype=bool), np.zeros(count, dtype=bool),
+                     [{} for _ in range(count)])
+
+
 class _LoopBackend:
     """The slots' envs in this process, only the active ones stepped."""
 
     def __init__(self, env_id: str, num_envs: int, env_kwargs: dict[str, Any]) -> None:
         """Create ``num_envs`` envs."""
         self.envs = [_make_env(env_id, env_kwargs) for _ in range(num_envs)]
+        first = self.envs[0]
+        self.observation_space = first.observation_space
+        self.action_space = first.action_space
+        self.dt = _control_period(first)
 
     def reset(self, slots: Sequence[int], seeds: Sequence[int | None],
               options: Sequence[dict[str, Any] | None] | None = None
@@ -155,16 +169,42 @@ class _LoopBackend:
         options = options if options is not None else [None] * len(slots)
         return [self.envs[i].reset(seed=s, options=o) for i, s, o in zip(slots, seeds, options)]
 
-    def step(self, actions: Sequence[Any], active: np.ndarray
-             ) -> list[tuple[Any, float, bool, bool, dict[str, Any]] | None]:
-        """Step the active slots; None for the others."""
-        return [env.step(actions[i]) if on else None
-                for i, (env, on) in enumerate(zip(self.envs, active.tolist()))]
+    def step(self, actions: np.ndarray, active: np.ndarray) -> SlotSteps:
+        """Step the active slots, each env on its own."""
+        out = _slot_arrays(self.observation_space, len(self.envs))
+        for i in np.flatnonzero(active).tolist():
+            obs, out.reward[i], out.terminated[i], out.truncated[i], out.infos[i] = \
+                self.envs[i].step(actions[i])
+            out.obs[i] = obs
+        return out
+
+    def rng_states(self) -> list[dict[str, Any]]:
+        """Return every env's rng_state()."""
+        return [rng_state(env) for env in self.envs]
+
+    def set_rng_states(self, states: Sequence[dict[str, Any]]) -> None:
+        """Put every env's generators back (restore)."""
+        for env, state in zip(self.envs, states):
+            set_rng_state(env, state)
 
     def close(self) -> None:
         """Close every env."""
         for env in self.envs:
             env.close()
+
+
+def _control_period(env: gymnasium.Env) -> float:
+    """Return an env's seconds per step (MuJoCo: frame_skip * timestep), 0 if it has none."""
+    return float(getattr(env.unwrapped, 'dt', 0.0) or 0.0)
+
+
+def _slot_backend(env_id: str, num_envs: int, env_kwargs: dict[str, Any],
+                  batched: bool) -> SlotBackend:
+    """Return the in-process backend of ``num_envs`` slots: batched where the id has one."""
+    cls = batched_slots(env_id) if batched else None
+    if cls is not None:
+        return cls(num_envs, env_kwargs)
+    return _LoopBackend(env_id, num_envs, env_kwargs)
 
 
 def _shard_worker(conn: Any) -> None:
@@ -177,10 +217,10 @@ def _shard_worker(conn: Any) -> None:
     import signal
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)    # Ctrl-C is the parent's; it closes us
-    env_id, count, env_kwargs, spin_s = pickle.loads(conn.recv_bytes())
-    backend = _LoopBackend(env_id, count, env_kwargs)
-    space = backend.envs[0].action_space
-    obs_dtype = backend.envs[0].observation_space.dtype
+    env_id, count, env_kwargs, batched, spin_s = pickle.loads(conn.recv_bytes())
+    backend = _slot_backend(env_id, count, env_kwargs, batched)
+    space = backend.action_space
+    obs_dtype = backend.observation_space.dtype
     try:
         while True:
             _await(conn, spin_s)
@@ -190,14 +230,17 @@ def _shard_worker(conn: Any) -> None:
                     active = np.frombuffer(message, bool, count, 2)
                     actions = np.frombuffer(message, np.dtype(chr(message[1])),
                                             offset=2 + count).reshape((count,) + space.shape)
-                    stepped = [r for r in backend.step(actions, active) if r is not None]
-                    obs, rewards, terminated, truncated, infos = (zip(*stepped) if stepped
-                                                                  else ((),) * 5)
-                    conn.send_bytes(b'O' + np.array(rewards, np.float64).tobytes()
-                                    + np.array(terminated, bool).tobytes()
-                                    + np.array(truncated, bool).tobytes()
-                                    + np.array(obs, obs_dtype).tobytes())
-                    conn.send(list(infos))
+                    out = backend.step(actions, active) if active.any() else None
+                    rows = np.flatnonzero(active)
+                    if out is None:
+                        conn.send_bytes(b'O')
+                        conn.send([])
+                        continue
+                    conn.send_bytes(b'O' + out.reward[rows].astype(np.float64).tobytes()
+                                    + out.terminated[rows].astype(bool).tobytes()
+                                    + out.truncated[rows].astype(bool).tobytes()
+                                    + out.obs[rows].astype(obs_dtype).tobytes())
+                    conn.send([out.infos[i] for i in rows.tolist()])
                     continue
                 command, args = pickle.loads(message)
                 if command == 'close':
@@ -205,10 +248,9 @@ def _shard_worker(conn: Any) -> None:
                 if command == 'reset':
                     answer = backend.reset(*args)
                 elif command == 'rng_get':
-                    answer = [rng_state(env) for env in backend.envs]
+                    answer = backend.rng_states()
                 else:                               # 'rng_set'
-                    for env, state in zip(backend.envs, args[0]):
-                        set_rng_state(env, state)
+                    backend.set_rng_states(args[0])
                     answer = None
             except Exception as exc:                # the parent raises it as its own
                 conn.send_bytes(b'E' + pickle.dumps(exc))
@@ -225,12 +267,13 @@ class _ShardedBackend:
     """The slots split into K contiguous shards: shard 0 here, the others in worker processes.
 
     A step sends each busy worker its shard's actions, steps shard 0 meanwhile, then collects
-    the workers' results, so K shards use K cores. Each slot's env and seed are those of the
-    other backends: the results are the same, only where the envs step differs.
+    the workers' results, so K shards use K cores. Each shard is a batched or loop backend of
+    its slots, with the other backends' seeds: the results are the same, only where the
+    slots step differs.
     """
 
     def __init__(self, env_id: str, num_envs: int, env_kwargs: dict[str, Any],
-                 shards: int) -> None:
+                 shards: int, batched: bool) -> None:
         """Start shards - 1 worker processes (spawned: no state of this process is copied)."""
         import socket
         import subprocess
@@ -243,8 +286,11 @@ class _ShardedBackend:
         self.spin_s = shard_spin_seconds()
         bounds = np.linspace(0, num_envs, shards + 1).round().astype(int)
         self.ranges = [range(a, b) for a, b in zip(bounds[:-1], bounds[1:])]
-        self.local = _LoopBackend(env_id, len(self.ranges[0]), env_kwargs)
-        space = self.local.envs[0].observation_space
+        self.local = _slot_backend(env_id, len(self.ranges[0]), env_kwargs, batched)
+        self.observation_space = space = self.local.observation_space
+        self.action_space = self.local.action_space
+        self.dt = self.local.dt
+        self.num_envs = num_envs
         self.obs_dtype, self.obs_shape = space.dtype, space.shape
         # Plain subprocesses (python -m sim_bridge.vector FD), not multiprocessing: nothing
         # of the caller's main module is imported again, whatever started it.
@@ -256,7 +302,8 @@ class _ShardedBackend:
                                        str(theirs.fileno())], pass_fds=(theirs.fileno(),))
             theirs.close()
             pipe = Connection(ours.detach())
-            pipe.send_bytes(pickle.dumps((env_id, len(shard), env_kwargs, self.spin_s)))
+            pipe.send_bytes(pickle.dumps((env_id, len(shard), env_kwargs, batched,
+                                          self.spin_s)))
             self.pipes.append(pipe)
             self.workers.append(worker)
 
@@ -309,9 +356,8 @@ class _ShardedBackend:
                  for n, i in enumerate(local)}
         return [results[where[i][0]][where[i][1]] for i in slots]
 
-    def step(self, actions: np.ndarray, active: np.ndarray
-             ) -> list[tuple[Any, float, bool, bool, dict[str, Any]] | None]:
-        """Step the active slots of every shard at once; None for the others."""
+    def step(self, actions: np.ndarray, active: np.ndarray) -> SlotSteps:
+        """Step the active slots of every shard at once."""
         busy = [k for k, r in enumerate(self.ranges) if k and active[r.start:r.stop].any()]
         head = b'S' + actions.dtype.char.encode()
         for k in busy:
@@ -319,39 +365,40 @@ class _ShardedBackend:
             self.pipes[k - 1].send_bytes(head + active[r.start:r.stop].tobytes()
                                          + np.ascontiguousarray(actions[r.start:r.stop])
                                          .tobytes())
+        out = _slot_arrays(self.observation_space, self.num_envs)
         first = self.ranges[0]
-        results = self.local.step(actions[first.start:first.stop], active[first.start:first.stop])
-        for k, r in enumerate(self.ranges[1:], start=1):
-            part: list = [None] * len(r)
-            if k in busy:
-                part = self._results(self._answer(k), active[r.start:r.stop],
-                                     self.pipes[k - 1].recv())
-            results += part
-        return results
+        if active[first.start:first.stop].any():
+            local = self.local.step(actions[first.start:first.stop],
+                                    active[first.start:first.stop])
+            for whole, part in zip(out[:4], local[:4]):
+                whole[first.start:first.stop] = part
+            out.infos[first.start:first.stop] = local.infos
+        for k in busy:
+            r = self.ranges[k]
+            self._fill(out, self._answer(k), r.start + np.flatnonzero(active[r.start:r.stop]),
+                       self.pipes[k - 1].recv())
+        return out
 
-    def _results(self, data: bytes, active: np.ndarray, infos: list) -> list:
-        """Return a worker's step answer as per-slot results (None for its idle slots)."""
+    def _fill(self, out: SlotSteps, data: bytes, rows: np.ndarray, infos: list) -> None:
+        """Put a worker's step answer (its stepped slots, in order) into ``out``'s rows."""
         n = len(infos)
-        rewards = np.frombuffer(data, np.float64, n)
+        out.reward[rows] = np.frombuffer(data, np.float64, n)
         flags = np.frombuffer(data, bool, 2 * n, 8 * n).reshape(2, n)
-        obs = np.frombuffer(data, self.obs_dtype, offset=10 * n).reshape((n,) + self.obs_shape)
-        results: list = [None] * len(active)
-        for m, i in enumerate(np.flatnonzero(active).tolist()):
-            results[i] = (obs[m], float(rewards[m]), bool(flags[0, m]), bool(flags[1, m]),
-                          infos[m])
-        return results
+        out.terminated[rows], out.truncated[rows] = flags
+        out.obs[rows] = np.frombuffer(data, self.obs_dtype, offset=10 * n).reshape(
+            (n,) + self.obs_shape)
+        for i, info in zip(rows.tolist(), infos):
+            out.infos[i] = info
 
     def rng_states(self) -> list[dict[str, Any]]:
         """Return every slot's generator state (for snapshots)."""
         answers = self._ask({k: ('rng_get', ()) for k in range(1, len(self.ranges))})
-        return [rng_state(env) for env in self.local.envs] + [
+        return self.local.rng_states() + [
             state for k in range(1, len(self.ranges)) for state in answers[k]]
 
     def set_rng_states(self, states: Sequence[dict[str, Any]]) -> None:
         """Put every slot's generators back (restore)."""
-        first = len(self.ranges[0])
-        for env, state in zip(self.local.envs, states[:first]):
-            set_rng_state(env, state)
+        self.local.set_rng_states(states[:len(self.ranges[0])])
         self._ask({k: ('rng_set', (list(states[r.start:r.stop]),))
                    for k, r in enumerate(self.ranges) if k})
 
@@ -381,6 +428,14 @@ class _GymVectorBackend:
     def __init__(self, env_id: str, num_envs: int, env_kwargs: dict[str, Any],
                  asynchronous: bool) -> None:
         """Create the gymnasium vector env of ``num_envs`` wrapped envs."""
+        # A probe env in this process fails fast, with our own exception types, on bad
+        # kwargs (a worker process would report them as a generic error).
+        probe = _make_env(env_id, env_kwargs)
+        probe.close()
+        self.observation_space = probe.observation_space
+        self.action_space = probe.action_space
+        self.dt = _control_period(probe)
+        self.asynchronous = asynchronous
         fns: list[Callable[[], gymnasium.Env]] = [
             functools.partial(_wrapped_env, env_id, env_kwargs) for _ in range(num_envs)]
         mode = gymnasium.vector.AutoresetMode.DISABLED
@@ -396,8 +451,9 @@ class _GymVectorBackend:
               ) -> list[tuple[Any, dict[str, Any]]]:
         """Reset the given slots through reset_mask; return their (obs, info)."""
         if options is not None and any(o for o in options):
-            raise InvalidParameterError('per-slot reset options need the loop backend: '
-                                        'gymnasium\'s vector envs take one options dict')
+            raise InvalidParameterError('per-slot reset options need the batched or loop '
+                                        'backend: gymnasium\'s vector envs take one options '
+                                        'dict')
         mask = np.zeros(self.num_envs, dtype=bool)
         mask[list(slots)] = True
         seed_list: list[int | None] = [None] * self.num_envs
@@ -406,16 +462,33 @@ class _GymVectorBackend:
         obs, infos = self.vec.reset(seed=seed_list, options={'reset_mask': mask})
         return [(obs[i], infos[_SLOT_KEY][i].info) for i in slots]
 
-    def step(self, actions: np.ndarray, active: np.ndarray
-             ) -> list[tuple[Any, float, bool, bool, dict[str, Any]] | None]:
+    def step(self, actions: np.ndarray, active: np.ndarray) -> SlotSteps:
         """Step all slots (idle ones are no-ops inside _IdleWrapper)."""
         obs, reward, _, _, infos = self.vec.step(actions)
-        results: list[tuple[Any, float, bool, bool, dict[str, Any]] | None] = []
+        out = _slot_arrays(self.observation_space, self.num_envs)
         for i in range(self.num_envs):
             slot: _SlotResult = infos[_SLOT_KEY][i]
-            results.append((obs[i], float(reward[i]), slot.terminated, slot.truncated,
-                            slot.info) if slot.stepped else None)
-        return results
+            if slot.stepped:
+                out.obs[i], out.reward[i] = obs[i], reward[i]
+                out.terminated[i], out.truncated[i], out.infos[i] = (
+                    slot.terminated, slot.truncated, slot.info)
+        return out
+
+    def rng_states(self) -> list[dict[str, Any]]:
+        """Return every env's rng_state() (gym_sync: the envs are in this process)."""
+        return [rng_state(env) for env in self._envs()]
+
+    def set_rng_states(self, states: Sequence[dict[str, Any]]) -> None:
+        """Put every env's generators back (restore)."""
+        for env, state in zip(self._envs(), states):
+            set_rng_state(env, state)
+
+    def _envs(self) -> list[gymnasium.Env]:
+        """Return the envs of a SyncVectorEnv; AsyncVectorEnv's run in workers."""
+        if self.asynchronous:
+            raise InvalidParameterError('snapshots need the envs in this process; the '
+                                        "'gym_async' backend runs them in workers")
+        return list(self.vec.envs)
 
     def close(self) -> None:
         """Close the gymnasium vector env (and its workers)."""
@@ -431,8 +504,8 @@ class VectorEnv:
         """Create ``num_envs`` environments of ``env_id`` (kwargs ``env_kwargs``).
 
         ``stream`` selects independent seed streams for the slots (slot_seed); 0 is the
-        default, which every earlier result used. ``shards`` > 1 (loop backend) steps the
-        slots in that many processes, the same envs and results.
+        default, which every earlier result used. ``shards`` > 1 (batched or loop backend)
+        steps the slots in that many processes, the same envs and results.
         """
         check_env_id(env_id)
         if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) \
@@ -443,9 +516,10 @@ class VectorEnv:
         if backend not in BACKENDS:
             raise InvalidParameterError(f'backend must be one of {BACKENDS}, got {backend!r}')
         if isinstance(shards, bool) or not isinstance(shards, (int, np.integer)) or not (
-                1 <= shards <= num_envs) or (shards > 1 and backend != 'loop'):
+                1 <= shards <= num_envs) or (shards > 1 and backend not in IN_PROCESS_BACKENDS):
             raise InvalidParameterError(f'shards must be an integer in [1, num_envs={num_envs}] '
-                                        f'(more than 1 with the loop backend), got {shards!r}')
+                                        f'(more than 1 with the batched or loop backend), got '
+                                        f'{shards!r}')
         self.shards = int(shards)
         self.env_id = env_id
         self.num_envs = int(num_envs)
@@ -453,29 +527,21 @@ class VectorEnv:
         self.stream = int(stream)
         self.backend = backend
         self.env_kwargs = dict(env_kwargs or {})
-        self._backend: Any      # _LoopBackend | _ShardedBackend | _GymVectorBackend | DrivingSlots
-        if backend == 'loop' and self.shards == 1 and env_id == DRIVING_ID:
-            # The same games as per-slot envs, stepped as one numpy batch.
-            from sim_bridge.envs.driving import DrivingSlots
-            self._backend = DrivingSlots(self.num_envs, self.env_kwargs)
-            first = self._backend.template
-        elif backend == 'loop' and self.shards > 1:
-            self._backend = _ShardedBackend(env_id, self.num_envs, self.env_kwargs, self.shards)
-            first = self._backend.local.envs[0]
-        elif backend == 'loop':
-            self._backend = _LoopBackend(env_id, self.num_envs, self.env_kwargs)
-            first = self._backend.envs[0]
+        self.batched = backend == 'batched' and batched_slots(env_id) is not None
+        """Whether one object steps the slots (of each shard), not one gym env per slot."""
+        self._backend: SlotBackend
+        if self.shards > 1:
+            self._backend = _ShardedBackend(env_id, self.num_envs, self.env_kwargs, self.shards,
+                                            self.batched)
+        elif backend in IN_PROCESS_BACKENDS:
+            self._backend = _slot_backend(env_id, self.num_envs, self.env_kwargs, self.batched)
         else:
-            # A probe env in this process fails fast, with our own exception types, on bad
-            # kwargs (a worker process would report them as a generic error).
-            first = _make_env(env_id, self.env_kwargs)
-            first.close()
             self._backend = _GymVectorBackend(env_id, self.num_envs, self.env_kwargs,
                                               asynchronous=backend == 'gym_async')
-        self.single_observation_space: spaces.Space = first.observation_space
-        self.single_action_space: spaces.Space = first.action_space
+        self.single_observation_space: spaces.Space = self._backend.observation_space
+        self.single_action_space: spaces.Space = self._backend.action_space
         # Control period in seconds (MuJoCo: frame_skip * timestep); 0 where the env has none.
-        self.dt = float(getattr(first.unwrapped, 'dt', 0.0) or 0.0)
+        self.dt = float(self._backend.dt)
         if not isinstance(self.single_action_space, (spaces.Discrete, spaces.Box)):
             self._backend.close()
             raise InvalidParameterError(
@@ -536,30 +602,29 @@ class VectorEnv:
             if mask.shape != (self.num_envs,) or mask.dtype != bool:
                 raise InvalidParameterError(f'mask must be a bool array of shape '
                                             f'({self.num_envs},), got {mask.dtype} {mask.shape}')
-            if self.backend != 'loop' and np.any(active & ~mask):
+            if self.backend not in IN_PROCESS_BACKENDS and np.any(active & ~mask):
                 raise InvalidParameterError(f'the {self.backend!r} backend steps every active '
-                                            f'slot; stepping some of them needs \'loop\'')
+                                            f'slot; stepping some of them needs \'loop\' or '
+                                            f'\'batched\'')
             active &= mask
         batch = self._check_actions(actions, active)
-        reward = np.zeros(self.num_envs, dtype=np.float64)
-        terminated = np.zeros(self.num_envs, dtype=bool)
-        truncated = np.zeros(self.num_envs, dtype=bool)
-        infos: list[dict[str, Any]] = [{} for _ in range(self.num_envs)]
-        stepped = np.zeros(self.num_envs, dtype=bool)
-        if active.any():
-            for i, result in enumerate(self._backend.step(batch, active)):
-                if result is None:
-                    continue
-                obs, r, term, trunc, info = result
-                self._obs[i] = obs
-                reward[i] = r
-                terminated[i] = term
-                truncated[i] = trunc
-                infos[i] = info
-                stepped[i] = True
-            self.episode_steps[stepped] += 1
-            self.active[terminated | truncated] = False
-        return VectorStep(self._obs.copy(), reward, terminated, truncated, stepped, infos)
+        if not active.any():
+            out = _slot_arrays(self.single_observation_space, self.num_envs)
+            return VectorStep(self._obs.copy(), out.reward, out.terminated, out.truncated,
+                              active, out.infos)
+        out = self._backend.step(batch, active)
+        # Every backend steps exactly the active slots; rows of the others are not results.
+        if active.all():
+            self._obs[:] = out.obs
+            reward = out.reward.astype(np.float64)
+            terminated, truncated = out.terminated.astype(bool), out.truncated.astype(bool)
+        else:
+            self._obs[active] = out.obs[active]
+            reward = np.where(active, out.reward, 0.0)
+            terminated, truncated = out.terminated & active, out.truncated & active
+        self.episode_steps[active] += 1
+        self.active[terminated | truncated] = False
+        return VectorStep(self._obs.copy(), reward, terminated, truncated, active, out.infos)
 
     def snapshot(self) -> dict[str, Any]:
         """Return the state that the next episodes depend on; every slot must be idle.
@@ -576,8 +641,7 @@ class VectorEnv:
                 'stream': self.stream, 'seeded': self._seeded.copy(),
                 'episode_index': self.episode_index.copy(),
                 'episode_steps': self.episode_steps.copy(), 'obs': self._obs.copy(),
-                'slots': (self._backend.rng_states() if hasattr(self._backend, 'rng_states')
-                          else [rng_state(env) for env in self._slot_envs()])}
+                'slots': self._backend.rng_states()}
 
     def restore(self, state: dict[str, Any]) -> None:
         """Return to a snapshot() of a VectorEnv of the same id, size and seed."""
@@ -586,26 +650,13 @@ class VectorEnv:
             if state[key] != getattr(self, key):
                 raise InvalidParameterError(f'snapshot of {key} {state[key]!r} does not fit '
                                             f'this VectorEnv ({getattr(self, key)!r})')
-        if hasattr(self._backend, 'set_rng_states'):
-            self._backend.set_rng_states(state['slots'])
-        else:
-            for env, slot in zip(self._slot_envs(), state['slots']):
-                set_rng_state(env, slot)
+        self._backend.set_rng_states(state['slots'])
         self.stream = int(state['stream'])
         self._seeded[:] = state['seeded']
         self.episode_index[:] = state['episode_index']
         self.episode_steps[:] = state['episode_steps']
         self._obs[:] = state['obs']
         self.active[:] = False
-
-    def _slot_envs(self) -> list[gymnasium.Env]:
-        """Return the slots' envs in this process (snapshots need them)."""
-        if isinstance(self._backend, _LoopBackend):
-            return self._backend.envs
-        if self.backend == 'gym_sync':
-            return list(self._backend.vec.envs)
-        raise InvalidParameterError(f'snapshots need the envs in this process; the '
-                                    f'{self.backend!r} backend runs them in workers')
 
     @property
     def observations(self) -> np.ndarray:

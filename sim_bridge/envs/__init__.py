@@ -9,6 +9,7 @@
 from __future__ import annotations
 
 import difflib
+import importlib
 from typing import Any
 
 import gymnasium
@@ -40,15 +41,24 @@ ENTRY_POINTS: dict[str, str] = {
 }
 ENV_IDS: tuple[str, ...] = tuple(ENTRY_POINTS)
 """Every environment id this package registers."""
+BATCHED_ENTRY_POINTS: dict[str, str] = {
+    INVERTED_PENDULUM_ID: 'sim_bridge.envs.mujoco_batch:InvertedPendulumSlots',
+    HALF_CHEETAH_ID: 'sim_bridge.envs.mujoco_batch:HalfCheetahSlots',
+    ANT_ID: 'sim_bridge.envs.mujoco_batch:AntSlots',
+    DRIVING_ID: 'sim_bridge.envs.driving:DrivingSlots',
+}
+"""The ids whose B slots one object steps (a SlotBackend, ``cls(B, env_kwargs)``) with the
+results of B per-slot envs; VectorEnv's default backend uses it."""
 
 __all__ = [
-    'ANT_ID', 'DRIVING_ID', 'DrivingBatch', 'DrivingContext', 'DrivingGameEnv', 'ENV_IDS',
-    'EnvironmentInputError', 'HALF_CHEETAH_ID', 'INVERTED_PENDULUM_ID',
-    'InvalidActionError', 'InvalidParameterError', 'LONG_PATH', 'LUNAR_LANDER_ID', 'MAZE_ID',
-    'MAZE_LAYOUT', 'NOISE_MODES', 'RegionNoise', 'ResetNeededError', 'RiskyAntEnv',
-    'RiskyHalfCheetahEnv', 'RiskyInvertedPendulumEnv', 'RiskyLunarLanderEnv', 'RiskyMazeEnv',
-    'RiskyMujocoEnv', 'SHORT_PATH', 'UnknownEnvironmentError', 'check_env_id', 'make',
-    'optimal_q_values', 'register_envs', 'risk_neutral_policy',
+    'ANT_ID', 'BATCHED_ENTRY_POINTS', 'DRIVING_ID', 'DrivingBatch', 'DrivingContext',
+    'DrivingGameEnv', 'ENV_IDS', 'EnvironmentInputError', 'HALF_CHEETAH_ID',
+    'INVERTED_PENDULUM_ID', 'InvalidActionError', 'InvalidParameterError', 'LONG_PATH',
+    'LUNAR_LANDER_ID', 'MAZE_ID', 'MAZE_LAYOUT', 'NOISE_MODES', 'RegionNoise',
+    'ResetNeededError', 'RiskyAntEnv', 'RiskyHalfCheetahEnv', 'RiskyInvertedPendulumEnv',
+    'RiskyLunarLanderEnv', 'RiskyMazeEnv', 'RiskyMujocoEnv', 'SHORT_PATH',
+    'UnknownEnvironmentError', 'batched_slots', 'check_env_id', 'make', 'optimal_q_values',
+    'register_envs', 'risk_neutral_policy',
 ]
 
 
@@ -69,6 +79,15 @@ def check_env_id(env_id: str) -> str:
     hint = f' Did you mean {close[0]!r}?' if close else ''
     raise UnknownEnvironmentError(
         f'unknown environment id {env_id!r}.{hint} This package provides: {", ".join(ENV_IDS)}')
+
+
+def batched_slots(env_id: str) -> type | None:
+    """Return the batched SlotBackend class of ``env_id`` (imported now), None if it has none."""
+    entry = BATCHED_ENTRY_POINTS.get(env_id)
+    if entry is None:
+        return None
+    module, name = entry.split(':')
+    return getattr(importlib.import_module(module), name)
 
 
 def make(env_id: str, **kwargs: Any) -> gymnasium.Env:

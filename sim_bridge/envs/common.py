@@ -1,4 +1,4 @@
-"""Shared pieces of the risk-modified environments: errors, input checks, region noise."""
+"""Shared pieces of the risk-modified environments: errors, checks, region noise, slot backends."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import functools
 import math
 import threading
-from typing import Any, Callable, Iterator
+from typing import Any, Callable, Iterator, NamedTuple, Protocol, Sequence
 import warnings
 
 import gymnasium
@@ -159,14 +159,17 @@ def _generator_state(env: gymnasium.Env) -> dict[str, Any] | None:
     return None if rng is None else rng.bit_generator.state
 
 
-def _set_generator_state(env: gymnasium.Env, state: dict[str, Any] | None) -> None:
-    base = env.unwrapped
+def generator_from_state(state: dict[str, Any] | None) -> np.random.Generator | None:
+    """Return a generator in a saved bit-generator state (None for None: never seeded)."""
     if state is None:
-        base._np_random = None
-        return
+        return None
     rng = np.random.Generator(getattr(np.random, state['bit_generator'])())
     rng.bit_generator.state = state
-    base._np_random = rng
+    return rng
+
+
+def _set_generator_state(env: gymnasium.Env, state: dict[str, Any] | None) -> None:
+    env.unwrapped._np_random = generator_from_state(state)
 
 
 def rng_state(env: gymnasium.Env) -> dict[str, Any]:
@@ -196,6 +199,54 @@ def set_rng_state(env: gymnasium.Env, state: dict[str, Any]) -> None:
         _set_generator_state(value, state['inner'][name])
     if state['started'] is not None:
         base._started = bool(state['started'])
+
+
+class SlotSteps(NamedTuple):
+    """One step of a slot backend: a row per slot; rows of slots not stepped hold zeros."""
+
+    obs: np.ndarray
+    """(B, *obs_shape): each stepped slot's next observation."""
+    reward: np.ndarray
+    """(B,) float64."""
+    terminated: np.ndarray
+    """(B,) bool."""
+    truncated: np.ndarray
+    """(B,) bool."""
+    infos: list[dict[str, Any]]
+    """B step infos, {} for the slots not stepped."""
+
+
+class SlotBackend(Protocol):
+    """What sim_bridge.vector.VectorEnv steps its B slots through.
+
+    Per-slot gym envs, shards of them, gymnasium's vector envs, or one batched object of a
+    domain (BATCHED_ENTRY_POINTS: DrivingSlots, the MuJoCo slots) that gives the same
+    results as the per-slot envs. ``step`` steps exactly the slots in ``active`` (all
+    inside an episode; the actions already validated); rng_states() uses rng_state()'s
+    layout, so a snapshot of one backend restores into any other.
+    """
+
+    observation_space: spaces.Space
+    action_space: spaces.Space
+    dt: float
+    """Control period in seconds (MuJoCo: frame_skip * timestep); 0 where the env has none."""
+
+    def reset(self, slots: Sequence[int], seeds: Sequence[int | None],
+              options: Sequence[dict[str, Any] | None] | None = None
+              ) -> list[tuple[Any, dict[str, Any]]]:
+        """Start episodes in ``slots`` (seeded where a seed is given); return (obs, info)."""
+
+    def step(self, actions: np.ndarray, active: np.ndarray) -> SlotSteps:
+        """Step the slots in ``active`` with their rows of ``actions``."""
+
+    def rng_states(self) -> list[dict[str, Any]]:
+        """Return each slot's rng_state() (between episodes)."""
+
+    def set_rng_states(self, states: Sequence[dict[str, Any]]) -> None:
+        """Put each slot's generators back (restore)."""
+
+    def close(self) -> None:
+        """Release the slots' simulators and processes."""
 
 
 @dataclass

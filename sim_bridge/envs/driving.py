@@ -18,8 +18,8 @@ import gymnasium
 from gymnasium import spaces
 import numpy as np
 
-from sim_bridge.envs.common import (check_discrete_action, InvalidParameterError,
-                                    ResetNeededError)
+from sim_bridge.envs.common import (check_discrete_action, generator_from_state,
+                                    InvalidParameterError, ResetNeededError, SlotSteps)
 
 SIM_DT = 0.1
 """Seconds per simulation step."""
@@ -616,7 +616,7 @@ def game_info(core: DrivingBatch, game: int, context: DrivingContext) -> dict[st
 
 
 class DrivingSlots:
-    """The slots of a VectorEnv of Driving Games as one DrivingBatch (sim_bridge.vector).
+    """The slots of a VectorEnv of Driving Games as one DrivingBatch (a SlotBackend).
 
     Each slot keeps its own generator, seeded as DrivingGameEnv.reset seeds its np_random, and
     draws in the same order, so the episodes are those of per-slot envs, stepped at once.
@@ -625,6 +625,9 @@ class DrivingSlots:
     def __init__(self, num_envs: int, env_kwargs: dict[str, Any]) -> None:
         """Build the games from DrivingGameEnv's constructor arguments."""
         self.template = DrivingGameEnv(**env_kwargs)
+        self.observation_space = self.template.observation_space
+        self.action_space = self.template.action_space
+        self.dt = self.template.dt
         core = self.template.core
         self.core = DrivingBatch(num_envs, self.template.default_context, core.rc,
                                  core.max_steer)
@@ -650,16 +653,14 @@ class DrivingSlots:
             results.append((obs[row], info))
         return results
 
-    def step(self, actions: np.ndarray, active: np.ndarray
-             ) -> list[tuple[np.ndarray, float, bool, bool, dict[str, Any]] | None]:
-        """Step the active slots together; None for the others."""
+    def step(self, actions: np.ndarray, active: np.ndarray) -> SlotSteps:
+        """Step the active slots together."""
         obs, reward, terminated, truncated = self.core.step(
             np.asarray(actions, dtype=np.int64).reshape(-1), active)
-        results: list = [None] * len(active)
+        infos: list[dict[str, Any]] = [{} for _ in range(len(active))]
         for i in np.flatnonzero(active).tolist():
-            results[i] = (obs[i], float(reward[i]), bool(terminated[i]), bool(truncated[i]),
-                          game_info(self.core, i, self.contexts[i]))
-        return results
+            infos[i] = game_info(self.core, i, self.contexts[i])
+        return SlotSteps(obs, reward, terminated, truncated, infos)
 
     def rng_states(self) -> list[dict[str, Any]]:
         """Return each slot's generator state in rng_state()'s layout (for snapshots)."""
@@ -669,13 +670,7 @@ class DrivingSlots:
     def set_rng_states(self, states: Sequence[dict[str, Any]]) -> None:
         """Put each slot's generator back (restore)."""
         for i, state in enumerate(states):
-            saved = state['np_random']
-            if saved is None:
-                self.rngs[i] = None
-                continue
-            rng = np.random.Generator(getattr(np.random, saved['bit_generator'])())
-            rng.bit_generator.state = saved
-            self.rngs[i] = rng
+            self.rngs[i] = generator_from_state(state['np_random'])
 
     def close(self) -> None:
         """Nothing to release (numpy arrays only)."""

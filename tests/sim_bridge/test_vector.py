@@ -375,13 +375,16 @@ def driving_run(vec: VectorEnv, calls: int, contexts: list[dict]) -> list[Any]:
 
 
 def test_driving_slots_are_the_per_slot_games_batched_with_their_contexts() -> None:
-    """One DrivingBatch for all slots gives the episodes of per-slot envs (sharded: per slot)."""
+    """One DrivingBatch for all slots (or per shard) gives the episodes of per-slot envs."""
     contexts = [{'leader_probs': [0.2] * 5, 'tag': i % 2} if i % 3 else None for i in range(6)]
     with VectorEnv(envs.DRIVING_ID, 6, seed=4) as batched, \
-            VectorEnv(envs.DRIVING_ID, 6, seed=4, shards=2) as per_slot:
+            VectorEnv(envs.DRIVING_ID, 6, seed=4, backend='loop') as per_slot, \
+            VectorEnv(envs.DRIVING_ID, 6, seed=4, shards=2) as sharded:
         assert type(batched._backend).__name__ == 'DrivingSlots'
+        assert type(per_slot._backend).__name__ == '_LoopBackend'
         expected = driving_run(per_slot, 70, contexts)
         assert_logs_equal(expected, driving_run(batched, 70, contexts))
+        assert_logs_equal(expected, driving_run(sharded, 70, contexts))
         batched.active[:] = False
         per_slot.active[:] = False
         assert batched.snapshot()['slots'] == per_slot.snapshot()['slots']
