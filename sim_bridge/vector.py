@@ -616,8 +616,9 @@ class VectorEnv:
         # Every backend steps exactly the active slots; rows of the others are not results.
         if active.all():
             self._obs[:] = out.obs
-            reward = out.reward.astype(np.float64)
-            terminated, truncated = out.terminated.astype(bool), out.truncated.astype(bool)
+            reward = np.asarray(out.reward, dtype=np.float64)
+            terminated = np.asarray(out.terminated, dtype=bool)
+            truncated = np.asarray(out.truncated, dtype=bool)
         else:
             self._obs[active] = out.obs[active]
             reward = np.where(active, out.reward, 0.0)

@@ -4,7 +4,7 @@ Physics runs per slot in a tight loop over MjData objects sharing one MjModel; t
 observations, reward terms, region noise, termination and truncation are numpy over the
 batch. Each slot keeps the two generators its gym env would hold (np_random and the inner
 v5 env's), seeded and drawn in the same order, so every result equals the gym env's bit for
-bit (tests/sim_bridge/test_mujoco_batch.py). docs/environments.md ("Batched backends").
+bit (tests/sim_bridge/test_mujoco_batch.py).
 """
 
 from __future__ import annotations
@@ -63,6 +63,7 @@ class RiskyMujocoSlots:
         self._ctrl = [d.ctrl for d in self.datas]
         self._qpos = [d.qpos for d in self.datas]
         self._qvel = [d.qvel for d in self.datas]
+        self._every_slot = list(range(n))
         self.rngs: list[np.random.Generator | None] = [None] * n
         """Each slot's np_random: the reset seed, the inner seed and the reward noise."""
         self.inner_rngs: list[np.random.Generator | None] = [None] * n
@@ -111,7 +112,7 @@ class RiskyMujocoSlots:
     def step(self, actions: np.ndarray, active: np.ndarray) -> SlotSteps:
         """Step the slots in ``active`` (already validated actions) as RiskyMujocoEnv.step."""
         n = self.num_envs
-        rows = np.flatnonzero(active)
+        rows: np.ndarray | slice = np.flatnonzero(active)
         slots = rows.tolist()
         if not slots:
             return SlotSteps(np.zeros((n, *self.observation_space.shape),
@@ -121,30 +122,36 @@ class RiskyMujocoSlots:
         if self.done[rows].any():
             raise ResetNeededError(f'{type(self).__name__}: slots '
                                    f'{rows[self.done[rows]].tolist()} need a reset first')
-        acts = np.ascontiguousarray(actions if len(slots) == n else actions[rows])
+        every = len(slots) == n
+        if every:                                   # views, not copies, of the slot arrays
+            rows = slice(None)
+        acts = np.ascontiguousarray(actions if every else actions[rows])
         model, frame_skip, datas, ctrls = self.model, self.frame_skip, self.datas, self._ctrl
         step = mujoco.mj_step
+        # MjData.ctrl is float64: one conversion for the batch, not one per slot.
+        controls = acts.astype(np.float64, copy=False)
         if self.post_constraint:
             post = mujoco.mj_rnePostConstraint
-            for i, ctrl in zip(slots, acts):
+            for i, ctrl in zip(slots, controls):
                 ctrls[i][:] = ctrl
                 step(model, datas[i], frame_skip)
                 post(model, datas[i])
         else:
-            for i, ctrl in zip(slots, acts):
+            for i, ctrl in zip(slots, controls):
                 ctrls[i][:] = ctrl
                 step(model, datas[i], frame_skip)
-        x_before = self.x[rows]
+        x_before = self.x[rows].copy()
         gathered = self._gather(slots)
         x = gathered[0][:, 0].copy()
-        obs, reward, terminated, columns = self._terms(slots, acts, x, x_before, *gathered)
+        obs, reward, terminated, columns = self._terms(slots, rows, acts, x, x_before,
+                                                       *gathered)
         self.x[rows] = x
         steps = self.steps[rows] + 1
         self.steps[rows] = steps
         inside = x < self.region_threshold if self.region_below else x > self.region_threshold
         noise = np.zeros(len(slots))
         if inside.any():
-            where = rows[inside]
+            where = np.flatnonzero(active)[inside]
             draw = np.flatnonzero(inside)
             if not self.per_step_noise:             # entry mode: the first step inside only
                 draw = draw[~self.entered[where]]
@@ -162,7 +169,7 @@ class RiskyMujocoSlots:
         infos: list[dict[str, Any]] = [{} for _ in range(n)]
         for i, values in zip(slots, zip(*(values for _, values in columns))):
             infos[i] = dict(zip(keys, values))
-        if len(slots) == n:
+        if every:
             return SlotSteps(obs, reward + noise, terminated, truncated, infos)
         full = np.zeros((n, *obs.shape[1:]), dtype=obs.dtype)
         full[rows] = obs
@@ -215,8 +222,12 @@ class RiskyMujocoSlots:
 
     def _gather(self, slots: list[int]) -> tuple[np.ndarray, ...]:
         """Return (qpos, qvel) of ``slots``, one row each; subclasses add what they read."""
-        return (np.stack([self._qpos[i] for i in slots]),
-                np.stack([self._qvel[i] for i in slots]))
+        return self._rows(self._qpos, slots), self._rows(self._qvel, slots)
+
+    def _rows(self, views: list[np.ndarray], slots: list[int]) -> np.ndarray:
+        """Return the slots' views (one per MjData) copied into one array, a row each."""
+        # np.array of a list of arrays copies them several times faster than np.stack.
+        return np.array(views if slots == self._every_slot else [views[i] for i in slots])
 
     def _observe(self, slots: list[int], qpos: np.ndarray, qvel: np.ndarray,
                  *extra: np.ndarray) -> np.ndarray:
@@ -227,10 +238,13 @@ class RiskyMujocoSlots:
         """Return the inner env's reset info fields that RiskyMujocoEnv.reset passes on."""
         return {}
 
-    def _terms(self, slots: list[int], acts: np.ndarray, x: np.ndarray, x_before: np.ndarray,
-               qpos: np.ndarray, qvel: np.ndarray, *extra: np.ndarray
-               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, Columns]:
-        """Return (obs, reward before the noise, terminated, info columns) of a step."""
+    def _terms(self, slots: list[int], rows: np.ndarray | slice, acts: np.ndarray,
+               x: np.ndarray, x_before: np.ndarray, qpos: np.ndarray, qvel: np.ndarray,
+               *extra: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, Columns]:
+        """Return (obs, reward before the noise, terminated, info columns) of a step.
+
+        ``rows`` indexes the stepped slots' rows of the per-slot arrays (a slice when all).
+        """
         raise NotImplementedError
 
 
@@ -251,9 +265,9 @@ class InvertedPendulumSlots(RiskyMujocoSlots):
         qvel = self.init_qvel + rng.uniform(size=self.model.nv, low=-scale, high=scale)
         return qpos, qvel
 
-    def _terms(self, slots: list[int], acts: np.ndarray, x: np.ndarray, x_before: np.ndarray,
-               qpos: np.ndarray, qvel: np.ndarray, *extra: np.ndarray
-               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, Columns]:
+    def _terms(self, slots: list[int], rows: np.ndarray | slice, acts: np.ndarray,
+               x: np.ndarray, x_before: np.ndarray, qpos: np.ndarray, qvel: np.ndarray,
+               *extra: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, Columns]:
         """Return RiskyInvertedPendulumEnv._shape's reward and termination, batched."""
         obs = self._observe(slots, qpos, qvel)
         angle = obs[:, 1]
@@ -282,7 +296,8 @@ class _LocomotionSlots(RiskyMujocoSlots):
 
     def _ctrl_cost(self, acts: np.ndarray) -> np.ndarray:
         """Return the v5 control cost, in the actions' dtype as the v5 env computes it."""
-        return self.ctrl_cost_weight * np.sum(np.square(acts), axis=1)
+        # np.add.reduce is np.sum without its Python wrapper: the same sums, bit for bit.
+        return self.ctrl_cost_weight * np.add.reduce(np.square(acts), axis=1)
 
 
 class HalfCheetahSlots(_LocomotionSlots):
@@ -295,9 +310,9 @@ class HalfCheetahSlots(_LocomotionSlots):
         """Return HalfCheetah-v5's _get_obs() (X kept unless the kwargs exclude it)."""
         return np.concatenate((qpos[:, self.skip_positions:], qvel), axis=1)
 
-    def _terms(self, slots: list[int], acts: np.ndarray, x: np.ndarray, x_before: np.ndarray,
-               qpos: np.ndarray, qvel: np.ndarray, *extra: np.ndarray
-               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, Columns]:
+    def _terms(self, slots: list[int], rows: np.ndarray | slice, acts: np.ndarray,
+               x: np.ndarray, x_before: np.ndarray, qpos: np.ndarray, qvel: np.ndarray,
+               *extra: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, Columns]:
         """Return HalfCheetah-v5's step terms with the distance reward, batched."""
         x_velocity = (x - x_before) / self.dt
         ctrl_cost = self._ctrl_cost(acts)
@@ -339,14 +354,14 @@ class AntSlots(_LocomotionSlots):
         """Start episodes; also keep each slot's main-body position."""
         results = super().reset(slots, seeds, options)
         rows = list(slots)
-        self.xy[rows] = np.stack([self._body_xpos[i][:2] for i in rows])
+        self.xy[rows] = self._rows(self._body_xpos, rows)[:, :2]
         return results
 
     def _gather(self, slots: list[int]) -> tuple[np.ndarray, ...]:
         """Return qpos, qvel, the clipped cfrc_ext (m, nbody, 6) and main-body (x, y)."""
         low, high = self.contact_force_range
-        forces = np.clip(np.stack([self._cfrc_ext[i] for i in slots]), low, high)
-        xy = np.stack([self._body_xpos[i][:2] for i in slots])
+        forces = np.clip(self._rows(self._cfrc_ext, slots), low, high)
+        xy = self._rows(self._body_xpos, slots)[:, :2]
         return (*super()._gather(slots), forces, xy)
 
     def _observe(self, slots: list[int], qpos: np.ndarray, qvel: np.ndarray,
@@ -362,12 +377,11 @@ class AntSlots(_LocomotionSlots):
         qpos = self._qpos[i]
         return {'y_position': qpos[1], 'distance_from_origin': np.linalg.norm(qpos[0:2], ord=2)}
 
-    def _terms(self, slots: list[int], acts: np.ndarray, x: np.ndarray, x_before: np.ndarray,
-               qpos: np.ndarray, qvel: np.ndarray, *extra: np.ndarray
-               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, Columns]:
+    def _terms(self, slots: list[int], rows: np.ndarray | slice, acts: np.ndarray,
+               x: np.ndarray, x_before: np.ndarray, qpos: np.ndarray, qvel: np.ndarray,
+               *extra: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, Columns]:
         """Return Ant-v5's step terms with the distance reward, batched."""
         forces, xy = extra
-        rows = np.asarray(slots)
         xy_velocity = (xy - self.xy[rows]) / self.dt
         self.xy[rows] = xy
         low, high = self.healthy_z_range
@@ -377,7 +391,7 @@ class AntSlots(_LocomotionSlots):
         forward = xy_velocity[:, 0] * self.inner_forward_weight
         survive = healthy * self.healthy_reward
         ctrl_cost = self._ctrl_cost(acts)
-        contact_cost = self.contact_cost_weight * np.sum(
+        contact_cost = self.contact_cost_weight * np.add.reduce(
             np.square(forces).reshape(len(slots), -1), axis=1)
         inner_reward = (forward + survive) - (ctrl_cost + contact_cost)
         terminated = ~healthy & self.terminate_when_unhealthy

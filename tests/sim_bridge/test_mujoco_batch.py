@@ -50,6 +50,7 @@ def run(vec: VectorEnv, calls: int, seed: int = 0) -> list[Any]:
         again = np.flatnonzero(~vec.active & (idle > rng.integers(0, 3, vec.num_envs)))
         if again.size:
             idle[again] = 0
+            again = again[::-1] if call % 3 else again      # any order of slots
             log.append(('reset', vec.reset(again.tolist()),
                         [typed(vec.reset_infos[i]) for i in again.tolist()]))
     return log
