@@ -6,7 +6,9 @@ Usage::
     .venv/bin/python bench/env_speed.py --envs mixcvar/RiskyAnt-v0 --backends loop gym_async
 
 "single" is one ``gymnasium.make`` env in a plain loop; the vector rows use
-``sim_bridge.vector.VectorEnv`` with each backend. Actions are uniform random (drawn
+``sim_bridge.vector.VectorEnv`` with each backend (``batched``: one object for all slots
+where the domain has one, else the per-slot ``loop``). bench/physics_limit.py puts the
+MuJoCo rows next to raw ``mj_step``. Actions are uniform random (drawn
 before timing); a finished episode is reset at once, as the bridge node does, and resets
 count in the time. Prints a Markdown table; the Driving Game's DrivingBatch has rows of
 its own (random actions, and a lane-keeping follower: docs/environments.md).

@@ -4,7 +4,9 @@ For each MuJoCo domain and one batch size B, in one process pinned to one core, 
 three measurements in rotating order (so that load drifts hit all alike):
 
 - raw: B MjData of the env's model in a plain Python loop, ``mj_step(nstep=frame_skip)``
-  per slot with random controls (each slot restarted at the env's horizon);
+  per slot with random controls (each slot restarted at the env's horizon); Ant also has
+  raw+post, raw with the ``mj_rnePostConstraint`` its contact forces need (the v5 env and
+  the batched slots call it after every step);
 - gym: ``VectorEnv(backend='loop')``, one gymnasium env per slot;
 - batched: ``VectorEnv()`` (the default backend: sim_bridge.envs.mujoco_batch).
 
@@ -49,19 +51,26 @@ def steal_jiffies() -> tuple[int, int]:
     return (fields[7] if len(fields) > 7 else 0), sum(fields)
 
 
-def timed(step: Callable[[int], int], seconds: float) -> float:
-    """Call step(call) until ``seconds`` have passed; return the env steps it reported per s."""
+def timed(step: Callable[[int], int], seconds: float) -> tuple[float, float]:
+    """Call step(call) for ``seconds``; return env steps per wall second and per CPU second.
+
+    The CPU rate (this thread's CPU time) is what load from other processes changes least.
+    """
     steps, calls = 0, 0
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.thread_time()
     while True:
         steps += step(calls)
         calls += 1
         if calls % 8 == 0 and time.perf_counter() - start >= seconds:
-            return steps / (time.perf_counter() - start)
+            return (steps / (time.perf_counter() - start), steps / (time.thread_time() - cpu))
 
 
-def raw_stepper(env_id: str, batch: int, seed: int) -> Callable[[int], int]:
-    """Return a step function of B MjData in a plain loop: set ctrl, mj_step x frame_skip."""
+def raw_stepper(env_id: str, batch: int, seed: int, post: bool = False
+                ) -> Callable[[int], int]:
+    """Return a step function of B MjData in a plain loop: set ctrl, mj_step x frame_skip.
+
+    ``post``: also mj_rnePostConstraint after each slot's step.
+    """
     env = envs.make(env_id).unwrapped
     model, frame_skip, horizon = env.model, int(env.inner.frame_skip), env.horizon
     datas = [mujoco.MjData(model) for _ in range(batch)]
@@ -78,6 +87,8 @@ def raw_stepper(env_id: str, batch: int, seed: int) -> Callable[[int], int]:
         for data, ctrl in zip(datas, actions[call % 256]):
             data.ctrl[:] = ctrl
             mujoco.mj_step(model, data, frame_skip)
+            if post:
+                mujoco.mj_rnePostConstraint(model, data)
         return batch
     return step
 
@@ -144,16 +155,20 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     cpu = args.cpu if args.cpu is not None else max(os.sched_getaffinity(0))
     os.sched_setaffinity(0, {cpu})
-    kinds = KINDS + (('rollout1', 'rollout2') if args.rollout else ())
     print(f'# physics_limit: B={args.batch}, {args.rounds} rounds x {args.seconds} s per '
           f'measurement, pinned to CPU {cpu} of {os.cpu_count()}, mujoco {mujoco.__version__}',
           flush=True)
     rows: list[dict[str, Any]] = []
     for domain in args.domains:
         env_id = DOMAINS[domain]
+        post = envs.batched_slots(env_id).post_constraint
+        kinds = KINDS + (('raw+post',) if post else ()) + (
+            ('rollout1', 'rollout2') if args.rollout else ())
         closers: list[Any] = []
         steppers: dict[str, Callable[[int], int]] = {
             'raw': raw_stepper(env_id, args.batch, args.seed)}
+        if post:
+            steppers['raw+post'] = raw_stepper(env_id, args.batch, args.seed, post=True)
         for kind, backend in (('gym', 'loop'), ('batched', 'batched')):
             vec, steppers[kind] = vector_stepper(env_id, args.batch, args.seed, backend)
             closers.append(vec)
@@ -167,26 +182,29 @@ def main(argv: list[str] | None = None) -> int:
             shift = k % len(kinds)
             for kind in kinds[shift:] + kinds[:shift]:
                 load = os.getloadavg()[0]
-                rate = timed(steppers[kind], args.seconds)
+                rate, cpu_rate = timed(steppers[kind], args.seconds)
                 rows.append({'domain': domain, 'kind': kind, 'round': k, 'batch': args.batch,
-                             'steps_per_s': rate, 'load_avg_1min': load})
+                             'steps_per_s': rate, 'steps_per_cpu_s': cpu_rate,
+                             'load_avg_1min': load})
                 print(f'{domain:17s} round {k} {kind:8s} {rate:9,.0f} env steps/s  '
-                      f'(load {load:.2f})', flush=True)
+                      f'{cpu_rate:9,.0f} per CPU s  (load {load:.2f})', flush=True)
         steal1, total1 = steal_jiffies()
         for closer in closers:
             if closer is not None:
                 closer.close()
         mine = [r for r in rows if r['domain'] == domain]
-        median = {kind: statistics.median(r['steps_per_s'] for r in mine if r['kind'] == kind)
-                  for kind in kinds}
-        by = {(r['round'], r['kind']): r['steps_per_s'] for r in mine}
-        ratio = {kind: statistics.median(by[(k, kind)] / by[(k, 'raw')]
-                                         for k in range(args.rounds)) for kind in kinds}
         loads = [r['load_avg_1min'] for r in mine]
         steal = 100.0 * (steal1 - steal0) / max(total1 - total0, 1)
-        print(f'| {domain} B={args.batch} | ' + ' | '.join(
-            f'{kind} {median[kind]:,.0f} ({ratio[kind]:.2f}x raw)' for kind in kinds)
-            + f' | load {min(loads):.2f}-{max(loads):.2f}, steal {steal:.0f}% |', flush=True)
+        for column in ('steps_per_s', 'steps_per_cpu_s'):
+            median = {kind: statistics.median(r[column] for r in mine if r['kind'] == kind)
+                      for kind in kinds}
+            by = {(r['round'], r['kind']): r[column] for r in mine}
+            ratio = {kind: statistics.median(by[(k, kind)] / by[(k, 'raw')]
+                                             for k in range(args.rounds)) for kind in kinds}
+            print(f'| {domain} B={args.batch} {column} | ' + ' | '.join(
+                f'{kind} {median[kind]:,.0f} ({ratio[kind]:.2f}x raw)' for kind in kinds)
+                + f' | load {min(loads):.2f}-{max(loads):.2f}, steal {steal:.0f}% |',
+                flush=True)
     if args.json:
         with open(args.json, 'w', encoding='utf-8') as stream:
             json.dump(rows, stream, indent=1)

@@ -608,22 +608,24 @@ class VectorEnv:
                                             f'\'batched\'')
             active &= mask
         batch = self._check_actions(actions, active)
-        if not active.any():
+        count = np.count_nonzero(active)        # (ndarray.any/all cost a Python call more)
+        if count == 0:
             out = _slot_arrays(self.single_observation_space, self.num_envs)
             return VectorStep(self._obs.copy(), out.reward, out.terminated, out.truncated,
                               active, out.infos)
         out = self._backend.step(batch, active)
         # Every backend steps exactly the active slots; rows of the others are not results.
-        if active.all():
+        if count == self.num_envs:
             self._obs[:] = out.obs
             reward = np.asarray(out.reward, dtype=np.float64)
             terminated = np.asarray(out.terminated, dtype=bool)
             truncated = np.asarray(out.truncated, dtype=bool)
+            self.episode_steps += 1
         else:
             self._obs[active] = out.obs[active]
             reward = np.where(active, out.reward, 0.0)
             terminated, truncated = out.terminated & active, out.truncated & active
-        self.episode_steps[active] += 1
+            self.episode_steps[active] += 1
         self.active[terminated | truncated] = False
         return VectorStep(self._obs.copy(), reward, terminated, truncated, active, out.infos)
 
@@ -729,8 +731,8 @@ class VectorEnv:
         inside = ((flat >= self._low) & (flat <= self._high)).all(axis=1)
         if not self._bounded:
             inside &= np.isfinite(flat).all(axis=1)
-        if not inside[active].all():
-            bad = active & ~inside
+        bad = active & ~inside
+        if np.count_nonzero(bad):
             slots = np.flatnonzero(bad).tolist()
             raise InvalidActionError(
                 f'actions of slots {slots} are non-finite or outside the bounds '

@@ -119,12 +119,13 @@ class RiskyMujocoSlots:
                                       self.observation_space.dtype), np.zeros(n),
                              np.zeros(n, dtype=bool), np.zeros(n, dtype=bool),
                              [{} for _ in range(n)])
-        if self.done[rows].any():
-            raise ResetNeededError(f'{type(self).__name__}: slots '
-                                   f'{rows[self.done[rows]].tolist()} need a reset first')
         every = len(slots) == n
         if every:                                   # views, not copies, of the slot arrays
             rows = slice(None)
+        if np.count_nonzero(self.done[rows]):
+            raise ResetNeededError(f'{type(self).__name__}: slots '
+                                   f'{np.flatnonzero(active & self.done).tolist()} need a '
+                                   f'reset first')
         acts = np.ascontiguousarray(actions if every else actions[rows])
         model, frame_skip, datas, ctrls = self.model, self.frame_skip, self.datas, self._ctrl
         step = mujoco.mj_step
@@ -150,7 +151,7 @@ class RiskyMujocoSlots:
         self.steps[rows] = steps
         inside = x < self.region_threshold if self.region_below else x > self.region_threshold
         noise = np.zeros(len(slots))
-        if inside.any():
+        if np.count_nonzero(inside):
             where = np.flatnonzero(active)[inside]
             draw = np.flatnonzero(inside)
             if not self.per_step_noise:             # entry mode: the first step inside only

@@ -33,8 +33,11 @@ def typed(info: dict[str, Any]) -> list[tuple[str, str, Any]]:
 
 
 def run(vec: VectorEnv, calls: int, seed: int = 0) -> list[Any]:
-    """Step random actions (float32 and float64 batches, some slots held back by the mask),
-    resetting a finished slot after a random pause; log everything VectorEnv returns."""
+    """Step random actions and reset finished slots; log everything VectorEnv returns.
+
+    Batches alternate float32 and float64, the mask holds some slots back, and a finished
+    slot restarts after a random pause (0-2 calls), in any order of slots.
+    """
     rng = np.random.default_rng(seed)
     space = vec.single_action_space
     log: list[Any] = [('reset', vec.reset(), [typed(i) for i in vec.reset_infos])]
