@@ -728,10 +728,12 @@ class VectorEnv:
                 f'actions for {space} must have a floating dtype, got {actions.dtype}')
         flat = actions.reshape(self.num_envs, -1)
         # NaN fails both comparisons; infinities need their own test only for open bounds.
-        inside = ((flat >= self._low) & (flat <= self._high)).all(axis=1)
+        inside = (flat >= self._low) & (flat <= self._high)
         if not self._bounded:
-            inside &= np.isfinite(flat).all(axis=1)
-        bad = active & ~inside
+            inside &= np.isfinite(flat)
+        if np.count_nonzero(inside) == inside.size:     # the common case: every action fits
+            return actions
+        bad = active & ~inside.all(axis=1)
         if np.count_nonzero(bad):
             slots = np.flatnonzero(bad).tolist()
             raise InvalidActionError(

@@ -9,6 +9,7 @@ bit (tests/sim_bridge/test_mujoco_batch.py).
 
 from __future__ import annotations
 
+import itertools
 from typing import Any, Sequence
 
 from gymnasium.utils import seeding
@@ -112,16 +113,19 @@ class RiskyMujocoSlots:
     def step(self, actions: np.ndarray, active: np.ndarray) -> SlotSteps:
         """Step the slots in ``active`` (already validated actions) as RiskyMujocoEnv.step."""
         n = self.num_envs
-        rows: np.ndarray | slice = np.flatnonzero(active)
-        slots = rows.tolist()
-        if not slots:
+        count = np.count_nonzero(active)
+        if count == 0:
             return SlotSteps(np.zeros((n, *self.observation_space.shape),
                                       self.observation_space.dtype), np.zeros(n),
                              np.zeros(n, dtype=bool), np.zeros(n, dtype=bool),
                              [{} for _ in range(n)])
-        every = len(slots) == n
+        every = count == n
+        rows: np.ndarray | slice
         if every:                                   # views, not copies, of the slot arrays
-            rows = slice(None)
+            rows, slots = slice(None), self._every_slot
+        else:
+            rows = np.flatnonzero(active)
+            slots = rows.tolist()
         if np.count_nonzero(self.done[rows]):
             raise ResetNeededError(f'{type(self).__name__}: slots '
                                    f'{np.flatnonzero(active & self.done).tolist()} need a '
@@ -167,11 +171,13 @@ class RiskyMujocoSlots:
                     ('steps_in_noisy_region', self.steps_inside[rows].tolist()),
                     ('episode_steps', steps.tolist())]
         keys = [key for key, _ in columns]
-        infos: list[dict[str, Any]] = [{} for _ in range(n)]
-        for i, values in zip(slots, zip(*(values for _, values in columns))):
-            infos[i] = dict(zip(keys, values))
+        rows_of_values = zip(*(values for _, values in columns))
         if every:
+            infos = list(map(dict, map(zip, itertools.repeat(keys), rows_of_values)))
             return SlotSteps(obs, reward + noise, terminated, truncated, infos)
+        infos = [{} for _ in range(n)]
+        for i, values in zip(slots, rows_of_values):
+            infos[i] = dict(zip(keys, values))
         full = np.zeros((n, *obs.shape[1:]), dtype=obs.dtype)
         full[rows] = obs
         out = [np.zeros(n), np.zeros(n, dtype=bool), np.zeros(n, dtype=bool)]
