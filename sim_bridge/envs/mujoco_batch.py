@@ -352,6 +352,7 @@ class AntSlots(_LocomotionSlots):
         body = self.model.body(inner._main_body).id
         self._body_xpos = [d.xpos[body] for d in self.datas]
         self._cfrc_ext = [d.cfrc_ext for d in self.datas]
+        self._qpos_xy = [d.qpos[0:2] for d in self.datas]
         self.xy = np.zeros((self.num_envs, 2))
         """Each slot's main-body (x, y) after its latest reset or step (the v5 velocity)."""
 
@@ -382,7 +383,16 @@ class AntSlots(_LocomotionSlots):
     def _reset_info(self, i: int) -> dict[str, Any]:
         """Return Ant-v5's reset info: y_position and distance_from_origin."""
         qpos = self._qpos[i]
-        return {'y_position': qpos[1], 'distance_from_origin': np.linalg.norm(qpos[0:2], ord=2)}
+        return {'y_position': qpos[1],
+                'distance_from_origin': self._distances_from_origin([i])[0]}
+
+    def _distances_from_origin(self, slots: list[int]) -> np.ndarray:
+        """Return Ant-v5's np.linalg.norm(qpos[0:2], ord=2) of ``slots``, bit for bit.
+
+        For a vector that norm is sqrt(x.dot(x)): the same dot (BLAS, as numpy calls it)
+        per slot, one sqrt (correctly rounded either way) for all.
+        """
+        return np.sqrt(np.array([self._qpos_xy[i].dot(self._qpos_xy[i]) for i in slots]))
 
     def _terms(self, slots: list[int], rows: np.ndarray | slice, acts: np.ndarray,
                x: np.ndarray, x_before: np.ndarray, qpos: np.ndarray, qvel: np.ndarray,
@@ -406,8 +416,7 @@ class AntSlots(_LocomotionSlots):
         distance_list = distance.tolist()
         return (self._observe(slots, qpos, qvel, forces), inner_reward + distance, terminated,
                 [('x_position', x.tolist()), ('y_position', list(qpos[:, 1])),
-                 ('distance_from_origin', [np.linalg.norm(self._qpos[i][0:2], ord=2)
-                                           for i in slots]),
+                 ('distance_from_origin', list(self._distances_from_origin(slots))),
                  ('x_velocity', list(xy_velocity[:, 0])),
                  ('y_velocity', list(xy_velocity[:, 1])),
                  ('reward_forward', distance_list), ('reward_ctrl', list(-ctrl_cost)),
