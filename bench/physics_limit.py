@@ -54,15 +54,16 @@ def steal_jiffies() -> tuple[int, int]:
 def timed(step: Callable[[int], int], seconds: float) -> tuple[float, float]:
     """Call step(call) for ``seconds``; return env steps per wall second and per CPU second.
 
-    The CPU rate (this thread's CPU time) is what load from other processes changes least.
+    The CPU rate (the process's CPU time, all its threads) is what load from other
+    processes changes least.
     """
     steps, calls = 0, 0
-    start, cpu = time.perf_counter(), time.thread_time()
+    start, cpu = time.perf_counter(), time.process_time()
     while True:
         steps += step(calls)
         calls += 1
         if calls % 8 == 0 and time.perf_counter() - start >= seconds:
-            return (steps / (time.perf_counter() - start), steps / (time.thread_time() - cpu))
+            return (steps / (time.perf_counter() - start), steps / (time.process_time() - cpu))
 
 
 def raw_stepper(env_id: str, batch: int, seed: int, post: bool = False
