@@ -34,11 +34,16 @@ class RiskyMujocoSlots:
 
     env_class: type[RiskyMujocoEnv] = RiskyMujocoEnv
     post_constraint = False
-    """Whether a step ends with mj_rnePostConstraint (the v5 env always calls it; only the
-    domains whose reward or observation read cfrc_ext need it)."""
+    """Whether a step ends with mj_rnePostConstraint. The v5 env always calls it, but it only
+    fills cacc, cfrc_int and cfrc_ext, which mj_step does not read: only the domains whose
+    reward or observation use cfrc_ext (Ant) need it."""
 
     def __init__(self, num_envs: int, env_kwargs: dict[str, Any]) -> None:
         """Build ``num_envs`` idle slots of ``env_class(**env_kwargs)``."""
+        if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) \
+                or num_envs < 1:
+            raise InvalidParameterError(f'num_envs must be a positive integer, got '
+                                        f'{num_envs!r}')
         if env_kwargs.get('render_mode') is not None:
             raise InvalidParameterError(
                 f'render_mode={env_kwargs["render_mode"]!r}: batched slots do not render; '
@@ -280,8 +285,7 @@ class InvertedPendulumSlots(RiskyMujocoSlots):
         angle = obs[:, 1]
         fallen = ~np.isfinite(obs).all(axis=1) | (np.abs(angle) > self.angle_limit)
         survive = (~fallen).astype(np.float64)
-        survive_list = survive.tolist()
-        return obs, survive, fallen, [('reward_survive', survive_list),
+        return obs, survive, fallen, [('reward_survive', survive.tolist()),
                                       ('angle', angle.tolist()), ('x_position', x.tolist())]
 
 

@@ -136,6 +136,8 @@ def test_kwargs_are_the_envs_own_and_rendering_needs_per_slot_envs() -> None:
         HalfCheetahSlots(2, {'noise_mode': 'never'})
     with pytest.raises(InvalidParameterError, match='backend="loop"'):
         HalfCheetahSlots(2, {'render_mode': 'rgb_array'})
+    with pytest.raises(InvalidParameterError, match='num_envs'):
+        AntSlots(0, {})
 
 
 def test_stepping_a_finished_slot_needs_a_reset() -> None:
