@@ -57,8 +57,8 @@ __all__ = [
     'LUNAR_LANDER_ID', 'MAZE_ID', 'MAZE_LAYOUT', 'NOISE_MODES', 'RegionNoise',
     'ResetNeededError', 'RiskyAntEnv', 'RiskyHalfCheetahEnv', 'RiskyInvertedPendulumEnv',
     'RiskyLunarLanderEnv', 'RiskyMazeEnv', 'RiskyMujocoEnv', 'SHORT_PATH',
-    'UnknownEnvironmentError', 'batched_slots', 'check_env_id', 'env_spaces', 'make', 'optimal_q_values',
-    'register_envs', 'risk_neutral_policy',
+    'UnknownEnvironmentError', 'batched_slots', 'check_env_id', 'env_spaces', 'make',
+    'optimal_q_values', 'register_envs', 'risk_neutral_policy',
 ]
 
 
