@@ -430,7 +430,10 @@ class GaussianMixturePolicy(Policy):
         mean, w_logit = self._adjustable(obs)
         pick_adj = torch.rand(w_logit.shape, generator=generator,
                               dtype=mean.dtype) < torch.sigmoid(w_logit)
-        mean = torch.where(pick_adj.unsqueeze(-1), mean, self.neutral.mean(obs))
+        neutral = ~pick_adj
+        if bool(neutral.any()):     # pi_neutral's net only on the rows that drew it
+            mean = mean.clone()
+            mean[neutral] = self.neutral.mean(obs[neutral])
         log_std = torch.where(pick_adj.unsqueeze(-1),
                               self.log_std.clamp(LOG_STD_MIN, LOG_STD_MAX),
                               self.neutral.clamped_log_std())
