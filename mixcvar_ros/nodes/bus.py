@@ -9,7 +9,7 @@ both). Details and measurements: docs/performance.md.
 from __future__ import annotations
 
 import time
-from collections import Counter, OrderedDict, deque
+from collections import Counter, deque
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -40,7 +40,9 @@ class Payload:
 class LocalBus:
     """In-process delivery of record topics for the nodes of one rclpy context."""
 
-    MAX_ECHOES = 1024      # DDS copies awaited per topic; a copy that never arrives is forgotten
+    # A guard against a local DDS reader that is never spun, not a window: copies are retired
+    # when they or a later copy arrive, so any turn length keeps far fewer waiting.
+    MAX_AWAITED = 1 << 16
     TURN_S = 0.05          # seconds of deliveries per executor turn (docs/performance.md)
 
     def __init__(self, topics: frozenset[str] = frozenset(TRUSTED_CDR_ENCODERS),
@@ -54,9 +56,8 @@ class LocalBus:
         # The latest publications per topic (its QoS depth; all are transient-local): what a
         # reader created later gets first, as from DDS, and what the first outside reader gets.
         self.history: dict[str, deque[Payload]] = {}
-        # Per topic, so a burst of states cannot push a weights echo out of the window: its
-        # late DDS copy would then arrive as new (old weights over newer ones).
-        self.echoes: dict[str, OrderedDict[bytes, int]] = {}
+        # Per local DDS reader, the copies of local publications it will get, oldest first.
+        self.awaited: dict[str, list[deque[bytes]]] = {}
         self.dds_readers: Counter[str] = Counter()    # local readers' DDS subscriptions
         self.delivered = 0
         self._node: Node | None = None      # whose executor runs the deliveries
@@ -99,26 +100,38 @@ class LocalBus:
             self.expect_echo(topic, payload.data)
         self._schedule()
 
+    def add_dds_reader(self, topic: str) -> deque[bytes]:
+        """Register a local reader's DDS subscription; return the copies it awaits."""
+        self.dds_readers[topic] += 1
+        queue: deque[bytes] = deque(maxlen=self.MAX_AWAITED)
+        self.awaited.setdefault(topic, []).append(queue)
+        return queue
+
     def expect_echo(self, topic: str, data: bytes) -> None:
         """Expect the DDS copy of data at each local reader of the topic (to drop it)."""
-        window = self.echoes.setdefault(topic, OrderedDict())
-        window[data] = window.get(data, 0) + self.dds_readers[topic]
-        while len(window) > self.MAX_ECHOES:
-            window.popitem(last=False)
+        for queue in self.awaited.get(topic, ()):
+            queue.append(data)
 
-    def is_echo(self, topic: str, data: bytes) -> bool:
-        """Return True (once per local reader) for the DDS copy of a local publication."""
-        window = self.echoes.get(topic)
-        left = window.get(data) if window is not None else None
-        if left is None:
-            return False
-        if left > 1:
-            window[data] = left - 1
-            return True
-        del window[data]
-        if not window:
-            del self.echoes[topic]      # so that `not echoes` means nothing is awaited
+    @staticmethod
+    def is_echo(awaited: deque[bytes], data: bytes) -> bool:
+        """Return True for the DDS copy of a local publication that this reader awaits.
+
+        DDS delivers one writer's messages in order, so the copies awaited before this one
+        were dropped on the way (a full keep-last queue) and will never come: they retire too.
+        """
+        try:
+            position = awaited.index(data)
+        except ValueError:
+            return False        # someone else's message, or a copy that already retired
+        for _ in range(position + 1):
+            awaited.popleft()
         return True
+
+    @property
+    def echoes(self) -> dict[str, int]:
+        """Return the DDS copies still awaited, per topic (empty: none)."""
+        counts = {topic: sum(map(len, queues)) for topic, queues in self.awaited.items()}
+        return {topic: n for topic, n in counts.items() if n}
 
     def _deliver(self, seconds: float) -> None:
         """Deliver the queue in order, with what the deliveries publish, for that long."""

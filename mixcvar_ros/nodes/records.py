@@ -195,7 +195,7 @@ class RecordIO:
             def gated(payload: Payload) -> None:
                 if accept():
                     deliver(payload)
-            bus.dds_readers[topic] += 1
+            awaited = bus.add_dds_reader(topic)
             bus.add_reader(self.node, topic, deliver if accept is None else gated)
 
         def on_message(msg: Any) -> None:
@@ -205,7 +205,7 @@ class RecordIO:
             try:
                 if topic is not None:
                     data = msg                  # raw: the serialized CDR
-                    if bus.is_echo(topic, data):
+                    if bus.is_echo(awaited, data):
                         return          # already delivered in-process
                     record = decode_bytes(name, data)
                 elif table:
