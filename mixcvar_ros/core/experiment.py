@@ -17,10 +17,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 import yaml
 
 from mixcvar_ros.core.data.episodes import Episode
 from mixcvar_ros.core.errors import CoreInputError
+from mixcvar_ros.core.algorithms.device import DEVICES, resolve_device
 from mixcvar_ros.core.algorithms.dqn import TARGETS as DQN_TARGETS, DQNConfig
 from mixcvar_ros.core.algorithms.drl import ACTOR_GRADIENTS, K0_MODES
 from mixcvar_ros.core.algorithms.iql import IQLConfig
@@ -147,6 +149,11 @@ class ExperimentConfig:
     activation: str = field(default='relu', metadata=meta(
         'hidden activation of every episodic and IQL network: relu | tanh (Driving)',
         choices=tuple(ACTIVATIONS), read_only=True))
+    device: str = field(default='cpu', metadata=meta(
+        'torch device of the networks that train: the off-policy agents (sac, drl_mkv, '
+        'drl_lim) and pi_neutral\'s IQL or DQN; the episodic policy-gradient learner and '
+        'every acting policy stay on the cpu; cuda needs torch.cuda.is_available()',
+        choices=DEVICES, read_only=True))
     init_log_std: float = field(default=0.0, metadata=meta(
         'initial log-std of Gaussian policies', min=-5.0, max=2.0, read_only=True))
     max_grad_norm: float = field(default=0.0, metadata=meta(
@@ -345,6 +352,10 @@ class ExperimentConfig:
                          lr=self.iql_lr, hidden=tuple(self.hidden_sizes),
                          activation=self.activation, batch_size=self.iql_batch_size,
                          transitions_per_update=self.iql_transitions, target=self.dqn_target)
+
+    def torch_device(self) -> torch.device:
+        """Return the device of the training networks; CoreInputError if cuda is absent."""
+        return resolve_device(self.device)
 
     @property
     def learns_neutral(self) -> bool:
