@@ -7,6 +7,7 @@ The appendix ("Incorporate pre-trained risk-neutral policy") learns Q by DQN for
 episodes and then fixes pi_neutral; it gives no DQN settings. Ours, restated from Mnih et al.
 (2015) with the target network IQL uses here: the Huber loss, gradients clipped at norm 10, a
 Polyak target (tau 0.005), and the same step count per update as IQL (docs/algorithms.md).
+Q and its target live on `device` (core.algorithms.device); `actor` is always a CPU module.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from mixcvar_ros.core.algorithms.device import CPU
 from mixcvar_ros.core.errors import CoreInputError, NonFiniteUpdateError
 from mixcvar_ros.core.algorithms.iql import TransitionBatch, minibatch_pass
 from mixcvar_ros.core.models.networks import CategoricalActor, DiscreteQNet
@@ -71,16 +73,19 @@ class DQN:
 
     discrete = True
 
-    def __init__(self, obs_dim: int, n_actions: int, config: DQNConfig):
+    def __init__(self, obs_dim: int, n_actions: int, config: DQNConfig,
+                 device: torch.device | str = CPU):
         self.config = config
-        self.q_net = DiscreteQNet(obs_dim, n_actions, config.hidden, config.activation)
+        self.device = torch.device(device)
+        self.q_net = DiscreteQNet(obs_dim, n_actions, config.hidden, config.activation).to(
+            self.device)
         self.q_target = copy.deepcopy(self.q_net).requires_grad_(False)
         self.optimizer = make_optimizer('adam', list(self.q_net.parameters()), config.lr)
         self.gradient_steps = 0
 
     @property
     def actor(self) -> CategoricalActor:
-        """Return pi_neutral: a categorical actor whose logits are Q(s, .) / T."""
+        """Return pi_neutral: a categorical actor whose logits are Q(s, .) / T, on the CPU."""
         arch = self.q_net.arch
         actor = CategoricalActor(arch['obs_dim'], arch['n_actions'], self.config.hidden,
                                  self.config.activation)
@@ -143,5 +148,6 @@ class DQN:
               num_transitions: int | None = None) -> DQNStats:
         """Run one update: draw num_transitions transitions, one pass in minibatches."""
         total = self.config.transitions_per_update if num_transitions is None else num_transitions
-        steps, means = minibatch_pass(sample, total, self.config.batch_size, self.gradient_step)
+        steps, means = minibatch_pass(sample, total, self.config.batch_size, self.gradient_step,
+                                      self.device)
         return DQNStats(steps=steps, **means)

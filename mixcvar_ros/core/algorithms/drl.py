@@ -8,6 +8,7 @@ Discrete agents act greedily in the same score (epsilon-greedy while exploring).
 agents follow Tang et al.: an actor mu(s) (lim: mu(s, k * k_scale)) trained either by the
 paper's likelihood-ratio formula (a Gaussian actor) or by the deterministic policy gradient
 through the critic; the bootstrap action a* is the target actor's action at s'.
+A learner's networks live on `device` (core.algorithms.device); an acting agent on the CPU.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
+from mixcvar_ros.core.algorithms.device import CPU, batch_to
 from mixcvar_ros.core.errors import CheckpointError, CoreInputError, NonFiniteUpdateError
 from mixcvar_ros.core.models.networks import ArchModule, GaussianActor, gaussian_log_prob, mlp
 from mixcvar_ros.core.algorithms.optim import make_optimizer
@@ -141,11 +143,16 @@ class DRLActing(ArchModule):
 
 
 class DRLAgent:
-    """A DRL-mkv or DRL-lim learner and actor, discrete (n_actions) or continuous (act_dim)."""
+    """A DRL-mkv or DRL-lim learner and actor, discrete (n_actions) or continuous (act_dim).
+
+    The networks are built on the CPU, then moved to device, where update() moves its batch;
+    act() and initial_k() are the acting side, which runs on a CPU agent (the policy node's).
+    """
 
     def __init__(self, obs_dim: int, config: DRLConfig, n_actions: int | None = None,
                  act_dim: int | None = None, action_low: Sequence[float] | None = None,
-                 action_high: Sequence[float] | None = None):
+                 action_high: Sequence[float] | None = None,
+                 device: torch.device | str = CPU):
         if (n_actions is None) == (act_dim is None):
             raise CoreInputError('give exactly one of n_actions (discrete) or act_dim')
         if int(obs_dim) < 1:
@@ -174,13 +181,16 @@ class DRLAgent:
                 actor = GaussianActor(in_dim, act_dim, cfg.hidden, low, high)
             else:
                 actor = DeterministicActor(in_dim, act_dim, cfg.hidden, low, high)
-            self._low = torch.tensor(low)
-            self._high = torch.tensor(high)
-        self.acting = DRLActing(critic, actor, cfg.variant, cfg.alpha, cfg.k_scale)
+        self.device = torch.device(device)
+        if not self.discrete:
+            self._low = torch.tensor(low, device=self.device)
+            self._high = torch.tensor(high, device=self.device)
+        self.acting = DRLActing(critic, actor, cfg.variant, cfg.alpha, cfg.k_scale).to(
+            self.device)
         self.target = copy.deepcopy(self.acting).requires_grad_(False)
         self._online_params = list(self.acting.parameters())
         self._target_params = list(self.target.parameters())
-        self.taus = quantile_levels(cfg.n_quantiles)
+        self.taus = quantile_levels(cfg.n_quantiles).to(self.device)
         self.critic_optimizer = make_optimizer('adam', list(critic.parameters()), cfg.lr)
         self.actor_optimizer = (None if actor is None else make_optimizer(
             'adam', list(actor.parameters()), cfg.actor_lr or cfg.lr))
@@ -311,12 +321,12 @@ class DRLAgent:
         if self.discrete:
             theta = target.critic.unsorted(batch.next_obs)            # (B, A, N)
             best = target.score(theta, next_k.unsqueeze(-1), is_sorted=False).argmax(-1)
-            next_z = theta[torch.arange(theta.shape[0]), best]
+            next_z = theta[torch.arange(theta.shape[0], device=theta.device), best]
         else:
             mean = target.actor.mean(target.actor_input(batch.next_obs, next_k))
             if cfg.actor_gradient == 'likelihood':
                 # Z^pi bootstraps from A' ~ pi(s'): a sample of the stochastic target actor.
-                noise = torch.randn(mean.shape, generator=self.generator)
+                noise = torch.randn(mean.shape, generator=self.generator).to(mean.device)
                 mean = self._clip(mean + target.actor.clamped_log_std().exp() * noise)
             next_z = target.critic.unsorted(batch.next_obs, mean)
         discount = cfg.gamma * (1.0 - batch.terminated)
@@ -337,7 +347,7 @@ class DRLAgent:
             return -acting.score(critic.unsorted(batch.obs, mean), batch.k, False).mean()
         log_std = actor.clamped_log_std()
         with torch.no_grad():
-            noise = torch.randn(mean.shape, generator=self.generator)
+            noise = torch.randn(mean.shape, generator=self.generator).to(mean.device)
             sampled = mean + log_std.exp() * noise
             # One critic forward scores the samples (as the env clips them) and the means.
             theta = critic.unsorted(batch.obs.repeat(2, 1),
@@ -355,13 +365,14 @@ class DRLAgent:
         every parameter unchanged.
         """
         cfg = self.config
+        batch = batch_to(batch, self.device)
         with torch.no_grad():
             target_z = self._target_quantiles(batch)
         pred = self._quantiles_at(self.acting.critic, batch.obs, batch.actions)
         critic_loss = quantile_huber_loss(pred, target_z, self.taus)
         actor_loss = None if self.discrete else self._actor_loss(batch)
-        losses = torch.stack([critic_loss.detach(), torch.tensor(math.nan) if actor_loss is None
-                              else actor_loss.detach()])
+        losses = torch.stack([critic_loss.detach(), torch.tensor(math.nan, device=self.device)
+                              if actor_loss is None else actor_loss.detach()])
         if not (torch.isfinite(losses[0]) and (actor_loss is None or torch.isfinite(losses[1]))):
             raise NonFiniteUpdateError(f'DRL update {self.updates}: non-finite loss (critic='
                                        f'{float(losses[0])}, actor={float(losses[1])}); skipped')

@@ -6,7 +6,8 @@
 
 Eq. 8 in the paper omits the minus sign (the weighted log-likelihood is maximised). As in the
 reference implementations we use twin Q networks (their minimum is the target), a Polyak-averaged
-target Q, and clip the exponentiated advantage at 100.
+target Q, and clip the exponentiated advantage at 100. The networks live on `device`
+(core.algorithms.device); an update's transitions cross to it once, all together.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from mixcvar_ros.core.algorithms.device import CPU, batch_to
 from mixcvar_ros.core.errors import CoreInputError, NonFiniteUpdateError
 from mixcvar_ros.core.models.networks import (CategoricalActor, ContinuousQNet, DiscreteQNet,
                                               GaussianActor, ValueNet)
@@ -103,12 +105,15 @@ def expectile_loss(diff: torch.Tensor, expectile: float) -> torch.Tensor:
 
 
 def minibatch_pass(sample: Callable[[int], TransitionBatch], total: int, batch_size: int,
-                   gradient_step: Callable[[TransitionBatch], dict[str, float]]
-                   ) -> tuple[int, dict[str, float]]:
-    """Draw `total` transitions, step once per consecutive minibatch; return steps, mean stats."""
+                   gradient_step: Callable[[TransitionBatch], dict[str, float]],
+                   device: torch.device = CPU) -> tuple[int, dict[str, float]]:
+    """Draw `total` transitions, step once per consecutive minibatch; return steps, mean stats.
+
+    The draw moves to device in one go, before the first minibatch.
+    """
     if int(total) < 1:
         raise CoreInputError(f'num_transitions must be >= 1, got {total}')
-    data = sample(int(total))
+    data = batch_to(sample(int(total)), device)
     steps = math.ceil(int(total) / batch_size)
     sums: dict[str, float] = {}
     for step in range(steps):
@@ -119,11 +124,15 @@ def minibatch_pass(sample: Callable[[int], TransitionBatch], total: int, batch_s
 
 
 class IQL:
-    """IQL's twin Q, V and actor; `train` runs one IQL update of the mixture's pi_neutral."""
+    """IQL's twin Q, V and actor; `train` runs one IQL update of the mixture's pi_neutral.
+
+    The networks are built on the CPU, then moved to device.
+    """
 
     def __init__(self, obs_dim: int, config: IQLConfig, n_actions: int | None = None,
                  act_dim: int | None = None, action_low: Sequence[float] | None = None,
-                 action_high: Sequence[float] | None = None):
+                 action_high: Sequence[float] | None = None,
+                 device: torch.device | str = CPU):
         if (n_actions is None) == (act_dim is None):
             raise CoreInputError('give exactly one of n_actions (discrete) or act_dim')
         self.config = config
@@ -138,8 +147,11 @@ class IQL:
                                        activation=act)
             self.q_nets = nn.ModuleList([ContinuousQNet(obs_dim, act_dim, hidden, act)
                                          for _ in range(2)])
-        self.q_target = copy.deepcopy(self.q_nets).requires_grad_(False)
         self.value = ValueNet(obs_dim, hidden, act)
+        self.device = torch.device(device)
+        for module in (self.actor, self.q_nets, self.value):
+            module.to(self.device)
+        self.q_target = copy.deepcopy(self.q_nets).requires_grad_(False)
         self.q_optimizer = make_optimizer('adam', list(self.q_nets.parameters()), config.lr)
         self.v_optimizer = make_optimizer('adam', list(self.value.parameters()), config.lr)
         self.actor_optimizer = make_optimizer('adam', list(self.actor.parameters()), config.lr)
@@ -221,5 +233,6 @@ class IQL:
         replacement) from the buffer or store.
         """
         total = self.config.transitions_per_update if num_transitions is None else num_transitions
-        steps, means = minibatch_pass(sample, total, self.config.batch_size, self.gradient_step)
+        steps, means = minibatch_pass(sample, total, self.config.batch_size, self.gradient_step,
+                                      self.device)
         return IQLStats(steps=steps, **means)

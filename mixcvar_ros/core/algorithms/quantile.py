@@ -31,18 +31,20 @@ def quantile_levels(n: int) -> torch.Tensor:
 
 
 class _Workspace(threading.local):
-    """Per-thread (B, N, N') scratch tensors of the loss, kept between calls."""
+    """Per-thread (B, N, N') scratch tensors of the loss, kept between calls, per device."""
 
     def __init__(self) -> None:
         self.buffers: dict[tuple, tuple[torch.Tensor, ...]] = {}
 
-    def get(self, shape: tuple[int, int, int], dtype: torch.dtype) -> tuple[torch.Tensor, ...]:
-        """Return three scratch tensors of the shape and dtype, reusing earlier ones."""
-        key = (shape, dtype)
+    def get(self, shape: tuple[int, int, int], dtype: torch.dtype,
+            device: torch.device) -> tuple[torch.Tensor, ...]:
+        """Return three scratch tensors of the shape, dtype and device, reusing earlier ones."""
+        key = (shape, dtype, device)
         if key not in self.buffers:
             if len(self.buffers) >= _WORKSPACE_SHAPES:
                 self.buffers.clear()
-            self.buffers[key] = tuple(torch.empty(shape, dtype=dtype) for _ in range(3))
+            self.buffers[key] = tuple(torch.empty(shape, dtype=dtype, device=device)
+                                      for _ in range(3))
         return self.buffers[key]
 
 
@@ -63,7 +65,7 @@ class _QuantileHuber(torch.autograd.Function):
         # tau + (1 - 2 tau) 1[u < 0], so each sum over j splits into one over all pairs and
         # one over min(u, 0), whose clamp is min(c, 0): no masks, only in-place passes.
         u, c, huber = _WORKSPACE.get((pred.shape[0], pred.shape[1], target.shape[1]),
-                                     pred.dtype)
+                                     pred.dtype, pred.device)
         torch.sub(target.unsqueeze(-2), pred.unsqueeze(-1), out=u)
         torch.clamp(u, -kappa, kappa, out=c)
         c_all = c.sum(-1)
@@ -141,7 +143,7 @@ def w_value(theta_sorted: torch.Tensor, k: torch.Tensor | float) -> torch.Tensor
     k has the shape of theta_sorted without its last axis (or broadcasts to it), e.g. for
     theta (B, n_actions, N) pass k as (B, 1) to score every action at its state's k.
     """
-    k = torch.as_tensor(k, dtype=theta_sorted.dtype)
+    k = torch.as_tensor(k, dtype=theta_sorted.dtype, device=theta_sorted.device)
     return -(k.unsqueeze(-1) - theta_sorted).clamp(min=0.0).mean(-1)
 
 

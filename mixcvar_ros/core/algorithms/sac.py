@@ -6,6 +6,7 @@ temperature steps (every policy_frequency updates, that many steps), the tempera
 towards the entropy -act_dim. One deliberate difference: the paper's single rate 3e-4 is used
 for every optimiser, where CleanRL uses 1e-3 for the Q nets and the temperature.
 Randomness of the update comes from SAC.generator (seeded), so runs and resumes repeat.
+The networks live on `device` (core.algorithms.device); the generator stays on the CPU.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
+from mixcvar_ros.core.algorithms.device import CPU, batch_to
 from mixcvar_ros.core.errors import CoreInputError, NonFiniteUpdateError
 from mixcvar_ros.core.models.networks import (ArchModule, ContinuousQNet, LOG_STD_MAX, LOG_STD_MIN,
                                               trunk)
@@ -100,7 +102,8 @@ class SquashedGaussianActor(ArchModule):
                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Return (actions, log pi(actions|s), mean action); actions are reparameterised."""
         mean, log_std = self(obs)
-        noise = torch.randn(mean.shape, generator=generator)
+        # Drawn on the (CPU) generator, then moved: the same noise on every device.
+        noise = torch.randn(mean.shape, generator=generator).to(mean.device)
         squashed = torch.tanh(mean + log_std.exp() * noise)
         # log N(u; mean, std) with (u - mean) / std = noise, minus the log-Jacobian of the
         # squash and rescale (CleanRL's 1e-6 keeps it finite where tanh saturates).
@@ -141,23 +144,26 @@ class SAC:
 
     The update draws its noise from self.generator, in this order: the next-state actions
     (B, act_dim); then, per actor step, the actor's actions and (with autotune) the fresh
-    actions of the temperature loss.
+    actions of the temperature loss. Every network is built on the CPU, then moved to device.
     """
 
     def __init__(self, obs_dim: int, act_dim: int, action_low: Sequence[float],
-                 action_high: Sequence[float], config: SACConfig, seed: int = 0):
+                 action_high: Sequence[float], config: SACConfig, seed: int = 0,
+                 device: torch.device | str = CPU):
         for name, value in (('obs_dim', obs_dim), ('act_dim', act_dim)):
             if int(value) < 1:
                 raise CoreInputError(f'{name} must be >= 1, got {value}')
         self.config = config
         self.obs_dim, self.act_dim = int(obs_dim), int(act_dim)
         hidden = config.hidden
-        self.actor = SquashedGaussianActor(obs_dim, act_dim, hidden, action_low, action_high)
-        self.q1 = ContinuousQNet(obs_dim, act_dim, hidden)
-        self.q2 = ContinuousQNet(obs_dim, act_dim, hidden)
+        self.device = torch.device(device)
+        self.actor = SquashedGaussianActor(obs_dim, act_dim, hidden, action_low,
+                                           action_high).to(self.device)
+        self.q1 = ContinuousQNet(obs_dim, act_dim, hidden).to(self.device)
+        self.q2 = ContinuousQNet(obs_dim, act_dim, hidden).to(self.device)
         self.q1_target = copy.deepcopy(self.q1).requires_grad_(False)
         self.q2_target = copy.deepcopy(self.q2).requires_grad_(False)
-        self.temperature = Temperature()
+        self.temperature = Temperature().to(self.device)
         self.target_entropy = -float(act_dim)
         self._actor_params = list(self.actor.parameters())
         self._q_params = [*self.q1.parameters(), *self.q2.parameters()]
@@ -172,7 +178,7 @@ class SAC:
         """Return the temperature in use (a detached tensor of shape (1,))."""
         if self.config.autotune:
             return self.temperature.log_alpha.detach().exp()
-        return torch.full((1,), self.config.alpha)
+        return torch.full((1,), self.config.alpha, device=self.device)
 
     def modules(self) -> dict[str, nn.Module]:
         """Return every network incl. targets and the temperature, for checkpoints."""
@@ -235,6 +241,7 @@ class SAC:
         if batch.actions.dim() != 2 or batch.actions.shape[1] != self.act_dim:
             raise CoreInputError(f'batch actions must have shape (B, {self.act_dim}), '
                                  f'got {tuple(batch.actions.shape)}')
+        batch = batch_to(batch, self.device)
         target, next_log_prob = self.td_target(batch)
         # Both Q nets in one loss, one backward and one optimizer step.
         q1, q2 = _twin_q(self.q1, self.q2, batch.obs, batch.actions)
@@ -274,7 +281,7 @@ class SAC:
                 for target_param, param in zip(self._target_params, self._q_params):
                     target_param.lerp_(param, cfg.tau)
         self.updates += 1
-        nan = torch.full((), math.nan)
+        nan = torch.full((), math.nan, device=self.device)
         # One conversion to Python floats for every reported number.
         q_loss_v, actor_v, alpha_v, alpha_loss_v, q_mean, entropy = torch.stack([
             q_loss.detach(),
