@@ -55,7 +55,7 @@ KEEP_VERSIONS = 3
 SHARED = ('env', 'noise_mode', 'seed', 'gamma', 'algorithm', 'neutral_source',
           'neutral_checkpoint', 'neutral_temperature', 'dqn_target', 'hidden_sizes', 'activation',
           'iql_every', 'iql_lr', 'iql_expectile', 'iql_beta', 'iql_batch_size',
-          'iql_transitions', 'run_dir')
+          'iql_transitions', 'device', 'run_dir')
 
 
 class IQLNode(Node):
@@ -64,6 +64,7 @@ class IQLNode(Node):
     def __init__(self, **kwargs):
         super().__init__('iql', **kwargs)
         self.config = cfg = declare_experiment(self, SHARED)
+        cfg.torch_device()              # device:=cuda without CUDA: refused (exit 2), idle too
         own = declare_node_params(self, PARAMETERS)
         self.offline, bag = own['offline'], own['bag']
         self.offline_updates, checkpoint = own['offline_updates'], own['checkpoint']

@@ -9,6 +9,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from mixcvar_ros.core.algorithms.device import CPU
 from mixcvar_ros.core.algorithms.dqn import DQN, DQNStats
 from mixcvar_ros.core.algorithms.iql import IQL, IQLStats
 from mixcvar_ros.core.algorithms.pg import ALGORITHMS as EPISODIC
@@ -69,14 +70,19 @@ def install_fixed_neutral(policy: Policy, cfg: ExperimentConfig,
 
 def make_neutral_learner(cfg: ExperimentConfig, obs_space: gymnasium.Space,
                          act_space: gymnasium.Space) -> IQL | DQN:
-    """Return pi_neutral's learner for the spaces: IQL, or DQN for neutral_source dqn."""
+    """Return pi_neutral's learner for the spaces: IQL, or DQN for neutral_source dqn.
+
+    Its networks are on cfg.device (CoreInputError if that is cuda and there is none).
+    """
     obs_dim = int(np.prod(obs_space.shape))
+    device = cfg.torch_device()
     if cfg.neutral_source == 'dqn':
-        return DQN(obs_dim, int(act_space.n), cfg.dqn_config())
+        return DQN(obs_dim, int(act_space.n), cfg.dqn_config(), device)
     if isinstance(act_space, gymnasium.spaces.Discrete):
-        return IQL(obs_dim, cfg.iql_config(), n_actions=int(act_space.n))
+        return IQL(obs_dim, cfg.iql_config(), n_actions=int(act_space.n), device=device)
     return IQL(obs_dim, cfg.iql_config(), act_dim=int(np.prod(act_space.shape)),
-               action_low=act_space.low.tolist(), action_high=act_space.high.tolist())
+               action_low=act_space.low.tolist(), action_high=act_space.high.tolist(),
+               device=device)
 
 
 def loss_text(stats: IQLStats | DQNStats) -> str:
@@ -104,8 +110,11 @@ def check_supported(cfg: ExperimentConfig, obs_space: gymnasium.Space,
 
 
 def build_agent(cfg: ExperimentConfig, obs_space: gymnasium.Space,
-                act_space: gymnasium.Space):
-    """Return the SAC or DRL agent of the config, for these spaces."""
+                act_space: gymnasium.Space, device: torch.device = CPU):
+    """Return the SAC or DRL agent of the config, for these spaces, with networks on device.
+
+    The learner passes cfg.torch_device(); an acting agent (the policy node's) stays on the CPU.
+    """
     check_supported(cfg, obs_space, act_space)
     obs_dim = int(np.prod(obs_space.shape))
     hidden = tuple(cfg.hidden_sizes)
@@ -114,7 +123,8 @@ def build_agent(cfg: ExperimentConfig, obs_space: gymnasium.Space,
         return SAC(obs_dim, int(np.prod(act_space.shape)), act_space.low.tolist(),
                    act_space.high.tolist(), SACConfig(
                        gamma=cfg.gamma, lr=cfg.sac_lr, hidden=hidden,
-                       batch_size=cfg.replay_batch_size, tau=cfg.target_tau), seed=cfg.seed)
+                       batch_size=cfg.replay_batch_size, tau=cfg.target_tau), seed=cfg.seed,
+                   device=device)
     from mixcvar_ros.core.algorithms.drl import DRLAgent, DRLConfig
     lim = cfg.algorithm == 'drl_lim'
     config = DRLConfig(
@@ -125,9 +135,10 @@ def build_agent(cfg: ExperimentConfig, obs_space: gymnasium.Space,
         eps_end=cfg.eps_end, eps_steps=cfg.eps_steps, k0_mode=cfg.k0_mode,
         actor_gradient=cfg.actor_gradient)
     if isinstance(act_space, gymnasium.spaces.Discrete):
-        return DRLAgent(obs_dim, config, n_actions=int(act_space.n))
+        return DRLAgent(obs_dim, config, n_actions=int(act_space.n), device=device)
     return DRLAgent(obs_dim, config, act_dim=int(np.prod(act_space.shape)),
-                    action_low=act_space.low.tolist(), action_high=act_space.high.tolist())
+                    action_low=act_space.low.tolist(), action_high=act_space.high.tolist(),
+                    device=device)
 
 
 def acting_module(agent) -> nn.Module:

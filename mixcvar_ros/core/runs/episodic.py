@@ -106,7 +106,13 @@ class TrainingRun(Run):
             raise CoreInputError(f'{cfg.algorithm} learns every env step: it runs in the node '
                                  f'graph (python -m mixcvar_ros learner), not in an episodic '
                                  f'TrainingRun')
+        device = cfg.torch_device()     # a cuda that is not there is refused before the run
         super().__init__(cfg, log, resume, tensorboard, hooks)
+        if device.type != 'cpu':
+            # One step per batch of whole episodes, on the policy that also acts: on the cpu.
+            log(f'device {cfg.device}: '
+                + ("pi_neutral's learner trains there; " if cfg.learns_neutral else '')
+                + f'the {cfg.algorithm} policy-gradient learner stays on the cpu')
         self.obs_space, self.act_space = obs_space, act_space
         self.policy, value = build_policy(cfg, obs_space, act_space)
         self.learner = EpisodicPGLearner(self.policy, cfg.pg_config(), value)
@@ -255,7 +261,8 @@ class TrainingRun(Run):
         budget and the checkpoint interval, which are this invocation's: a run can be resumed
         to go on longer. A read-only value that differs from the run's is refused.
         """
-        self.check_same_config(state.get('config', {}), LIVE_PARAMETERS | {'run_dir'})
+        # device is free: every state and checkpoint holds CPU tensors.
+        self.check_same_config(state.get('config', {}), LIVE_PARAMETERS | {'run_dir', 'device'})
         learner = self.learner
         self.policy.load_state_dict(state['policy'])
         learner.optimizer.load_state_dict(state['optimizer'])

@@ -60,8 +60,9 @@ class OffPolicyRun(Run):
             raise CoreInputError(f'state_every_steps + log_every_steps must be <= replay_size '
                                  f'({cfg.replay_size}): a resume state holds every '
                                  f'transition added since the previous one')
+        device = cfg.torch_device()     # a cuda that is not there is refused before the run
         super().__init__(cfg, log, resume, tensorboard, hooks)
-        self.agent = build_agent(cfg, obs_space, act_space)
+        self.agent = build_agent(cfg, obs_space, act_space, device)
         self.acting = acting_module(self.agent)
         self.component = ACTING_COMPONENT[cfg.algorithm]
         self.tracks_k = cfg.algorithm == 'drl_lim'
@@ -114,7 +115,8 @@ class OffPolicyRun(Run):
     def load_run_state(self) -> dict:
         """Continue from the saved state; a read-only setting that differs is refused."""
         state = load_state(self.state_path, 'offpolicy')
-        self.check_same_config(state['config'], {'run_dir', 'max_env_steps'})
+        # A run trained on cuda resumes on the cpu and back: the state holds CPU tensors.
+        self.check_same_config(state['config'], {'run_dir', 'max_env_steps', 'device'})
         self.agent.load_state(state['agent'])
         for name, value in state['counters'].items():
             setattr(self, name, value)

@@ -6,6 +6,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 import torch
 
 from mixcvar_ros.core.runs.checkpoint import read_info
@@ -72,3 +73,14 @@ def test_a_dqn_pi_neutral_trains_alone_first_then_stays_fixed_in_the_graph(graph
         expected = torch.log_softmax(iql.iql.q_net.net(obs), dim=-1)
         for mixture in (g.learner.run.policy, policy.policy):
             assert torch.allclose(mixture.neutral.log_probs(obs), expected, atol=1e-6)
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason='this machine has CUDA')
+def test_device_cuda_without_cuda_exits_2_naming_the_parameter(tmp_path):
+    run = subprocess.run(
+        [sys.executable, '-m', 'mixcvar_ros', 'iql', '--ros-args', *SMALL, '-p', 'device:=cuda',
+         '-p', f'run_dir:={tmp_path}'],
+        cwd=REPO, env=dict(os.environ), capture_output=True, text=True, timeout=120)
+    assert run.returncode == 2
+    assert "iql: cannot start: device is 'cuda' but torch.cuda.is_available() is False" \
+        in run.stderr

@@ -123,6 +123,26 @@ def test_invalid_parameter_exits_2_with_a_reason(tmp_path):
     assert 'alpha' in err
 
 
+@pytest.mark.skipif(__import__('torch').cuda.is_available(), reason='this machine has CUDA')
+def test_device_cuda_without_cuda_exits_2_naming_the_parameter_and_why(tmp_path):
+    proc = run_learner(['-p', 'device:=cuda', '-p', f'run_dir:={tmp_path / "run"}'])
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 2
+    assert ("learner: cannot start: device is 'cuda' but torch.cuda.is_available() is False"
+            in err)
+    assert not (tmp_path / 'run').exists()      # refused before anything was written
+
+
+def test_help_lists_the_device_parameter_cpu_by_default():
+    done = subprocess.run([sys.executable, '-m', 'mixcvar_ros', 'learner', '--help'], cwd=REPO,
+                          capture_output=True, text=True, env=dict(os.environ), timeout=120)
+    assert done.returncode == 0, done.stderr
+    entry = ' '.join(re.search(r"\n  device = 'cpu'\n((?:      .*\n)+)", done.stdout)
+                     .group(1).split())      # the entry's description, lines joined
+    assert entry.startswith('torch device of the networks that train')
+    assert entry.endswith("(one of: 'cpu', 'cuda')")
+
+
 def test_sigterm_stops_cleanly_with_checkpoint_and_plots(tmp_path):
     proc = run_learner(['-p', 'max_updates:=100000', '-p', f'run_dir:={tmp_path}'])
     deadline = time.monotonic() + 120

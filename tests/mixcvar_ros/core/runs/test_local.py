@@ -262,3 +262,46 @@ def test_metrics_rows_carry_the_exploration_of_plain_gaussian_policies(tmp_path)
     assert float(first['entropy_policy']) == pytest.approx(-1 + 0.5 * (1 + np.log(2 * np.pi)))
     assert float(first['log_std_step']) > 0
     assert float(second['log_std_mean']) == pytest.approx(-1.0, abs=float(first['log_std_step']))
+
+
+@pytest.mark.skipif(__import__('torch').cuda.is_available(), reason='this machine has CUDA')
+def test_device_cuda_without_cuda_is_refused_before_the_run_dir_is_written(tmp_path):
+    from mixcvar_ros.core.errors import CoreInputError
+    cfg = load_experiment('inverted_pendulum', {**PENDULUM, 'device': 'cuda',
+                                                'run_dir': str(tmp_path / 'run')})
+    with pytest.raises(CoreInputError, match=r"device is 'cuda' but torch\.cuda\.is_available"):
+        LocalTrainer(cfg, ENV_HOOKS, log=lambda line: None)
+    assert not (tmp_path / 'run').exists()
+
+
+def test_pi_neutral_trains_on_the_device_and_the_acting_policy_stays_on_the_cpu(tmp_path):
+    run = LocalTrainer(load_experiment('inverted_pendulum', {**PENDULUM, 'run_dir': str(
+        tmp_path)}), ENV_HOOKS, log=lambda line: None)
+    try:
+        device = run.cfg.torch_device()
+        trained = [t for m in (run.iql.actor, run.iql.q_nets, run.iql.q_target, run.iql.value)
+                   for t in [*m.parameters(), *m.buffers()]]
+        assert run.iql.device == device and all(t.device == device for t in trained)
+        assert all(t.device.type == 'cpu' for t in run.policy.state_dict().values())
+    finally:
+        run.finish()
+
+
+def test_a_checkpoint_written_on_another_device_resumes_here(tmp_path):
+    # A run trained with device cuda saved CPU tensors and device 'cuda': it resumes here.
+    from mixcvar_ros.core.runs.runstate import load_state, node_state_path, save_state
+    values = {**MAZE, 'run_dir': str(tmp_path), 'max_updates': 3}
+    first = LocalTrainer(load_experiment('maze', values), ENV_HOOKS, log=lambda line: None)
+    while not first.done:
+        first.step()
+    first.finish()
+    path = node_state_path(tmp_path, 3, 'local')
+    state = load_state(path, 'local')
+    state['run']['config']['device'] = 'cuda'
+    save_state(path, 'local', state)
+    longer = LocalTrainer(load_experiment('maze', {**values, 'max_updates': 4}), ENV_HOOKS,
+                          log=lambda line: None, resume=True)
+    assert longer.updates == 3
+    longer.step()
+    longer.finish()
+    assert [int(r['update']) for r in rows(tmp_path)] == [1, 2, 3, 4]

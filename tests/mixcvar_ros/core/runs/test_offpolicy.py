@@ -229,3 +229,72 @@ def test_a_non_finite_update_is_skipped_and_the_run_goes_on(tmp_path):
     feed(run, 40)
     assert run.updates == 20 and run.skipped_updates == 1 and run.agent.updates == 19
     assert any('non-finite q_loss' in line for line in said)
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason='this machine has CUDA')
+def test_device_cuda_without_cuda_is_refused_before_the_run_dir_is_written(tmp_path):
+    with pytest.raises(CoreInputError, match=r"device is 'cuda' but torch\.cuda\.is_available"):
+        OffPolicyRun(config('inverted_pendulum', 'sac', max_env_steps=60, device='cuda',
+                            run_dir=str(tmp_path / 'run')), *PENDULUM, log=lambda _: None)
+    assert not (tmp_path / 'run').exists()
+
+
+def tree_tensors(tree):
+    """Yield every tensor of a nested state tree."""
+    if isinstance(tree, torch.Tensor):
+        yield tree
+    elif isinstance(tree, dict):
+        for value in tree.values():
+            yield from tree_tensors(value)
+    elif isinstance(tree, (list, tuple)):
+        for value in tree:
+            yield from tree_tensors(value)
+
+
+@pytest.mark.parametrize('algorithm', ['sac', 'drl_lim'])
+def test_the_networks_train_on_the_device_and_leave_it_as_cpu_tensors(tmp_path, algorithm):
+    from mixcvar_ros.core.runs.offpolicy import resume_state_path
+    from mixcvar_ros.core.runs.runstate import load_state
+    cfg = config('inverted_pendulum', algorithm, max_env_steps=60, run_dir=str(tmp_path))
+    run = OffPolicyRun(cfg, *PENDULUM, log=lambda _: None)
+    feed_steps(run, 0, 60)
+    run.finish()
+    device = cfg.torch_device()
+    assert cfg.device == 'cpu' and run.agent.device == device
+    trained = [t for module in run.agent.modules().values()
+               for t in [*module.parameters(), *module.buffers()]]
+    moments = [t for name in ('q_optimizer', 'actor_optimizer', 'critic_optimizer')
+               for s in getattr(getattr(run.agent, name, None), 'state', {}).values()
+               for t in s.values()]
+    assert trained and moments and all(t.device == device for t in trained + moments)
+    files = sorted((tmp_path / 'checkpoints').glob('*.safetensors'))
+    blobs = [read_info(run.policy_blob())[1]] + [read_info(p.read_bytes())[1] for p in files]
+    assert len(files) == len(run.agent.modules()) + 1
+    assert all(t.device.type == 'cpu' for blob in blobs for t in blob.values())
+    state = load_state(resume_state_path(tmp_path), 'offpolicy')
+    assert all(t.device.type == 'cpu' for t in tree_tensors(state['agent']))
+
+
+def test_a_state_written_on_another_device_resumes_here(tmp_path):
+    # A run trained with device cuda wrote CPU tensors and device 'cuda' into its state: it
+    # resumes on the cpu (and a cpu one on cuda) where any other read-only setting is refused.
+    from mixcvar_ros.core.runs.offpolicy import resume_state_path
+    from mixcvar_ros.core.runs.runstate import load_state, save_state
+    cfg = config('inverted_pendulum', 'sac', max_env_steps=110, state_every_steps=50,
+                 run_dir=str(tmp_path / 'run'))
+    whole = OffPolicyRun(at(cfg, tmp_path / 'whole'), *PENDULUM, log=lambda _: None)
+    feed_steps(whole, 0, 110)
+    whole.finish()
+    stopped = OffPolicyRun(cfg, *PENDULUM, log=lambda _: None)
+    feed_steps(stopped, 0, 75)
+    stopped.metrics.close()
+    path = resume_state_path(tmp_path / 'run')
+    state = load_state(path, 'offpolicy')
+    assert state['config']['device'] == 'cpu'
+    state['config']['device'] = 'cuda'
+    save_state(path, 'offpolicy', state)
+    resumed = OffPolicyRun(cfg, *PENDULUM, log=lambda _: None, resume=True)
+    feed_steps(resumed, 50, 110)
+    resumed.finish()
+    for name, tensor in resumed.acting.state_dict().items():
+        assert torch.equal(tensor, whole.acting.state_dict()[name]), name
