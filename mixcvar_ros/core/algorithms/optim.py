@@ -136,7 +136,7 @@ Optimizer = Adam | SGD
 
 
 def make_optimizer(kind: str, params: Sequence[nn.Parameter], lr: float) -> Optimizer:
-    """Return Adam (torch's fused CPU kernel) or plain SGD over params."""
+    """Return Adam (torch's fused kernel, CPU or CUDA) or plain SGD over params."""
     if kind == 'sgd':
         return SGD(params, lr)
     if kind == 'adam':
