@@ -137,6 +137,7 @@ class LearnerNode(Node):
                 raise CheckpointError(f'{self.run_dir}: resumed more than {MAX_EPOCH} times')
         write_json(epoch_file, {'epoch': self.epoch})
         self.run.state_extra = {'epoch': self.epoch}
+        self.run.epoch = self.epoch
         self.io = RecordIO(self)
         for name in ('weights/policy', 'collect', 'iql_request', 'shutdown', 'metrics'):
             self.io.publisher(name)

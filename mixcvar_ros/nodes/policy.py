@@ -22,7 +22,7 @@ import numpy as np
 import torch
 from rclpy.node import Node
 
-from mixcvar_ros.core.runs.checkpoint import load_checkpoint, load_into
+from mixcvar_ros.core.runs.checkpoint import blob_info, load_checkpoint, load_into
 from mixcvar_ros.core.errors import CheckpointError
 from mixcvar_ros.core.models.export import OnnxPolicy
 from mixcvar_ros.core.models.actor import OffPolicyActor
@@ -80,6 +80,7 @@ class PolicyNode(Node):
         self.act_width = int(np.prod(self.action_space.shape) or 1)   # action columns
         self.mix = cfg.algorithm == 'mix'
         self.version = -1             # -1: no weights from the learner yet
+        self.weights_epoch = -1       # the learner epoch of the weights held
         self.neutral_version = -1
         self.deployed = bool(self.checkpoint)
         self.onnx: OnnxPolicy | None = None
@@ -138,14 +139,25 @@ class PolicyNode(Node):
             'deployed': self.deployed, 'missing_peers': self.peers.missing})
 
     def on_policy_weights(self, blob: bytes) -> None:
-        """Swap in the learner's weights (checked before anything changes)."""
+        """Swap in the learner's weights (checked before anything changes).
+
+        Weights older than those held, by (learner epoch, version), are dropped: a late copy
+        cannot undo an update, while a resumed learner (a later epoch) restarts its versions.
+        """
         try:
+            held = (self.weights_epoch, self.version)
+            offered = blob_info(blob)
+            if (offered.epoch, offered.version) < held:
+                self.io.dropped.drop('weights/policy', f'version {offered.version} of learner '
+                                     f'epoch {offered.epoch} is older than the held version '
+                                     f'{held[1]} of epoch {held[0]}')
+                return
             info = (self.actor.load(blob) if self.actor is not None
                     else load_learner_weights(self.policy, blob, self.mix))
         except CheckpointError as exc:
             self.io.dropped.drop('weights/policy', str(exc))
             return
-        self.version = info.version
+        self.version, self.weights_epoch = info.version, info.epoch
         self.serve_pending()
 
     def on_neutral_weights(self, blob: bytes) -> None:

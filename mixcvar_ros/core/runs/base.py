@@ -94,6 +94,7 @@ class Run:
         self.last_row: dict | None = None
         self.new_rows: list[dict] = []           # recorded, not yet taken by the driver
         self.state_extra: dict = {}              # the driver's own part of the state (epoch)
+        self.epoch = 0          # the driver's incarnation, carried by every policy blob
         self._tensorboard = tensorboard
         self.metrics: MetricsWriter | None = None
         self.tensorboard: TensorBoardWriter | None = None

@@ -32,6 +32,7 @@ class BlobInfo(NamedTuple):
     component: str
     version: int
     architecture: dict
+    epoch: int = 0          # the learner's incarnation (resumes) that made it; 0 in files
 
 
 def architecture_of(module: nn.Module) -> dict:
@@ -48,10 +49,12 @@ def module_tensors(module: nn.Module, skip: Iterable[str] = ()) -> dict[str, tor
 
 
 def to_bytes(module: nn.Module, component: str, version: int = 0,
-             skip: Iterable[str] = ()) -> bytes:
+             skip: Iterable[str] = (), epoch: int = 0) -> bytes:
     """Serialise the module (minus keys under skip prefixes) as safetensors bytes."""
     metadata = {'format': FORMAT, 'component': component, 'version': str(int(version)),
                 'architecture': json.dumps(architecture_of(module), sort_keys=True)}
+    if epoch:
+        metadata['epoch'] = str(int(epoch))
     # Through numpy: the same file as safetensors.torch.save, in half the time for a policy's
     # small tensors (the learner publishes one per update).
     return save_arrays({name: tensor.cpu().numpy()
@@ -63,18 +66,26 @@ def read_info(data: bytes) -> tuple[BlobInfo, dict[str, torch.Tensor]]:
     """Parse a blob into its BlobInfo and tensors; CheckpointError if it is not one of ours."""
     try:
         tensors = load_bytes(bytes(data))
+    except (SafetensorError, ValueError) as exc:
+        raise CheckpointError(f'not a safetensors blob: {exc}') from None
+    return blob_info(data), tensors
+
+
+def blob_info(data: bytes) -> BlobInfo:
+    """Return what a blob's header says about it, without reading its tensors."""
+    try:
         header_len = int.from_bytes(bytes(data[:8]), 'little')
         header = json.loads(bytes(data[8:8 + header_len]))
-    except (SafetensorError, ValueError, UnicodeDecodeError) as exc:
+    except (ValueError, UnicodeDecodeError) as exc:
         raise CheckpointError(f'not a safetensors blob: {exc}') from None
-    meta = header.get('__metadata__') or {}
+    meta = header.get('__metadata__') or {} if isinstance(header, dict) else {}
     if meta.get('format') != FORMAT:
         raise CheckpointError(f'not a {FORMAT} blob (format={meta.get("format")!r})')
     try:
-        info = BlobInfo(meta['component'], int(meta['version']), json.loads(meta['architecture']))
+        return BlobInfo(meta['component'], int(meta['version']),
+                        json.loads(meta['architecture']), int(meta.get('epoch', 0)))
     except (KeyError, ValueError) as exc:
         raise CheckpointError(f'blob metadata is incomplete: {exc}') from None
-    return info, tensors
 
 
 def load_into(module: nn.Module, data: bytes, component: str,

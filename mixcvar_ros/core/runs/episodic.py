@@ -204,8 +204,8 @@ class TrainingRun(Run):
         """Return the weights the policy node needs from the learner (pi_adj and w for MIX)."""
         if self.cfg.algorithm == 'mix':
             return to_bytes(self.policy, 'pi_adj_w', self.updates,
-                            skip=('neutral.', 'neutral_probs'))
-        return to_bytes(self.policy, 'policy', self.updates)
+                            skip=('neutral.', 'neutral_probs'), epoch=self.epoch)
+        return to_bytes(self.policy, 'policy', self.updates, epoch=self.epoch)
 
     def load_neutral(self, blob: bytes) -> int:
         """Install IQL's actor weights as pi_neutral; return their version."""

@@ -143,7 +143,7 @@ class OffPolicyRun(Run):
 
     def policy_blob(self) -> bytes:
         """Return the acting weights, tagged with their version."""
-        return to_bytes(self.acting, self.component, self.weights_version)
+        return to_bytes(self.acting, self.component, self.weights_version, epoch=self.epoch)
 
     def budget_text(self) -> str:
         """Return the env-step budget and where the updates start."""

@@ -4,6 +4,7 @@ import time
 
 import numpy as np
 import rclpy
+import torch
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray
@@ -60,4 +61,30 @@ def test_states_waiting_for_weights_are_served_in_order_once_they_arrive():
         for node in (listener, policy):
             executor.remove_node(node)
             node.destroy_node()
+        rclpy.shutdown(context=context)
+
+
+def test_weights_older_than_those_held_are_dropped_unless_a_resumed_learner_sent_them():
+    context = rclpy.Context()
+    rclpy.init(args=['test', '--ros-args', '-p', 'algorithm:=cvar_pg'], context=context)
+    policy = PolicyNode(context=context)
+    try:
+        weight = next(policy.policy.parameters())
+        with_first_weights = weight.detach().clone()
+        policy.on_policy_weights(to_bytes(policy.policy, 'policy', version=5))
+        with torch.no_grad():
+            weight.add_(1.0)        # what a late blob would bring
+        stale = to_bytes(policy.policy, 'policy', version=3)
+        with torch.no_grad():
+            weight.copy_(with_first_weights)
+        policy.on_policy_weights(stale)
+        assert policy.version == 5 and policy.io.dropped.total == 1
+        assert torch.equal(weight, with_first_weights)
+        # A resumed learner (epoch 1) restarts at a lower version: taken.
+        policy.on_policy_weights(to_bytes(policy.policy, 'policy', version=2, epoch=1))
+        assert (policy.version, policy.weights_epoch, policy.io.dropped.total) == (2, 1, 1)
+        policy.on_policy_weights(to_bytes(policy.policy, 'policy', version=9, epoch=0))
+        assert (policy.version, policy.weights_epoch, policy.io.dropped.total) == (2, 1, 2)
+    finally:
+        policy.destroy_node()
         rclpy.shutdown(context=context)
