@@ -9,6 +9,12 @@ and the figures. Finished runs are skipped when the command is run again; unfini
 resume from their newest checkpoint (or restart, their attempt kept, when they have none).
 `--aggregate-only` redraws from what is there; `--evaluate K` also rolls out each finished
 run's final policy on K fresh episodes (aggregate/evaluation.md).
+
+`--grid NAME=V1,V2,...` runs the cross product of parameter values (runs in
+<out>/<point>/<method>-seed<k>/), `--select METRIC[:final|:auc]` picks each method's best point
+over its seeds and `--then-seeds K` runs K further seeds there (docs/algorithms.md).
+`--backend ray` runs each run as a task on a Ray cluster (`pip install mixcvar_ros[cluster]`;
+docs/cluster.md).
 """
 
 from __future__ import annotations
@@ -21,9 +27,16 @@ from pathlib import Path
 from mixcvar_ros.core.errors import CoreInputError
 from mixcvar_ros.core.experiment import DOMAINS
 from mixcvar_ros.core.process import exit_now, limit_torch_threads
-from mixcvar_ros.experiments.aggregate import aggregate
+from mixcvar_ros.experiments.aggregate import aggregate_campaign
 from mixcvar_ros.experiments.evaluate import EVALUATION_SEED, evaluate
+from mixcvar_ros.experiments.grid import grid_points, parse_grid
 from mixcvar_ros.experiments.runner import ENGINES, METHODS, Runner, parse_overrides, plan
+from mixcvar_ros.experiments.selection import parse_criterion, select, selection_table
+
+BACKENDS = ('local', 'ray')
+# Options that only the Ray backend reads, with their defaults (refused on the local pool).
+RAY_ONLY = {'address': None, 'cpus_per_run': 1.0, 'gpus_per_run': 0.0, 'no_shared_fs': False,
+            'collect_bags': False, 'retries': 3, 'ship_project': False}
 
 
 def default_domain_base() -> int:
@@ -43,8 +56,9 @@ def parser() -> argparse.ArgumentParser:
                    'off-policy sac drl_mkv drl_lim (their budget: the paper\'s env steps)')
     p.add_argument('--seeds', type=int, default=10, help='seeds 0..N-1 (default 10)')
     p.add_argument('--first-seed', type=int, default=0, help='first seed (default 0)')
-    p.add_argument('--jobs', type=int, default=os.cpu_count() or 1,
-                   help='learner processes at a time (default: the number of cores)')
+    p.add_argument('--jobs', type=int, default=None,
+                   help='learner processes at a time on the local backend (default: the '
+                   'number of cores)')
     p.add_argument('--out', type=Path, default=None,
                    help='experiment directory (default: runs/experiments/<domain>)')
     p.add_argument('--set', dest='overrides', action='append', default=[],
@@ -77,7 +91,84 @@ def parser() -> argparse.ArgumentParser:
                    '(aggregate/evaluation.md; default 0: off)')
     p.add_argument('--evaluation-seed', type=int, default=EVALUATION_SEED,
                    help=f'seed of the evaluation episodes (default {EVALUATION_SEED})')
+    grid = p.add_argument_group('grids (the paper\'s protocol: a grid, then seeds at the choice)')
+    grid.add_argument('--grid', action='append', default=[], metavar='NAME=V1,V2,...',
+                      help='run every value of a learner parameter (repeatable: the cross '
+                      'product); runs go to <out>/<NAME=V,...>/<method>-seed<k>')
+    grid.add_argument('--select', default=None, metavar='METRIC[:final|:auc]',
+                      help='choose each method\'s grid point by the mean over its seeds of '
+                      'METRIC (cvar_return, mean_return, risk_averse_rate, final_x; higher is '
+                      'better) over the last --final-window updates (final, the default) or '
+                      'every update (auc); aggregate/selection.md')
+    grid.add_argument('--then-seeds', type=int, default=0, metavar='K',
+                      help='then run K further seeds at each method\'s chosen point '
+                      '(aggregate/selected/)')
+    cluster = p.add_argument_group('backends')
+    cluster.add_argument('--backend', choices=BACKENDS, default='local',
+                         help='local: a pool of --jobs processes on this machine (default); '
+                         'ray: each run a task on a Ray cluster (docs/cluster.md)')
+    cluster.add_argument('--address', default=None,
+                         help='ray: the cluster to join (default: Ray\'s own rule, '
+                         '$RAY_ADDRESS or a `ray start` on this machine, else a local Ray)')
+    cluster.add_argument('--cpus-per-run', type=float, default=1.0,
+                         help='ray: CPUs each run reserves (default 1)')
+    cluster.add_argument('--gpus-per-run', type=float, default=0.0,
+                         help='ray: GPUs each run reserves (default 0)')
+    cluster.add_argument('--no-shared-fs', action='store_true',
+                         help='ray: the workers do not see --out; each run\'s directory comes '
+                         'back to this machine as an archive at every checkpoint and at its end')
+    cluster.add_argument('--collect-bags', action='store_true',
+                         help='ray with --no-shared-fs: bring finished runs\' bags back too')
+    cluster.add_argument('--retries', type=int, default=3,
+                         help='ray: times a run is retried when its node or worker dies '
+                         '(default 3); it resumes from its newest checkpoint')
+    cluster.add_argument('--ship-project', action='store_true',
+                         help='ray: send this checkout\'s packages with the job (Ray '
+                         'runtime_env py_modules) instead of using the workers\' installed ones')
     return p
+
+
+def make_runner(args, out: Path):
+    """Return a function that runs specs on the chosen backend and returns the counts."""
+    domain_base = (args.domain_base if args.domain_base is not None
+                   else default_domain_base())
+    if args.backend == 'local':
+        jobs = args.jobs if args.jobs is not None else os.cpu_count() or 1
+        Runner([], jobs, domain_base)         # checks jobs and the domain ids at once
+        return jobs, lambda specs: Runner(specs, jobs, domain_base,
+                                          progress_every=args.progress_every).run()
+    try:
+        from mixcvar_ros.experiments.ray_backend import RayOptions, RayRunner
+    except ImportError as exc:
+        raise CoreInputError(f'--backend ray needs Ray: pip install mixcvar_ros[cluster] '
+                             f'({exc})') from None
+    runner = RayRunner(RayOptions(
+        address=args.address, cpus_per_run=args.cpus_per_run, gpus_per_run=args.gpus_per_run,
+        shared_fs=not args.no_shared_fs, collect_bags=args.collect_bags, retries=args.retries,
+        ship_project=args.ship_project, domain_first=domain_base,
+        progress_every=args.progress_every), out)
+    return None, runner.run
+
+
+def check_options(args) -> None:
+    """Refuse option combinations that would be silently ignored."""
+    if args.backend == 'local':
+        given = [f'--{name.replace("_", "-")}' for name, default in RAY_ONLY.items()
+                 if getattr(args, name) != default]
+        if given:
+            raise CoreInputError(f'{", ".join(given)}: only with --backend ray')
+    elif args.jobs is not None:
+        raise CoreInputError('--jobs is the local pool\'s; on Ray, runs take --cpus-per-run '
+                             'each and the cluster\'s size sets how many run at once')
+    if args.collect_bags and not args.no_shared_fs:
+        raise CoreInputError('--collect-bags only with --no-shared-fs (on a shared '
+                             'filesystem every bag stays in its run directory)')
+    if args.then_seeds < 0:
+        raise CoreInputError('--then-seeds must be >= 0')
+    if args.then_seeds and not args.select:
+        raise CoreInputError('--then-seeds needs --select (which point to run them at)')
+    if args.select and not args.grid:
+        raise CoreInputError('--select needs --grid (the points to choose from)')
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -87,6 +178,9 @@ def main(argv: list[str] | None = None) -> int:
     out = args.out or Path('runs') / 'experiments' / args.domain
     try:
         overrides = parse_overrides(args.overrides)
+        axes = parse_grid(args.grid, fixed=[name for name, _ in overrides])
+        criterion = parse_criterion(args.select, args.final_window) if args.select else None
+        check_options(args)
     except CoreInputError as exc:
         cli.error(str(exc))             # usage and the reason, exit 2, before any run
     try:
@@ -97,29 +191,53 @@ def main(argv: list[str] | None = None) -> int:
             raise CoreInputError('--evaluate and --evaluation-seed must be >= 0')
         specs = plan(args.domain, args.methods,
                      list(range(args.first_seed, args.first_seed + args.seeds)), out,
-                     overrides, args.engine, not args.no_tensorboard)
-        runner = Runner(specs, args.jobs, args.domain_base if args.domain_base is not None
-                        else default_domain_base(), progress_every=args.progress_every)
+                     overrides, args.engine, not args.no_tensorboard, grid_points(axes))
+        jobs, run_specs = make_runner(args, out)
     except (CoreInputError, ValueError) as exc:
         sys.stderr.write(f'experiments: {exc}\n')
         return 2
-    counts = {'failed': 0, 'interrupted': 0}
+    counts = {'done': 0, 'skipped': 0, 'failed': 0, 'interrupted': 0}
+
+    def run_phase(phase_specs, what: str) -> None:
+        at_once = f'{jobs} at a time' if jobs else f'backend {args.backend}'
+        print(f'{args.domain}: {len(phase_specs)} runs ({what}, engine {args.engine}), '
+              f'{at_once} -> {out}', flush=True)
+        phase = run_specs(phase_specs)
+        print(f'runs: {phase}', flush=True)
+        for key, value in phase.items():
+            counts[key] = counts.get(key, 0) + value
+
+    grid_text = f' at {len(specs) // len(args.methods) // args.seeds} grid points' if axes else ''
     if not args.aggregate_only:
-        print(f'{args.domain}: {len(specs)} runs ({", ".join(args.methods)} x {args.seeds} '
-              f'seeds, engine {args.engine}), {runner.jobs} at a time -> {out}', flush=True)
-        counts = runner.run()
-        print(f'runs: {counts}', flush=True)
-    summaries = aggregate(specs, out / 'aggregate', args.smooth, args.final_window,
-                          args.x_axis)
+        run_phase(specs, f'{", ".join(args.methods)} x {args.seeds} seeds{grid_text}')
+    selections, final_specs, unselected = None, [], []
+    if criterion is not None:
+        selections = select(specs, criterion)
+        print(selection_table(selections), flush=True)
+        then = list(range(args.first_seed + args.seeds,
+                          args.first_seed + args.seeds + args.then_seeds))
+        for method, chosen in selections.items():
+            if chosen.chosen is None:
+                unselected.append(method)
+            elif then:
+                final_specs += plan(args.domain, [method], then, out, overrides, args.engine,
+                                    not args.no_tensorboard,
+                                    [tuple(chosen.chosen_values.items())])
+        if final_specs and not args.aggregate_only and not counts['interrupted']:
+            run_phase(final_specs, f'{args.then_seeds} further seeds at each chosen point')
+    summaries = aggregate_campaign(specs, out / 'aggregate', args.smooth, args.final_window,
+                                   args.x_axis, selections, final_specs)
     if summaries:
         print((out / 'aggregate' / 'summary.md').read_text())
         print(f'aggregate: {(out / "aggregate").resolve()}')
     else:
         print('no finished runs to aggregate')
-    if args.evaluate and evaluate(specs, args.evaluate, out / 'aggregate',
+    if args.evaluate and evaluate([*specs, *final_specs], args.evaluate, out / 'aggregate',
                                   args.evaluation_seed):
         print((out / 'aggregate' / 'evaluation.md').read_text())
-    return 1 if counts['failed'] or counts['interrupted'] else 0
+    if unselected:
+        print(f'no grid point chosen for {", ".join(unselected)} (aggregate/selection.md)')
+    return 1 if counts['failed'] or counts['interrupted'] or unselected else 0
 
 
 if __name__ == '__main__':

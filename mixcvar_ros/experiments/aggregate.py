@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from mixcvar_ros.core.runs.metrics import read_metrics
+from mixcvar_ros.experiments.grid import point_label
 from mixcvar_ros.experiments.runner import RunSpec, finished, read_record
 
 CURVE_KEYS = ('mean_return', 'cvar_return', 'risk_averse_rate', 'grad_norm', 'mean_w',
@@ -215,4 +216,47 @@ def aggregate(specs: Sequence[RunSpec], out: Path, window: int = 10,
                                     'seed).\n')
     from mixcvar_ros.experiments.figures import draw_figures
     draw_figures(specs, by_method, out, x_axis)
+    return summaries
+
+
+def aggregate_campaign(specs: Sequence[RunSpec], out: Path, window: int = 10,
+                       final_window: int = 10, x_axis: str = 'split',
+                       selections: dict | None = None,
+                       final_specs: Sequence[RunSpec] = ()) -> list[MethodSummary]:
+    """Aggregate a campaign; without a grid this is aggregate() itself.
+
+    With a grid: one aggregate per grid point in out/<point label>/ (its seeds of the grid),
+    the selection with the numbers that decided it (selection.md, selection.json), and the
+    runs at each method's chosen point on the further seeds in out/selected/; summary.md
+    holds every table.
+    """
+    if all(not spec.point for spec in specs) and not final_specs and not selections:
+        return aggregate(specs, out, window, final_window, x_axis)
+    from mixcvar_ros.experiments.selection import selection_json, selection_table
+
+    out.mkdir(parents=True, exist_ok=True)
+    points: dict[str, list[RunSpec]] = {}
+    for spec in specs:
+        points.setdefault(point_label(spec.point), []).append(spec)
+    summaries, sections = [], []
+    for label, point_specs in points.items():
+        found = aggregate(point_specs, out / label, window, final_window, x_axis)
+        summaries += found
+        seeds = sorted({s.seed for s in point_specs})
+        sections.append(f'## Grid point {label} (seeds {", ".join(map(str, seeds))})\n\n'
+                        + ((out / label / 'summary.md').read_text() if found
+                           else 'no finished runs\n'))
+    if selections:
+        (out / 'selection.json').write_text(selection_json(selections))
+        (out / 'selection.md').write_text(selection_table(selections))
+        sections.append('## Selection\n\n' + selection_table(selections))
+    if final_specs:
+        found = aggregate(final_specs, out / 'selected', window, final_window, x_axis)
+        summaries += found
+        seeds = sorted({s.seed for s in final_specs})
+        sections.append(f'## Each method at its chosen point (seeds '
+                        f'{", ".join(map(str, seeds))})\n\n'
+                        + ((out / 'selected' / 'summary.md').read_text() if found
+                           else 'no finished runs\n'))
+    (out / 'summary.md').write_text('\n'.join(sections))
     return summaries

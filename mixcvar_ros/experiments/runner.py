@@ -27,6 +27,7 @@ from mixcvar_ros.core.errors import CoreInputError
 from mixcvar_ros.core.experiment import (DOMAINS, OFF_POLICY, ExperimentConfig, check_value,
                                          load_experiment, parse_value)
 from mixcvar_ros.core.runs.runstate import checkpoint_updates, node_state_path, state_dir
+from mixcvar_ros.experiments.grid import EMPTY_POINT, Point, point_label
 
 # The methods that are an algorithm with settings: SoR and / or CeSoR's sampler (the Driving
 # Game's), and the appendix's pre-trained pi_neutral (DQN for 3k episodes, then fixed; T = 1
@@ -65,11 +66,17 @@ class RunSpec:
     overrides: tuple[tuple[str, str], ...] = ()   # (parameter, value as on the command line)
     engine: str = 'graph'                           # graph: the learner node; local: no ROS
     tensorboard: bool = True                        # event files in <run>/tb for each run
+    point: Point = EMPTY_POINT                      # its grid point (also in overrides)
 
     @property
     def name(self) -> str:
         """Return the run's directory name, `<method>-seed<k>`."""
         return f'{self.method}-seed{self.seed}'
+
+    @property
+    def label(self) -> str:
+        """Return the run's name in the campaign: `<grid point>/<name>`, or the name alone."""
+        return f'{point_label(self.point)}/{self.name}' if self.point else self.name
 
     def parameters(self) -> list[tuple[str, str]]:
         """Return every `-p name:=value` of the run, overrides last (they win)."""
@@ -129,6 +136,9 @@ class RunRecord:
     wall_time_s: float = 0.0         # over every attempt that this directory holds
     updates: int = 0
     resumed: int = 0                 # times the run was resumed from a checkpoint
+    node: str = ''                   # the Ray node of the latest attempt ('' on the local pool)
+    start_time: float = 0.0          # Unix time the latest attempt started
+    end_time: float = 0.0            # ... and ended (0 while it runs)
 
 
 RUNNER_SETS = ('experiment', 'algorithm', 'seed', 'run_dir', 'resume')
@@ -166,8 +176,12 @@ def parse_overrides(items: Sequence[str]) -> tuple[tuple[str, str], ...]:
 
 def plan(domain: str, methods: Sequence[str], seeds: Sequence[int], out: Path,
          overrides: tuple[tuple[str, str], ...] = (), engine: str = 'graph',
-         tensorboard: bool = True) -> list[RunSpec]:
-    """Return the runs of an experiment, seed-major so that early results cover every method."""
+         tensorboard: bool = True, points: Sequence[Point] = (EMPTY_POINT,)) -> list[RunSpec]:
+    """Return the runs of an experiment, seed-major so that early results cover every method.
+
+    With grid points, each point's runs go to `out/<point label>/` and its values follow the
+    overrides.
+    """
     if domain not in DOMAINS:
         raise ExperimentError(f'domain must be one of {tuple(DOMAINS)}, got {domain!r}')
     bad = [m for m in methods if m not in METHODS]
@@ -189,8 +203,9 @@ def plan(domain: str, methods: Sequence[str], seeds: Sequence[int], out: Path,
         if cannot:
             raise ExperimentError(f'{domain} cannot run {", ".join(cannot)}; it supports '
                                   f'{", ".join(supported)}')
-    return [RunSpec(domain, m, s, out / f'{m}-seed{s}', overrides, engine, tensorboard)
-            for s in seeds for m in methods]
+    return [RunSpec(domain, m, s, out / point_label(p) / f'{m}-seed{s}', overrides + p, engine,
+                    tensorboard, point=p)
+            for s in seeds for p in points for m in methods]
 
 
 def read_record(run_dir: Path) -> RunRecord | None:
@@ -251,6 +266,44 @@ def last_update(run_dir: Path) -> int:
         return 0
 
 
+def begin_attempt(spec: RunSpec, domain_id: int, python: str, print_fn: Callable[[str], None],
+                  fresh: bool = False, node: str = '') -> tuple[list[str], RunRecord, bool, float]:
+    """Prepare the run directory for a new attempt and write its run.json.
+
+    An unfinished run with the same settings and a checkpoint resumes (unless fresh); anything
+    else starts from scratch with its previous attempt kept. Return the command, the record,
+    whether it resumes and the wall time of the attempts it continues.
+    """
+    previous = read_record(spec.run_dir)
+    resume = (not fresh and previous is not None and previous.engine == spec.engine
+              and previous.overrides == dict(spec.overrides) and spec.resumable())
+    if resume:
+        print_fn(f'{spec.label}: resuming from its newest checkpoint')
+    else:
+        kept = keep_previous_attempt(spec.run_dir)    # start from scratch, keep the rest
+        if kept is not None:
+            print_fn(f'{spec.label}: previous attempt kept in {kept}')
+        spec.run_dir.mkdir(parents=True)
+    command = spec.command(python, resume=resume)
+    record = RunRecord(spec.name, command, dict(spec.overrides), domain_id,
+                       engine=spec.engine, started=time.strftime('%Y-%m-%dT%H:%M:%S'),
+                       resumed=previous.resumed + 1 if resume else 0, node=node,
+                       start_time=time.time())
+    write_record(spec.run_dir, record)
+    return command, record, resume, previous.wall_time_s if resume else 0.0
+
+
+def end_attempt(run_dir: Path, record: RunRecord, returncode: int, wall_time_s: float,
+                budget: int) -> None:
+    """Write run.json at the end of an attempt: done if it exited 0 with every update."""
+    record.returncode = returncode
+    record.wall_time_s = round(wall_time_s, 1)
+    record.updates = last_update(run_dir)
+    record.status = 'done' if returncode == 0 and record.updates >= budget else 'failed'
+    record.end_time = time.time()
+    write_record(run_dir, record)
+
+
 def ros_environment(domain_id: int) -> dict[str, str]:
     """Return a run's environment: loopback discovery in its own domain, one torch thread."""
     env = dict(os.environ)
@@ -306,36 +359,19 @@ class Runner:
         self.stop_requested = False
 
     def _start(self, spec: RunSpec, slot: int, fresh: bool = False) -> _Running:
-        previous = read_record(spec.run_dir)
-        resume = (not fresh and previous is not None and previous.engine == spec.engine
-                  and previous.overrides == dict(spec.overrides) and spec.resumable())
-        if resume:
-            self.print(f'{spec.name}: resuming from its newest checkpoint')
-        else:
-            kept = keep_previous_attempt(spec.run_dir)    # start from scratch, keep the rest
-            if kept is not None:
-                self.print(f'{spec.name}: previous attempt kept in {kept}')
-            spec.run_dir.mkdir(parents=True)
-        command = spec.command(self.python, resume=resume)
-        record = RunRecord(spec.name, command, dict(spec.overrides), self.domain_base + slot,
-                           engine=spec.engine, started=time.strftime('%Y-%m-%dT%H:%M:%S'),
-                           resumed=previous.resumed + 1 if resume else 0)
-        write_record(spec.run_dir, record)
+        command, record, resume, earlier_s = begin_attempt(spec, self.domain_base + slot,
+                                                           self.python, self.print, fresh)
         log = (spec.run_dir / 'learner.log').open('a' if resume else 'w')
         process = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT,
                                    env=ros_environment(record.ros_domain_id), cwd=self.cwd,
                                    start_new_session=True, preexec_fn=_end_with_parent)
         return _Running(spec, slot, process, record, time.monotonic(), log, spec.max_updates(),
-                        resume, previous.wall_time_s if resume else 0.0)
+                        resume, earlier_s)
 
     def _finish(self, run: _Running, returncode: int) -> None:
         run.log.close()
-        run.record.returncode = returncode
-        run.record.wall_time_s = round(run.earlier_s + time.monotonic() - run.started, 1)
-        run.record.updates = last_update(run.spec.run_dir)
-        complete = run.record.updates >= run.budget
-        run.record.status = 'done' if returncode == 0 and complete else 'failed'
-        write_record(run.spec.run_dir, run.record)
+        end_attempt(run.spec.run_dir, run.record, returncode,
+                    run.earlier_s + time.monotonic() - run.started, run.budget)
 
     def _stop(self, signum, frame) -> None:
         self.stop_requested = True
@@ -357,7 +393,7 @@ class Runner:
                 while todo and free:
                     run = self._start(todo.pop(0), free.pop(0))
                     running.append(run)
-                    self.print(f'start {run.spec.name} (ROS_DOMAIN_ID={run.record.ros_domain_id}'
+                    self.print(f'start {run.spec.label} (ROS_DOMAIN_ID={run.record.ros_domain_id}'
                                f') -> {run.spec.run_dir}')
                 time.sleep(0.2)
                 for run in list(running):
@@ -367,21 +403,21 @@ class Runner:
                     self._finish(run, code)
                     running.remove(run)
                     if run.resuming and code == 2:     # the learner refused to resume it
-                        self.print(f'{run.spec.name}: cannot resume (see its learner.log); '
+                        self.print(f'{run.spec.label}: cannot resume (see its learner.log); '
                                    f'starting it again from scratch')
                         running.append(self._start(run.spec, run.slot, fresh=True))
                         continue
                     free.append(run.slot)
                     counts['done' if run.record.status == 'done' else 'failed'] += 1
                     unit = 'metrics rows' if run.spec.method in OFF_POLICY else 'updates'
-                    self.print(f'{run.record.status} {run.spec.name}: {run.record.updates} '
+                    self.print(f'{run.record.status} {run.spec.label}: {run.record.updates} '
                                f'{unit} in {run.record.wall_time_s:.0f} s (exit {code})'
                                + ('' if run.record.status == 'done'
                                   else f'; see {run.spec.run_dir / "learner.log"}'))
                 if running and time.monotonic() - last_report >= self.progress_every:
                     last_report = time.monotonic()
                     finished = counts['done'] + counts['failed'] + skipped
-                    states = ', '.join(f'{r.spec.name} {last_update(r.spec.run_dir)}/{r.budget}'
+                    states = ', '.join(f'{r.spec.label} {last_update(r.spec.run_dir)}/{r.budget}'
                                        for r in running)
                     self.print(f'[{finished}/{len(self.specs)} finished] running: {states}')
         finally:
