@@ -88,10 +88,13 @@ def pack_run(run_dir: Path, include_bag: bool, level: int = 3) -> bytes:
 
 def unpack_run(data: bytes, dest: Path) -> ArchiveInfo:
     """Replace dest with the archive's run directory, after checking every file."""
+    stream = zstandard.ZstdDecompressor().decompressobj()
     try:
-        raw = zstandard.ZstdDecompressor().decompressobj().decompress(data)
+        raw = stream.decompress(data)
     except zstandard.ZstdError as exc:
         raise ArchiveError(f'{dest.name}: not a zstd archive ({exc})') from None
+    if not stream.eof:
+        raise ArchiveError(f'{dest.name}: not a zstd archive (it ends before its last frame)')
     staging = dest.with_name(f'.{dest.name}.incoming-{uuid.uuid4().hex[:8]}')
     staging.mkdir(parents=True)
     try:

@@ -1,0 +1,232 @@
+"""The Ray backend on a simulated 2-worker cluster inside this test's own network namespace.
+
+Ray, DDS and the learners all live on the namespace's loopback (`unshare --net`, `lo` up);
+without root or unshare these tests skip, they never run outside a namespace. One cluster
+serves every test; the campaigns are maze runs of 30 updates of 10 episodes.
+"""
+
+import csv
+import io
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip('ray', reason='the Ray backend needs the cluster extra '
+                    '(pip install mixcvar_ros[cluster])')
+
+from ray_cluster import namespace_problem, SimulatedCluster  # noqa: E402
+
+from mixcvar_ros.core.runs.runstate import checkpoint_updates  # noqa: E402
+from mixcvar_ros.experiments import domains  # noqa: E402
+from mixcvar_ros.experiments.aggregate import aggregate_campaign  # noqa: E402
+from mixcvar_ros.experiments.grid import grid_points, parse_grid  # noqa: E402
+from mixcvar_ros.experiments.runner import parse_overrides, plan, read_record  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[3]
+UPDATES = 30
+SETTINGS = ['--set', f'max_updates={UPDATES}', '--set', 'batch_size=10',
+            '--set', 'checkpoint_every=5']
+GRID = ['--grid', 'lr=0.01,0.1']
+LABELS = [f'lr={lr}/{m}-seed{s}' for s in (0, 1) for lr in ('0.01', '0.1')
+          for m in ('mix', 'cvar_pg')]
+
+
+@pytest.fixture(scope='module')
+def cluster():
+    problem = namespace_problem()
+    if problem:
+        pytest.skip(f'no network namespace for the Ray tests: {problem}')
+    import os
+    simulated = SimulatedCluster(workers=2, cpus=1.0,
+                                 env=dict(os.environ, PYTHONPATH=str(REPO)))
+    yield simulated
+    simulated.close()
+
+
+def experiments(cluster, *args, backend=True):
+    """Return the runner's command line inside the cluster's namespace."""
+    ray = ['--backend', 'ray', '--address', cluster.address] if backend else []
+    return cluster.inside([sys.executable, '-m', 'mixcvar_ros.experiments', 'maze', *ray,
+                           *args])
+
+
+def run(cluster, *args, backend=True, timeout=900):
+    return subprocess.run(experiments(cluster, *args, backend=backend), cwd=REPO,
+                          env=cluster.env, capture_output=True, text=True, timeout=timeout)
+
+
+def rows(run_dir):
+    """Return metrics.csv as rows of strings without the wall-clock column."""
+    text = (run_dir / 'metrics.csv').read_text()
+    return [{k: v for k, v in row.items() if k != 'wall_time_s'}
+            for row in csv.DictReader(io.StringIO(text))]
+
+
+def without_wall_time(value):
+    """Return a summary.json tree without its wall times."""
+    if isinstance(value, dict):
+        return {k: without_wall_time(v) for k, v in value.items() if k != 'wall_time_s'}
+    if isinstance(value, list):
+        return [without_wall_time(v) for v in value]
+    return value
+
+
+@pytest.fixture(scope='module')
+def local_campaign(cluster, tmp_path_factory):
+    """The local pool's campaign (inside the namespace too: its DDS stays there)."""
+    out = tmp_path_factory.mktemp('local') / 'maze'
+    result = run(cluster, '--methods', 'mix', 'cvar_pg', '--seeds', '2', *GRID, *SETTINGS,
+                 '--select', 'cvar_return:final', '--jobs', '2', '--domain-base', '20',
+                 '--out', str(out), backend=False)
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    return out
+
+
+def test_the_namespace_has_only_loopback(cluster):
+    links = subprocess.run(cluster.inside(['ip', '-o', 'link']), capture_output=True,
+                           text=True, check=True).stdout.splitlines()
+    assert [line.split(':')[1].strip() for line in links] == ['lo']
+    addresses = subprocess.run(cluster.inside(['ip', '-o', 'addr']), capture_output=True,
+                               text=True, check=True).stdout
+    assert '127.0.0.1/8' in addresses and 'inet ' not in addresses.replace('inet 127.', '')
+    assert cluster.address.startswith('127.0.0.1:')
+
+
+def test_a_run_that_fails_for_its_own_reason_is_reported_once(cluster, tmp_path):
+    out = tmp_path / 'bad'
+    result = run(cluster, '--methods', 'mix', '--seeds', '1', '--set', 'env=mixcvar/Nope-v0',
+                 '--out', str(out), timeout=300)
+    assert result.returncode == 1, result.stdout + result.stderr
+    assert result.stdout.count('failed mix-seed0: exit 2; its log ends:') == 1
+    assert "unknown environment id 'mixcvar/Nope-v0'" in result.stdout   # the log's tail
+    assert 'retried' not in result.stderr                                # Ray did not retry
+    log = (out / 'mix-seed0' / 'learner.log').read_text()
+    assert log.count('cannot start') == 1
+    record = read_record(out / 'mix-seed0')
+    assert (record.status, record.returncode, record.resumed) == ('failed', 2, 0)
+
+
+def test_a_grid_campaign_equals_the_local_backends(cluster, local_campaign, tmp_path):
+    """8 runs as Ray tasks, two at a time on each 1-CPU node: the local pool's numbers."""
+    out = tmp_path / 'maze'
+    result = run(cluster, '--methods', 'mix', 'cvar_pg', '--seeds', '2', *GRID, *SETTINGS,
+                 '--select', 'cvar_return:final', '--cpus-per-run', '0.5', '--out', str(out))
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    assert result.stdout.count('done lr=') == 8
+    records = {}
+    for label in LABELS:
+        assert rows(out / label) == rows(local_campaign / label), label
+        records[label] = read_record(out / label)
+        assert records[label].status == 'done' and records[label].node in cluster.workers
+    local = local_campaign / 'aggregate'
+    assert (out / 'aggregate' / 'selection.json').read_text() == \
+        (local / 'selection.json').read_text()
+    for point in ('lr=0.01', 'lr=0.1'):
+        assert (out / 'aggregate' / point / 'curves.csv').read_text() == \
+            (local / point / 'curves.csv').read_text()
+        assert without_wall_time(json.loads((out / 'aggregate' / point / 'summary.json')
+                                            .read_text())) == \
+            without_wall_time(json.loads((local / point / 'summary.json').read_text()))
+    # Two runs on one node at the same time never share a ROS domain id (here the pool is
+    # the host's, so no two concurrent runs anywhere do); and there were such pairs.
+    overlapping = 0
+    for a in LABELS:
+        for b in LABELS:
+            ra, rb = records[a], records[b]
+            if a < b and ra.start_time < rb.end_time and rb.start_time < ra.end_time:
+                overlapping += ra.node == rb.node
+                assert ra.ros_domain_id != rb.ros_domain_id, (a, b)
+    assert overlapping >= 2
+    assert domains.held_ids(0, domains.LAST_DOMAIN_ID,
+                            Path(cluster.env['MIXCVAR_ROS_DOMAIN_POOL'])) == []
+
+
+def files_of(run_dir):
+    """Return a run directory's files as path tuples; event files and checkpoint folders by
+    kind (their names hold a host, a time, or the update a resume happened to keep)."""
+    out = set()
+    for path in run_dir.rglob('*'):
+        if path.is_file():
+            parts = path.relative_to(run_dir).parts
+            if parts[0] == 'tb':
+                parts = ('tb', 'events')
+            elif parts[:2] == ('checkpoints', 'run') and len(parts) > 3:
+                parts = ('checkpoints', 'run', 'u*', parts[-1])
+            out.add(parts)
+    return out
+
+
+def wait_for(condition, timeout, what):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        found = condition()
+        if found:
+            return found
+        time.sleep(0.1)
+    raise AssertionError(f'timed out waiting for {what}')
+
+
+def test_a_lost_node_and_ctrl_c_without_a_shared_filesystem(cluster, local_campaign, tmp_path):
+    """Runs of a removed node resume elsewhere from their archived checkpoints; Ctrl-C then
+    leaves every run resumable, and the same command finishes them: the local numbers."""
+    out = tmp_path / 'maze'
+    args = ['--methods', 'mix', 'cvar_pg', '--seeds', '1', *GRID, *SETTINGS, '--no-shared-fs',
+            '--out', str(out)]
+    labels = [label for label in LABELS if label.endswith('seed0')]
+    victim = cluster.workers[1]
+    driver = subprocess.Popen(experiments(cluster, *args), cwd=REPO, env=cluster.env,
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        def on_victim():       # a run's archive came back from the victim, mid-run
+            for label in labels:
+                record = read_record(out / label)
+                if record and record.node == victim and record.status == 'running':
+                    return label
+        lost = wait_for(on_victim, 300, 'a checkpoint from the node to remove')
+        assert cluster.send(f'remove {victim}') == {'removed': victim}
+
+        def resumed():
+            record = read_record(out / lost)
+            return record and record.resumed >= 1 and record.status == 'running'
+        wait_for(resumed, 300, f'{lost} resuming on the other node')
+        driver.send_signal(signal.SIGINT)
+        output, _ = driver.communicate(timeout=300)
+    finally:
+        if driver.poll() is None:
+            driver.kill()
+        cluster.send('add')
+    assert driver.returncode == 1, output[-3000:]
+    assert 'interrupted' in output
+    started = [label for label in labels if read_record(out / label) is not None]
+    assert lost in started
+    for label in started:             # every run done or resumable; the rest never started
+        record = read_record(out / label)
+        assert record.status == 'done' or checkpoint_updates(out / label), label
+    done_before = sum(read_record(out / label).status == 'done' for label in started)
+    assert done_before < len(labels)
+
+    again = run(cluster, *args)
+    assert again.returncode == 0, again.stdout[-3000:] + again.stderr[-3000:]
+    if done_before:
+        assert f'{done_before} of 4 runs already done: skipped' in again.stdout
+    for label in labels:
+        assert rows(out / label) == rows(local_campaign / label), label
+        assert [int(r['update']) for r in rows(out / label)] == list(range(1, UPDATES + 1))
+        log = (out / label / 'learner.log').read_text()
+        assert log.count('budget reached') == 1, label        # run to the end once
+        local_files = files_of(local_campaign / label)
+        assert files_of(out / label) == {p for p in local_files if p[0] != 'bag'}, label
+    assert read_record(out / lost).resumed >= 2          # the lost node, then Ctrl-C
+    # The aggregate from the archives equals the local runs' of the same seed.
+    specs = plan('maze', ['mix', 'cvar_pg'], [0], local_campaign,
+                 parse_overrides([s for s in SETTINGS if s != '--set']),
+                 points=grid_points(parse_grid(['lr=0.01,0.1'])))
+    aggregate_campaign(specs, tmp_path / 'local-aggregate')
+    for point in ('lr=0.01', 'lr=0.1'):
+        assert (out / 'aggregate' / point / 'curves.csv').read_text() == \
+            (tmp_path / 'local-aggregate' / point / 'curves.csv').read_text()
