@@ -30,7 +30,7 @@ $(STAMP): $(PY) $(INSTALL_INPUTS)
 	$(PY) -m pip install --quiet --upgrade pip setuptools wheel
 	# torch first, pinned: anything unpinned that needs torch would otherwise pull a CUDA build.
 	$(PY) -m pip install --quiet -c constraints.txt "$$(grep -E '^torch==' constraints.txt)"
-	$(PY) -m pip install --quiet -c constraints.txt ".[ros-wheels,test]"
+	$(PY) -m pip install --quiet -c constraints.txt ".[ros-wheels,test,cluster]"
 	touch $(STAMP)
 
 run: $(STAMP)
