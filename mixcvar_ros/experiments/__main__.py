@@ -171,6 +171,29 @@ def check_options(args) -> None:
         raise CoreInputError('--select needs --grid (the points to choose from)')
 
 
+def then_phase(args, criterion, specs, out: Path, overrides, counts, run_phase):
+    """Select each method's point (with --select), then run the further seeds there.
+
+    Return the selections, the further runs' specs and the methods left without a choice.
+    """
+    if criterion is None:
+        return None, [], []
+    selections = select(specs, criterion)
+    print(selection_table(selections), flush=True)
+    first_then = args.first_seed + args.seeds
+    then = list(range(first_then, first_then + args.then_seeds))
+    final_specs, unselected = [], []
+    for method, chosen in selections.items():
+        if chosen.chosen is None:
+            unselected.append(method)
+        elif then:
+            final_specs += plan(args.domain, [method], then, out, overrides, args.engine,
+                                not args.no_tensorboard, [tuple(chosen.chosen_values.items())])
+    if final_specs and not args.aggregate_only and not counts['interrupted']:
+        run_phase(final_specs, f'{args.then_seeds} further seeds at each chosen point')
+    return selections, final_specs, unselected
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the experiment, then aggregate; exit 1 if any run failed, 2 on bad arguments."""
     cli = parser()
@@ -208,23 +231,14 @@ def main(argv: list[str] | None = None) -> int:
             counts[key] = counts.get(key, 0) + value
 
     grid_text = f' at {len(specs) // len(args.methods) // args.seeds} grid points' if axes else ''
-    if not args.aggregate_only:
-        run_phase(specs, f'{", ".join(args.methods)} x {args.seeds} seeds{grid_text}')
-    selections, final_specs, unselected = None, [], []
-    if criterion is not None:
-        selections = select(specs, criterion)
-        print(selection_table(selections), flush=True)
-        then = list(range(args.first_seed + args.seeds,
-                          args.first_seed + args.seeds + args.then_seeds))
-        for method, chosen in selections.items():
-            if chosen.chosen is None:
-                unselected.append(method)
-            elif then:
-                final_specs += plan(args.domain, [method], then, out, overrides, args.engine,
-                                    not args.no_tensorboard,
-                                    [tuple(chosen.chosen_values.items())])
-        if final_specs and not args.aggregate_only and not counts['interrupted']:
-            run_phase(final_specs, f'{args.then_seeds} further seeds at each chosen point')
+    try:
+        if not args.aggregate_only:
+            run_phase(specs, f'{", ".join(args.methods)} x {args.seeds} seeds{grid_text}')
+        selections, final_specs, unselected = then_phase(args, criterion, specs, out,
+                                                         overrides, counts, run_phase)
+    except CoreInputError as exc:       # e.g. a cluster that cannot be joined
+        sys.stderr.write(f'experiments: {exc}\n')
+        return 2
     summaries = aggregate_campaign(specs, out / 'aggregate', args.smooth, args.final_window,
                                    args.x_axis, selections, final_specs)
     if summaries:

@@ -364,13 +364,25 @@ class RayRunner:
 
             import mixcvar_ros
             runtime_env['py_modules'] = [mixcvar_ros, sim_bridge, msg_schemas]
-        ray.init(address=self.options.address, runtime_env=runtime_env or None,
-                 ignore_reinit_error=True, log_to_driver=True)
+        try:
+            ray.init(address=self.options.address, runtime_env=runtime_env or None,
+                     ignore_reinit_error=True, log_to_driver=True)
+        except (ConnectionError, ValueError, RuntimeError) as exc:
+            raise ExperimentError(f'cannot join the Ray cluster at '
+                                  f'{self.options.address or "(Ray default)"}: {exc}') from None
         here = ray.get_runtime_context().get_node_id()
         desk = ray.remote(CampaignDesk).options(
             num_cpus=0, max_restarts=0,
             scheduling_strategy=NodeAffinitySchedulingStrategy(here, soft=False))
         self.desk = desk.remote(str(self.out))
+        try:
+            ray.get(self.desk.snapshot.remote(0))
+        except ray.exceptions.RayActorError as exc:
+            self.desk = None
+            raise ExperimentError(
+                'the cluster\'s workers cannot run this version of mixcvar_ros (install it on '
+                'every worker as the README says, or pass --ship-project): '
+                + str(exc).strip().splitlines()[-1]) from None
         self.out.mkdir(parents=True, exist_ok=True)
         (self.out / MARKER).write_text(self.token + '\n')
 

@@ -10,6 +10,7 @@ import pytest
 from test_aggregate import fake_run
 
 from mixcvar_ros.core.runs.metrics import read_metrics
+from mixcvar_ros.experiments.__main__ import main
 from mixcvar_ros.experiments.grid import GridError, grid_points, parse_grid, point_label
 from mixcvar_ros.experiments.runner import plan, read_record
 from mixcvar_ros.experiments.selection import (Criterion, parse_criterion, select,
@@ -109,9 +110,11 @@ def experiments(tmp_path, *args):
     (['--grid', 'lr=0.1,0.2', '--select', 'grad_norm'], 'the metric must be one of'),
     (['--grid', 'lr=x,0.2'], '--grid lr=x: lr must be of type float'),
 ])
-def test_bad_campaign_options_exit_2_before_any_run(tmp_path, args, message):
-    result = experiments(tmp_path, *args)
-    assert result.returncode == 2 and message in result.stderr, result.stderr
+def test_bad_campaign_options_exit_2_before_any_run(tmp_path, capsys, args, message):
+    with pytest.raises(SystemExit) as caught:
+        main(['maze', '--out', str(tmp_path / 'maze'), *args])
+    stderr = capsys.readouterr().err
+    assert caught.value.code == 2 and message in stderr, stderr
     assert not (tmp_path / 'maze').exists()
 
 

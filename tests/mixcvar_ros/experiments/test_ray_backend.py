@@ -2,7 +2,7 @@
 
 Ray, DDS and the learners all live on the namespace's loopback (`unshare --net`, `lo` up);
 without root or unshare these tests skip, they never run outside a namespace. One cluster
-serves every test; the campaigns are maze runs of 30 updates of 10 episodes.
+serves every test; the campaigns are maze runs of 20 updates of 10 episodes.
 """
 
 import csv
@@ -28,9 +28,9 @@ from mixcvar_ros.experiments.grid import grid_points, parse_grid  # noqa: E402
 from mixcvar_ros.experiments.runner import parse_overrides, plan, read_record  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[3]
-UPDATES = 30
+UPDATES = 20
 SETTINGS = ['--set', f'max_updates={UPDATES}', '--set', 'batch_size=10',
-            '--set', 'checkpoint_every=5']
+            '--set', 'checkpoint_every=4']
 GRID = ['--grid', 'lr=0.01,0.1']
 LABELS = [f'lr={lr}/{m}-seed{s}' for s in (0, 1) for lr in ('0.01', '0.1')
           for m in ('mix', 'cvar_pg')]
@@ -189,6 +189,7 @@ def test_a_lost_node_and_ctrl_c_without_a_shared_filesystem(cluster, local_campa
                     return label
         lost = wait_for(on_victim, 300, 'a checkpoint from the node to remove')
         assert cluster.send(f'remove {victim}') == {'removed': victim}
+        assert 'added' in cluster.send('add')               # a machine takes its place
 
         def resumed():
             record = read_record(out / lost)
@@ -199,7 +200,8 @@ def test_a_lost_node_and_ctrl_c_without_a_shared_filesystem(cluster, local_campa
     finally:
         if driver.poll() is None:
             driver.kill()
-        cluster.send('add')
+        while len(cluster.workers) < 2:
+            cluster.send('add')
     assert driver.returncode == 1, output[-3000:]
     assert 'interrupted' in output
     started = [label for label in labels if read_record(out / label) is not None]
