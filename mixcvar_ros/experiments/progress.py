@@ -98,6 +98,11 @@ class CampaignProgress:
     def update(self) -> None:
         """Refresh the bar, or print a progress line when every_s has passed."""
         if self.bar is not None:
+            # A run that failed or was interrupted takes its unmade rows out of the total.
+            total = sum(r.budget if r.state in ('pending', 'running', 'done')
+                        else min(r.rows, r.budget) for r in self.runs.values())
+            if total != self.bar.total:
+                self.bar.total = total
             now = sum(min(r.rows, r.budget) for r in self.runs.values())
             if now > self.shown:
                 self.bar.update(now - self.shown)
