@@ -244,7 +244,7 @@ def execute_run(payload: dict, desk) -> dict:
                 unpack_run(data, spec.run_dir)
             spec.run_dir.parent.mkdir(parents=True, exist_ok=True)
         lease = domains.acquire(campaign['domain_first'], campaign['domain_last'], holder=label)
-        result = supervise(spec, lease, desk, attempt, node, payload['cwd'], result,
+        result = supervise(spec, lease, run_lock, desk, attempt, node, payload['cwd'], result,
                            push=None if campaign['shared_fs'] else
                            (lambda final: push_archive(spec, desk, attempt, final,
                                                        campaign['collect_bags'])))
@@ -265,9 +265,13 @@ def push_archive(spec: RunSpec, desk, attempt: str, final: bool, collect_bags: b
                                     pack_run(spec.run_dir, include_bag=collect_bags or not done)))
 
 
-def supervise(spec: RunSpec, lease: domains.DomainLease, desk, attempt: str, node: str,
-              cwd: str, result: dict, push: Callable[[bool], dict] | None) -> dict:
-    """Start the learner (resuming where it can), watch it, and return the run's result."""
+def supervise(spec: RunSpec, lease: domains.DomainLease, run_lock: int, desk, attempt: str,
+              node: str, cwd: str, result: dict, push: Callable[[bool], dict] | None) -> dict:
+    """Start the learner (resuming where it can), watch it, and return the run's result.
+
+    The learner inherits the domain lease and the run's lock: both stay taken until it has
+    exited, even if this task's worker dies first.
+    """
     domain_id = lease.domain_id
     env_roots = package_roots()
     budget = spec.max_updates()
@@ -284,7 +288,7 @@ def supervise(spec: RunSpec, lease: domains.DomainLease, desk, attempt: str, nod
             process = subprocess.Popen(
                 command, stdout=log, stderr=subprocess.STDOUT, env=env,
                 cwd=cwd if Path(cwd).is_dir() else None, start_new_session=True,
-                preexec_fn=_end_with_parent, pass_fds=[lease.fd])
+                preexec_fn=_end_with_parent, pass_fds=[lease.fd, run_lock])
             try:
                 code = watch(process, spec, desk, attempt, domain_id, push)
             except KeyboardInterrupt:          # ray.cancel: stop it resumable, then report
@@ -351,7 +355,7 @@ class RayRunner:
         self.live = live
         self.token = uuid.uuid4().hex[:12]
         self.desk = None
-        self.stop_requested = False
+        self.stops = 0                    # SIGINT / SIGTERM received; a second one forces
 
     def connect(self) -> None:
         """Join the cluster and start the campaign's desk on this (the driver's) node."""
@@ -387,7 +391,7 @@ class RayRunner:
         (self.out / MARKER).write_text(self.token + '\n')
 
     def _stop(self, signum, frame) -> None:
-        self.stop_requested = True
+        self.stops += 1
 
     def run(self, specs: Sequence[RunSpec]) -> dict[str, int]:
         """Run every spec not done yet; return counts of done, skipped, failed, interrupted."""
@@ -422,19 +426,21 @@ class RayRunner:
         pending = list(refs)
         seen = 0
         try:
-            while pending and not self.stop_requested:
+            while pending and not self.stops:
                 ready, pending = ray.wait(pending, num_returns=len(pending), timeout=0.5)
                 for ref in ready:
                     self._finished(refs[ref], self._result(ref, refs[ref]), view, counts)
                 seen = self._refresh(view, seen)
             if pending:
-                view.event(f'stopping: cancelling {len(pending)} runs (each saves its state)')
+                view.event(f'stopping: cancelling {len(pending)} runs, each saves its state '
+                           f'(again to force)')
                 for ref in pending:
                     ray.cancel(ref)
-                ready, pending = ray.wait(pending, num_returns=len(pending),
-                                          timeout=CANCEL_WAIT_S)
-                for ref in ready:
-                    self._finished(refs[ref], self._result(ref, refs[ref]), view, counts)
+                deadline = time.monotonic() + CANCEL_WAIT_S
+                while pending and self.stops < 2 and time.monotonic() < deadline:
+                    ready, pending = ray.wait(pending, num_returns=len(pending), timeout=0.5)
+                    for ref in ready:
+                        self._finished(refs[ref], self._result(ref, refs[ref]), view, counts)
                 for ref in pending:                        # still not back: stop them hard
                     ray.cancel(ref, force=True)
                     self._finished(refs[ref], {'status': 'interrupted'}, view, counts)

@@ -224,6 +224,9 @@ def test_a_lost_node_and_ctrl_c_without_a_shared_filesystem(cluster, local_campa
         local_files = files_of(local_campaign / label)
         assert files_of(out / label) == {p for p in local_files if p[0] != 'bag'}, label
     assert read_record(out / lost).resumed >= 2          # the lost node, then Ctrl-C
+    # The lost node's learners and the cancelled ones gave their domain ids back.
+    assert domains.held_ids(0, domains.LAST_DOMAIN_ID,
+                            Path(cluster.env['MIXCVAR_ROS_DOMAIN_POOL'])) == []
     # The aggregate from the archives equals the local runs' of the same seed.
     specs = plan('maze', ['mix', 'cvar_pg'], [0], local_campaign,
                  parse_overrides([s for s in SETTINGS if s != '--set']),
