@@ -81,7 +81,7 @@ def campaign(backend: str, address: str, runs: int, out: Path) -> dict:
 
 
 def inside(args) -> int:
-    """The measurements, run inside the cluster's namespace; JSON on stdout."""
+    """Measure inside the cluster's namespace; print the results as JSON."""
     results = {'overhead': [overhead(b, args.address, args.short, args.out)
                             for b in ('local', 'ray')],
                'campaign': [campaign(b, args.address, args.runs, args.out)

@@ -78,7 +78,7 @@ def without_wall_time(value):
 
 @pytest.fixture(scope='module')
 def local_campaign(cluster, tmp_path_factory):
-    """The local pool's campaign (inside the namespace too: its DDS stays there)."""
+    """Run the campaign on the local pool (inside the namespace too: its DDS stays there)."""
     out = tmp_path_factory.mktemp('local') / 'maze'
     result = run(cluster, '--methods', 'mix', 'cvar_pg', '--seeds', '2', *GRID, *SETTINGS,
                  '--select', 'cvar_return:final', '--jobs', '2', '--domain-base', '20',
@@ -147,8 +147,10 @@ def test_a_grid_campaign_equals_the_local_backends(cluster, local_campaign, tmp_
 
 
 def files_of(run_dir):
-    """Return a run directory's files as path tuples; event files and checkpoint folders by
-    kind (their names hold a host, a time, or the update a resume happened to keep)."""
+    """Return a run directory's files as path tuples, event files and checkpoints by kind.
+
+    Their names hold a host, a time, or the update that a resume happened to keep.
+    """
     out = set()
     for path in run_dir.rglob('*'):
         if path.is_file():
@@ -172,8 +174,11 @@ def wait_for(condition, timeout, what):
 
 
 def test_a_lost_node_and_ctrl_c_without_a_shared_filesystem(cluster, local_campaign, tmp_path):
-    """Runs of a removed node resume elsewhere from their archived checkpoints; Ctrl-C then
-    leaves every run resumable, and the same command finishes them: the local numbers."""
+    """Lose a node, then Ctrl-C, then run the same command: the local numbers.
+
+    The removed node's runs resume elsewhere from their archived checkpoints; Ctrl-C leaves
+    every run resumable, and the same command finishes them.
+    """
     out = tmp_path / 'maze'
     args = ['--methods', 'mix', 'cvar_pg', '--seeds', '1', *GRID, *SETTINGS, '--no-shared-fs',
             '--out', str(out)]
