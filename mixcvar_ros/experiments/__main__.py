@@ -29,7 +29,7 @@ from mixcvar_ros.core.experiment import DOMAINS
 from mixcvar_ros.core.process import exit_now, limit_torch_threads
 from mixcvar_ros.experiments.aggregate import aggregate_campaign
 from mixcvar_ros.experiments.evaluate import EVALUATION_SEED, evaluate
-from mixcvar_ros.experiments.grid import grid_points, parse_grid
+from mixcvar_ros.experiments.grid import grid_points, parse_grid, point_label
 from mixcvar_ros.experiments.runner import ENGINES, METHODS, Runner, parse_overrides, plan
 from mixcvar_ros.experiments.selection import parse_criterion, select, selection_table
 
@@ -246,9 +246,16 @@ def main(argv: list[str] | None = None) -> int:
         print(f'aggregate: {(out / "aggregate").resolve()}')
     else:
         print('no finished runs to aggregate')
-    if args.evaluate and evaluate([*specs, *final_specs], args.evaluate, out / 'aggregate',
-                                  args.evaluation_seed):
-        print((out / 'aggregate' / 'evaluation.md').read_text())
+    if args.evaluate:
+        # One evaluation per grid point (beside its aggregate), and one of the further seeds.
+        groups: dict[str, list] = {}
+        for spec in specs:
+            groups.setdefault(point_label(spec.point), []).append(spec)
+        if final_specs:
+            groups['selected'] = final_specs
+        for label, group in groups.items():
+            if evaluate(group, args.evaluate, out / 'aggregate' / label, args.evaluation_seed):
+                print((out / 'aggregate' / label / 'evaluation.md').read_text())
     if unselected:
         print(f'no grid point chosen for {", ".join(unselected)} (aggregate/selection.md)')
     return 1 if counts['failed'] or counts['interrupted'] or unselected else 0

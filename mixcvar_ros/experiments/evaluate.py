@@ -135,7 +135,7 @@ def evaluate(specs: Sequence[RunSpec], episodes: int, out_dir: Path,
             result = evaluate_run(spec, episodes, seed)
             (spec.run_dir / EVALUATION_FILE).write_text(json.dumps(strict_json(result), indent=1,
                                                                    allow_nan=False))
-        print_fn(f'evaluated {spec.name}: return {result["mean_return"]:.2f}, '
+        print_fn(f'evaluated {spec.label}: return {result["mean_return"]:.2f}, '
                  f'risk-averse rate {result["risk_averse_rate"]:.3f}')
         results.append(result)
     if results:
