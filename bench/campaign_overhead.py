@@ -85,7 +85,7 @@ def inside(args) -> int:
     results = {'overhead': [overhead(b, args.address, args.short, args.out)
                             for b in ('local', 'ray')],
                'campaign': [campaign(b, args.address, args.runs, args.out)
-                            for b in ('local', 'ray')]}
+                            for b in ('local', 'ray') if args.runs]}
     print(json.dumps(results))
     return 0
 

@@ -132,6 +132,17 @@ def hold_lock(path: Path, timeout_s: float) -> int:
             time.sleep(0.25)
 
 
+def collect(ref):
+    """Return an object's value without blocking in Ray.
+
+    A task blocked in ray.get lends its CPU to the node's next task, which would then run a
+    second learner on the CPU this run reserved; polling with a zero timeout lends nothing.
+    """
+    while not ray.wait([ref], timeout=0)[0]:
+        time.sleep(0.05)
+    return ray.get(ref)
+
+
 def lock_name(label: str) -> str:
     """Return a run's lock file name (its label with the grid folder flattened)."""
     return label.replace('/', '__') + '.lock'
@@ -213,7 +224,9 @@ def execute_run(payload: dict, desk) -> dict:
     campaign = payload['campaign']
     label, attempt = spec.label, uuid.uuid4().hex
     node = ray.get_runtime_context().get_node_id()
-    ray.get(desk.begin.remote(label, attempt, node))
+    # Not waited for (see collect()): the desk runs one caller's calls in order, so begin
+    # comes before this task's reports and archives.
+    desk.begin.remote(label, attempt, node)
     result = {'label': label, 'status': 'failed', 'node': node, 'returncode': None,
               'updates': 0, 'wall_time_s': 0.0, 'ros_domain_id': None, 'reason': '',
               'log_tail': '', 'resumed': 0}
@@ -239,7 +252,7 @@ def execute_run(payload: dict, desk) -> dict:
     try:
         if not campaign['shared_fs']:
             shutil.rmtree(spec.run_dir, ignore_errors=True)
-            data = ray.get(desk.fetch.remote(label))
+            data = collect(desk.fetch.remote(label))
             if data is not None:
                 unpack_run(data, spec.run_dir)
             spec.run_dir.parent.mkdir(parents=True, exist_ok=True)
@@ -257,16 +270,19 @@ def execute_run(payload: dict, desk) -> dict:
     return result
 
 
-def push_archive(spec: RunSpec, desk, attempt: str, final: bool, collect_bags: bool) -> dict:
-    """Send the run directory to the driver; a finished run's bag only with collect_bags."""
+def push_archive(spec: RunSpec, desk, attempt: str, final: bool, collect_bags: bool):
+    """Send the run directory to the driver (a finished run's bag only with collect_bags).
+
+    Return the reference of the desk's answer, which raises if the archive was refused.
+    """
     record = read_record(spec.run_dir)
     done = final and record is not None and record.status == 'done'
-    return ray.get(desk.push.remote(spec.label, attempt,
-                                    pack_run(spec.run_dir, include_bag=collect_bags or not done)))
+    return desk.push.remote(spec.label, attempt,
+                            pack_run(spec.run_dir, include_bag=collect_bags or not done))
 
 
 def supervise(spec: RunSpec, lease: domains.DomainLease, run_lock: int, desk, attempt: str,
-              node: str, cwd: str, result: dict, push: Callable[[bool], dict] | None) -> dict:
+              node: str, cwd: str, result: dict, push: Callable[[bool], object] | None) -> dict:
     """Start the learner (resuming where it can), watch it, and return the run's result.
 
     The learner inherits the domain lease and the run's lock: both stay taken until it has
@@ -298,7 +314,7 @@ def supervise(spec: RunSpec, lease: domains.DomainLease, run_lock: int, desk, at
                 record.status = 'failed'
                 write_record(spec.run_dir, record)
                 if push is not None:
-                    push(True)
+                    collect(push(True))
                 return {**result, 'status': 'interrupted', 'returncode': code,
                         'updates': record.updates, 'ros_domain_id': domain_id}
         end_attempt(spec.run_dir, record, code, earlier_s + time.monotonic() - started, budget)
@@ -309,7 +325,7 @@ def supervise(spec: RunSpec, lease: domains.DomainLease, run_lock: int, desk, at
             continue
         break
     if push is not None:
-        push(True)
+        collect(push(True))
     failed = record.status != 'done'
     return {**result, 'status': record.status, 'returncode': code, 'updates': record.updates,
             'wall_time_s': record.wall_time_s, 'ros_domain_id': domain_id,
@@ -320,10 +336,13 @@ def supervise(spec: RunSpec, lease: domains.DomainLease, run_lock: int, desk, at
 
 
 def watch(process: subprocess.Popen, spec: RunSpec, desk, attempt: str, domain_id: int,
-          push: Callable[[bool], dict] | None) -> int:
-    """Wait for the learner, reporting progress and (no shared fs) pushing its checkpoints."""
+          push: Callable[[bool], object] | None) -> int:
+    """Wait for the learner, reporting progress and (no shared fs) pushing its checkpoints.
+
+    One archive is in flight at a time; a checkpoint made meanwhile goes with the next one.
+    """
     mark = checkpoint_mark(spec.run_dir)
-    last = None
+    last, in_flight = None, None
     while (code := process.poll()) is None:
         time.sleep(REPORT_EVERY_S)
         rows, steps = run_progress(spec.run_dir)
@@ -331,9 +350,15 @@ def watch(process: subprocess.Popen, spec: RunSpec, desk, attempt: str, domain_i
             last = (rows, steps)
             desk.report.remote(spec.label, attempt, rows=rows, env_steps=steps,
                                domain_id=domain_id)
-        if push is not None and (now := checkpoint_mark(spec.run_dir)) != mark:
-            mark = now
-            push(False)
+        if push is None:
+            continue
+        if in_flight is not None and ray.wait([in_flight], timeout=0)[0]:
+            ray.get(in_flight)                     # raises if the desk refused the archive
+            in_flight = None
+        if in_flight is None and (now := checkpoint_mark(spec.run_dir)) != mark:
+            mark, in_flight = now, push(False)
+    if in_flight is not None:
+        collect(in_flight)
     return code
 
 
