@@ -9,7 +9,8 @@ comparison, the local pool with `--jobs 2`, so both use two learner processes at
    API; overhead per run = (2 x the phase's wall time - the runs' own wall times) / runs,
    i.e. the slot time each run costs outside its learner process.
 2. A campaign: `--runs` maze runs (mix, cvar_pg x seeds, 50 updates of 50 episodes) with
-   `python -m mixcvar_ros.experiments`, end to end (start, runs, aggregate), per backend.
+   `python -m mixcvar_ros.experiments`, end to end (start, runs, aggregate): local, Ray with
+   the shared filesystem, Ray with `--no-shared-fs` (archives at each checkpoint and the end).
 Writes <out>/campaign_overhead.json and prints a markdown table (docs/performance.md).
 """
 
@@ -64,9 +65,10 @@ def campaign(backend: str, address: str, runs: int, out: Path) -> dict:
     """Time one end-to-end campaign of `runs` maze runs on one backend."""
     args = [sys.executable, '-m', 'mixcvar_ros.experiments', 'maze', '--methods', 'mix',
             'cvar_pg', '--seeds', str(runs // 2), *CAMPAIGN, '--no-tensorboard',
-            '--out', str(out / f'campaign-{backend}'), '--domain-base', '160']
+            '--out', str(out / f'campaign-{backend.replace(" --", "-")}'), '--domain-base', '160']
     ray = ['--backend', 'ray', '--address', address]
-    args += ['--jobs', '2'] if backend == 'local' else ray
+    args += {'local': ['--jobs', '2'], 'ray': ray, 'ray --no-shared-fs': [*ray, '--no-shared-fs'],
+             }[backend]
     start = time.monotonic()
     result = subprocess.run(args, cwd=REPO, capture_output=True, text=True)
     wall = time.monotonic() - start
@@ -75,7 +77,7 @@ def campaign(backend: str, address: str, runs: int, out: Path) -> dict:
                            f'{result.stderr[-2000:]}')
     from mixcvar_ros.experiments.runner import read_record
     walls = [read_record(p.parent).wall_time_s
-             for p in (out / f'campaign-{backend}').glob('*/run.json')]
+             for p in (out / f'campaign-{backend.replace(" --", "-")}').glob('*/run.json')]
     return {'backend': backend, 'runs': len(walls), 'campaign_wall_s': round(wall, 1),
             'run_wall_s_median': round(sorted(walls)[len(walls) // 2], 1)}
 
@@ -85,7 +87,7 @@ def inside(args) -> int:
     results = {'overhead': [overhead(b, args.address, args.short, args.out)
                             for b in ('local', 'ray')],
                'campaign': [campaign(b, args.address, args.runs, args.out)
-                            for b in ('local', 'ray') if args.runs]}
+                            for b in ('local', 'ray', 'ray --no-shared-fs') if args.runs]}
     print(json.dumps(results))
     return 0
 

@@ -33,6 +33,7 @@ from mixcvar_ros.core.experiment import OFF_POLICY
 from mixcvar_ros.core.runs.runstate import checkpoint_updates, state_dir
 from mixcvar_ros.experiments import domains
 from mixcvar_ros.experiments.archive import pack_run, unpack_run
+from mixcvar_ros.experiments.desk import CampaignDesk
 from mixcvar_ros.experiments.progress import CampaignProgress, RunProgress
 from mixcvar_ros.experiments.runner import (ExperimentError, RunSpec, _end_with_parent,
                                             begin_attempt, end_attempt, is_done,
@@ -146,48 +147,6 @@ def collect(ref):
 def lock_name(label: str) -> str:
     """Return a run's lock file name (its label with the grid folder flattened)."""
     return label.replace('/', '__') + '.lock'
-
-
-class CampaignDesk:
-    """The driver's end of a campaign: tasks report here; archives land in the output dir."""
-
-    def __init__(self, out: str):
-        self.out = Path(out)
-        self.current: dict[str, str] = {}          # label -> the attempt that owns the run
-        self.state: dict[str, dict] = {}
-        self.events: list[str] = []
-
-    def begin(self, label: str, attempt: str, node: str) -> None:
-        """Make attempt the run's owner (a retry supersedes the attempt its node lost)."""
-        self.current[label] = attempt
-        self.state[label] = {'state': 'running', 'node': node, 'rows': 0, 'env_steps': 0,
-                             'domain_id': None}
-
-    def report(self, label: str, attempt: str, **values) -> None:
-        """Take a running attempt's progress (rows, env_steps, domain_id)."""
-        if self.current.get(label) == attempt:
-            self.state[label].update(values)
-
-    def note(self, label: str, text: str) -> None:
-        """Keep an event line for the driver to print."""
-        self.events.append(f'{label}: {text}')
-
-    def push(self, label: str, attempt: str, data: bytes) -> dict:
-        """Unpack a run's archive into the output directory; refuse a superseded attempt's."""
-        if self.current.get(label) != attempt:
-            return {'accepted': False, 'reason': 'superseded by a newer attempt'}
-        info = unpack_run(data, self.out / label)
-        return {'accepted': True, 'files': info.files, 'bytes': info.bytes,
-                'archive_bytes': info.archive_bytes}
-
-    def fetch(self, label: str) -> bytes | None:
-        """Return the run's directory as the driver holds it (None: not there yet)."""
-        run_dir = self.out / label
-        return pack_run(run_dir, include_bag=True) if run_dir.is_dir() else None
-
-    def snapshot(self, since: int) -> tuple[dict[str, dict], list[str]]:
-        """Return every run's state and the event lines from index since on."""
-        return self.state, self.events[since:]
 
 
 def spec_payload(spec: RunSpec) -> dict:

@@ -8,6 +8,8 @@ serves every test; the campaigns are maze runs of 20 updates of 10 episodes.
 import csv
 import io
 import json
+import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -23,9 +25,7 @@ from ray_cluster import namespace_problem, SimulatedCluster  # noqa: E402
 
 from mixcvar_ros.core.runs.runstate import checkpoint_updates  # noqa: E402
 from mixcvar_ros.experiments import domains  # noqa: E402
-from mixcvar_ros.experiments.aggregate import aggregate_campaign  # noqa: E402
-from mixcvar_ros.experiments.grid import grid_points, parse_grid  # noqa: E402
-from mixcvar_ros.experiments.runner import parse_overrides, plan, read_record  # noqa: E402
+from mixcvar_ros.experiments.runner import read_record  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[3]
 UPDATES = 20
@@ -115,9 +115,14 @@ def test_a_grid_campaign_equals_the_local_backends(cluster, local_campaign, tmp_
     """8 runs as Ray tasks, two at a time on each 1-CPU node: the local pool's numbers."""
     out = tmp_path / 'maze'
     result = run(cluster, '--methods', 'mix', 'cvar_pg', '--seeds', '2', *GRID, *SETTINGS,
-                 '--select', 'cvar_return:final', '--cpus-per-run', '0.5', '--out', str(out))
+                 '--select', 'cvar_return:final', '--cpus-per-run', '0.5', '--out', str(out),
+                 '--progress-every', '2')
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
     assert result.stdout.count('done lr=') == 8
+    # Off a terminal, the live view is a line every --progress-every seconds.
+    progress = re.findall(r'^\[(\d)/8 done, (\d) running, 0 failed, (\d) pending, ETA \S+\] '
+                          r'running: lr=\S+ \d+/20', result.stdout, re.MULTILINE)
+    assert progress and all(sum(map(int, p)) == 8 for p in progress)
     records = {}
     for label in LABELS:
         assert rows(out / label) == rows(local_campaign / label), label
@@ -181,7 +186,7 @@ def test_a_lost_node_and_ctrl_c_without_a_shared_filesystem(cluster, local_campa
     """
     out = tmp_path / 'maze'
     args = ['--methods', 'mix', 'cvar_pg', '--seeds', '1', *GRID, *SETTINGS, '--no-shared-fs',
-            '--out', str(out)]
+            '--out', str(out)]           # args[:-3]: the same campaign's options, local
     labels = [label for label in LABELS if label.endswith('seed0')]
     victim = cluster.workers[1]
     driver = subprocess.Popen(experiments(cluster, *args), cwd=REPO, env=cluster.env,
@@ -211,9 +216,10 @@ def test_a_lost_node_and_ctrl_c_without_a_shared_filesystem(cluster, local_campa
     assert 'interrupted' in output
     started = [label for label in labels if read_record(out / label) is not None]
     assert lost in started
-    for label in started:             # every run done or resumable; the rest never started
+    for label in started:   # each done, resumable, or stopped before its first update
         record = read_record(out / label)
-        assert record.status == 'done' or checkpoint_updates(out / label), label
+        assert (record.status == 'done' or checkpoint_updates(out / label)
+                or record.updates == 0), (label, output[-3000:])
     done_before = sum(read_record(out / label).status == 'done' for label in started)
     assert done_before < len(labels)
 
@@ -232,11 +238,16 @@ def test_a_lost_node_and_ctrl_c_without_a_shared_filesystem(cluster, local_campa
     # The lost node's learners and the cancelled ones gave their domain ids back.
     assert domains.held_ids(0, domains.LAST_DOMAIN_ID,
                             Path(cluster.env['MIXCVAR_ROS_DOMAIN_POOL'])) == []
-    # The aggregate from the archives equals the local runs' of the same seed.
-    specs = plan('maze', ['mix', 'cvar_pg'], [0], local_campaign,
-                 parse_overrides([s for s in SETTINGS if s != '--set']),
-                 points=grid_points(parse_grid(['lr=0.01,0.1'])))
-    aggregate_campaign(specs, tmp_path / 'local-aggregate')
+    # The aggregate from the archives equals that of the local runs of the same seed.
+    mirror = tmp_path / 'local-seed0'
+    for label in labels:
+        shutil.copytree(local_campaign / label, mirror / label)
+    local = run(cluster, *args[:-3], '--out', str(mirror), '--aggregate-only', backend=False)
+    assert local.returncode == 0, local.stderr[-3000:]
     for point in ('lr=0.01', 'lr=0.1'):
         assert (out / 'aggregate' / point / 'curves.csv').read_text() == \
-            (tmp_path / 'local-aggregate' / point / 'curves.csv').read_text()
+            (mirror / 'aggregate' / point / 'curves.csv').read_text()
+        assert without_wall_time(json.loads((out / 'aggregate' / point / 'summary.json')
+                                            .read_text())) == \
+            without_wall_time(json.loads((mirror / 'aggregate' / point / 'summary.json')
+                                         .read_text()))
