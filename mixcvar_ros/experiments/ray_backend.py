@@ -224,8 +224,9 @@ def execute_run(payload: dict, desk) -> dict:
         if lease is not None:
             lease.release()
         os.close(run_lock)
-    if not campaign['shared_fs']:
-        shutil.rmtree(spec.run_dir, ignore_errors=True)
+    if not campaign['shared_fs']:        # the driver has it all now
+        for leftover in [spec.run_dir, *spec.run_dir.parent.glob(f'{spec.run_dir.name}.attempt*')]:
+            shutil.rmtree(leftover, ignore_errors=True)
     return result
 
 
@@ -302,8 +303,12 @@ def watch(process: subprocess.Popen, spec: RunSpec, desk, attempt: str, domain_i
     """
     mark = checkpoint_mark(spec.run_dir)
     last, in_flight = None, None
-    while (code := process.poll()) is None:
-        time.sleep(REPORT_EVERY_S)
+    while True:
+        try:
+            code = process.wait(timeout=REPORT_EVERY_S)
+            break
+        except subprocess.TimeoutExpired:
+            pass
         rows, steps = run_progress(spec.run_dir)
         if (rows, steps) != last:
             last = (rows, steps)
