@@ -136,12 +136,14 @@ def hold_lock(path: Path, timeout_s: float) -> int:
 def collect(ref):
     """Return an object's value without blocking in Ray.
 
-    A task blocked in ray.get lends its CPU to the node's next task, which would then run a
-    second learner on the CPU this run reserved; polling with a zero timeout lends nothing.
+    A task blocked in ray.get, or even in ray.wait with a zero timeout, lends its CPU to the
+    node's next task, which then runs a second learner on the CPU this run reserved (measured
+    on the simulated cluster); a future resolved by Ray's own thread lends nothing.
     """
-    while not ray.wait([ref], timeout=0)[0]:
+    future = ref.future()
+    while not future.done():
         time.sleep(0.05)
-    return ray.get(ref)
+    return future.result()
 
 
 def lock_name(label: str) -> str:
@@ -316,13 +318,13 @@ def watch(process: subprocess.Popen, spec: RunSpec, desk, attempt: str, domain_i
                                domain_id=domain_id)
         if push is None:
             continue
-        if in_flight is not None and ray.wait([in_flight], timeout=0)[0]:
-            ray.get(in_flight)                     # raises if the desk refused the archive
+        if in_flight is not None and in_flight.done():
+            in_flight.result()                     # raises if the desk refused the archive
             in_flight = None
         if in_flight is None and (now := checkpoint_mark(spec.run_dir)) != mark:
-            mark, in_flight = now, push(False)
+            mark, in_flight = now, push(False).future()
     if in_flight is not None:
-        collect(in_flight)
+        in_flight.result()
     return code
 
 
