@@ -147,6 +147,7 @@ def test_a_grid_campaign_equals_the_local_backends(cluster, local_campaign, tmp_
                 overlapping += ra.node == rb.node
                 assert ra.ros_domain_id != rb.ros_domain_id, (a, b)
     assert overlapping >= 2
+    assert most_at_once(list(records.values())) == 2        # 1 CPU, 0.5 per run: never more
     assert domains.held_ids(0, domains.LAST_DOMAIN_ID,
                             Path(cluster.env['MIXCVAR_ROS_DOMAIN_POOL'])) == []
 
@@ -166,6 +167,15 @@ def files_of(run_dir):
                 parts = ('checkpoints', 'run', 'u*', parts[-1])
             out.add(parts)
     return out
+
+
+def most_at_once(records):
+    """Return the most runs that ran at the same time on one node."""
+    most = 0
+    for r in records:
+        most = max(most, sum(o.node == r.node and o.start_time <= r.start_time < o.end_time
+                             for o in records))
+    return most
 
 
 def wait_for(condition, timeout, what):
@@ -235,6 +245,7 @@ def test_a_lost_node_and_ctrl_c_without_a_shared_filesystem(cluster, local_campa
         local_files = files_of(local_campaign / label)
         assert files_of(out / label) == {p for p in local_files if p[0] != 'bag'}, label
     assert read_record(out / lost).resumed >= 2          # the lost node, then Ctrl-C
+    assert most_at_once([read_record(out / label) for label in labels]) == 1   # 1 CPU each
     # The lost node's learners and the cancelled ones gave their domain ids back.
     assert domains.held_ids(0, domains.LAST_DOMAIN_ID,
                             Path(cluster.env['MIXCVAR_ROS_DOMAIN_POOL'])) == []
