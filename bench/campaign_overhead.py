@@ -39,7 +39,7 @@ def overhead(backend: str, address: str, runs: int, out: Path) -> dict:
     seeds = list(range(runs // 2))
     specs = plan('maze', ['mix', 'cvar_pg'], seeds, out / backend, SHORT, tensorboard=False)
     quiet = (lambda line: None)
-    start = time.monotonic()
+    start, started_at = time.monotonic(), time.time()
     if backend == 'local':
         counts = Runner(specs, 2, 150, print_fn=quiet).run()
     else:
@@ -50,14 +50,22 @@ def overhead(backend: str, address: str, runs: int, out: Path) -> dict:
         connected = time.monotonic()
         counts = runner.run(specs)
     wall = time.monotonic() - start
-    own = sum(read_record(s.run_dir).wall_time_s for s in specs)
+    records = [read_record(s.run_dir) for s in specs]
+    own = sum(r.wall_time_s for r in records)
+    # The gap between one run's end and the next start in the same slot (node or pool slot).
+    ends = sorted(r.end_time for r in records)
+    gaps = sorted(min(r.start_time - e for e in ends if e <= r.start_time + 1e-3)
+                  for r in records if any(e <= r.start_time + 1e-3 for e in ends))
     result = {'backend': backend, 'runs': len(specs), 'counts': counts,
               'phase_wall_s': round(wall, 2), 'runs_own_wall_s': round(own, 2),
-              'overhead_per_run_s': round((2 * wall - own) / len(specs), 2)}
+              'overhead_per_run_s': round((2 * wall - own) / len(specs), 2),
+              'first_run_after_s': round(min(r.start_time for r in records) - started_at, 2),
+              'median_gap_s': round(gaps[len(gaps) // 2], 2) if gaps else None}
     if backend == 'ray':
         result['connect_s'] = round(connected - start, 2)
         result['phase_wall_s'] = round(wall - result['connect_s'], 2)
         result['overhead_per_run_s'] = round((2 * result['phase_wall_s'] - own) / len(specs), 2)
+        result['first_run_after_s'] = round(result['first_run_after_s'] - result['connect_s'], 2)
     return result
 
 
@@ -129,10 +137,11 @@ def main() -> int:
     data['load_average'] = os.getloadavg()
     (args.out / 'campaign_overhead.json').write_text(json.dumps(data, indent=1))
     print('| backend | 1-update runs | their own wall (s) | phase wall (s) '
-          '| overhead per run (s) |\n|---|---|---|---|---|')
+          '| overhead per run (s) | first run starts after (s) | median gap between runs (s) |'
+          '\n|---|---|---|---|---|---|---|')
     for r in data['overhead']:
         print(f'| {r["backend"]} | {r["runs"]} | {r["runs_own_wall_s"]} | {r["phase_wall_s"]} '
-              f'| {r["overhead_per_run_s"]} |')
+              f'| {r["overhead_per_run_s"]} | {r["first_run_after_s"]} | {r["median_gap_s"]} |')
     print('\n| backend | runs | campaign wall (s) | median run wall (s) |\n|---|---|---|---|')
     for r in data['campaign']:
         print(f'| {r["backend"]} | {r["runs"]} | {r["campaign_wall_s"]} '
