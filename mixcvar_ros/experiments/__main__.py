@@ -71,8 +71,9 @@ def parser() -> argparse.ArgumentParser:
                    help='graph: each run is the learner node hosting the others (default); '
                    'local: the same training loop without ROS (see docs/results.md)')
     p.add_argument('--domain-base', type=int, default=None,
-                   help='ROS domain id of worker slot 0; slot k uses base + k '
-                   '(default: $ROS_DOMAIN_ID + 1, or 101)')
+                   help='ROS domain id of worker slot 0; slot k uses base + k (with '
+                   '--backend ray: each host\'s pool is base..232; default: $ROS_DOMAIN_ID + 1, '
+                   'or 101)')
     p.add_argument('--progress-every', type=float, default=30.0,
                    help='seconds between progress lines (default 30)')
     p.add_argument('--smooth', type=int, default=10,
