@@ -42,8 +42,10 @@ class SimulatedCluster:
     def __init__(self, workers: int = 2, cpus: float = 1.0, env: dict | None = None):
         self.tmp = Path(tempfile.mkdtemp(prefix='mxray'))       # short: Ray's socket paths
         self.env = dict(os.environ if env is None else env)
+        (self.tmp / 'tmp').mkdir()
+        # Ray's session, the domain pool and the runs' scratch folders all go with the cluster.
         self.env.update(RAY_TMPDIR=str(self.tmp), RAY_AUTH_MODE='disabled',
-                        ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST',
+                        ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST', TMPDIR=str(self.tmp / 'tmp'),
                         MIXCVAR_ROS_DOMAIN_POOL=str(self.tmp / 'domains'))
         self.process = subprocess.Popen(
             ['unshare', '--net', '--', 'sh', '-c', 'ip link set lo up && exec "$0" "$@"',
