@@ -51,10 +51,11 @@ setup(
     python_requires='>=3.10',
     install_requires=pins['core'],
     # deploy: the controller with onnxruntime and no torch; train: everything else (the
-    # suite needs it, so test includes it).
+    # suite needs it, so test includes it); cluster: the experiment runner's Ray backend.
     extras_require={'deploy': pins['deploy'], 'train': pins['train'] + pins['deploy'],
                     'ros-wheels': pins['ros-wheels'],
-                    'test': pins['train'] + pins['deploy'] + pins['test']},
+                    'test': pins['train'] + pins['deploy'] + pins['test'],
+                    'cluster': pins['cluster']},
     zip_safe=True,
     maintainer='mixcvar_ros maintainers',
     maintainer_email='maintainers@mixcvar-ros.org',
