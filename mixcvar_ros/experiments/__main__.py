@@ -30,7 +30,8 @@ from mixcvar_ros.core.process import exit_now, limit_torch_threads
 from mixcvar_ros.experiments.aggregate import aggregate_campaign
 from mixcvar_ros.experiments.evaluate import EVALUATION_SEED, evaluate
 from mixcvar_ros.experiments.grid import grid_points, parse_grid, point_label
-from mixcvar_ros.experiments.runner import ENGINES, METHODS, Runner, parse_overrides, plan
+from mixcvar_ros.experiments.grid import parse_overrides
+from mixcvar_ros.experiments.runner import ENGINES, METHODS, Runner, plan
 from mixcvar_ros.experiments.selection import parse_criterion, select, selection_table
 
 BACKENDS = ('local', 'ray')

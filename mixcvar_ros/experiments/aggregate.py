@@ -21,6 +21,7 @@ import numpy as np
 
 from mixcvar_ros.core.runs.metrics import read_metrics
 from mixcvar_ros.experiments.grid import point_label
+from mixcvar_ros.experiments.stats import mean_se, mean_se_text, strict_json
 from mixcvar_ros.experiments.runner import RunSpec, finished, read_record
 
 CURVE_KEYS = ('mean_return', 'cvar_return', 'risk_averse_rate', 'grad_norm', 'mean_w',
@@ -56,25 +57,6 @@ def smooth(values: np.ndarray, window: int) -> np.ndarray:
         finite = chunk[np.isfinite(chunk)]
         out[i] = finite.mean() if len(finite) else math.nan
     return out
-
-
-def mean_se(values: Sequence[float]) -> tuple[float, float]:
-    """Return the mean and standard error of the finite values (SE nan for one value)."""
-    v = np.asarray([x for x in values if x is not None and np.isfinite(x)], dtype=float)
-    if len(v) == 0:
-        return math.nan, math.nan
-    return float(v.mean()), float(v.std(ddof=1) / math.sqrt(len(v))) if len(v) > 1 else math.nan
-
-
-def strict_json(value):
-    """Return value with every NaN or infinity replaced by None (JSON has no NaN)."""
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, dict):
-        return {k: strict_json(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [strict_json(v) for v in value]
-    return value
 
 
 def finished_runs(specs: Sequence[RunSpec]) -> dict[str, list[tuple[RunSpec, list[dict]]]]:
@@ -154,14 +136,6 @@ def write_curves(path: Path, by_method: dict[str, dict[str, np.ndarray]]) -> Non
                     m, se = mean_se(col.tolist())
                     row += [f'{m:.6g}', f'{se:.6g}' if n > 1 else '']
                 writer.writerow(row)
-
-
-def mean_se_text(pair: tuple[float, float], digits: int = 2) -> str:
-    """Return 'mean ± SE', or the mean alone where there is no SE (one seed)."""
-    m, se = pair
-    if not np.isfinite(m):
-        return 'n/a'
-    return f'{m:.{digits}f}' if not np.isfinite(se) else f'{m:.{digits}f} ± {se:.{digits}f}'
 
 
 def _fmt_episodes(values: list[float | None]) -> str:

@@ -22,7 +22,7 @@ from mixcvar_ros.core.data.episodes import Episode
 from mixcvar_ros.core.errors import CoreInputError
 from mixcvar_ros.core.experiment import load_experiment
 from mixcvar_ros.core.algorithms.risk import cvar
-from mixcvar_ros.experiments.aggregate import mean_se, mean_se_text, strict_json
+from mixcvar_ros.experiments.stats import mean_se, mean_se_text, strict_json
 from mixcvar_ros.experiments.runner import RunSpec, finished
 
 EVALUATION_FILE = 'evaluation.json'
@@ -239,7 +239,7 @@ def load_saved_policy(checkpoint: Path, experiment: str | None = None,
     from mixcvar_ros.core.models.policies import ComponentPolicy
     from mixcvar_ros.core.runs.build import build_policy, install_fixed_neutral
     from sim_bridge.hooks import ENV_HOOKS
-    from mixcvar_ros.experiments.runner import parse_overrides
+    from mixcvar_ros.experiments.grid import parse_overrides
     from sim_bridge.envs import make
 
     policy_file, run_dir = find_policy(checkpoint)

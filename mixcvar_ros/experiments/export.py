@@ -105,7 +105,7 @@ def observations(cfg, policy, count: int, seed: int) -> np.ndarray:
 
 def actor_observations(actor, version: int, count: int, seed: int) -> np.ndarray:
     """Return `count` observations from seeded episodes of an off-policy actor."""
-    from mixcvar_ros.core.runs.offpolicy import rollout_actor
+    from mixcvar_ros.core.data.collect import rollout_actor
     from sim_bridge.vector import VectorEnv
 
     env = VectorEnv(actor.cfg.env_id, 8, seed, actor.cfg.env_kwargs())
@@ -134,9 +134,9 @@ def load_actor(checkpoint: Path, experiment: str | None, algorithm: str | None,
     import yaml
 
     from mixcvar_ros.core.experiment import ExperimentConfig, load_experiment
-    from mixcvar_ros.core.runs.offpolicy import OffPolicyActor
+    from mixcvar_ros.core.models.actor import OffPolicyActor
     from mixcvar_ros.experiments.evaluate import find_policy, run_settings
-    from mixcvar_ros.experiments.runner import parse_overrides
+    from mixcvar_ros.experiments.grid import parse_overrides
     from sim_bridge.envs import make
 
     policy_file, run_dir = find_policy(checkpoint)

@@ -1,4 +1,4 @@
-"""Parameter grids of a campaign: `--grid NAME=V1,V2,...` axes and their cross product.
+"""The parameters a campaign sets: `--set NAME=VALUE` and `--grid NAME=V1,V2,...` axes.
 
 A grid point is a tuple of (parameter, value) pairs, values as the runner passes them on the
 command line (checked like `--set`); its label (`lr=0.01,iql_lr=0.0001`) names the folder
@@ -8,19 +8,61 @@ empty point and keeps the flat layout `<out>/<method>-seed<k>/`.
 
 from __future__ import annotations
 
+import difflib
 import itertools
 import re
 from collections.abc import Sequence
+from dataclasses import fields
+
+import yaml
 
 from mixcvar_ros.core.errors import CoreInputError
+from mixcvar_ros.core.experiment import ExperimentConfig, check_value, parse_value
 
 Point = tuple[tuple[str, str], ...]
 EMPTY_POINT: Point = ()
 _WHITESPACE = re.compile(r'\s')
 
 
+class ExperimentError(CoreInputError):
+    """An experiment invocation that cannot run as given."""
+
+
 class GridError(CoreInputError):
     """A grid axis that cannot be run as given."""
+
+
+RUNNER_SETS = ('experiment', 'algorithm', 'seed', 'run_dir', 'resume')
+
+
+def parse_overrides(items: Sequence[str]) -> tuple[tuple[str, str], ...]:
+    """Parse and check `NAME=VALUE` strings (the runner's --set) into override pairs.
+
+    Each value is read as YAML (as ROS reads `-p NAME:=VALUE`) and checked against the
+    parameter's type, range and choices, so a bad one is refused before any run starts; the
+    pairs hold the values as both engines then receive them (an integer given for a
+    floating-point parameter becomes 1.0).
+    """
+    known = {f.name for f in fields(ExperimentConfig)}
+    pairs = []
+    for item in items:
+        name, sep, text = item.partition('=')
+        if not sep or not name or not text:
+            raise ExperimentError(f'--set expects NAME=VALUE, got {item!r}')
+        if name in RUNNER_SETS:
+            raise ExperimentError(f'--set {name}: the runner sets {", ".join(RUNNER_SETS)} '
+                                  f'itself (use --methods, --seeds, --out)')
+        if name not in known:
+            close = difflib.get_close_matches(name, sorted(known), n=1)
+            hint = f'; did you mean {close[0]}?' if close else ''
+            raise ExperimentError(f'--set {name}: no such parameter{hint}')
+        try:
+            value = check_value(name, parse_value(text))
+        except (yaml.YAMLError, CoreInputError) as exc:
+            raise ExperimentError(f'--set {item}: {exc}') from None
+        pairs.append((name, yaml.safe_dump(value, default_flow_style=True).strip()
+                      .removesuffix('...').strip() if not isinstance(value, str) else text))
+    return tuple(pairs)
 
 
 def split_values(text: str) -> list[str]:
@@ -46,8 +88,6 @@ def parse_grid(items: Sequence[str], fixed: Sequence[str] = ()) -> tuple[Axis, .
 
     fixed: the parameters that `--set` gives every run; an axis may not also be one of them.
     """
-    from mixcvar_ros.experiments.runner import parse_overrides
-
     axes: list[Axis] = []
     for item in items:
         name, sep, text = item.partition('=')

@@ -35,10 +35,10 @@ from mixcvar_ros.experiments import domains
 from mixcvar_ros.experiments.archive import pack_run, unpack_run
 from mixcvar_ros.experiments.desk import CampaignDesk
 from mixcvar_ros.experiments.progress import CampaignProgress, RunProgress
-from mixcvar_ros.experiments.runner import (ExperimentError, RunSpec, end_with_parent,
-                                            begin_attempt, end_attempt, is_done,
-                                            keep_previous_attempt, read_record, ros_environment,
-                                            write_record)
+from mixcvar_ros.experiments.grid import ExperimentError
+from mixcvar_ros.experiments.runner import (RunSpec, begin_attempt, end_attempt,
+                                            end_with_parent, is_done, keep_previous_attempt,
+                                            read_record, ros_environment, write_record)
 
 MARKER = '.mixcvar-campaign'          # in the output directory: proves a worker sees it
 LOG_TAIL_LINES = 20

@@ -10,7 +10,6 @@ checkpoint, anything else starts again with the old attempt kept as `<name>.atte
 
 from __future__ import annotations
 
-import difflib
 import json
 import os
 import signal
@@ -23,12 +22,10 @@ from pathlib import Path
 
 import yaml
 
-from mixcvar_ros.core.errors import CoreInputError
-from mixcvar_ros.core.experiment import (DOMAINS, OFF_POLICY, ExperimentConfig, check_value,
-                                         load_experiment, parse_value)
+from mixcvar_ros.core.experiment import DOMAINS, OFF_POLICY, ExperimentConfig, load_experiment
 from mixcvar_ros.core.process import ros_child_environment
 from mixcvar_ros.core.runs.runstate import checkpoint_updates, node_state_path, state_dir
-from mixcvar_ros.experiments.grid import EMPTY_POINT, Point, point_label
+from mixcvar_ros.experiments.grid import EMPTY_POINT, ExperimentError, Point, point_label
 
 # The methods that are an algorithm with settings: SoR and / or CeSoR's sampler (the Driving
 # Game's), and the appendix's pre-trained pi_neutral (DQN for 3k episodes, then fixed; T = 1
@@ -50,10 +47,6 @@ def method_settings(method: str) -> dict[str, object]:
 
 ENGINES = ('graph', 'local')
 RUN_FILE = 'run.json'
-
-
-class ExperimentError(CoreInputError):
-    """An experiment invocation that cannot run as given."""
 
 
 @dataclass(frozen=True)
@@ -140,39 +133,6 @@ class RunRecord:
     node: str = ''                   # the Ray node of the latest attempt ('' on the local pool)
     start_time: float = 0.0          # Unix time the latest attempt started
     end_time: float = 0.0            # ... and ended (0 while it runs)
-
-
-RUNNER_SETS = ('experiment', 'algorithm', 'seed', 'run_dir', 'resume')
-
-
-def parse_overrides(items: Sequence[str]) -> tuple[tuple[str, str], ...]:
-    """Parse and check `NAME=VALUE` strings (the runner's --set) into override pairs.
-
-    Each value is read as YAML (as ROS reads `-p NAME:=VALUE`) and checked against the
-    parameter's type, range and choices, so a bad one is refused before any run starts; the
-    pairs hold the values as both engines then receive them (an integer given for a
-    floating-point parameter becomes 1.0).
-    """
-    known = {f.name for f in fields(ExperimentConfig)}
-    pairs = []
-    for item in items:
-        name, sep, text = item.partition('=')
-        if not sep or not name or not text:
-            raise ExperimentError(f'--set expects NAME=VALUE, got {item!r}')
-        if name in RUNNER_SETS:
-            raise ExperimentError(f'--set {name}: the runner sets {", ".join(RUNNER_SETS)} '
-                                  f'itself (use --methods, --seeds, --out)')
-        if name not in known:
-            close = difflib.get_close_matches(name, sorted(known), n=1)
-            hint = f'; did you mean {close[0]}?' if close else ''
-            raise ExperimentError(f'--set {name}: no such parameter{hint}')
-        try:
-            value = check_value(name, parse_value(text))
-        except (yaml.YAMLError, CoreInputError) as exc:
-            raise ExperimentError(f'--set {item}: {exc}') from None
-        pairs.append((name, yaml.safe_dump(value, default_flow_style=True).strip()
-                      .removesuffix('...').strip() if not isinstance(value, str) else text))
-    return tuple(pairs)
 
 
 def plan(domain: str, methods: Sequence[str], seeds: Sequence[int], out: Path,

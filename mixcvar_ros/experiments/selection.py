@@ -150,7 +150,7 @@ def selection_table(selections: dict[str, Selection]) -> str:
 
 def selection_json(selections: dict[str, Selection]) -> str:
     """Return the selections as JSON (NaN as null)."""
-    from mixcvar_ros.experiments.aggregate import strict_json
+    from mixcvar_ros.experiments.stats import strict_json
 
     return json.dumps(strict_json({m: asdict(s) for m, s in selections.items()}), indent=1,
                       allow_nan=False)

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from mixcvar_ros.core.runs.metrics import COLUMNS
-from mixcvar_ros.experiments.aggregate import aggregate, episodes_to_pass, mean_se, smooth
+from mixcvar_ros.experiments.aggregate import aggregate, episodes_to_pass, smooth
+from mixcvar_ros.experiments.stats import mean_se
 from mixcvar_ros.experiments.runner import RunRecord, plan, write_record
 
 

@@ -13,9 +13,9 @@ import pytest
 
 from mixcvar_ros.core.runs.metrics import read_metrics
 from mixcvar_ros.experiments.local import parse_assignments
-from mixcvar_ros.experiments.runner import (ExperimentError, Runner, RunRecord, is_done,
-                                            keep_previous_attempt, parse_overrides, plan,
-                                            read_record, write_record)
+from mixcvar_ros.experiments.grid import ExperimentError, parse_overrides
+from mixcvar_ros.experiments.runner import (Runner, RunRecord, is_done, keep_previous_attempt,
+                                            plan, read_record, write_record)
 
 REPO = Path(__file__).resolve().parents[3]
 
