@@ -2,7 +2,8 @@
 
 The records (`msg_schemas.records`) are plain NamedTuples and import without ROS; the
 codec (encode/decode/validate) and the QoS profiles need std_msgs / rclpy and are imported
-on first use of their names here, so `import msg_schemas.records` stays ROS-free.
+on first use of their names here, so `import msg_schemas.records` stays ROS-free (as do
+`msg_schemas.errors`, `msg_schemas.cdr` and `msg_schemas.qos_yaml`).
 """
 
 from __future__ import annotations
@@ -14,15 +15,16 @@ from msg_schemas.records import (ActionBatch, CollectRequest, EpisodeRecord, INF
                                  IQLRequest, RewardBatch, StateBatch)
 
 _LAZY = {
-    'codec': (
+    'errors': (
         'SchemaError', 'MessageTypeError', 'LayoutError', 'SizeMismatchError', 'DTypeError',
         'NonFiniteError', 'NotIntegralError', 'ValueRangeError', 'PayloadError',
-        'encode_state', 'decode_state', 'encode_action', 'decode_action',
-        'encode_reward', 'decode_reward', 'encode_collect', 'decode_collect',
-        'encode_episode', 'decode_episode', 'encode_iql_request', 'decode_iql_request',
-        'encode_weights', 'decode_weights', 'parse_safetensors_header', 'field_label',
-        'ENCODERS', 'DECODERS', 'EPISODE_SCHEMA', 'SAFETENSORS_LABEL',
     ),
+    'tables': ('encode_state', 'decode_state', 'encode_action', 'decode_action',
+               'encode_reward', 'decode_reward', 'field_label'),
+    'requests': ('encode_collect', 'decode_collect', 'encode_iql_request', 'decode_iql_request'),
+    'payloads': ('encode_episode', 'decode_episode', 'encode_weights', 'decode_weights',
+                 'parse_safetensors_header', 'EPISODE_SCHEMA', 'SAFETENSORS_LABEL'),
+    'codec': ('ENCODERS', 'DECODERS'),
     'qos': (
         'TOPICS', 'TOPIC_TYPES', 'STEP_QOS', 'LATCHED_QOS', 'EPISODES_QOS', 'qos_for',
         'topic_key', 'type_name', 'offered_qos_yaml',
@@ -35,7 +37,7 @@ __all__ = ['ActionBatch', 'CollectRequest', 'EpisodeRecord', 'INFO_FIELDS', 'IQL
 
 
 def __getattr__(name: str) -> Any:
-    """Import codec / qos names on first use (they need std_msgs and rclpy)."""
+    """Import codec / qos names on first use (most need std_msgs and rclpy)."""
     module = _WHERE.get(name)
     if module is None:
         raise AttributeError(f'module {__name__!r} has no attribute {name!r}')

@@ -25,7 +25,7 @@ from rclpy.qos import LivelinessPolicy, QoSProfile
 from rclpy.serialization import deserialize_message, serialize_message
 
 from mixcvar_ros.nodes.launch import EXIT_PEER_MISSING, Stop
-from mixcvar_ros.store.transitions import parse_float64_multiarray
+from msg_schemas.cdr import parse_float64_multiarray
 from msg_schemas.codec import (CDR_ENCODERS, DECODERS, ENCODERS, TRUSTED_CDR_ENCODERS,
                                SchemaError)
 from msg_schemas.qos import TOPIC_TYPES, qos_for

@@ -23,9 +23,13 @@ from typing import Any, BinaryIO, NamedTuple
 import numpy as np
 import yaml
 
-from msg_schemas import codec
-from msg_schemas.codec import SchemaError
+from msg_schemas.cdr import (CdrError, ParsedMultiArray, parse_float64_multiarray,
+                             parse_int64_multiarray)
+from msg_schemas.errors import SchemaError
 from msg_schemas.records import make_seq
+from msg_schemas.requests import decode_collect
+from msg_schemas.tables import (ACTION_SPEC, REWARD_SPEC, STATE_SPEC, decode_action,
+                                decode_reward, decode_state)
 
 from .errors import StoreClosedError, StoreError, StoreWarning
 from .reader import (
@@ -53,21 +57,17 @@ STATE, ACTION, REWARD = 0, 1, 2
 COLLECT, COLLECT_TOPIC = 3, 'collect'
 TABLE_TYPE = 'std_msgs/msg/Float64MultiArray'
 REQUEST_TYPE = 'std_msgs/msg/Int64MultiArray'
-# Columns of the per-slot rows (msg_schemas/README.md; the codec checks every label):
-#   state:  active, episode, step, version, obs[obs_dim]
-#   action: version, actions[act_dim]
-#   reward: stepped, terminated, truncated, reward, next_obs[obs_dim], info.* (4)
-STATE_EPISODE, STATE_OBS = 1, 4
-ACTION_VERSION, ACTION_VALUES = 0, 1
-REWARD_TERMINATED, REWARD_REWARD, REWARD_NEXT_OBS = 1, 3, 4
+# Columns of the per-slot rows that are read back (the codec checks every label).
+STATE_EPISODE, STATE_OBS = STATE_SPEC.column('episode'), STATE_SPEC.column('obs')
+ACTION_VERSION, ACTION_VALUES = ACTION_SPEC.column('version'), ACTION_SPEC.column('actions')
+REWARD_TERMINATED, REWARD_REWARD, REWARD_NEXT_OBS = (
+    REWARD_SPEC.column('terminated'), REWARD_SPEC.column('reward'),
+    REWARD_SPEC.column('next_obs'))
 # Steps still missing a part are kept this long (by seq), as the rollout's EpisodeAssembler does.
 MAX_PENDING = 1000
-_DECODERS: tuple[Callable[[Any], Any], ...] = (
-    codec.decode_state, codec.decode_action, codec.decode_reward)
+_DECODERS: tuple[Callable[[Any], Any], ...] = (decode_state, decode_action, decode_reward)
 _CHUNK_KINDS = ('chunk', 'plain')
 _SPLIT_INDEX = re.compile(r'_(\d+)\.mcap$')
-_U32 = struct.Struct('<I')
-_DIM = struct.Struct('<II')
 _MAX_POSITION = 2 ** 32 - 1
 _NOT_INDEXED, _NO_CHANNEL = -1, -2
 
@@ -90,82 +90,6 @@ class EmptyIndexError(TransitionIndexError):
 
 class _BadMessage(Exception):
     """Internal: a message that cannot be indexed (the text says why)."""
-
-
-class _Dim(NamedTuple):
-    label: str
-    size: int
-    stride: int
-
-
-class _Layout(NamedTuple):
-    dim: list[_Dim]
-    data_offset: int
-
-
-class Float64Table(NamedTuple):
-    """A Float64MultiArray read straight from CDR: what ``msg_schemas.codec`` decodes."""
-
-    layout: Any
-    data: np.ndarray
-
-
-def parse_float64_multiarray(buf: bytes, start: int, end: int) -> tuple[Float64Table, int]:
-    """Parse the CDR of a std_msgs/Float64MultiArray at ``buf[start:end]`` without rclpy.
-
-    Returns the message (``layout.dim``, ``layout.data_offset``, ``data`` as a float64 view of
-    ``buf``, no copy) and the offset in ``buf`` where ``data`` starts. Little-endian plain CDR
-    (what rclpy serializes and rosbag2 stores) only; anything else raises ``ValueError``.
-    """
-    try:
-        return _parse_cdr(buf, start, end)
-    except _BadMessage as err:
-        raise ValueError(str(err)) from None
-
-
-def _parse_cdr(buf: bytes, start: int, end: int, dtype: str = '<f8') -> tuple[Float64Table, int]:
-    if end - start < 16:
-        raise _BadMessage(f'CDR message of {end - start} bytes is too short')
-    if buf[start] != 0 or buf[start + 1] != 1:
-        raise _BadMessage(f'CDR encapsulation {bytes(buf[start:start + 2]).hex()} is not '
-                          'plain little-endian CDR (0001)')
-    base = start + 4
-    pos = base
-
-    def u32() -> int:
-        nonlocal pos
-        if pos + 4 > end:
-            raise _BadMessage('CDR message is cut off')
-        (value,) = _U32.unpack_from(buf, pos)
-        pos += 4
-        return value
-
-    count = u32()
-    if count > 64:
-        raise _BadMessage(f'layout has {count} dims')
-    dims = []
-    for _ in range(count):
-        size = u32()
-        if size == 0 or pos + size > end or buf[pos + size - 1] != 0:
-            raise _BadMessage('bad string in the layout')
-        try:
-            label = bytes(buf[pos:pos + size - 1]).decode('utf-8')
-        except UnicodeDecodeError:
-            raise _BadMessage('layout label is not UTF-8') from None
-        pos += size + (-(pos + size - base)) % 4
-        if pos + 8 > end:
-            raise _BadMessage('CDR message is cut off')
-        dim_size, stride = _DIM.unpack_from(buf, pos)
-        pos += 8
-        dims.append(_Dim(label, dim_size, stride))
-    data_offset = u32()
-    values = u32()
-    if values:
-        pos += (-(pos - base)) % 8
-    if pos + 8 * values > end:
-        raise _BadMessage(f'data of {values} values runs past the message')
-    data = np.frombuffer(buf, dtype=dtype, count=values, offset=pos)
-    return Float64Table(_Layout(dims, data_offset), data), pos
 
 
 def _split_key(path: Path) -> tuple[int, str]:
@@ -671,10 +595,10 @@ class TransitionIndex:
                      chunk: int, skipped: _Skipped) -> None:
         topic = ROLES[role]
         try:
-            msg, position = _parse_cdr(data, start, end)
+            msg, position = parse_float64_multiarray(data, start, end)
             record = _DECODERS[role](msg)
             self._check_widths(role, record, msg)
-        except _BadMessage as err:
+        except (CdrError, _BadMessage) as err:
             skipped.add(f'{topic}: {err}')
             return
         except SchemaError as err:
@@ -725,9 +649,9 @@ class TransitionIndex:
     def _add_collect(self, data: Any, start: int, end: int, skipped: _Skipped) -> None:
         """Read a collect request; a new epoch's first one supersedes the steps it re-does."""
         try:
-            msg, _ = _parse_cdr(data, start, end, '<i8')
-            request = codec.decode_collect(msg)
-        except _BadMessage as err:
+            msg, _ = parse_int64_multiarray(data, start, end)
+            request = decode_collect(msg)
+        except CdrError as err:
             skipped.add(f'collect: {err}')
             return
         except SchemaError as err:
@@ -745,7 +669,7 @@ class TransitionIndex:
         for seq in [s for s in self._pending if s < rule.below_seq]:
             del self._pending[seq]
 
-    def _check_widths(self, role: int, record: Any, msg: Float64Table) -> None:
+    def _check_widths(self, role: int, record: Any, msg: ParsedMultiArray) -> None:
         """Check the vector widths and row geometry against the first message's."""
         if role == ACTION:
             width = record.actions.shape[1]

@@ -1,4 +1,4 @@
-"""The table topics' direct CDR encoders: rclpy's bytes (padding zeroed), same checks."""
+"""MultiArray CDR without rclpy: the table encoders (rclpy's bytes, padding zeroed), the parser."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from rclpy.serialization import deserialize_message, serialize_message
 from rosbags.typesys import get_typestore, Stores
 from std_msgs.msg import Float64MultiArray
 
-from mixcvar_ros.store.transitions import parse_float64_multiarray
+from msg_schemas.cdr import parse_float64_multiarray
 from msg_schemas import codec
 from msg_schemas.codec import NonFiniteError, ValueRangeError
 from msg_schemas.records import INFO_FIELDS, ActionBatch, RewardBatch, StateBatch
@@ -82,3 +82,22 @@ def test_trusted_encoders_make_the_bytes_of_the_checked_ones(topic):
     for batch, width in ((1, 1), (5, 3), (16, 27)):
         record = records(batch, width, rng)[topic]
         assert codec.TRUSTED_CDR_ENCODERS[topic](record) == codec.CDR_ENCODERS[topic](record)
+
+
+def test_cdr_parser_matches_rclpy():
+    rng = np.random.default_rng(5)
+    recs = records(5, 7, rng)
+    recs['action'] = records(5, 3, rng)['action']
+    cdrs = [serialize_message(codec.ENCODERS[topic](record)) for topic, record in recs.items()]
+    for cdr in cdrs:
+        for pad in range(8):                         # any alignment in the chunk
+            buf = b'\xab' * pad + cdr + b'\xcd' * 3
+            msg, position = parse_float64_multiarray(buf, pad, pad + len(cdr))
+            ref = deserialize_message(cdr, Float64MultiArray)
+            assert [(d.label, d.size, d.stride) for d in msg.layout.dim] == [
+                (d.label, d.size, d.stride) for d in ref.layout.dim]
+            assert msg.layout.data_offset == ref.layout.data_offset
+            assert np.array_equal(msg.data, np.frombuffer(ref.data, np.float64), equal_nan=True)
+            assert buf[position:position + 8] == np.float64(ref.data[0]).tobytes()
+    with pytest.raises(ValueError, match='cut off|runs past'):
+        parse_float64_multiarray(cdrs[0], 0, len(cdrs[0]) - 9)

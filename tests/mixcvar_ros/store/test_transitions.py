@@ -18,7 +18,6 @@ from mixcvar_ros.store.transitions import (
     EmptyIndexError,
     NoTransitionTopicsError,
     TransitionIndex,
-    parse_float64_multiarray,
 )
 from msg_schemas import codec
 from msg_schemas.qos import offered_qos_yaml, qos_for
@@ -430,22 +429,6 @@ def test_two_namespaces_in_one_bag(tmp_path):
         assert any("'/b/state' is not indexed" in p.problem for p in index.problems)
     with index_of(tmp_path / 'bag', namespace='/b') as index:
         assert_transitions(index.all(), expected(steps_b))
-
-
-def test_cdr_parser_matches_rclpy(tmp_path):
-    step = make_steps(1, batch=5, obs_dim=7, act_dim=3)[0]
-    for cdr in (step.state, step.action, step.reward):
-        for pad in range(8):                         # any alignment in the chunk
-            buf = b'\xab' * pad + cdr + b'\xcd' * 3
-            msg, position = parse_float64_multiarray(buf, pad, pad + len(cdr))
-            ref = deserialize_message(cdr, Float64MultiArray)
-            assert [(d.label, d.size, d.stride) for d in msg.layout.dim] == [
-                (d.label, d.size, d.stride) for d in ref.layout.dim]
-            assert msg.layout.data_offset == ref.layout.data_offset
-            assert np.array_equal(msg.data, np.frombuffer(ref.data, np.float64), equal_nan=True)
-            assert buf[position:position + 8] == np.float64(ref.data[0]).tobytes()
-    with pytest.raises(ValueError, match='cut off|runs past'):
-        parse_float64_multiarray(step.state, 0, len(step.state) - 9)
 
 
 def test_sample_after_close_and_warnings_by_default(tmp_path):
