@@ -52,6 +52,9 @@ class Table(NamedTuple):
     real_stop: int              # columns [real_stop, W) may hold NaN (not inf)
     lows: np.ndarray            # (int_stop,) lower bounds of the integer columns
     highs: np.ndarray           # (int_stop,) upper bounds
+    flags: tuple[tuple[str, int], ...]   # (field, span) of the flag fields, for decoding
+    ints: tuple[tuple[str, int], ...]    # of the other integer fields
+    reals: tuple[tuple[str, int | slice], ...]  # of the float fields (vector, info, ...)
 
 
 class TableSpec:
@@ -80,8 +83,10 @@ class TableSpec:
         self._vector_at = self.fields.index(self.vector)
         self._kinds = tuple(next(c.kind for c in columns if (c.field or c.name) == f)
                             for f in self.fields)
+        self._header_checks = tuple(zip(header, header_lows))
         self._field_of = operator.attrgetter(*self.fields)
-        self._header_of = operator.attrgetter(*header)
+        self._header_of = (operator.attrgetter(*header) if len(header) > 1 else
+                           lambda record, name=header[0]: (getattr(record, name),))
         self._labels: dict[tuple[int, ...], str] = {}
         self._tables: dict[str, Table] = {}
         self._cdr_prefixes: dict[tuple[str, int], bytes] = {}
@@ -153,11 +158,13 @@ class TableSpec:
                 real_stop = start
         # A scalar field is one column (rows[:, i] is (B,)); a vector or group is a block.
         scalar = {c.name for c in self.columns if not c.vector and not c.field}
-        table = Table(tuple(slices),
-                      tuple(spans[f][0] if f in scalar else slice(*spans[f])
-                            for f in self.fields),
-                      start, int_stop, real_stop,
-                      np.array(lows, dtype=np.float64), np.array(highs, dtype=np.float64))
+        where = tuple(spans[f][0] if f in scalar else slice(*spans[f]) for f in self.fields)
+        plan = tuple(zip(self.fields, where))
+        table = Table(tuple(slices), where, start, int_stop, real_stop,
+                      np.array(lows, dtype=np.float64), np.array(highs, dtype=np.float64),
+                      tuple(p for p, kind in zip(plan, self._kinds) if kind == 'flag'),
+                      tuple(p for p, kind in zip(plan, self._kinds) if kind in ('index', 'count')),
+                      tuple(p for p, kind in zip(plan, self._kinds) if not _KINDS[kind][2]))
         if len(self._tables) >= 256:
             self._tables.clear()
         self._tables[label] = table
@@ -173,16 +180,13 @@ class TableSpec:
         buf[:offset] = header
         return buf, buf[offset:].reshape(batch, table.width), table, label
 
-    def fill_trusted(self, record: Any) -> tuple[np.ndarray, np.ndarray, str]:
-        """Return (buffer, rows, label) of a record made by our own code (no checks)."""
-        values = self._field_of(record)
-        header = self._header_of(record)
-        batch, width = values[self._vector_at].shape
-        buf, rows, table, label = self.pack(
-            header if len(self.header) > 1 else (header,), batch, (width,))
-        for where, value in zip(table.spans, values):
-            rows[:, where] = value
-        return buf, rows, label
+    def checked_header(self, record: Any) -> list[int]:
+        """Return a record's header values, each checked to be an integer in its range."""
+        topic = self.topic
+        out = []
+        for name, low in self._header_checks:
+            out.append(int_scalar(getattr(record, name), topic, name, low))
+        return out
 
     def fill_checked(self, record: Any, header: list[int], given: dict[str, np.ndarray]
                      ) -> tuple[np.ndarray, np.ndarray, str]:
@@ -193,13 +197,22 @@ class TableSpec:
         """
         batch, width = given[self.vector].shape
         topic = self.topic
-        values = [given[name] if name in given else
-                  slot_array(getattr(record, name), batch, topic, name) for name in self.fields]
         buf, rows, table, label = self.pack(header, batch, (width,))
+        for name, where in zip(self.fields, table.spans):
+            value = given.get(name)
+            rows[:, where] = (slot_array(getattr(record, name), batch, topic, name)
+                              if value is None else value)
+        self.check(list(map(float, header)), rows, table)
+        return buf, rows, label
+
+    def trusted_cdr(self, record: Any) -> bytes:
+        """Return the CDR of a record made by our own code (no checks)."""
+        values = self._field_of(record)
+        batch, width = values[self._vector_at].shape
+        buf, rows, table, label = self.pack(self._header_of(record), batch, (width,))
         for where, value in zip(table.spans, values):
             rows[:, where] = value
-        self.check([float(value) for value in header], rows, table)
-        return buf, rows, label
+        return self.cdr(buf, rows, label)
 
     def message(self, buf: np.ndarray, rows: np.ndarray, label: str) -> Float64MultiArray:
         """Return the Float64MultiArray of a filled buffer."""
@@ -279,15 +292,15 @@ class TableSpec:
 
     def record_of(self, header: list[int], rows: np.ndarray, table: Table) -> Any:
         """Return the record of checked rows (owning its arrays)."""
-        ints = rows[:, :table.int_stop].T.astype(np.int64, order='C') if table.int_stop else None
         values = dict(zip(self.header, header))
-        for name, kind, where in zip(self.fields, self._kinds, table.spans):
-            if kind == 'flag':
-                values[name] = rows[:, where] == 1.0
-            elif kind in ('index', 'count'):
+        if table.int_stop:   # the integer columns come first: one conversion for them all
+            ints = rows[:, :table.int_stop].T.astype(np.int64, order='C')
+            for name, where in table.ints:
                 values[name] = ints[where]
-            else:
-                values[name] = rows[:, where].copy()
+        for name, where in table.flags:
+            values[name] = rows[:, where] == 1.0
+        for name, where in table.reals:
+            values[name] = rows[:, where].copy()
         return self.record(**values)
 
     def _diagnose(self, rows: np.ndarray, table: Table) -> None:
@@ -353,12 +366,6 @@ def _batch_of(value: Any, topic: str, field: str, what: str) -> np.ndarray:
     return out
 
 
-def _checked_header(spec: TableSpec, record: Any) -> list[int]:
-    """Return a record's header values, each checked to be an integer in its range."""
-    return [int_scalar(getattr(record, name), spec.topic, name, low)
-            for name, low in zip(spec.header, spec.header_lows)]
-
-
 def _dim1_label(msg: Any) -> str:
     """Return a message's dim[1] label if it has two dims, else '' (unpack says what is wrong)."""
     dims = getattr(getattr(msg, 'layout', None), 'dim', None)
@@ -368,7 +375,7 @@ def _dim1_label(msg: Any) -> str:
 
 def _fill_state(record: StateBatch) -> tuple[TableSpec, np.ndarray, np.ndarray, str]:
     """Validate a StateBatch; return its (spec, buffer, rows, label)."""
-    header = _checked_header(STATE_SPEC, record)
+    header = STATE_SPEC.checked_header(record)
     obs = _batch_of(record.obs, 'state', 'obs', 'obs_dim')
     return (STATE_SPEC, *STATE_SPEC.fill_checked(record, header, {'obs': obs}))
 
@@ -376,7 +383,7 @@ def _fill_state(record: StateBatch) -> tuple[TableSpec, np.ndarray, np.ndarray, 
 def _fill_action(record: ActionBatch) -> tuple[TableSpec, np.ndarray, np.ndarray, str]:
     """Validate an ActionBatch; return its (spec, buffer, rows, label)."""
     spec = ACTION_SPEC if record.k is None else ACTION_K_SPEC
-    header = _checked_header(spec, record)
+    header = spec.checked_header(record)
     actions = _batch_of(record.actions, 'action', 'actions', 'act_dim')
     return (spec, *spec.fill_checked(record, header, {'actions': actions}))
 
@@ -394,7 +401,7 @@ def _check_idle_rewards(rows: np.ndarray) -> None:
 def _fill_reward(record: RewardBatch) -> tuple[TableSpec, np.ndarray, np.ndarray, str]:
     """Validate a RewardBatch; return its (spec, buffer, rows, label)."""
     topic = 'reward'
-    header = _checked_header(REWARD_SPEC, record)
+    header = REWARD_SPEC.checked_header(record)
     next_obs = _batch_of(record.next_obs, topic, 'next_obs', 'obs_dim')
     batch = next_obs.shape[0]
     info = float_array(record.info, topic, 'info', 2)
@@ -469,19 +476,17 @@ def decode_reward(msg: Any) -> RewardBatch:
 
 def trusted_state_cdr(record: StateBatch) -> bytes:
     """Return the CDR of a StateBatch made by our own code (no checks)."""
-    return STATE_SPEC.cdr(*STATE_SPEC.fill_trusted(record))
+    return STATE_SPEC.trusted_cdr(record)
 
 
 def trusted_action_cdr(record: ActionBatch) -> bytes:
     """Return the CDR of an ActionBatch made by our own code (no checks)."""
-    spec = ACTION_SPEC if record.k is None else ACTION_K_SPEC
-    return spec.cdr(*spec.fill_trusted(record))
+    return (ACTION_SPEC if record.k is None else ACTION_K_SPEC).trusted_cdr(record)
 
 
 def trusted_reward_cdr(record: RewardBatch) -> bytes:
     """Return the CDR of a RewardBatch made by our own code (no checks)."""
-    spec = REWARD_SPECS[record.info.shape[1]]
-    return spec.cdr(*spec.fill_trusted(record))
+    return REWARD_SPECS[record.info.shape[1]].trusted_cdr(record)
 
 
 def field_label(topic: str, *widths: int) -> str:
