@@ -1,18 +1,20 @@
-"""Topic names, message types and QoS profiles of the node graph, and rosbag2's QoS YAML.
+"""Topic names, message types and QoS profiles of the node graph; QoS <-> rosbag2's QoS YAML.
 
 All names are relative, so one experiment = one namespace. Step topics (state, action,
 reward) keep up to 100 messages so a lockstep loop never drops one; requests and weights are
 latched (transient-local, depth 1) so a late or restarted node gets the latest; completed
-episodes keep 1000 so a busy learner does not lose any.
+episodes keep 256 so a busy learner does not lose any.
 """
 
 from __future__ import annotations
 
-from rclpy.duration import Duration
-from rclpy.qos import (DurabilityPolicy, HistoryPolicy, LivelinessPolicy, QoSProfile,
-                       ReliabilityPolicy)
+from typing import Any
+
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from diagnostic_msgs.msg import DiagnosticArray
 from std_msgs.msg import Float64MultiArray, Int64MultiArray, String, UInt8MultiArray
+
+from msg_schemas.qos_yaml import QosYamlError, parse_qos_yaml, profile_dict, qos_profiles_yaml
 
 # Record name -> relative topic name.
 TOPICS: dict[str, str] = {
@@ -96,49 +98,59 @@ def type_name(topic: str) -> str:
     return f'{cls.__module__.split(".")[0]}/msg/{cls.__name__}'
 
 
-# rmw's RMW_DURATION_INFINITE, which is how rmw_fastrtps reports an unspecified duration.
-_INFINITE_SEC, _INFINITE_NSEC = 9223372036, 854775807
-# What rmw_fastrtps resolves SYSTEM_DEFAULT to (how the offer is reported to rosbag2).
-_SYSTEM_DEFAULTS = {'history': 'keep_last', 'reliability': 'reliable',
-                    'durability': 'volatile', 'liveliness': 'automatic'}
-
-
-def _policy(kind: str, value: object, enum: type) -> str:
-    """Return the rmw string of a policy value ('keep_last', 'reliable', ...)."""
-    name = enum(value).name.lower()
-    return _SYSTEM_DEFAULTS[kind] if name == 'system_default' else name
-
-
-def _duration(value: Duration) -> tuple[int, int]:
-    """Return (sec, nsec) as rosbag2 writes it; unspecified (0) and Infinite are infinite."""
-    nanoseconds = value.nanoseconds
-    if nanoseconds <= 0 or nanoseconds >= _INFINITE_SEC * 10 ** 9 + _INFINITE_NSEC:
-        return _INFINITE_SEC, _INFINITE_NSEC
-    return nanoseconds // 10 ** 9, nanoseconds % 10 ** 9
-
-
 def offered_qos_yaml(profile: QoSProfile | str) -> str:
     """Return rosbag2 Jazzy's offered_qos_profiles YAML for one publisher with this profile.
 
     This is the string rosbag2 (metadata version 9) stores in metadata.yaml and in the MCAP
-    channel metadata 'offered_qos_profiles': a YAML list of one profile, enums as rmw strings,
-    durations as sec/nsec, in yaml-cpp's layout (no trailing newline). A topic name may be
+    channel metadata 'offered_qos_profiles' (see msg_schemas.qos_yaml). A topic name may be
     given instead of a profile.
     """
     if isinstance(profile, str):
         profile = qos_for(profile)
-    lines = [
-        f'- history: {_policy("history", profile.history, HistoryPolicy)}',
-        f'  depth: {int(profile.depth)}',
-        f'  reliability: {_policy("reliability", profile.reliability, ReliabilityPolicy)}',
-        f'  durability: {_policy("durability", profile.durability, DurabilityPolicy)}',
-    ]
-    for name, value in (('deadline', profile.deadline), ('lifespan', profile.lifespan)):
-        sec, nsec = _duration(value)
-        lines += [f'  {name}:', f'    sec: {sec}', f'    nsec: {nsec}']
-    lines.append(f'  liveliness: {_policy("liveliness", profile.liveliness, LivelinessPolicy)}')
-    sec, nsec = _duration(profile.liveliness_lease_duration)
-    lines += ['  liveliness_lease_duration:', f'    sec: {sec}', f'    nsec: {nsec}']
-    avoid = 'true' if profile.avoid_ros_namespace_conventions else 'false'
-    lines.append(f'  avoid_ros_namespace_conventions: {avoid}')
-    return '\n'.join(lines)
+    return qos_profiles_yaml([profile_dict(profile)])
+
+
+_POLICIES = {
+    'history': {'keep_last': HistoryPolicy.KEEP_LAST, 'keep_all': HistoryPolicy.KEEP_ALL},
+    'reliability': {'reliable': ReliabilityPolicy.RELIABLE,
+                    'best_effort': ReliabilityPolicy.BEST_EFFORT},
+    'durability': {'volatile': DurabilityPolicy.VOLATILE,
+                   'transient_local': DurabilityPolicy.TRANSIENT_LOCAL},
+}
+
+
+def offered_qos(text: str) -> QoSProfile | None:
+    """Return the QoS that matches a bag topic's offered_qos_profiles YAML (None: no offer).
+
+    As rosbag2 adapts several recorded offers: reliable only if every offer was, transient-
+    local only if every offer was, keep-all if any offer was, else the largest depth. Raises
+    QosYamlError (a ValueError) on YAML that is not a list of profiles of known policies.
+    """
+    profiles = parse_qos_yaml(text)
+    if not profiles:
+        return None
+
+    def policies(kind: str) -> list[Any]:
+        table = _POLICIES[kind]
+        found = []
+        for profile in profiles:
+            value = str(profile.get(kind, '')).lower()
+            if value not in table:
+                raise QosYamlError(f'offered_qos_profiles: unknown {kind} {value!r}')
+            found.append(table[value])
+        return found
+
+    history = policies('history')
+    reliability = policies('reliability')
+    durability = policies('durability')
+    depth = max(int(p.get('depth', 0) or 0) for p in profiles)
+    keep_all = HistoryPolicy.KEEP_ALL in history
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_ALL if keep_all else HistoryPolicy.KEEP_LAST,
+        depth=max(depth, 1),
+        reliability=(ReliabilityPolicy.RELIABLE
+                     if all(r == ReliabilityPolicy.RELIABLE for r in reliability)
+                     else ReliabilityPolicy.BEST_EFFORT),
+        durability=(DurabilityPolicy.TRANSIENT_LOCAL
+                    if all(d == DurabilityPolicy.TRANSIENT_LOCAL for d in durability)
+                    else DurabilityPolicy.VOLATILE))

@@ -18,7 +18,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterator
 
-import yaml
 from rclpy.clock import Clock, ClockType
 from rclpy.duration import Duration
 from rclpy.node import Node
@@ -29,7 +28,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from mixcvar_ros.nodes.params import NodeParam, declare_node_params
 from mixcvar_ros.store import BagMessage, BagReader, StoreError, StoreWarning, TopicSummary
 from mixcvar_ros.store.reindex import reindex_hint
-from msg_schemas.qos import qos_for, topic_key
+from msg_schemas.qos import offered_qos, qos_for, topic_key
 
 # The QoS of a topic whose bag entry offers none and that is not one of the graph's topics.
 DEFAULT_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
@@ -57,61 +56,6 @@ def message_class(type_name: str) -> type:
     if not hasattr(type(cls), '__import_type_support__'):
         raise ValueError(f'{type_name!r} is not a ROS message class')
     return cls
-
-
-_POLICIES = {
-    'history': {'keep_last': HistoryPolicy.KEEP_LAST, 'keep_all': HistoryPolicy.KEEP_ALL},
-    'reliability': {'reliable': ReliabilityPolicy.RELIABLE,
-                    'best_effort': ReliabilityPolicy.BEST_EFFORT},
-    'durability': {'volatile': DurabilityPolicy.VOLATILE,
-                   'transient_local': DurabilityPolicy.TRANSIENT_LOCAL},
-}
-
-
-def offered_qos(text: str) -> QoSProfile | None:
-    """Return the QoS to replay with from a bag's offered_qos_profiles YAML (None: no offer).
-
-    As rosbag2 adapts several recorded offers: reliable only if every offer was, transient-
-    local only if every offer was, keep-all if any offer was, else the largest depth. Raises
-    ValueError on YAML that is not a list of profiles.
-    """
-    if not text.strip():
-        return None
-    try:
-        profiles = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        raise ValueError(f'offered_qos_profiles is not YAML ({exc})') from None
-    if isinstance(profiles, str):      # rosbag2 before metadata version 9: a YAML string
-        return offered_qos(profiles)
-    if not isinstance(profiles, list) or not all(isinstance(p, dict) for p in profiles):
-        raise ValueError(f'offered_qos_profiles is not a list of profiles: {text!r}')
-    if not profiles:
-        return None
-
-    def policies(kind: str) -> list[Any]:
-        table = _POLICIES[kind]
-        found = []
-        for profile in profiles:
-            value = str(profile.get(kind, '')).lower()
-            if value not in table:
-                raise ValueError(f'offered_qos_profiles: unknown {kind} {value!r}')
-            found.append(table[value])
-        return found
-
-    history = policies('history')
-    reliability = policies('reliability')
-    durability = policies('durability')
-    depth = max(int(p.get('depth', 0) or 0) for p in profiles)
-    keep_all = HistoryPolicy.KEEP_ALL in history
-    return QoSProfile(
-        history=HistoryPolicy.KEEP_ALL if keep_all else HistoryPolicy.KEEP_LAST,
-        depth=max(depth, 1),
-        reliability=(ReliabilityPolicy.RELIABLE
-                     if all(r == ReliabilityPolicy.RELIABLE for r in reliability)
-                     else ReliabilityPolicy.BEST_EFFORT),
-        durability=(DurabilityPolicy.TRANSIENT_LOCAL
-                    if all(d == DurabilityPolicy.TRANSIENT_LOCAL for d in durability)
-                    else DurabilityPolicy.VOLATILE))
 
 
 def recorded_namespace(topics: list[str]) -> str:

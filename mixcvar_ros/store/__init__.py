@@ -17,21 +17,13 @@ from .errors import (
 )
 from .msgdefs import full_definition, type_description_hash
 from .reader import BagMessage, BagReader, FileReport, TopicSummary
-from .writer import (
-    BagFileInfo,
-    BagWriter,
-    DroppedFile,
-    TopicInfo,
-    qos_profile_dict,
-    qos_profile_yaml,
-    qos_profiles_yaml,
-    qos_yaml_from_profile,
-)
+from .writer import BagFileInfo, BagWriter, DroppedFile, TopicInfo
+from msg_schemas.qos_yaml import qos_profile_dict, qos_profile_yaml, qos_profiles_yaml
 
 __all__ = [
     'BagExistsError', 'BagFileInfo', 'BagMessage', 'BagReader', 'BagWriter',
     'DefinitionNotFoundError', 'DroppedFile', 'FileReport', 'StoreClosedError',
     'StoreConfigError', 'StoreError', 'StoreWarning', 'TopicInfo', 'TopicSummary',
     'UnknownTopicError', 'full_definition', 'qos_profile_dict', 'qos_profile_yaml',
-    'qos_profiles_yaml', 'qos_yaml_from_profile', 'type_description_hash',
+    'qos_profiles_yaml', 'type_description_hash',
 ]

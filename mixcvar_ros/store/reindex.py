@@ -19,7 +19,7 @@ from typing import NamedTuple
 from .errors import StoreError, StoreWarning
 from .reader import _McapFile
 from .writer import (COMPRESSIONS, METADATA_FILE, BagFileInfo, TopicInfo, _OpenFile,
-                     _parse_qos_yaml, bag_metadata, finish_file, write_metadata_file)
+                     parse_offered_qos, bag_metadata, finish_file, write_metadata_file)
 
 _SPLIT_INDEX = re.compile(r'_(\d+)\.mcap$')
 
@@ -73,7 +73,7 @@ def _topics(source: _McapFile) -> dict[int, TopicInfo]:
         qos = channel.metadata.get('offered_qos_profiles', '')
         topics[channel_id] = TopicInfo(
             name=topic, type_name=type_name, offered_qos_yaml=qos,
-            offered_qos_profiles=tuple(_parse_qos_yaml(topic, qos)),
+            offered_qos_profiles=parse_offered_qos(topic, qos),
             type_description_hash=channel.metadata.get('topic_type_hash', ''),
             definition=schema.data.decode('utf-8', errors='replace'))
     return topics

@@ -24,6 +24,8 @@ from typing import Any, Callable, Iterable, Mapping, NamedTuple, Sequence
 import yaml
 from mcap.writer import CompressionType, Writer as McapWriter, __version__ as MCAP_VERSION
 
+from msg_schemas.qos_yaml import QosYamlError, parse_qos_yaml
+
 from .errors import (
     BagExistsError,
     StoreClosedError,
@@ -39,81 +41,14 @@ ROS_DISTRO = 'jazzy'
 LIBRARY = f'mixcvar_ros.store; mcap-python/{MCAP_VERSION}'
 COMPRESSIONS = {'zstd': CompressionType.ZSTD, 'lz4': CompressionType.LZ4,
                 'none': CompressionType.NONE}
-# RMW_DURATION_INFINITE as rosbag2 writes it (what Fast DDS reports for "unspecified").
-INFINITE = {'sec': 9223372036, 'nsec': 854775807}
 
 
-def _duration(value: Any) -> dict[str, int]:
-    """Convert a QoS duration (mapping, nanoseconds, or None = infinite) to ``{sec, nsec}``."""
-    if value is None:
-        return dict(INFINITE)
-    if isinstance(value, Mapping):
-        return {'sec': int(value['sec']), 'nsec': int(value['nsec'])}
-    nanoseconds = int(value)
-    return {'sec': nanoseconds // 1_000_000_000, 'nsec': nanoseconds % 1_000_000_000}
-
-
-def qos_profile_dict(*, history: str = 'keep_last', depth: int = 10,
-                     reliability: str = 'reliable', durability: str = 'volatile',
-                     deadline: Any = None, lifespan: Any = None, liveliness: str = 'automatic',
-                     liveliness_lease_duration: Any = None,
-                     avoid_ros_namespace_conventions: bool = False) -> dict[str, Any]:
-    """One offered QoS profile in rosbag2's version-9 form (policy names, ``{sec, nsec}``)."""
-    return {
-        'history': history, 'depth': int(depth), 'reliability': reliability,
-        'durability': durability, 'deadline': _duration(deadline),
-        'lifespan': _duration(lifespan), 'liveliness': liveliness,
-        'liveliness_lease_duration': _duration(liveliness_lease_duration),
-        'avoid_ros_namespace_conventions': bool(avoid_ros_namespace_conventions),
-    }
-
-
-def qos_profiles_yaml(profiles: Sequence[Mapping[str, Any]]) -> str:
-    """Dump a list of profile dicts as an ``offered_qos_profiles`` YAML string."""
-    return yaml.safe_dump([dict(p) for p in profiles], sort_keys=False,
-                          default_flow_style=False).strip()
-
-
-def qos_profile_yaml(**policies: Any) -> str:
-    """``offered_qos_profiles`` YAML for one publisher; keywords as in ``qos_profile_dict``."""
-    return qos_profiles_yaml([qos_profile_dict(**policies)])
-
-
-def qos_yaml_from_profile(profile: Any) -> str:
-    """``offered_qos_profiles`` YAML of an ``rclpy.qos.QoSProfile`` (duck-typed, no import).
-
-    Written as the DDS layer reports an offer (what rosbag2 records): zero ("unspecified")
-    durations as infinite, ``system_default`` policies as Fast DDS's defaults.
-    """
-    def nanoseconds(duration: Any) -> Any:
-        value = int(getattr(duration, 'nanoseconds', 0))
-        return None if value == 0 else value
-
-    def policy(value: Any, default: str) -> str:
-        name = str(value.name).lower()
-        return default if name == 'system_default' else name
-
-    return qos_profile_yaml(
-        history=policy(profile.history, 'keep_last'), depth=profile.depth,
-        reliability=policy(profile.reliability, 'reliable'),
-        durability=policy(profile.durability, 'volatile'),
-        deadline=nanoseconds(profile.deadline), lifespan=nanoseconds(profile.lifespan),
-        liveliness=policy(profile.liveliness, 'automatic'),
-        liveliness_lease_duration=nanoseconds(profile.liveliness_lease_duration),
-        avoid_ros_namespace_conventions=profile.avoid_ros_namespace_conventions)
-
-
-def _parse_qos_yaml(topic: str, text: str) -> list[dict[str, Any]]:
-    if not text.strip():
-        return []
+def parse_offered_qos(topic: str, text: str) -> tuple[dict[str, Any], ...]:
+    """Return the profiles of a topic's offered_qos_yaml; StoreConfigError if it is no list."""
     try:
-        loaded = yaml.safe_load(text)
-    except yaml.YAMLError as err:
-        raise StoreConfigError(f'offered_qos_yaml of {topic!r} is not YAML: {err}') from None
-    if not isinstance(loaded, list) or not all(isinstance(p, dict) for p in loaded):
-        raise StoreConfigError(
-            f'offered_qos_yaml of {topic!r} must be a YAML list of QoS mappings, got {text!r}')
-    return loaded
+        return tuple(parse_qos_yaml(text, f'offered_qos_yaml of {topic!r}'))
+    except QosYamlError as err:
+        raise StoreConfigError(str(err)) from None
 
 
 @dataclass(frozen=True)
@@ -373,10 +308,9 @@ class BagWriter:
                 raise StoreConfigError(
                     f'topic {name!r} was added as {known.type_name}, not {type_name}')
             return known
-        profiles = _parse_qos_yaml(name, offered_qos_yaml)
         topic = TopicInfo(
             name=name, type_name=type_name, offered_qos_yaml=offered_qos_yaml.strip(),
-            offered_qos_profiles=tuple(profiles),
+            offered_qos_profiles=parse_offered_qos(name, offered_qos_yaml),
             type_description_hash=type_description_hash(type_name, self.msg_prefixes),
             definition=full_definition(type_name, self.msg_prefixes))
         self.topics[name] = topic

@@ -10,7 +10,8 @@ from rclpy.qos import (DurabilityPolicy, HistoryPolicy, LivelinessPolicy, QoSPro
 from rosbags.rosbag2.metadata import parse_qos
 
 from msg_schemas.qos import (EPISODES_QOS, LATCHED_QOS, STEP_QOS, TOPIC_TYPES, TOPICS,
-                             offered_qos_yaml, qos_for, topic_key, type_name)
+                             offered_qos, offered_qos_yaml, qos_for, topic_key, type_name)
+from msg_schemas.qos_yaml import QosYamlError, qos_profile_yaml
 
 STATE_YAML = """- history: keep_last
   depth: 100
@@ -108,3 +109,31 @@ def test_offered_qos_yaml_of_explicit_values():
                     'lifespan': {'sec': 10, 'nsec': 0}, 'liveliness': 'manual_by_topic',
                     'liveliness_lease_duration': {'sec': 0, 'nsec': 250},
                     'avoid_ros_namespace_conventions': True}
+
+
+def test_offered_qos_yaml_of_an_rclpy_profile_is_the_keyword_form():
+    profile = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    loaded = yaml.safe_load(offered_qos_yaml(profile))
+    assert loaded == yaml.safe_load(qos_profile_yaml(depth=1, durability='transient_local'))
+    assert offered_qos_yaml(profile) == qos_profile_yaml(depth=1, durability='transient_local')
+
+
+def test_offered_qos_adapts_the_recorded_offers_as_rosbag2_does():
+    merged = offered_qos(offered_qos_yaml('collect') + '\n' + offered_qos_yaml('state'))
+    assert merged.depth == 100 and merged.durability == DurabilityPolicy.TRANSIENT_LOCAL
+    mixed = offered_qos(qos_profile_yaml(depth=5, reliability='best_effort') + '\n'
+                        + qos_profile_yaml(depth=7, history='keep_all'))
+    assert mixed.reliability == ReliabilityPolicy.BEST_EFFORT
+    assert mixed.durability == DurabilityPolicy.VOLATILE
+    assert mixed.history == HistoryPolicy.KEEP_ALL
+    # rosbag2 before metadata version 9 wrote the list as a YAML string.
+    legacy = offered_qos(yaml.safe_dump(offered_qos_yaml('collect')))
+    assert legacy.depth == 1 and legacy.durability == DurabilityPolicy.TRANSIENT_LOCAL
+    assert offered_qos('') is None and offered_qos('[]') is None
+    with pytest.raises(QosYamlError, match='unknown history'):
+        offered_qos('- history: sometimes')
+    with pytest.raises(QosYamlError, match='YAML list'):
+        offered_qos('just a string')
+    with pytest.raises(ValueError, match='not YAML'):
+        offered_qos('- [unclosed')

@@ -20,9 +20,9 @@ from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Float64MultiArray, Int64MultiArray
 
 from mixcvar_ros.nodes.common import subscriber_qos
-from mixcvar_ros.nodes.replay import ReplayNode, offered_qos, recorded_namespace, replay_name
+from mixcvar_ros.nodes.replay import ReplayNode, recorded_namespace, replay_name
 from mixcvar_ros.store import BagReader, BagWriter, qos_profile_yaml
-from msg_schemas.qos import offered_qos_yaml, qos_for
+from msg_schemas.qos import offered_qos, offered_qos_yaml, qos_for
 
 REPO = Path(__file__).resolve().parents[3]
 F64 = 'std_msgs/msg/Float64MultiArray'

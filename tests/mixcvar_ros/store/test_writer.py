@@ -32,7 +32,8 @@ from mixcvar_ros.store.errors import (  # noqa: E402
     UnknownTopicError,
 )
 from mixcvar_ros.store.msgdefs import SEPARATOR, full_definition, msg_dependencies  # noqa: E402
-from mixcvar_ros.store.writer import BagWriter, qos_profile_yaml  # noqa: E402
+from mixcvar_ros.store.writer import BagWriter  # noqa: E402
+from msg_schemas.qos_yaml import qos_profile_yaml  # noqa: E402
 
 F64 = 'std_msgs/msg/Float64MultiArray'
 U8 = 'std_msgs/msg/UInt8MultiArray'
@@ -296,15 +297,6 @@ def test_config_and_use_errors(tmp_path):
         BagWriter(tmp_path / 'bag')
     # a bag without messages still has one (empty) file, as rosbag2 writes
     assert [p.name for p in (tmp_path / 'bag').glob('*.mcap')] == ['bag_0.mcap']
-
-
-def test_qos_yaml_from_an_rclpy_profile():
-    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
-    from mixcvar_ros.store.writer import qos_yaml_from_profile
-    profile = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
-                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
-    loaded = yaml.safe_load(qos_yaml_from_profile(profile))
-    assert loaded == yaml.safe_load(qos_profile_yaml(depth=1, durability='transient_local'))
 
 
 def test_writer_does_not_import_rclpy(tmp_path):
