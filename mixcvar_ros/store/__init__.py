@@ -6,6 +6,7 @@
 readable from damaged or truncated files. Neither needs rclpy. See ``docs/store.md``.
 """
 
+from .bagfiles import BagFileInfo, TopicInfo
 from .errors import (
     BagExistsError,
     DefinitionNotFoundError,
@@ -17,7 +18,7 @@ from .errors import (
 )
 from .msgdefs import full_definition, type_description_hash
 from .reader import BagMessage, BagReader, FileReport, TopicSummary
-from .writer import BagFileInfo, BagWriter, DroppedFile, TopicInfo
+from .writer import BagWriter, DroppedFile
 from msg_schemas.qos_yaml import qos_profile_dict, qos_profile_yaml, qos_profiles_yaml
 
 __all__ = [

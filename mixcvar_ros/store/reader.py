@@ -13,10 +13,7 @@ from __future__ import annotations
 import heapq
 import mmap
 import os
-import re
-import struct
 import warnings
-import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable, Iterator, NamedTuple
@@ -24,28 +21,30 @@ from typing import Any, Iterable, Iterator, NamedTuple
 import yaml
 
 from .errors import StoreClosedError, StoreError, StoreWarning
-
-try:
-    import zstandard
-except ImportError:  # pragma: no cover - installed with mcap's extras here
-    zstandard = None  # type: ignore[assignment]
-try:
-    import lz4.frame as lz4_frame
-except ImportError:  # pragma: no cover
-    lz4_frame = None  # type: ignore[assignment]
-
-MAGIC = b'\x89MCAP0\r\n'
-OP_HEADER, OP_FOOTER, OP_SCHEMA, OP_CHANNEL = 0x01, 0x02, 0x03, 0x04
-OP_MESSAGE, OP_CHUNK = 0x05, 0x06
-OP_CHUNK_INDEX, OP_DATA_END = 0x08, 0x0F
-ROS_SCHEMA_ENCODINGS = ('ros2msg', 'ros2idl')
-_FOOTER_SIZE = 9 + 8 + 8 + 4
-_U16 = struct.Struct('<H')
-_U32 = struct.Struct('<I')
-_U64 = struct.Struct('<Q')
-_MESSAGE_HEAD = struct.Struct('<HIQQ')
-_CHUNK_HEAD = struct.Struct('<QQQI')
-_SPLIT_INDEX = re.compile(r'_(\d+)\.mcap$')
+from .mcap_format import (
+    BAG_INFO_KEY,
+    MESSAGE_ENCODING,
+    MESSAGE_HEADER,
+    METADATA_FILE,
+    OP_CHANNEL,
+    OP_MESSAGE,
+    OP_SCHEMA,
+    PROFILE,
+    QOS_KEY,
+    ROS_SCHEMA_ENCODINGS,
+    Channel,
+    CorruptRecordError,
+    Schema,
+    header_end,
+    iter_records,
+    parse_channel,
+    parse_schema,
+    read_header,
+    read_summary,
+    read_unit,
+    split_key,
+    walk_units,
+)
 
 
 class BagMessage(NamedTuple):
@@ -57,33 +56,9 @@ class BagMessage(NamedTuple):
     log_time_ns: int
 
 
-class CorruptRecordError(ValueError):
-    """A record or chunk of an MCAP file cannot be decoded; the text says why."""
-
-
-_Corrupt = CorruptRecordError
-
-
 @dataclass
-class _Schema:
-    id: int
-    name: str
-    encoding: str
-    data: bytes = b''
-
-
-@dataclass
-class _Channel:
-    id: int
-    schema_id: int
-    topic: str
-    message_encoding: str
-    metadata: dict[str, str]
-
-
-@dataclass
-class _Unit:
-    """A chunk, or a run of top-level records, of one file."""
+class FileUnit:
+    """A chunk, or a run of top-level records, of one file, with what its messages hold."""
 
     kind: str  # 'chunk' or 'plain'
     offset: int
@@ -122,52 +97,16 @@ class FileReport:
     problems: list[StoreWarning] = field(default_factory=list)
 
 
-def _string(buf: Any, pos: int) -> tuple[str, int]:
-    (size,) = _U32.unpack_from(buf, pos)
-    pos += 4
-    if pos + size > len(buf):
-        raise _Corrupt('string runs past its record')
-    return bytes(buf[pos:pos + size]).decode('utf-8'), pos + size
-
-
-def _parse_schema(body: bytes) -> _Schema:
-    try:
-        (schema_id,) = _U16.unpack_from(body, 0)
-        name, pos = _string(body, 2)
-        encoding, pos = _string(body, pos)
-        (size,) = _U32.unpack_from(body, pos)
-        return _Schema(schema_id, name, encoding, bytes(body[pos + 4:pos + 4 + size]))
-    except (struct.error, UnicodeDecodeError) as err:
-        raise _Corrupt(f'bad schema record ({err})') from None
-
-
-def _parse_channel(body: bytes) -> _Channel:
-    try:
-        channel_id, schema_id = struct.unpack_from('<HH', body, 0)
-        topic, pos = _string(body, 4)
-        encoding, pos = _string(body, pos)
-        (size,) = _U32.unpack_from(body, pos)
-        pos += 4
-        end = pos + size
-        metadata: dict[str, str] = {}
-        while pos < end:
-            key, pos = _string(body, pos)
-            value, pos = _string(body, pos)
-            metadata[key] = value
-        return _Channel(channel_id, schema_id, topic, encoding, metadata)
-    except (struct.error, UnicodeDecodeError) as err:
-        raise _Corrupt(f'bad channel record ({err})') from None
-
-
-class _McapFile:
+class McapFile:
     """One .mcap file: located units, schemas, channels, and what was wrong with it."""
 
     def __init__(self, path: Path, listed: bool = True) -> None:
+        """Open, walk and check the file; what is wrong goes to ``report.problems``."""
         self.path = path
         self.report = FileReport(path=str(path), listed=listed)
-        self.schemas: dict[int, _Schema] = {}
-        self.channels: dict[int, _Channel] = {}
-        self.units: list[_Unit] = []
+        self.schemas: dict[int, Schema] = {}
+        self.channels: dict[int, Channel] = {}
+        self.units: list[FileUnit] = []
         self.usable: dict[int, tuple[str, str]] = {}  # channel id -> (topic, type)
         self._problems: list[str] = []
         self._file: Any = None
@@ -185,24 +124,22 @@ class _McapFile:
         except OSError as err:
             self._fail(f'cannot read: {err}')
             return
-        if len(self.buf) < len(MAGIC) or self.buf[:len(MAGIC)] != MAGIC:
-            what = 'empty file' if not len(self.buf) else 'no MCAP magic at the start'
-            self._fail(f'not an MCAP file ({what})')
-            return
-        head = self._record_at(len(MAGIC))
-        if head is None or head[0] != OP_HEADER:
-            self._fail('not an MCAP file (no complete header record after the magic)')
+        if not len(self.buf):
+            self._fail('not an MCAP file (empty file)')
             return
         try:
-            profile, _ = _string(self.buf[head[1]:head[2]], 0)
-        except (struct.error, UnicodeDecodeError, _Corrupt):
-            self._fail('not an MCAP file (unreadable header record)')
+            profile = read_header(self.buf)
+        except CorruptRecordError as err:
+            self._fail(str(err))
+            return
+        if profile is None:
+            self._fail('not an MCAP file (no complete header record after the magic)')
             return
         self.report.opened = True
         self.report.profile = profile
-        if profile != 'ros2':
-            self._problems.append(f"profile is {profile!r}, not 'ros2'")
-        self._scan(head[2])
+        if profile != PROFILE:
+            self._problems.append(f"profile is {profile!r}, not {PROFILE!r}")
+        self._scan(header_end(self.buf))
         self._validate_units()
         self._check_channels()
         self.report.chunks = sum(1 for u in self.units if u.kind == 'chunk')
@@ -217,60 +154,25 @@ class _McapFile:
         self.report.problems.append(StoreWarning(str(self.path), problem, 0))
         self.close()
 
-    def _record_at(self, pos: int) -> tuple[int, int, int] | None:
-        """(opcode, body start, body end) of the record at pos, or None if it is cut off."""
-        if pos + 9 > len(self.buf):
-            return None
-        opcode = self.buf[pos]
-        (length,) = _U64.unpack_from(self.buf, pos + 1)
-        if pos + 9 + length > len(self.buf):
-            return None
-        return opcode, pos + 9, pos + 9 + length
-
     def _scan(self, pos: int) -> None:
-        """Walk the data section record by record; find chunks and top-level records."""
-        buf = self.buf
-        size = len(buf)
-        plain_start = -1
-        plain_useful = False
-        outcome = ''
-        while True:
-            if pos + 9 > size:
-                outcome = 'truncated'
-                break
-            opcode = buf[pos]
-            (length,) = _U64.unpack_from(buf, pos + 1)
-            end = pos + 9 + length
-            if opcode == 0 or (OP_DATA_END < opcode < 0x80):
-                outcome = f'damaged record framing at byte {pos} (opcode {opcode:#x})'
-                break
-            if end > size:
-                outcome = 'truncated'
-                break
-            if opcode == OP_CHUNK:
-                if plain_useful:
-                    self.units.append(_Unit('plain', plain_start, pos - plain_start))
-                plain_start, plain_useful = -1, False
-                self.units.append(_Unit('chunk', pos, end - pos))
-            elif opcode in (OP_DATA_END, OP_FOOTER):
-                if plain_useful:
-                    self.units.append(_Unit('plain', plain_start, pos - plain_start))
-                plain_start, plain_useful = -1, False
-                outcome = 'complete'
-                break
-            else:
-                if plain_start < 0:
-                    plain_start = pos
-                if opcode in (OP_SCHEMA, OP_CHANNEL, OP_MESSAGE):
-                    plain_useful = True
-            pos = end
-        if outcome != 'complete' and plain_useful:
-            self.units.append(_Unit('plain', plain_start, pos - plain_start))
-        complete_chunks = sum(1 for u in self.units if u.kind == 'chunk')
-        footer_ok = self._read_summary(after=pos if outcome != 'complete' else -1)
-        self.report.complete = outcome == 'complete' and footer_ok
-        if outcome == 'truncated':
-            extra = sum(1 for u in self.units if u.kind == 'chunk') - complete_chunks
+        """Locate the data section's units (and, past damage, chunks the summary indexes)."""
+        walk = walk_units(self.buf, pos)
+        self.units.extend(FileUnit(u.kind, u.offset, u.length) for u in walk.units)
+        complete_chunks = sum(1 for u in walk.units if u.kind == 'chunk')
+        summary = read_summary(self.buf)
+        if summary is not None:
+            for schema in summary.schemas.values():
+                self.schemas.setdefault(schema.id, schema)
+            for channel in summary.channels.values():
+                self.channels.setdefault(channel.id, channel)
+            if walk.outcome != 'end':
+                known = {u.offset for u in self.units}
+                self.units.extend(FileUnit('chunk', c.offset, c.length) for c in summary.chunks
+                                  if c.offset >= walk.stop and c.offset not in known)
+        self.report.complete = walk.outcome == 'end' and summary is not None
+        size, pos = len(self.buf), walk.stop
+        extra = sum(1 for u in self.units if u.kind == 'chunk') - complete_chunks
+        if walk.outcome == 'more':
             if extra:
                 self._problems.append(
                     f'a record is cut off at byte {pos} of {size}; read {complete_chunks} '
@@ -284,64 +186,16 @@ class _McapFile:
                     f'truncated: the record at byte {pos} is cut off by the end of the file '
                     f'({size} bytes, no footer); kept the {complete_chunks} complete chunks '
                     'before it')
-        elif outcome != 'complete':
-            extra = sum(1 for u in self.units if u.kind == 'chunk') - complete_chunks
+        elif walk.outcome != 'end':
             how = (f'{extra} later chunks found through the summary index' if extra
                    else 'no summary index to find later chunks')
-            self._problems.append(f'{outcome}: kept the {complete_chunks} chunks before it, '
-                                  f'{how}')
-        elif not footer_ok:
+            self._problems.append(f'{walk.outcome}: kept the {complete_chunks} chunks before '
+                                  f'it, {how}')
+        elif summary is None:
             self._problems.append('no valid summary/footer after the data section (file cut '
                                   'off while closing); all messages kept')
 
-    def _read_summary(self, after: int) -> bool:
-        """Read the footer and summary; add summary schemas/channels and chunks past ``after``."""
-        buf = self.buf
-        size = len(buf)
-        if size < len(MAGIC) * 2 + _FOOTER_SIZE or buf[size - len(MAGIC):] != MAGIC:
-            return False
-        pos = size - len(MAGIC) - _FOOTER_SIZE
-        record = self._record_at(pos)
-        if record is None or record[0] != OP_FOOTER or record[2] != size - len(MAGIC):
-            return False
-        (summary_start,) = _U64.unpack_from(buf, record[1])
-        if summary_start == 0:
-            return True
-        if not len(MAGIC) < summary_start <= pos:
-            return False
-        known = {u.offset for u in self.units}
-        cursor = summary_start
-        try:
-            while cursor < pos:
-                rec = self._record_at(cursor)
-                if rec is None or rec[2] > pos:
-                    return False
-                opcode, body, end = rec
-                if opcode == OP_SCHEMA:
-                    schema = _parse_schema(bytes(buf[body:end]))
-                    self.schemas.setdefault(schema.id, schema)
-                elif opcode == OP_CHANNEL:
-                    channel = _parse_channel(bytes(buf[body:end]))
-                    self.channels.setdefault(channel.id, channel)
-                elif opcode == OP_CHUNK_INDEX and after >= 0:
-                    chunk_start, chunk_length = struct.unpack_from('<QQ', buf, body + 16)
-                    if (chunk_start >= after and chunk_start not in known
-                            and chunk_start + chunk_length <= size):
-                        self.units.append(_Unit('chunk', chunk_start, chunk_length))
-                cursor = end
-        except (_Corrupt, struct.error):
-            return False
-        return True
-
     # -- decoding --------------------------------------------------------------------------
-
-    def _unit_records(self, unit: _Unit) -> Any:
-        """Return the record bytes of a unit (decompressed and CRC-checked for a chunk)."""
-        return read_unit(self.buf, unit.kind, unit.offset, unit.length)
-
-    def _iter_records(self, data: Any) -> Iterator[tuple[int, int, int]]:
-        """(opcode, body start, body end) of each record in a unit's bytes."""
-        return iter_records(data)
 
     def _validate_units(self) -> None:
         """Decode every unit once: learn schemas/channels, count messages, mark bad chunks."""
@@ -349,17 +203,17 @@ class _McapFile:
         for order, unit in enumerate(self.units):
             unit.order = order
             try:
-                data = self._unit_records(unit)
+                data = read_unit(self.buf, unit.kind, unit.offset, unit.length)
                 counts: dict[int, int] = {}
                 first = True
                 last = 0
-                schemas: list[_Schema] = []
-                channels: list[_Channel] = []
-                for opcode, body, end in self._iter_records(data):
+                schemas: list[Schema] = []
+                channels: list[Channel] = []
+                for opcode, body, end in iter_records(data):
                     if opcode == OP_MESSAGE:
-                        if end - body < _MESSAGE_HEAD.size:
-                            raise _Corrupt('a message record is too short')
-                        channel_id, _, log_time, _ = _MESSAGE_HEAD.unpack_from(data, body)
+                        if end - body < MESSAGE_HEADER.size:
+                            raise CorruptRecordError('a message record is too short')
+                        channel_id, _, log_time, _ = MESSAGE_HEADER.unpack_from(data, body)
                         counts[channel_id] = counts.get(channel_id, 0) + 1
                         if first:
                             unit.start_ns = unit.end_ns = log_time
@@ -371,10 +225,10 @@ class _McapFile:
                             unit.end_ns = max(unit.end_ns, log_time)
                         last = log_time
                     elif opcode == OP_SCHEMA:
-                        schemas.append(_parse_schema(bytes(data[body:end])))
+                        schemas.append(parse_schema(bytes(data[body:end])))
                     elif opcode == OP_CHANNEL:
-                        channels.append(_parse_channel(bytes(data[body:end])))
-            except _Corrupt as err:
+                        channels.append(parse_channel(bytes(data[body:end])))
+            except CorruptRecordError as err:
                 unit.bad = str(err)
                 where = 'chunk' if unit.kind == 'chunk' else 'records'
                 self._problems.append(f'corrupt {where} at byte {unit.offset} ({unit.bad}); '
@@ -409,7 +263,7 @@ class _McapFile:
                 self._problems.append(
                     f'topic {channel.topic!r}: unknown schema encoding {schema.encoding!r} '
                     f"(not 'ros2msg'); its {count} messages are skipped")
-            elif channel.message_encoding != 'cdr':
+            elif channel.message_encoding != MESSAGE_ENCODING:
                 self._problems.append(
                     f'topic {channel.topic!r}: message encoding {channel.message_encoding!r} '
                     f"is not 'cdr'; its {count} messages are skipped")
@@ -418,24 +272,24 @@ class _McapFile:
 
     # -- reading ---------------------------------------------------------------------------
 
-    def _unit_messages(self, unit: _Unit, topics: frozenset[str] | None,
+    def _unit_messages(self, unit: FileUnit, topics: frozenset[str] | None,
                        ) -> list[tuple[int, int, int, BagMessage]]:
         """Messages of one good unit as (log time, unit order, index, message)."""
         out: list[tuple[int, int, int, BagMessage]] = []
         try:
-            data = self._unit_records(unit)
+            data = read_unit(self.buf, unit.kind, unit.offset, unit.length)
             usable = self.usable
-            for index, (opcode, body, end) in enumerate(self._iter_records(data)):
+            for index, (opcode, body, end) in enumerate(iter_records(data)):
                 if opcode != OP_MESSAGE:
                     continue
-                channel_id, _, log_time, _ = _MESSAGE_HEAD.unpack_from(data, body)
+                channel_id, _, log_time, _ = MESSAGE_HEADER.unpack_from(data, body)
                 found = usable.get(channel_id)
                 if found is None or (topics is not None and found[0] not in topics):
                     continue
                 out.append((log_time, unit.order, index,
                             BagMessage(found[0], found[1],
-                                       bytes(data[body + _MESSAGE_HEAD.size:end]), log_time)))
-        except _Corrupt:  # changed on disk since it was validated
+                                       bytes(data[body + MESSAGE_HEADER.size:end]), log_time)))
+        except CorruptRecordError:  # changed on disk since it was validated
             return []
         return out
 
@@ -464,17 +318,13 @@ class _McapFile:
                 yield heapq.heappop(heap)[3]
 
     def close(self) -> None:
+        """Release the file."""
         if isinstance(self.buf, mmap.mmap):
             self.buf.close()
         self.buf = None
         if self._file is not None:
             self._file.close()
             self._file = None
-
-
-def _split_key(path: Path) -> tuple[int, str]:
-    match = _SPLIT_INDEX.search(path.name)
-    return (int(match.group(1)) if match else -1, path.name)
 
 
 class BagReader:
@@ -493,14 +343,14 @@ class BagReader:
         self.path = Path(path)
         self.metadata: dict[str, Any] | None = None
         self.problems: list[StoreWarning] = []
-        self._files: list[_McapFile] = []
+        self._files: list[McapFile] = []
         self._closed = False
         self._warn = warn
         self._include_unlisted = include_unlisted
         if self.path.is_dir():
             self._open_directory()
         elif self.path.is_file():
-            self._files.append(_McapFile(self.path))
+            self._files.append(McapFile(self.path))
             self._collect(self._files[0])
         else:
             raise StoreError(str(self.path), 'no such bag directory or .mcap file')
@@ -515,18 +365,18 @@ class BagReader:
     def _note(self, file: Path, problem: str, kept: int) -> None:
         self.problems.append(StoreWarning(str(file), problem, kept))
 
-    def _collect(self, mcap_file: _McapFile) -> None:
+    def _collect(self, mcap_file: McapFile) -> None:
         self.problems.extend(mcap_file.report.problems)
 
     def _open_directory(self) -> None:
-        meta_path = self.path / 'metadata.yaml'
-        present = sorted(self.path.glob('*.mcap'), key=_split_key)
+        meta_path = self.path / METADATA_FILE
+        present = sorted(self.path.glob('*.mcap'), key=split_key)
         listed: list[Path] | None = None
         unreadable = False
         if meta_path.exists():
             try:
                 loaded = yaml.safe_load(meta_path.read_text(encoding='utf-8'))
-                info = loaded['rosbag2_bagfile_information']
+                info = loaded[BAG_INFO_KEY]
                 listed = [self.path / str(name) for name in info['relative_file_paths']]
                 self.metadata = info
             except (OSError, ValueError, yaml.YAMLError, KeyError, TypeError) as err:
@@ -539,7 +389,7 @@ class BagReader:
                 raise StoreError(str(self.path), 'not a bag: no metadata.yaml and no .mcap '
                                  'files')
             for file in present:
-                self._files.append(_McapFile(file, listed=False))
+                self._files.append(McapFile(file, listed=False))
             for mcap_file in self._files:
                 self._collect(mcap_file)
             if not unreadable:
@@ -549,12 +399,12 @@ class BagReader:
         seen = {p.resolve() for p in listed}
         for file in listed:
             if file.is_file():
-                self._files.append(_McapFile(file))
+                self._files.append(McapFile(file))
             else:
                 self._note(file, 'listed in metadata.yaml but missing', 0)
         for file in present:
             if file.resolve() not in seen and self._include_unlisted:
-                self._files.append(_McapFile(file, listed=False))
+                self._files.append(McapFile(file, listed=False))
         for mcap_file in self._files:
             if not mcap_file.report.listed:
                 mcap_file.report.problems.append(StoreWarning(
@@ -588,8 +438,7 @@ class BagReader:
                         continue
                     topic = found.get(usable[0])
                     if topic is None:
-                        qos = mcap_file.channels[channel_id].metadata.get(
-                            'offered_qos_profiles', '')
+                        qos = mcap_file.channels[channel_id].metadata.get(QOS_KEY, '')
                         topic = found[usable[0]] = TopicSummary(usable[0], usable[1], 0, qos)
                     topic.message_count += count
         return found
@@ -622,224 +471,3 @@ class BagReader:
     def __exit__(self, *exc: object) -> None:
         """Close the reader."""
         self.close()
-
-
-# -- chunk-level access ------------------------------------------------------------------------
-# Used by ``transitions.TransitionIndex``, which indexes a bag incrementally (also the file still
-# being written) and reads single chunks back by offset, so it needs the file's units and their
-# offsets rather than a stream of messages.
-
-MESSAGE_HEADER = _MESSAGE_HEAD  # channel id u16, sequence u32, log time u64, publish time u64
-
-
-class UnitRef(NamedTuple):
-    """A readable unit of an .mcap file: a chunk record, or a run of top-level records."""
-
-    kind: str    # 'chunk' or 'plain'
-    offset: int  # byte offset of its first record in the file
-    length: int  # its bytes in the file, records included
-
-
-class FileWalk(NamedTuple):
-    """What walking an .mcap data section from some offset found (see ``walk_units``)."""
-
-    units: list[UnitRef]
-    stop: int      # where the walk stopped: the offset to resume from
-    outcome: str   # 'end', 'more', or what is damaged (see walk_units)
-
-
-class FileSummary(NamedTuple):
-    """Schemas, channels and chunk locations from the summary section of a complete file."""
-
-    schemas: dict[int, _Schema]
-    channels: dict[int, _Channel]
-    chunks: list[UnitRef]
-
-
-def read_header(buf: Any) -> str | None:
-    """Return the profile of the MCAP header at the start of buf; None while it is incomplete.
-
-    Raises ``CorruptRecordError`` if buf does not start like an MCAP file.
-    """
-    size = len(buf)
-    if size < len(MAGIC):
-        if bytes(buf[:size]) != MAGIC[:size]:
-            raise CorruptRecordError('not an MCAP file (no MCAP magic at the start)')
-        return None
-    if bytes(buf[:len(MAGIC)]) != MAGIC:
-        raise CorruptRecordError('not an MCAP file (no MCAP magic at the start)')
-    pos = len(MAGIC)
-    if pos + 9 > size:
-        return None
-    opcode = buf[pos]
-    (length,) = _U64.unpack_from(buf, pos + 1)
-    if opcode != OP_HEADER:
-        raise CorruptRecordError('not an MCAP file (no header record after the magic)')
-    if pos + 9 + length > size:
-        return None
-    try:
-        profile, _ = _string(bytes(buf[pos + 9:pos + 9 + length]), 0)
-    except (struct.error, UnicodeDecodeError) as err:
-        raise CorruptRecordError(f'not an MCAP file (unreadable header record: {err})') from None
-    return profile
-
-
-def header_end(buf: Any) -> int:
-    """Return the offset just past the magic and header record (call after read_header)."""
-    (length,) = _U64.unpack_from(buf, len(MAGIC) + 1)
-    return len(MAGIC) + 9 + length
-
-
-def walk_units(buf: Any, start: int) -> FileWalk:
-    """Walk the top-level records of an .mcap buffer from ``start`` and locate its units.
-
-    Each complete chunk record is a 'chunk' unit; a run of top-level schema, channel or message
-    records between chunks is a 'plain' unit. Nothing is decompressed. ``outcome`` is 'end'
-    when the data section ended (data end or footer record), 'more' when the buffer ends at
-    ``stop`` or a record there is cut off by its end (a file still being written, or a
-    truncated one: walk again from ``stop`` once it has grown), or a description of damaged
-    record framing at ``stop``.
-    """
-    size = len(buf)
-    units: list[UnitRef] = []
-    plain_start = -1
-    pos = start
-    outcome = 'more'
-    while True:
-        if pos + 9 > size:
-            break
-        opcode = buf[pos]
-        (length,) = _U64.unpack_from(buf, pos + 1)
-        if opcode == 0 or (OP_DATA_END < opcode < 0x80):
-            outcome = f'damaged record framing at byte {pos} (opcode {opcode:#x})'
-            break
-        end = pos + 9 + length
-        if end > size:
-            break
-        if opcode in (OP_CHUNK, OP_DATA_END, OP_FOOTER):
-            if plain_start >= 0:
-                units.append(UnitRef('plain', plain_start, pos - plain_start))
-                plain_start = -1
-            if opcode != OP_CHUNK:
-                outcome = 'end'
-                break
-            units.append(UnitRef('chunk', pos, end - pos))
-        elif opcode in (OP_SCHEMA, OP_CHANNEL, OP_MESSAGE) and plain_start < 0:
-            plain_start = pos
-        pos = end
-    if plain_start >= 0:
-        units.append(UnitRef('plain', plain_start, pos - plain_start))
-    return FileWalk(units, pos, outcome)
-
-
-def read_unit(buf: Any, kind: str, offset: int, length: int) -> Any:
-    """Return the records of one unit: a chunk decompressed and CRC-checked, or plain records.
-
-    ``offset`` and ``length`` locate the unit in ``buf``. Raises ``CorruptRecordError``.
-    """
-    if kind == 'plain':
-        return buf[offset:offset + length]
-    pos = offset
-    if pos + 9 > len(buf) or buf[pos] != OP_CHUNK:
-        raise CorruptRecordError('no chunk record at its indexed offset')
-    body = pos + 9
-    end = offset + length
-    try:
-        _, _, uncompressed_size, crc = _CHUNK_HEAD.unpack_from(buf, body)
-        compression, cursor = _string(buf, body + _CHUNK_HEAD.size)
-        (records_size,) = _U64.unpack_from(buf, cursor)
-    except (struct.error, UnicodeDecodeError) as err:
-        raise CorruptRecordError(f'bad chunk header ({err})') from None
-    cursor += 8
-    if cursor + records_size > end:
-        raise CorruptRecordError('chunk data runs past the chunk record')
-    compressed = buf[cursor:cursor + records_size]
-    try:
-        if compression == '':
-            data = compressed
-        elif compression == 'zstd' and zstandard is not None:
-            data = zstandard.ZstdDecompressor().decompress(
-                compressed, max_output_size=uncompressed_size)
-        elif compression == 'lz4' and lz4_frame is not None:
-            data = lz4_frame.decompress(compressed)
-        else:
-            raise CorruptRecordError(f'unsupported chunk compression {compression!r}')
-    except CorruptRecordError:
-        raise
-    except Exception as err:  # zstd/lz4 raise their own error types
-        raise CorruptRecordError(f'cannot decompress {compression} data ({err})') from None
-    if len(data) != uncompressed_size:
-        raise CorruptRecordError(
-            f'decompressed to {len(data)} bytes, header says {uncompressed_size}')
-    if crc and zlib.crc32(data) != crc:
-        raise CorruptRecordError('CRC mismatch')
-    return data
-
-
-def iter_records(data: Any) -> Iterator[tuple[int, int, int]]:
-    """Yield (opcode, body start, body end) of each record in a unit's bytes.
-
-    Raises ``CorruptRecordError`` when a record runs past the end.
-    """
-    pos = 0
-    size = len(data)
-    while pos < size:
-        if pos + 9 > size:
-            raise CorruptRecordError('a record header is cut off')
-        opcode = data[pos]
-        (length,) = _U64.unpack_from(data, pos + 1)
-        end = pos + 9 + length
-        if end > size:
-            raise CorruptRecordError(f'a record (opcode {opcode:#x}) runs past the chunk')
-        yield opcode, pos + 9, end
-        pos = end
-
-
-def parse_schema(body: bytes) -> _Schema:
-    """Parse a schema record's body: (id, name, encoding). Raises ``CorruptRecordError``."""
-    return _parse_schema(body)
-
-
-def parse_channel(body: bytes) -> _Channel:
-    """Parse a channel record's body (id, schema id, topic, encoding, metadata)."""
-    return _parse_channel(body)
-
-
-def read_summary(buf: Any) -> FileSummary | None:
-    """Return the summary section of a complete file; None without a valid footer/summary."""
-    size = len(buf)
-    if size < len(MAGIC) * 2 + _FOOTER_SIZE or bytes(buf[size - len(MAGIC):]) != MAGIC:
-        return None
-    pos = size - len(MAGIC) - _FOOTER_SIZE
-    if buf[pos] != OP_FOOTER or _U64.unpack_from(buf, pos + 1)[0] != _FOOTER_SIZE - 9:
-        return None
-    (summary_start,) = _U64.unpack_from(buf, pos + 9)
-    found = FileSummary({}, {}, [])
-    if summary_start == 0:
-        return found
-    if not len(MAGIC) < summary_start <= pos:
-        return None
-    cursor = summary_start
-    try:
-        while cursor < pos:
-            if cursor + 9 > pos:
-                return None
-            opcode = buf[cursor]
-            (length,) = _U64.unpack_from(buf, cursor + 1)
-            body, end = cursor + 9, cursor + 9 + length
-            if end > pos:
-                return None
-            if opcode == OP_SCHEMA:
-                schema = _parse_schema(bytes(buf[body:end]))
-                found.schemas.setdefault(schema.id, schema)
-            elif opcode == OP_CHANNEL:
-                channel = _parse_channel(bytes(buf[body:end]))
-                found.channels.setdefault(channel.id, channel)
-            elif opcode == OP_CHUNK_INDEX:
-                chunk_start, chunk_length = struct.unpack_from('<QQ', buf, body + 16)
-                if chunk_start + chunk_length <= size:
-                    found.chunks.append(UnitRef('chunk', chunk_start, chunk_length))
-            cursor = end
-    except (CorruptRecordError, struct.error):
-        return None
-    return found

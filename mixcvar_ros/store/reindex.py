@@ -12,16 +12,14 @@ it is complete and fsynced, so an interrupted reindex loses nothing.
 from __future__ import annotations
 
 import os
-import re
 from pathlib import Path
 from typing import NamedTuple
 
+from .bagfiles import (COMPRESSIONS, BagFileInfo, OpenFile, TopicInfo, bag_metadata,
+                       finish_file, parse_offered_qos, write_metadata_file)
 from .errors import StoreError, StoreWarning
-from .reader import _McapFile
-from .writer import (COMPRESSIONS, METADATA_FILE, BagFileInfo, TopicInfo, _OpenFile,
-                     parse_offered_qos, bag_metadata, finish_file, write_metadata_file)
-
-_SPLIT_INDEX = re.compile(r'_(\d+)\.mcap$')
+from .mcap_format import METADATA_FILE, QOS_KEY, TYPE_HASH_KEY, split_key
+from .reader import McapFile
 
 
 def reindex_hint(bag: str | os.PathLike, problems: list[StoreWarning]) -> str:
@@ -58,28 +56,22 @@ class ReindexReport(NamedTuple):
         return sum(f.info.message_count for f in self.files)
 
 
-def split_key(path: Path) -> tuple[int, str]:
-    """Return the sort key of a split file name (<bag>_<index>.mcap)."""
-    match = _SPLIT_INDEX.search(path.name)
-    return (int(match.group(1)) if match else -1, path.name)
-
-
-def _topics(source: _McapFile) -> dict[int, TopicInfo]:
+def _topics(source: McapFile) -> dict[int, TopicInfo]:
     """Return the usable channels of a file as TopicInfo, keyed by channel id."""
     topics = {}
     for channel_id, (topic, type_name) in source.usable.items():
         channel = source.channels[channel_id]
         schema = source.schemas[channel.schema_id]
-        qos = channel.metadata.get('offered_qos_profiles', '')
+        qos = channel.metadata.get(QOS_KEY, '')
         topics[channel_id] = TopicInfo(
             name=topic, type_name=type_name, offered_qos_yaml=qos,
             offered_qos_profiles=parse_offered_qos(topic, qos),
-            type_description_hash=channel.metadata.get('topic_type_hash', ''),
+            type_description_hash=channel.metadata.get(TYPE_HASH_KEY, ''),
             definition=schema.data.decode('utf-8', errors='replace'))
     return topics
 
 
-def _complete_info(path: Path, source: _McapFile, topics: dict[int, TopicInfo]) -> BagFileInfo:
+def _complete_info(path: Path, source: McapFile, topics: dict[int, TopicInfo]) -> BagFileInfo:
     """Return the listing of a complete file from what the reader counted in it."""
     units = [u for u in source.units if not u.bad and u.messages]
     counts: dict[str, int] = {}
@@ -103,7 +95,7 @@ def repair_file(path: str | os.PathLike, compression: str = 'zstd',
     Raises StoreError if nothing in the file is readable.
     """
     path = Path(path)
-    source = _McapFile(path)
+    source = McapFile(path)
     try:
         problems = list(source.report.problems)
         if not source.report.opened:
@@ -114,7 +106,7 @@ def repair_file(path: str | os.PathLike, compression: str = 'zstd',
                                 list(topics.values()), False, problems)
         tmp = path.with_name(f'.{path.name}.reindex')
         tmp.unlink(missing_ok=True)
-        out = _OpenFile(tmp, COMPRESSIONS[compression], chunk_size)
+        out = OpenFile(tmp, COMPRESSIONS[compression], chunk_size)
         by_name = {t.name: t for t in topics.values()}
         for topic in by_name.values():
             out.add_topic(topic)

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import mmap
 import os
-import re
 import struct
 import warnings
 from collections.abc import Callable
@@ -32,11 +31,15 @@ from msg_schemas.tables import (ACTION_SPEC, REWARD_SPEC, STATE_SPEC, decode_act
                                 decode_reward, decode_state)
 
 from .errors import StoreClosedError, StoreError, StoreWarning
-from .reader import (
+from .mcap_format import (
+    BAG_INFO_KEY,
+    MESSAGE_ENCODING,
     MESSAGE_HEADER,
+    METADATA_FILE,
     OP_CHANNEL,
     OP_MESSAGE,
     OP_SCHEMA,
+    PROFILE,
     ROS_SCHEMA_ENCODINGS,
     CorruptRecordError,
     UnitRef,
@@ -47,6 +50,7 @@ from .reader import (
     read_header,
     read_summary,
     read_unit,
+    split_key,
     walk_units,
 )
 
@@ -67,7 +71,6 @@ REWARD_TERMINATED, REWARD_REWARD, REWARD_NEXT_OBS = (
 MAX_PENDING = 1000
 _DECODERS: tuple[Callable[[Any], Any], ...] = (decode_state, decode_action, decode_reward)
 _CHUNK_KINDS = ('chunk', 'plain')
-_SPLIT_INDEX = re.compile(r'_(\d+)\.mcap$')
 _MAX_POSITION = 2 ** 32 - 1
 _NOT_INDEXED, _NO_CHANNEL = -1, -2
 
@@ -90,11 +93,6 @@ class EmptyIndexError(TransitionIndexError):
 
 class _BadMessage(Exception):
     """Internal: a message that cannot be indexed (the text says why)."""
-
-
-def _split_key(path: Path) -> tuple[int, str]:
-    match = _SPLIT_INDEX.search(path.name)
-    return (int(match.group(1)) if match else -1, path.name)
 
 
 def _grow(old: np.ndarray, parts: list[Any], dtype: Any, shape: tuple[int, ...] = ()
@@ -221,7 +219,7 @@ class TransitionIndex:
         self._new: dict[str, list[Any]] = {}
         if self.path.is_dir():
             self._single = False
-            if not self._live and not (self.path / 'metadata.yaml').exists() and not any(
+            if not self._live and not (self.path / METADATA_FILE).exists() and not any(
                     self.path.glob('*.mcap')):
                 raise BagNotFoundError(str(self.path), 'not a bag: no metadata.yaml and no '
                                        '.mcap files')
@@ -345,7 +343,7 @@ class TransitionIndex:
         for name in names:
             if name not in self._files:
                 self._open_file(name)
-        newest = max(names, key=lambda n: _split_key(Path(n))) if names else None
+        newest = max(names, key=lambda n: split_key(Path(n))) if names else None
         try:
             for name in names:
                 indexed = self._files.get(name)
@@ -368,12 +366,12 @@ class TransitionIndex:
         """Return the .mcap names to index, in store order, and those metadata.yaml lists."""
         if self._single:
             return [self.path.name], None
-        present = sorted(self.path.glob('*.mcap'), key=_split_key)
+        present = sorted(self.path.glob('*.mcap'), key=split_key)
         present_names = [p.name for p in present]
         meta = self._metadata()
         if meta is None:
             if present and not self._live:
-                self._problem(str(self.path / 'metadata.yaml'), 'metadata', 'missing: indexing '
+                self._problem(str(self.path / METADATA_FILE), 'metadata', 'missing: indexing '
                               'the .mcap files present in split order', 0)
             return present_names, None
         listed = set(meta)
@@ -389,7 +387,7 @@ class TransitionIndex:
 
     def _metadata(self) -> list[str] | None:
         """File names metadata.yaml lists (re-read only when it changed); None without one."""
-        path = self.path / 'metadata.yaml'
+        path = self.path / METADATA_FILE
         try:
             stat = path.stat()
         except FileNotFoundError:
@@ -400,7 +398,7 @@ class TransitionIndex:
         self._meta_key = key
         try:
             loaded = yaml.safe_load(path.read_text(encoding='utf-8'))
-            names = [str(n) for n in loaded['rosbag2_bagfile_information']
+            names = [str(n) for n in loaded[BAG_INFO_KEY]
                      ['relative_file_paths']]
         except (OSError, ValueError, yaml.YAMLError, KeyError, TypeError) as err:
             self._problem(str(path), 'metadata', f'unreadable metadata.yaml '
@@ -459,9 +457,9 @@ class TransitionIndex:
                 return
             if profile is None:
                 return
-            if profile != 'ros2':
+            if profile != PROFILE:
                 self._problem(str(indexed.path), 'profile',
-                              f"profile is {profile!r}, not 'ros2'", 0)
+                              f"profile is {profile!r}, not {PROFILE!r}", 0)
             summary = read_summary(buf)
             if summary is not None:   # a complete file: its channels even if a chunk is bad
                 indexed.schemas.update(summary.schemas)
@@ -522,7 +520,7 @@ class TransitionIndex:
         where = str(indexed.path)
         if base == COLLECT_TOPIC:
             if (schema is not None and schema.name == REQUEST_TYPE
-                    and channel.message_encoding == 'cdr'
+                    and channel.message_encoding == MESSAGE_ENCODING
                     and (self._namespace is None or namespace == self._namespace)):
                 role = COLLECT
         elif base not in ROLES:
@@ -531,7 +529,8 @@ class TransitionIndex:
             self._problem(where, f'schema {channel.topic}', f'topic {channel.topic!r} has no '
                           f'schema (id {channel.schema_id}); its messages are skipped',
                           indexed.messages)
-        elif schema.encoding not in ROS_SCHEMA_ENCODINGS or channel.message_encoding != 'cdr':
+        elif (schema.encoding not in ROS_SCHEMA_ENCODINGS
+              or channel.message_encoding != MESSAGE_ENCODING):
             self._problem(where, f'encoding {channel.topic}', f'topic {channel.topic!r}: '
                           f'schema encoding {schema.encoding!r}, message encoding '
                           f"{channel.message_encoding!r} (not 'ros2msg' and 'cdr'); its "

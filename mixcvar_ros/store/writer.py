@@ -15,17 +15,14 @@ indexes written, fsynced) before ``metadata.yaml`` is rewritten to list them (te
 
 from __future__ import annotations
 
-import io
 import os
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterable, Mapping, NamedTuple, Sequence
+from typing import Any, Callable, Mapping, NamedTuple, Sequence
 
 import yaml
-from mcap.writer import CompressionType, Writer as McapWriter, __version__ as MCAP_VERSION
 
-from msg_schemas.qos_yaml import QosYamlError, parse_qos_yaml
-
+from .bagfiles import (COMPRESSIONS, BagFileInfo, OpenFile, TopicInfo, bag_metadata,
+                       finish_file, parse_offered_qos, write_metadata_file)
 from .errors import (
     BagExistsError,
     StoreClosedError,
@@ -33,47 +30,9 @@ from .errors import (
     StoreError,
     UnknownTopicError,
 )
+from .mcap_format import BAG_INFO_KEY, METADATA_FILE, split_key
 from .msgdefs import full_definition, normalize_type_name, type_description_hash
-
-METADATA_VERSION = 9
-METADATA_FILE = 'metadata.yaml'
-ROS_DISTRO = 'jazzy'
-LIBRARY = f'mixcvar_ros.store; mcap-python/{MCAP_VERSION}'
-COMPRESSIONS = {'zstd': CompressionType.ZSTD, 'lz4': CompressionType.LZ4,
-                'none': CompressionType.NONE}
-
-
-def parse_offered_qos(topic: str, text: str) -> tuple[dict[str, Any], ...]:
-    """Return the profiles of a topic's offered_qos_yaml; StoreConfigError if it is no list."""
-    try:
-        return tuple(parse_qos_yaml(text, f'offered_qos_yaml of {topic!r}'))
-    except QosYamlError as err:
-        raise StoreConfigError(str(err)) from None
-
-
-@dataclass(frozen=True)
-class TopicInfo:
-    """One recorded topic: what metadata.yaml and the MCAP channel say about it."""
-
-    name: str
-    type_name: str
-    offered_qos_yaml: str
-    offered_qos_profiles: tuple[dict[str, Any], ...]
-    type_description_hash: str
-    definition: str
-    serialization_format: str = 'cdr'
-
-
-@dataclass
-class BagFileInfo:
-    """One closed file of the bag, as listed in metadata.yaml's ``files``."""
-
-    path: str
-    starting_time_ns: int
-    duration_ns: int
-    message_count: int
-    size_bytes: int
-    topic_counts: dict[str, int] = field(default_factory=dict)
+from .reindex import adopt_files
 
 
 class DroppedFile(NamedTuple):
@@ -83,132 +42,6 @@ class DroppedFile(NamedTuple):
     message_count: int
     size_bytes: int
     total_bytes_after: int
-
-
-class _ChunkFlushingFile:
-    """Unbuffered file for the MCAP writer: each record group it writes reaches the OS at once.
-
-    The MCAP writer buffers a chunk in memory and writes it (and its message index) when it is
-    full, so unbuffered writes cost a few syscalls per chunk, not per message. ``tell`` is kept
-    here rather than asked of the OS.
-    """
-
-    def __init__(self, path: Path) -> None:
-        self._file = io.FileIO(str(path), 'xb')
-        self.position = 0
-
-    def write(self, data: bytes) -> int:
-        view = memoryview(data)
-        while view:
-            written = self._file.write(view)
-            if written is None:  # pragma: no cover - only for non-blocking files
-                continue
-            view = view[written:]
-        self.position += len(data)
-        return len(data)
-
-    def tell(self) -> int:
-        return self.position
-
-    def flush(self) -> None:
-        """Nothing is buffered here; kept for the MCAP writer's interface."""
-
-    def fsync(self) -> None:
-        os.fsync(self._file.fileno())
-
-    def close(self) -> None:
-        self._file.close()
-
-
-class _OpenFile:
-    """The file being written: its MCAP writer, channel ids and running statistics."""
-
-    def __init__(self, path: Path, compression: CompressionType, chunk_size: int) -> None:
-        self.path = path
-        self.stream = _ChunkFlushingFile(path)
-        self.mcap = McapWriter(self.stream, chunk_size=chunk_size, compression=compression)
-        self.mcap.start(profile='ros2', library=LIBRARY)
-        self.schema_ids: dict[str, int] = {}
-        self.channel_ids: dict[str, int] = {}
-        self.topic_names: dict[int, str] = {}
-        self.counts: dict[int, int] = {}
-        self.add_message = self.mcap.add_message
-        self.message_count = 0
-        self.start_ns = 0
-        self.end_ns = 0
-
-    def add_topic(self, topic: TopicInfo) -> None:
-        schema_id = self.schema_ids.get(topic.type_name)
-        if schema_id is None:
-            schema_id = self.mcap.register_schema(
-                name=topic.type_name, encoding='ros2msg',
-                data=topic.definition.encode('utf-8'))
-            self.schema_ids[topic.type_name] = schema_id
-        channel_id = self.mcap.register_channel(
-            topic=topic.name, message_encoding=topic.serialization_format, schema_id=schema_id,
-            metadata={'offered_qos_profiles': topic.offered_qos_yaml,
-                      'topic_type_hash': topic.type_description_hash})
-        self.channel_ids[topic.name] = channel_id
-        self.topic_names[channel_id] = topic.name
-        self.counts[channel_id] = 0
-
-
-def bag_metadata(files: Sequence[BagFileInfo], topics: Iterable[TopicInfo],
-                 custom_data: Mapping[str, str] | None = None) -> dict[str, Any]:
-    """Build the version-9 BagMetadata of the given files, laid out as rosbag2 does."""
-    start = min((f.starting_time_ns for f in files if f.message_count), default=0)
-    end = max((f.starting_time_ns + f.duration_ns for f in files if f.message_count),
-              default=0)
-    listed = []
-    for topic in topics:
-        listed.append({
-            'topic_metadata': {
-                'name': topic.name, 'type': topic.type_name,
-                'serialization_format': topic.serialization_format,
-                'offered_qos_profiles': [dict(p) for p in topic.offered_qos_profiles],
-                'type_description_hash': topic.type_description_hash,
-            },
-            'message_count': sum(f.topic_counts.get(topic.name, 0) for f in files),
-        })
-    return {
-        'version': METADATA_VERSION,
-        'storage_identifier': 'mcap',
-        'duration': {'nanoseconds': end - start},
-        'starting_time': {'nanoseconds_since_epoch': start},
-        'message_count': sum(f.message_count for f in files),
-        'topics_with_message_count': listed,
-        # MCAP chunk compression is internal to the file: for rosbag2 the bag itself is
-        # uncompressed (no file or message compression).
-        'compression_format': '',
-        'compression_mode': '',
-        'relative_file_paths': [f.path for f in files],
-        'files': [{'path': f.path,
-                   'starting_time': {'nanoseconds_since_epoch': f.starting_time_ns},
-                   'duration': {'nanoseconds': f.duration_ns},
-                   'message_count': f.message_count} for f in files],
-        'custom_data': dict(custom_data) if custom_data else None,
-        'ros_distro': ROS_DISTRO,
-    }
-
-
-def finish_file(current: _OpenFile, topics: Iterable[TopicInfo], fsync: bool) -> BagFileInfo:
-    """Complete an open file (its rosbag2 metadata record, summary, footer); return its info."""
-    info = BagFileInfo(
-        path=current.path.name, starting_time_ns=current.start_ns,
-        duration_ns=current.end_ns - current.start_ns,
-        message_count=current.message_count, size_bytes=0,
-        topic_counts={current.topic_names[k]: v for k, v in current.counts.items()})
-    # rosbag2 stores the bag's metadata inside each file it closes (ros2 bag info on a bare
-    # .mcap reads it); ours describes this file alone, so its size does not grow with the
-    # number of files.
-    serialized = yaml.safe_dump(bag_metadata([info], topics), sort_keys=False)
-    current.mcap.add_metadata('rosbag2', {'serialized_metadata': serialized})
-    current.mcap.finish()
-    if fsync:
-        current.stream.fsync()
-    current.stream.close()
-    info.size_bytes = current.stream.position
-    return info
 
 
 class BagWriter:
@@ -270,18 +103,16 @@ class BagWriter:
         self.files: list[BagFileInfo] = []
         self.dropped_files: list[DroppedFile] = []
         self._next_index = 0
-        self._open: _OpenFile | None = None
+        self._open: OpenFile | None = None
         self._closed = False
         if existing:
             self._adopt(on_repair)
 
     def _adopt(self, on_repair: Callable[[Any], None] | None) -> None:
         """Take over an existing bag's files (repairing crashed ones) and continue after them."""
-        from .reindex import adopt_files, split_key
-
         try:
             old = yaml.safe_load((self.path / METADATA_FILE).read_text(encoding='utf-8'))
-            kept = dict(old['rosbag2_bagfile_information'].get('custom_data') or {})
+            kept = dict(old[BAG_INFO_KEY].get('custom_data') or {})
         except (OSError, ValueError, yaml.YAMLError, KeyError, TypeError, AttributeError):
             kept = {}
         self.custom_data = {**kept, **(self.custom_data or {})} or None
@@ -428,12 +259,12 @@ class BagWriter:
         if self._closed:
             raise StoreClosedError(str(self.path), 'the writer is closed')
 
-    def _open_next(self) -> _OpenFile:
+    def _open_next(self) -> OpenFile:
         name = f'{self.path.name}_{self._next_index}.mcap'
         self._next_index += 1
         try:
-            current = _OpenFile(self.path / name, COMPRESSIONS[self.compression],
-                                self.chunk_size)
+            current = OpenFile(self.path / name, COMPRESSIONS[self.compression],
+                               self.chunk_size)
         except FileExistsError:
             raise BagExistsError(str(self.path / name), 'exists already; another writer '
                                  'uses this bag directory') from None
@@ -475,25 +306,3 @@ class BagWriter:
 
     def _write_metadata(self) -> None:
         write_metadata_file(self.path / METADATA_FILE, self._metadata(self.files), self.fsync)
-
-
-def write_metadata_file(target: Path, metadata: dict[str, Any], fsync: bool = True) -> None:
-    """Write a bag's metadata.yaml atomically: temp file, fsync, rename, fsync the folder."""
-    text = yaml.safe_dump({'rosbag2_bagfile_information': metadata},
-                          sort_keys=False, default_flow_style=False)
-    temp = target.with_name(f'.{target.name}.tmp')
-    try:
-        with open(temp, 'w', encoding='utf-8') as out:
-            out.write(text)
-            out.flush()
-            if fsync:
-                os.fsync(out.fileno())
-        os.replace(temp, target)
-        if fsync:  # make the rename itself durable
-            directory = os.open(target.parent, os.O_RDONLY)
-            try:
-                os.fsync(directory)
-            finally:
-                os.close(directory)
-    except OSError as err:
-        raise StoreError(str(target), f'cannot write metadata: {err}') from err
