@@ -209,7 +209,7 @@ def run(args: argparse.Namespace, work: Path) -> None:
     t_small = timed(lambda: index.sample(256, rng), args.repeat)
     t_all = timed(index.all, 1)
     index_bytes = index.index_bytes
-    chunks = len(index._chunk_file)   # noqa: SLF001 - reporting only
+    chunks = index.chunks
 
     t_decoded, arrays = raw_read(work / 'raw.mcap', decode=True)
     t_frombuffer, arrays_fast = raw_read(work / 'raw.mcap', decode=False)

@@ -13,6 +13,7 @@ from rclpy.serialization import deserialize_message, serialize_message
 from std_msgs.msg import Float64MultiArray
 
 from mixcvar_ros.store import BagWriter, StoreError, qos_profile_yaml
+from mixcvar_ros.store.transition_steps import StepIndexer
 from mixcvar_ros.store.transitions import (
     BagNotFoundError,
     EmptyIndexError,
@@ -195,13 +196,13 @@ def test_sample_is_uniform_and_each_row_is_one_transition(tmp_path):
 def test_refresh_on_a_bag_being_written_picks_up_exactly_the_new_transitions(tmp_path,
                                                                              monkeypatch):
     decoded: list[tuple[str, int]] = []
-    index_unit = TransitionIndex._index_unit
+    index_unit = StepIndexer._index_unit
 
     def counting_index_unit(self, indexed, buf, unit, *args):
         decoded.append((indexed.path.name, unit.offset))
         return index_unit(self, indexed, buf, unit, *args)
 
-    monkeypatch.setattr(TransitionIndex, '_index_unit', counting_index_unit)
+    monkeypatch.setattr(StepIndexer, '_index_unit', counting_index_unit)
     steps = make_steps(40)
     bag = tmp_path / 'bag'
     # 40 messages per file: 13 1/3 steps, so steps straddle the file splits
