@@ -9,7 +9,8 @@ import pytest
 from mcap.reader import make_reader
 
 from mixcvar_ros.store import BagWriter, qos_profile_yaml
-from mixcvar_ros.store.mcap_format import (MAGIC, OP_MESSAGE, CorruptRecordError, header_end,
+from mixcvar_ros.store.mcap_format import (MAGIC, OP_MESSAGE, ROS_SCHEMA_ENCODINGS,
+                                           SCHEMA_ENCODING, CorruptRecordError, header_end,
                                            iter_records, read_header, read_summary, read_unit,
                                            split_key, walk_units)
 
@@ -39,6 +40,8 @@ def test_the_units_are_the_chunks_mcap_indexes(tmp_path):
     assert [(u.offset, u.length) for u in summary.chunks] == indexed
     assert [c.topic for c in summary.channels.values()] == ['/state']
     assert [s.name for s in summary.schemas.values()] == [F64]
+    assert [s.encoding for s in summary.schemas.values()] == [SCHEMA_ENCODING]
+    assert SCHEMA_ENCODING in ROS_SCHEMA_ENCODINGS          # what we write, we read
     messages = sum(1 for u in walk.units
                    for opcode, _, _ in iter_records(read_unit(data, u.kind, u.offset, u.length))
                    if opcode == OP_MESSAGE)
