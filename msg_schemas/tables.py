@@ -33,6 +33,11 @@ _KINDS = {'flag': (0.0, 1.0, True), 'index': (-1.0, MAX_EXACT_INT, True),
           'maybe': (-math.inf, math.inf, False)}
 
 
+# Where record_of takes a record field from: a header value, the int64 conversion of the
+# integer columns (as is, or == 1 for a flag), the flags' == 1.0, a copy of rows, a default.
+_HEADER, _INT, _INT_FLAG, _ONES, _COPY, _DEFAULT = range(6)
+
+
 class Column(NamedTuple):
     """One field of a table row: a scalar column or a vector of columns."""
 
@@ -47,14 +52,14 @@ class Table(NamedTuple):
 
     slices: tuple[slice, ...]   # per column, its columns
     spans: tuple[int | slice, ...]  # per record field (TableSpec.fields), its column(s)
+    keys: tuple[tuple[slice, int | slice], ...]  # per record field, rows[key] is its values
     width: int                  # W, columns per row
     int_stop: int               # columns [0, int_stop) hold integers / flags
     real_stop: int              # columns [real_stop, W) may hold NaN (not inf)
     lows: np.ndarray            # (int_stop,) lower bounds of the integer columns
     highs: np.ndarray           # (int_stop,) upper bounds
-    flags: tuple[tuple[str, int], ...]   # (field, span) of the flag fields, for decoding
-    ints: tuple[tuple[str, int], ...]    # of the other integer fields
-    reals: tuple[tuple[str, int | slice], ...]  # of the float fields (vector, info, ...)
+    recipe: tuple[tuple[int, Any], ...]  # per record field: where record_of takes it from
+    ints: bool                  # record_of converts the integer columns to int64 (flags too)
 
 
 class TableSpec:
@@ -88,6 +93,7 @@ class TableSpec:
         self._header_of = (operator.attrgetter(*header) if len(header) > 1 else
                            lambda record, name=header[0]: (getattr(record, name),))
         self._labels: dict[tuple[int, ...], str] = {}
+        self._packed: dict[tuple[int, ...], tuple[str, Table]] = {}
         self._tables: dict[str, Table] = {}
         self._cdr_prefixes: dict[tuple[str, int], bytes] = {}
 
@@ -159,22 +165,41 @@ class TableSpec:
         # A scalar field is one column (rows[:, i] is (B,)); a vector or group is a block.
         scalar = {c.name for c in self.columns if not c.vector and not c.field}
         where = tuple(spans[f][0] if f in scalar else slice(*spans[f]) for f in self.fields)
-        plan = tuple(zip(self.fields, where))
-        table = Table(tuple(slices), where, start, int_stop, real_stop,
+        table = Table(tuple(slices), where, tuple((slice(None), w) for w in where), start,
+                      int_stop, real_stop,
                       np.array(lows, dtype=np.float64), np.array(highs, dtype=np.float64),
-                      tuple(p for p, kind in zip(plan, self._kinds) if kind == 'flag'),
-                      tuple(p for p, kind in zip(plan, self._kinds) if kind in ('index', 'count')),
-                      tuple(p for p, kind in zip(plan, self._kinds) if not _KINDS[kind][2]))
+                      *self._recipe(where))
         if len(self._tables) >= 256:
             self._tables.clear()
         self._tables[label] = table
         return table
 
+    def _recipe(self, where: tuple[int | slice, ...]) -> tuple[tuple[tuple[int, Any], ...], bool]:
+        """Return how record_of builds the record, field by field, and if it converts ints."""
+        ints = any(kind in ('index', 'count') for kind in self._kinds)
+        spans = dict(zip(self.fields, zip(self._kinds, where)))
+        recipe = []
+        for name in self.record._fields:
+            if name in self.header:
+                recipe.append((_HEADER, self.header.index(name)))
+            elif name not in spans:
+                recipe.append((_DEFAULT, self.record._field_defaults[name]))
+            elif spans[name][0] == 'flag':
+                recipe.append((_INT_FLAG if ints else _ONES, spans[name][1]))
+            elif spans[name][0] in ('index', 'count'):
+                recipe.append((_INT, spans[name][1]))
+            else:
+                recipe.append((_COPY, (slice(None), spans[name][1])))
+        return tuple(recipe), ints
+
     def pack(self, header: Sequence[int], batch: int, widths: tuple[int, ...]
              ) -> tuple[np.ndarray, np.ndarray, Table, str]:
         """Return (flat buffer, (B, W) view of its rows, table, dim[1] label)."""
-        label = self.label(widths)
-        table = self.table(label)
+        packed = self._packed.get(widths)
+        if packed is None:   # one lookup per message, not one for the label and one for the table
+            label = self.label(widths)
+            packed = self._packed[widths] = (label, self.table(label))
+        label, table = packed
         offset = len(self.header)
         buf = np.empty(offset + batch * table.width)
         buf[:offset] = header
@@ -198,10 +223,10 @@ class TableSpec:
         batch, width = given[self.vector].shape
         topic = self.topic
         buf, rows, table, label = self.pack(header, batch, (width,))
-        for name, where in zip(self.fields, table.spans):
+        for name, key in zip(self.fields, table.keys):
             value = given.get(name)
-            rows[:, where] = (slot_array(getattr(record, name), batch, topic, name)
-                              if value is None else value)
+            rows[key] = (slot_array(getattr(record, name), batch, topic, name)
+                         if value is None else value)
         self.check(list(map(float, header)), rows, table)
         return buf, rows, label
 
@@ -210,8 +235,8 @@ class TableSpec:
         values = self._field_of(record)
         batch, width = values[self._vector_at].shape
         buf, rows, table, label = self.pack(self._header_of(record), batch, (width,))
-        for where, value in zip(table.spans, values):
-            rows[:, where] = value
+        for key, value in zip(table.keys, values):
+            rows[key] = value
         return self.cdr(buf, rows, label)
 
     def message(self, buf: np.ndarray, rows: np.ndarray, label: str) -> Float64MultiArray:
@@ -292,16 +317,25 @@ class TableSpec:
 
     def record_of(self, header: list[int], rows: np.ndarray, table: Table) -> Any:
         """Return the record of checked rows (owning its arrays)."""
-        values = dict(zip(self.header, header))
-        if table.int_stop:   # the integer columns come first: one conversion for them all
-            ints = rows[:, :table.int_stop].T.astype(np.int64, order='C')
-            for name, where in table.ints:
-                values[name] = ints[where]
-        for name, where in table.flags:
-            values[name] = rows[:, where] == 1.0
-        for name, where in table.reals:
-            values[name] = rows[:, where].copy()
-        return self.record(**values)
+        # The integer columns come first: one numpy call converts them all (or tests the flags).
+        block = rows[:, :table.int_stop].T
+        ints = block.astype(np.int64, order='C') if table.ints else None
+        ones = None if table.ints or not table.int_stop else block == 1.0
+        args = []
+        for source, at in table.recipe:
+            if source == _HEADER:
+                args.append(header[at])
+            elif source == _INT:
+                args.append(ints[at])
+            elif source == _INT_FLAG:
+                args.append(ints[at] == 1)
+            elif source == _ONES:
+                args.append(ones[at])
+            elif source == _COPY:
+                args.append(rows[at].copy())
+            else:
+                args.append(at)
+        return self.record._make(args)
 
     def _diagnose(self, rows: np.ndarray, table: Table) -> None:
         """Raise the specific SchemaError for the first bad field (slow path)."""
@@ -373,11 +407,11 @@ def _dim1_label(msg: Any) -> str:
     return label if isinstance(label, str) else ''
 
 
-def _fill_state(record: StateBatch) -> tuple[TableSpec, np.ndarray, np.ndarray, str]:
-    """Validate a StateBatch; return its (spec, buffer, rows, label)."""
+def _fill_state(record: StateBatch) -> tuple[np.ndarray, np.ndarray, str]:
+    """Validate a StateBatch; return its (buffer, rows, label)."""
     header = STATE_SPEC.checked_header(record)
     obs = _batch_of(record.obs, 'state', 'obs', 'obs_dim')
-    return (STATE_SPEC, *STATE_SPEC.fill_checked(record, header, {'obs': obs}))
+    return STATE_SPEC.fill_checked(record, header, {'obs': obs})
 
 
 def _fill_action(record: ActionBatch) -> tuple[TableSpec, np.ndarray, np.ndarray, str]:
@@ -418,14 +452,12 @@ def _fill_reward(record: RewardBatch) -> tuple[TableSpec, np.ndarray, np.ndarray
 
 def encode_state(record: StateBatch) -> Float64MultiArray:
     """Encode a StateBatch as the 'state' Float64MultiArray."""
-    spec, *filled = _fill_state(record)
-    return spec.message(*filled)
+    return STATE_SPEC.message(*_fill_state(record))
 
 
 def encode_state_cdr(record: StateBatch) -> bytes:
     """Encode a StateBatch as the serialized CDR of its 'state' message (no rclpy)."""
-    spec, *filled = _fill_state(record)
-    return spec.cdr(*filled)
+    return STATE_SPEC.cdr(*_fill_state(record))
 
 
 def decode_state(msg: Any) -> StateBatch:
