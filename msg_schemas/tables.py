@@ -86,6 +86,11 @@ class TableSpec:
         self.fields = tuple(dict.fromkeys(c.field or c.name for c in columns))
         self.vector = next(c.name for c in columns if c.vector)
         self._vector_at = self.fields.index(self.vector)
+        # The one-column fields a record holds as (B,) arrays, checked by fill_checked.
+        self._scalars = tuple((c.name, self.fields.index(c.name)) for c in columns
+                              if not c.vector and not c.field)
+        assert all(c.field == 'info' for c in columns if c.field) and (
+            not any(c.field for c in columns) or self.fields[-1] == 'info')
         self._kinds = tuple(next(c.kind for c in columns if (c.field or c.name) == f)
                             for f in self.fields)
         self._header_checks = tuple(zip(header, header_lows))
@@ -213,20 +218,22 @@ class TableSpec:
             out.append(int_scalar(getattr(record, name), topic, name, low))
         return out
 
-    def fill_checked(self, record: Any, header: list[int], given: dict[str, np.ndarray]
-                     ) -> tuple[np.ndarray, np.ndarray, str]:
+    def fill_checked(self, record: Any, header: list[int], vector: np.ndarray,
+                     info: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, str]:
         """Validate a record's per-slot fields, fill and check the rows: (buffer, rows, label).
 
-        `header` holds the checked header ints; `given` the fields checked already (the
-        vector, which fixes B and its width, and the reward's info).
+        `header` holds the checked header ints; `vector` the checked (B, k) vector field and
+        `info` the reward's checked info block (B and k come from them).
         """
-        batch, width = given[self.vector].shape
+        batch, width = vector.shape
         topic = self.topic
         buf, rows, table, label = self.pack(header, batch, (width,))
-        for name, key in zip(self.fields, table.keys):
-            value = given.get(name)
-            rows[key] = (slot_array(getattr(record, name), batch, topic, name)
-                         if value is None else value)
+        keys = table.keys
+        for name, at in self._scalars:
+            rows[keys[at]] = slot_array(getattr(record, name), batch, topic, name)
+        rows[keys[self._vector_at]] = vector
+        if info is not None:
+            rows[keys[-1]] = info
         self.check(list(map(float, header)), rows, table)
         return buf, rows, label
 
@@ -411,7 +418,7 @@ def _fill_state(record: StateBatch) -> tuple[np.ndarray, np.ndarray, str]:
     """Validate a StateBatch; return its (buffer, rows, label)."""
     header = STATE_SPEC.checked_header(record)
     obs = _batch_of(record.obs, 'state', 'obs', 'obs_dim')
-    return STATE_SPEC.fill_checked(record, header, {'obs': obs})
+    return STATE_SPEC.fill_checked(record, header, obs)
 
 
 def _fill_action(record: ActionBatch) -> tuple[TableSpec, np.ndarray, np.ndarray, str]:
@@ -419,7 +426,8 @@ def _fill_action(record: ActionBatch) -> tuple[TableSpec, np.ndarray, np.ndarray
     spec = ACTION_SPEC if record.k is None else ACTION_K_SPEC
     header = spec.checked_header(record)
     actions = _batch_of(record.actions, 'action', 'actions', 'act_dim')
-    return (spec, *spec.fill_checked(record, header, {'actions': actions}))
+    buf, rows, label = spec.fill_checked(record, header, actions)
+    return spec, buf, rows, label
 
 
 def _check_idle_rewards(rows: np.ndarray) -> None:
@@ -445,7 +453,7 @@ def _fill_reward(record: RewardBatch) -> tuple[TableSpec, np.ndarray, np.ndarray
                                                f'{len(BASE_INFO_FIELDS)}) or ({batch}, '
                                                f'{len(INFO_FIELDS)}) (B, the base or all '
                                                f'INFO_FIELDS)')
-    buf, rows, label = spec.fill_checked(record, header, {'next_obs': next_obs, 'info': info})
+    buf, rows, label = spec.fill_checked(record, header, next_obs, info)
     _check_idle_rewards(rows)
     return spec, buf, rows, label
 
