@@ -90,7 +90,8 @@ class TableSpec:
         self._scalars = tuple((c.name, self.fields.index(c.name)) for c in columns
                               if not c.vector and not c.field)
         assert all(c.field == 'info' for c in columns if c.field) and (
-            not any(c.field for c in columns) or self.fields[-1] == 'info')
+            not any(c.field for c in columns) or self.fields[-1] == 'info'), \
+            'the one group field, info, comes last (fill_checked writes it at keys[-1])'
         self._kinds = tuple(next(c.kind for c in columns if (c.field or c.name) == f)
                             for f in self.fields)
         self._header_checks = tuple(zip(header, header_lows))
