@@ -22,7 +22,7 @@ from rclpy.qos import QoSProfile
 from rclpy.serialization import deserialize_message, serialize_message
 
 from mixcvar_ros.nodes.bus import Payload, local_bus
-from mixcvar_ros.store.transitions import parse_float64_multiarray
+from msg_schemas.cdr import parse_float64_multiarray
 from msg_schemas.codec import (CDR_ENCODERS, DECODERS, ENCODERS, TRUSTED_CDR_ENCODERS,
                                SchemaError)
 from msg_schemas.qos import TOPIC_TYPES, qos_for
