@@ -1,3 +1,4 @@
+# Size: every layout of the graph and its references in one bench, so one run compares them all.
 """Env steps/s of the node graph next to the plain script a user would write, in one run.
 
 Rows (all on the same env, the same torch mixture policy and the same N and B; see

@@ -1,3 +1,4 @@
+# Size: the Driving Game is one simulator (batch, slots, gym env), checked whole against CeSoR.
 """CeSoR's Driving Game (Greenberg et al. 2022): follow a randomly acting leader car.
 
 DrivingBatch steps B games at once with numpy (the 5 sim steps of an env step are computed

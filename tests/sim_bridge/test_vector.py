@@ -331,25 +331,25 @@ def test_a_worker_shard_raises_its_error_here_and_bad_shards_are_refused() -> No
 
 
 def test_a_shard_socket_is_polled_for_a_while_then_left_to_block(monkeypatch) -> None:
-    """_await returns once a message is there, else after its seconds (0: at once)."""
+    """await_message returns once a message is there, else after its seconds (0: at once)."""
     import socket
     import time
     from multiprocessing.connection import Connection
 
-    from sim_bridge.vector import _await, shard_spin_seconds
+    from sim_bridge.shards import await_message, shard_spin_seconds
 
     ours, theirs = (Connection(s.detach()) for s in socket.socketpair())
     try:
         theirs.send_bytes(b'S')
         started = time.perf_counter()
-        _await(ours, 5.0)
+        await_message(ours, 5.0)
         assert time.perf_counter() - started < 1.0          # did not spin the 5 s
         assert ours.recv_bytes() == b'S'
         started = time.perf_counter()
-        _await(ours, 0.05)                                  # nothing comes: gives up
+        await_message(ours, 0.05)                                  # nothing comes: gives up
         assert time.perf_counter() - started >= 0.05
         monkeypatch.setattr(Connection, 'poll', lambda *_: pytest.fail('polled'))
-        _await(ours, 0.0)
+        await_message(ours, 0.0)
     finally:
         ours.close()
         theirs.close()
@@ -381,7 +381,7 @@ def test_driving_slots_are_the_per_slot_games_batched_with_their_contexts() -> N
             VectorEnv(envs.DRIVING_ID, 6, seed=4, backend='loop') as per_slot, \
             VectorEnv(envs.DRIVING_ID, 6, seed=4, shards=2) as sharded:
         assert type(batched._backend).__name__ == 'DrivingSlots'
-        assert type(per_slot._backend).__name__ == '_LoopBackend'
+        assert type(per_slot._backend).__name__ == 'LoopBackend'
         expected = driving_run(per_slot, 70, contexts)
         assert_logs_equal(expected, driving_run(batched, 70, contexts))
         assert_logs_equal(expected, driving_run(sharded, 70, contexts))
