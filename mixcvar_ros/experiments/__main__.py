@@ -29,8 +29,8 @@ from mixcvar_ros.core.experiment import DOMAINS
 from mixcvar_ros.core.process import exit_now, limit_torch_threads
 from mixcvar_ros.experiments.aggregate import aggregate_campaign
 from mixcvar_ros.experiments.evaluate import EVALUATION_SEED, evaluate
-from mixcvar_ros.experiments.grid import grid_points, parse_grid, point_label
-from mixcvar_ros.experiments.grid import parse_overrides
+from mixcvar_ros.experiments.grid import grid_points, parse_grid, parse_overrides, point_label
+from mixcvar_ros.experiments.keep import DataKeeper
 from mixcvar_ros.experiments.runner import ENGINES, METHODS, Runner, plan
 from mixcvar_ros.experiments.selection import parse_criterion, select, selection_table
 
@@ -93,6 +93,14 @@ def parser() -> argparse.ArgumentParser:
                    '(aggregate/evaluation.md; default 0: off)')
     p.add_argument('--evaluation-seed', type=int, default=EVALUATION_SEED,
                    help=f'seed of the evaluation episodes (default {EVALUATION_SEED})')
+    p.add_argument('--keep-data', type=Path, default=None, metavar='DIR',
+                   help='as each run finishes, copy its small outputs (run.json, '
+                        'evaluation.json, metrics.csv and eval.csv gzipped; no bags or '
+                        'checkpoints) to the same place under DIR; --out DIR '
+                        '--aggregate-only then rebuilds the tables from them')
+    p.add_argument('--commit-data', action='store_true',
+                   help='with --keep-data: git-commit each run\'s kept files as they are '
+                        'written, so they survive a lost machine')
     grid = p.add_argument_group('grids (the paper\'s protocol: a grid, then seeds at the choice)')
     grid.add_argument('--grid', action='append', default=[], metavar='NAME=V1,V2,...',
                       help='run every value of a learner parameter (repeatable: the cross '
@@ -130,7 +138,7 @@ def parser() -> argparse.ArgumentParser:
     return p
 
 
-def make_runner(args, out: Path):
+def make_runner(args, out: Path, on_done=None):
     """Return a function that runs specs on the chosen backend and returns the counts."""
     domain_base = (args.domain_base if args.domain_base is not None
                    else default_domain_base())
@@ -138,7 +146,8 @@ def make_runner(args, out: Path):
         jobs = args.jobs if args.jobs is not None else os.cpu_count() or 1
         Runner([], jobs, domain_base)         # checks jobs and the domain ids at once
         return jobs, lambda specs: Runner(specs, jobs, domain_base,
-                                          progress_every=args.progress_every).run()
+                                          progress_every=args.progress_every,
+                                          on_done=on_done).run()
     try:
         from mixcvar_ros.experiments.ray_backend import RayOptions, RayRunner
     except ImportError as exc:
@@ -148,7 +157,7 @@ def make_runner(args, out: Path):
         address=args.address, cpus_per_run=args.cpus_per_run, gpus_per_run=args.gpus_per_run,
         shared_fs=not args.no_shared_fs, collect_bags=args.collect_bags, retries=args.retries,
         ship_project=args.ship_project, domain_first=domain_base,
-        progress_every=args.progress_every), out)
+        progress_every=args.progress_every), out, on_done=on_done)
     return None, runner.run
 
 
@@ -165,6 +174,8 @@ def check_options(args) -> None:
     if args.collect_bags and not args.no_shared_fs:
         raise CoreInputError('--collect-bags only with --no-shared-fs (on a shared '
                              'filesystem every bag stays in its run directory)')
+    if args.commit_data and args.keep_data is None:
+        raise CoreInputError('--commit-data needs --keep-data (the folder to commit)')
     if args.then_seeds < 0:
         raise CoreInputError('--then-seeds must be >= 0')
     if args.then_seeds and not args.select:
@@ -217,7 +228,9 @@ def main(argv: list[str] | None = None) -> int:
         specs = plan(args.domain, args.methods,
                      list(range(args.first_seed, args.first_seed + args.seeds)), out,
                      overrides, args.engine, not args.no_tensorboard, grid_points(axes))
-        jobs, run_specs = make_runner(args, out)
+        keeper = (DataKeeper(out, args.keep_data, args.commit_data)
+                  if args.keep_data is not None else None)
+        jobs, run_specs = make_runner(args, out, keeper.keep if keeper else None)
     except (CoreInputError, ValueError) as exc:
         sys.stderr.write(f'experiments: {exc}\n')
         return 2
@@ -227,6 +240,9 @@ def main(argv: list[str] | None = None) -> int:
         at_once = f'{jobs} at a time' if jobs else f'backend {args.backend}'
         print(f'{args.domain}: {len(phase_specs)} runs ({what}, engine {args.engine}), '
               f'{at_once} -> {out}', flush=True)
+        if keeper is not None:          # done before: kept again (the same bytes)
+            for spec in phase_specs:
+                keeper.keep(spec)
         phase = run_specs(phase_specs)
         print(f'runs: {phase}', flush=True)
         for key, value in phase.items():
@@ -258,6 +274,8 @@ def main(argv: list[str] | None = None) -> int:
         for label, group in groups.items():
             if evaluate(group, args.evaluate, out / 'aggregate' / label, args.evaluation_seed):
                 print((out / 'aggregate' / label / 'evaluation.md').read_text())
+            for spec in group if keeper is not None else ():
+                keeper.keep(spec)           # now with its evaluation.json
     if unselected:
         print(f'no grid point chosen for {", ".join(unselected)} (aggregate/selection.md)')
     return 1 if counts['failed'] or counts['interrupted'] or unselected else 0

@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from mixcvar_ros.core.experiment import DOMAINS, OFF_POLICY
+from mixcvar_ros.core.runs.metrics import open_table, table_path
 from mixcvar_ros.experiments.runner import RunSpec, finished
 
 COLOURS = {'mix': 'tab:red', 'cvar_pg': 'tab:blue', 'reinforce': 'tab:green',
@@ -241,9 +242,9 @@ def evaluation_curves(specs: Sequence[RunSpec]) -> dict[str, dict[str, np.ndarra
     by_method: dict[str, list[dict[str, list[float]]]] = {}
     for spec in specs:
         path = spec.run_dir / 'eval.csv'
-        if not finished(spec) or not path.is_file():
+        if not finished(spec) or table_path(path) is None:
             continue
-        with path.open(newline='') as fh:
+        with open_table(path) as fh:
             rows = [r for r in csv.DictReader(fh)
                     if r['policy'] in ('policy', 'mixture', 'policy_greedy', 'mixture_greedy')]
         run: dict[str, list[float]] = {}

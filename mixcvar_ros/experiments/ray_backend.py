@@ -332,7 +332,8 @@ class RayRunner:
     """Runs specs as Ray tasks on the cluster at options.address; same counts as Runner."""
 
     def __init__(self, options: RayOptions, out: Path,
-                 print_fn: Callable[[str], None] | None = None, live: bool | None = None):
+                 print_fn: Callable[[str], None] | None = None, live: bool | None = None,
+                 on_done: Callable[[RunSpec], None] | None = None):
         if options.cpus_per_run <= 0 or options.gpus_per_run < 0 or options.retries < 0:
             raise ExperimentError('--cpus-per-run must be > 0, --gpus-per-run and --retries '
                                   '>= 0')
@@ -344,6 +345,7 @@ class RayRunner:
         self.out = out.absolute()
         self.print = print_fn or (lambda line: print(line, flush=True))
         self.live = live
+        self.on_done = on_done        # called with each run that finishes its budget
         self.token = uuid.uuid4().hex[:12]
         self.desk = None
         self.stops = 0                    # SIGINT / SIGTERM received; a second one forces
@@ -491,6 +493,8 @@ class RayRunner:
         counts[run.state] += 1
         run.rows = max(run.rows, result.get('updates') or 0)
         unit = 'metrics rows' if spec.method in OFF_POLICY else 'updates'
+        if status == 'done' and self.on_done is not None:
+            self.on_done(spec)
         if status == 'done':
             view.event(f'done {spec.label}: {result["updates"]} {unit} in '
                        f'{result["wall_time_s"]:.0f} s on node {result["node"][:8]} '

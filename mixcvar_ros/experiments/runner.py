@@ -302,7 +302,8 @@ class Runner:
 
     def __init__(self, specs: Sequence[RunSpec], jobs: int, domain_base: int,
                  print_fn: Callable[[str], None] | None = None, progress_every: float = 30.0,
-                 python: str = sys.executable, cwd: Path | None = None):
+                 python: str = sys.executable, cwd: Path | None = None,
+                 on_done: Callable[[RunSpec], None] | None = None):
         if jobs < 1:
             raise ExperimentError(f'jobs must be >= 1, got {jobs}')
         if not 0 <= domain_base or domain_base + jobs - 1 > 232:
@@ -315,6 +316,7 @@ class Runner:
         self.progress_every = progress_every
         self.python = python
         self.cwd = cwd
+        self.on_done = on_done        # called with each run that finishes its budget
         self.stop_requested = False
 
     def _start(self, spec: RunSpec, slot: int, fresh: bool = False) -> _Running:
@@ -368,6 +370,8 @@ class Runner:
                         continue
                     free.append(run.slot)
                     counts['done' if run.record.status == 'done' else 'failed'] += 1
+                    if run.record.status == 'done' and self.on_done is not None:
+                        self.on_done(run.spec)
                     unit = 'metrics rows' if run.spec.method in OFF_POLICY else 'updates'
                     self.print(f'{run.record.status} {run.spec.label}: {run.record.updates} '
                                f'{unit} in {run.record.wall_time_s:.0f} s (exit {code})'

@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import csv
+import gzip
 import io
 import json
 import math
 from pathlib import Path
+from typing import TextIO
 
 from mixcvar_ros.core.runs.runstate import write_atomic
 
@@ -95,9 +97,26 @@ def _number(row: dict, key: str) -> float:
         return math.inf
 
 
+def table_path(path: str | Path) -> Path | None:
+    """Return a run's CSV, or its gzip copy (a campaign's kept data) if only that exists."""
+    path = Path(path)
+    packed = path.with_name(path.name + '.gz')
+    return path if path.is_file() else packed if packed.is_file() else None
+
+
+def open_table(path: str | Path) -> TextIO:
+    """Open a run's CSV for reading, plain or gzipped (table_path); FileNotFoundError if none."""
+    found = table_path(path)
+    if found is None:
+        raise FileNotFoundError(f'{path} (nor {Path(path).name}.gz)')
+    if found.suffix == '.gz':
+        return gzip.open(found, 'rt', newline='')
+    return found.open(newline='')
+
+
 def read_metrics(path: str | Path) -> list[dict[str, float]]:
     """Read metrics.csv back as rows of floats (empty cells become nan)."""
-    with Path(path).open() as fh:
+    with open_table(path) as fh:
         return [{k: float(v) if v not in ('', None) else math.nan for k, v in row.items()}
                 for row in csv.DictReader(fh)]
 

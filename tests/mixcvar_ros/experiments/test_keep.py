@@ -1,0 +1,47 @@
+"""--keep-data: small outputs committed as runs finish, and the tables rebuilt from them."""
+
+import gzip
+import subprocess
+import sys
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[3]
+
+
+def experiments(*args, cwd=REPO):
+    """Run the experiment runner; return the finished process."""
+    return subprocess.run([sys.executable, '-m', 'mixcvar_ros.experiments', *args], cwd=cwd,
+                          capture_output=True, text=True, timeout=600)
+
+
+def test_finished_runs_are_kept_and_committed_and_the_tables_rebuild_from_them(tmp_path):
+    data_repo = tmp_path / 'repo'
+    data = data_repo / 'results' / 'maze-keep'
+    data.mkdir(parents=True)
+    for step in (['init', '--quiet'], ['config', 'user.email', 'ci@example.org'],
+                 ['config', 'user.name', 'ci']):
+        subprocess.run(['git', '-C', str(data_repo), *step], check=True)
+    out = tmp_path / 'runs'
+    common = ['maze', '--methods', 'mix', 'cvar_pg', '--seeds', '1', '--jobs', '2',
+              '--set', 'max_updates=3', '--set', 'batch_size=10', '--no-tensorboard']
+    ran = experiments(*common, '--out', str(out), '--keep-data', str(data), '--commit-data')
+    assert ran.returncode == 0, ran.stdout + ran.stderr
+    for run in ('mix-seed0', 'cvar_pg-seed0'):
+        kept = data / run
+        assert sorted(p.name for p in kept.iterdir()) == ['metrics.csv.gz', 'run.json']
+        assert gzip.decompress((kept / 'metrics.csv.gz').read_bytes()) == \
+            (out / run / 'metrics.csv').read_bytes()
+    log = subprocess.run(['git', '-C', str(data_repo), 'log', '--format=%s'],
+                         capture_output=True, text=True, check=True).stdout.splitlines()
+    assert sorted(log) == ['results data: maze cvar_pg-seed0', 'results data: maze mix-seed0']
+    # Keeping again (the same command: both runs are done) changes no byte: nothing to commit.
+    again = experiments(*common, '--out', str(out), '--keep-data', str(data), '--commit-data')
+    assert again.returncode == 0 and 'keep-data' not in again.stdout + again.stderr
+    status = subprocess.run(['git', '-C', str(data_repo), 'status', '--porcelain'],
+                            capture_output=True, text=True, check=True).stdout
+    assert status == ''
+    # The machine is gone: the aggregate is rebuilt from the kept data alone.
+    rebuilt = experiments(*common, '--out', str(data), '--aggregate-only')
+    assert rebuilt.returncode == 0, rebuilt.stderr
+    assert (data / 'aggregate' / 'summary.md').read_text() == \
+        (out / 'aggregate' / 'summary.md').read_text()
