@@ -12,18 +12,26 @@ three measurements in rotating order (so that load drifts hit all alike):
 
 The VectorEnv rows step random actions of the space's dtype and reset a finished slot at
 once (resets count). --rollout adds mujoco.rollout's physics (one env step per call, 1 and
-2 threads) for the choice of the batched physics loop. docs/performance.md has the results.
+2 threads) for the choice of the batched physics loop. --training adds the training loops on
+the same core, MIX with N = B (IQL off: bench/throughput.py times it): `local` (the
+in-process loop, python -m mixcvar_ros.experiments.local) and `graph` (the learner hosting
+every node), each rate the env steps per second of its metrics rows after the first.
+docs/performance.md has the results.
 
-    .venv/bin/python bench/physics_limit.py --rounds 3 --seconds 3 --json physics.json
+    ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST .venv/bin/python bench/physics_limit.py \
+        --rounds 3 --seconds 3 --training --json physics.json
 """
 
 from __future__ import annotations
 
 import argparse
+import csv
 import json
 import os
 import statistics
+import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 from typing import Any, Callable
@@ -40,6 +48,9 @@ from sim_bridge.vector import VectorEnv  # noqa: E402
 DOMAINS = {'half_cheetah': envs.HALF_CHEETAH_ID, 'ant': envs.ANT_ID,
            'inverted_pendulum': envs.INVERTED_PENDULUM_ID}
 KINDS = ('raw', 'gym', 'batched')
+TRAINING = ('local', 'graph')
+# Updates per training row: enough rows after the first for a rate, IQL never due.
+TRAINING_UPDATES = {'half_cheetah': 6, 'ant': 3, 'inverted_pendulum': 60}
 
 
 def steal_jiffies() -> tuple[int, int]:
@@ -112,6 +123,43 @@ def vector_stepper(env_id: str, batch: int, seed: int, backend: str
     return vec, step
 
 
+def training_stepper(domain: str, batch: int, seed: int, engine: str, domain_id: int
+                     ) -> Callable[[float], tuple[float, float]]:
+    """Return a measurement of one training run: (env steps/s, per CPU s) of its rows.
+
+    The child inherits this process's core; the rate is the rows' env steps over their wall
+    time after the first row (start-up and the first batch left out).
+    """
+    from mixcvar_ros.core.process import ros_child_environment
+
+    params = {'experiment': domain, 'algorithm': 'mix', 'seed': str(seed),
+              'num_envs': str(batch), 'batch_size': str(batch), 'iql_every': '1000000',
+              'max_updates': str(TRAINING_UPDATES[domain]), 'tensorboard': 'false'}
+
+    def measure(_seconds: float) -> tuple[float, float]:
+        with tempfile.TemporaryDirectory() as folder:
+            run_dir = Path(folder) / 'run'
+            values = {**params, 'run_dir': str(run_dir)}
+            command = ([sys.executable, '-m', 'mixcvar_ros.experiments.local',
+                        *(f'{k}:={v}' for k, v in values.items())] if engine == 'local' else
+                       [sys.executable, '-m', 'mixcvar_ros', 'learner', '--ros-args',
+                        *(a for k, v in values.items() for a in ('-p', f'{k}:={v}'))])
+            before = os.times()
+            subprocess.run(command, env=ros_child_environment(domain_id), check=True,
+                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            after = os.times()
+            with open(run_dir / 'metrics.csv', newline='') as fh:
+                rows = list(csv.DictReader(fh))
+        steps = float(rows[-1]['env_steps']) - float(rows[0]['env_steps'])
+        wall = float(rows[-1]['wall_time_s']) - float(rows[0]['wall_time_s'])
+        total = float(rows[-1]['wall_time_s'])
+        cpu = (after.children_user + after.children_system
+               - before.children_user - before.children_system)
+        # CPU seconds of the rows' span: the children's CPU time scaled to that span.
+        return steps / wall, steps / (cpu * wall / max(total, 1e-9))
+    return measure
+
+
 def rollout_stepper(env_id: str, batch: int, seed: int, threads: int
                     ) -> tuple[Any, Callable[[int], int]]:
     """Return mujoco.rollout's physics for one env step of B slots per call (no warmstart)."""
@@ -151,6 +199,10 @@ def main(argv: list[str] | None = None) -> int:
                         help='the core to pin to (default: the last one this process may use)')
     parser.add_argument('--rollout', action='store_true',
                         help='also time mujoco.rollout (1 and 2 threads; physics only)')
+    parser.add_argument('--training', action='store_true',
+                        help='also time the in-process loop and the graph (MIX, N = B)')
+    parser.add_argument('--domain-id', type=int, default=171,
+                        help='ROS_DOMAIN_ID of the graph rows (loopback only)')
     parser.add_argument('--seed', type=int, default=0)
     parser.add_argument('--json', help='also write every measurement to this JSON file')
     args = parser.parse_args(argv)
@@ -164,7 +216,8 @@ def main(argv: list[str] | None = None) -> int:
         env_id = DOMAINS[domain]
         post = envs.batched_slots(env_id).post_constraint
         kinds = KINDS + (('raw+post',) if post else ()) + (
-            ('rollout1', 'rollout2') if args.rollout else ())
+            ('rollout1', 'rollout2') if args.rollout else ()) + (
+            TRAINING if args.training else ())
         closers: list[Any] = []
         steppers: dict[str, Callable[[int], int]] = {
             'raw': raw_stepper(env_id, args.batch, args.seed)}
@@ -178,12 +231,16 @@ def main(argv: list[str] | None = None) -> int:
                 pool, steppers[f'rollout{threads}'] = rollout_stepper(env_id, args.batch,
                                                                       args.seed, threads)
                 closers.append(pool)
+        measures = {engine: training_stepper(domain, args.batch, args.seed, engine,
+                                             args.domain_id)
+                    for engine in (TRAINING if args.training else ())}
         steal0, total0 = steal_jiffies()
         for k in range(args.rounds):
             shift = k % len(kinds)
             for kind in kinds[shift:] + kinds[:shift]:
                 load = os.getloadavg()[0]
-                rate, cpu_rate = timed(steppers[kind], args.seconds)
+                rate, cpu_rate = (measures[kind](args.seconds) if kind in measures
+                                  else timed(steppers[kind], args.seconds))
                 rows.append({'domain': domain, 'kind': kind, 'round': k, 'batch': args.batch,
                              'steps_per_s': rate, 'steps_per_cpu_s': cpu_rate,
                              'load_avg_1min': load})

@@ -36,7 +36,7 @@ from msg_schemas.records import (BASE_INFO_FIELDS, INFO_FIELDS, MAX_INCARNATION,
                                  CollectRequest, RewardBatch, ShutdownNotice, StateBatch,
                                  make_seq, row_contexts)
 from sim_bridge.envs import DRIVING_ID
-from sim_bridge.vector import VectorEnv
+from sim_bridge.vector import IN_PROCESS_BACKENDS, VectorEnv
 
 SHARED = ('env', 'noise_mode', 'seed', 'num_envs', 'batch_size', 'run_dir', 'algorithm',
           'learning_starts', 'weights_every_steps', 'max_env_steps')
@@ -53,6 +53,9 @@ PARAMETERS = (
     NodeParam('shards', 1, 'step the slots in this many processes at once (this one and '
               'shards - 1 workers, each its share): env-bound domains use more cores; the '
               'results do not change', low=1, high=64),
+    NodeParam('backend', 'batched', 'how the slots step: batched (one object steps all of them, '
+              'numpy over the batch, where the domain has one: the MuJoCo envs and the Driving '
+              'Game) | loop (one gymnasium env per slot); the results are the same'),
 )
 # The bridge's own file in the resume state: its highest incarnation and the last epoch whose
 # first request it served (a bridge restarted in that epoch must not go back again).
@@ -81,7 +84,10 @@ class SimBridgeNode(Node):
                                   defaults={'require_recorder': not autostart})
         self.action_timeout, self.autostart = own['action_timeout'], autostart
         self.require_recorder, self.lanes = own['require_recorder'], own['lanes']
-        self.shards = own['shards']
+        self.shards, self.backend = own['shards'], own['backend']
+        if self.backend not in IN_PROCESS_BACKENDS:
+            raise ValueError(f'backend must be one of {IN_PROCESS_BACKENDS}, got '
+                             f'{self.backend!r}')
         self.add_on_set_parameters_callback(self._on_set_parameters)
         cfg = self.config
         # Off-policy learners: one request runs episodes continuously, each state requiring
@@ -90,8 +96,7 @@ class SimBridgeNode(Node):
         if self.streaming and self.lanes > 1:
             raise ValueError(f'lanes:={self.lanes}: {cfg.algorithm} acts on every state with the '
                              f'weights of all the steps before it; use lanes:=1')
-        self.env = VectorEnv(cfg.env_id, cfg.slots, cfg.seed, cfg.env_kwargs(),
-                             shards=self.shards)
+        self.env = self.vector_env(stream=0)
         self.obs_dim = int(np.prod(self.env.single_observation_space.shape) or 1)
         self.action_space = self.env.single_action_space
         self.act_dim = int(np.prod(self.action_space.shape) or 1)
@@ -156,6 +161,12 @@ class SimBridgeNode(Node):
             self.start_slots()
             self.publish_states()
 
+    def vector_env(self, stream: int) -> VectorEnv:
+        """Return the slots' VectorEnv of a seed stream (0: the run's; k: a restart's)."""
+        cfg = self.config
+        return VectorEnv(cfg.env_id, cfg.slots, cfg.seed, cfg.env_kwargs(), stream=stream,
+                         shards=self.shards, backend=self.backend)
+
     @property
     def next_seq(self) -> int:
         """Return the seq the next state gets (records.make_seq)."""
@@ -216,9 +227,7 @@ class SimBridgeNode(Node):
             if self.incarnation > MAX_INCARNATION:
                 raise CheckpointError(f'sim_bridge: more than {MAX_INCARNATION} restarts')
             self.env.close()
-            cfg = self.config
-            self.env = VectorEnv(cfg.env_id, cfg.slots, cfg.seed, cfg.env_kwargs(),
-                                 stream=self.incarnation, shards=self.shards)
+            self.env = self.vector_env(stream=self.incarnation)
             self.counter = 0
             self.get_logger().info(f'started again without a state to resume from: '
                                    f'incarnation {self.incarnation} (new seqs and env seeds)')
@@ -265,9 +274,7 @@ class SimBridgeNode(Node):
         state = load_state(path, 'sim_bridge')
         if state['env']['stream'] != self.env.stream:
             self.env.close()
-            cfg = self.config
-            self.env = VectorEnv(cfg.env_id, cfg.slots, cfg.seed, cfg.env_kwargs(),
-                                 stream=state['env']['stream'], shards=self.shards)
+            self.env = self.vector_env(stream=state['env']['stream'])
         self.env.restore(state['env'])
         self.incarnation, self.counter = state['incarnation'], state['counter']
         self.applied, self.steps = state['applied'], state['steps']

@@ -198,6 +198,20 @@ def test_a_sharded_bridge_trains_exactly_as_one_process(graph, tmp_path):
                for a, b in zip(orders[1], orders[2]))
 
 
+def test_the_batched_slots_train_exactly_as_the_per_slot_gym_envs(graph, tmp_path):
+    """backend:=loop (a gymnasium env per slot) and the batched default: the same run."""
+    args = ['-p', 'experiment:=half_cheetah', '-p', 'batch_size:=3', '-p', 'num_envs:=3',
+            '-p', 'max_updates:=2', '-p', 'iql_every:=1', '-p', 'iql_batch_size:=64',
+            '-p', 'iql_transitions:=256', '-p', 'hidden_sizes:=[32, 32]']
+    runs = {}
+    for backend in ('loop', 'batched'):
+        g = graph(*args, '-p', f'backend:={backend}', '-p', f'run_dir:={tmp_path / backend}')
+        assert g.node('sim_bridge').env.batched == (backend == 'batched')
+        runs[backend] = without_wall_time(metrics(g.run()))
+        g.close()
+    assert runs['loop'] == runs['batched'] and len(runs['loop']) == 2
+
+
 @pytest.mark.parametrize('lanes', [1, 2])
 def test_two_processes_find_each_other_and_train_as_one_does(graph, tmp_path, lanes):
     common = ['-p', 'max_updates:=2', '-p', 'batch_size:=8', '-p', 'num_envs:=4',
