@@ -7,7 +7,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.mixcvar-installed
 # What `pip install .` copies into $(VENV)/share: reinstall when any of it changes.
 INSTALL_INPUTS := constraints.txt setup.py setup.cfg package.xml resource/mixcvar_ros \
-	mixcvar_ros/executables.py $(wildcard config/*.yaml)
+	mixcvar_ros/executables.py mixcvar_ros/gymnasium_plugin.py $(wildcard config/*.yaml)
 
 # DDS must stay on loopback on these machines; each make invocation gets its own domain.
 export ROS_AUTOMATIC_DISCOVERY_RANGE := LOCALHOST

@@ -4,6 +4,8 @@ import os
 import shutil
 import subprocess
 import sys
+import sysconfig
+import zipfile
 from pathlib import Path
 
 import pytest
@@ -104,3 +106,47 @@ def test_the_installed_api_works_from_any_directory(tmp_path):
     assert not package.startswith(str(REPO / 'mixcvar_ros'))    # installed, not this checkout
     assert Path(config).parts[-3:] == ('share', 'mixcvar_ros', 'config')
     assert batch == '30'
+
+
+@pytest.fixture(scope='module')
+def wheel_venv(tmp_path_factory):
+    """Return the python of a fresh venv with only the package's wheel installed in it.
+
+    The wheel is built from a copy of the checkout; its dependencies come from this venv's
+    site-packages, appended after the wheel's (a path line in a .pth).
+    """
+    root = tmp_path_factory.mktemp('wheel')
+    shutil.copytree(REPO, root / 'src', ignore=skipped)
+    built = subprocess.run([sys.executable, 'setup.py', '-q', 'bdist_wheel', '-d', str(root)],
+                           cwd=root / 'src', capture_output=True, text=True, timeout=300)
+    assert built.returncode == 0, built.stderr
+    subprocess.run([sys.executable, '-m', 'venv', '--without-pip', str(root / 'venv')],
+                   check=True, timeout=120)
+    (site,) = (root / 'venv' / 'lib').glob('python*/site-packages')
+    (wheel,) = root.glob('mixcvar_ros-*.whl')
+    zipfile.ZipFile(wheel).extractall(site)
+    (site / 'zz_dependencies.pth').write_text(sysconfig.get_paths()['purelib'] + '\n')
+    return root / 'venv' / 'bin' / 'python'
+
+
+def test_gymnasium_makes_our_ids_after_install_with_nothing_imported(wheel_venv, tmp_path):
+    """`gymnasium.make('mixcvar/...')` in a program that imports only gymnasium."""
+    env = {k: v for k, v in os.environ.items() if k not in ('PYTHONPATH',)}
+    script = ('import sys, gymnasium\n'
+              'env = gymnasium.make("mixcvar/RiskyHalfCheetah-v0")\n'
+              'obs, _ = env.reset(seed=0)\n'
+              'print(env.spec.id, obs.shape[0], sys.modules["sim_bridge"].__file__)\n')
+    run = subprocess.run([str(wheel_venv), '-W', 'error', '-c', script], cwd=tmp_path, env=env,
+                         capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, run.stderr
+    env_id, dim, source = run.stdout.split()
+    assert env_id == 'mixcvar/RiskyHalfCheetah-v0' and dim == '18'
+    assert source.startswith(str(wheel_venv.parents[1]))        # the installed copy
+    # sim_bridge imported first still registers once (no import cycle), and the switch works.
+    first = subprocess.run([str(wheel_venv), '-W', 'error', '-c', 'import sim_bridge, gymnasium; '
+                            'gymnasium.make("mixcvar/RiskyMaze-v0")'], cwd=tmp_path, env=env,
+                           capture_output=True, text=True, timeout=120)
+    assert first.returncode == 0, first.stderr
+    off = subprocess.run([str(wheel_venv), '-c', script], cwd=tmp_path, capture_output=True,
+                         text=True, timeout=120, env={**env, 'MIXCVAR_GYMNASIUM_PLUGIN': '0'})
+    assert off.returncode == 1 and 'Namespace mixcvar not found' in off.stderr
