@@ -125,7 +125,12 @@ def wheel_venv(tmp_path_factory):
     (site,) = (root / 'venv' / 'lib').glob('python*/site-packages')
     (wheel,) = root.glob('mixcvar_ros-*.whl')
     zipfile.ZipFile(wheel).extractall(site)
-    (site / 'zz_dependencies.pth').write_text(sysconfig.get_paths()['purelib'] + '\n')
+    for data in site.glob('mixcvar_ros-*.data/data'):      # share/: what pip puts in the prefix
+        shutil.copytree(data, root / 'venv', dirs_exist_ok=True)
+        shutil.rmtree(data.parent)
+    # This venv's site-packages as a site dir: its .pth files set up the ROS wheels.
+    (site / 'zz_dependencies.pth').write_text(
+        f'import site; site.addsitedir({sysconfig.get_paths()["purelib"]!r})\n')
     return root / 'venv' / 'bin' / 'python'
 
 
@@ -150,3 +155,24 @@ def test_gymnasium_makes_our_ids_after_install_with_nothing_imported(wheel_venv,
     off = subprocess.run([str(wheel_venv), '-c', script], cwd=tmp_path, capture_output=True,
                          text=True, timeout=120, env={**env, 'MIXCVAR_GYMNASIUM_PLUGIN': '0'})
     assert off.returncode == 1 and 'Namespace mixcvar not found' in off.stderr
+
+
+def test_a_bare_params_file_name_is_the_installed_copy(wheel_venv, tmp_path):
+    """--params-file lunar_lander.yaml (or config/...) from any directory: share/'s copy."""
+    env = {k: v for k, v in os.environ.items() if k not in ('PYTHONPATH', 'AMENT_PREFIX_PATH')}
+    script = ('from mixcvar_ros.nodes.cli import check_command_line\n'
+              'for name in ("lunar_lander.yaml", "config/lunar_lander.yaml",\n'
+              '             "config/nope.yaml"):\n'
+              '    try:\n'
+              '        print(check_command_line("learner", ["learner", "--ros-args",\n'
+              '                                             "--params-file", name])[-1])\n'
+              '    except ValueError as exc:\n'
+              '        print(exc)\n')
+    run = subprocess.run([str(wheel_venv), '-c', script], cwd=tmp_path, env=env,
+                         capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, run.stderr
+    bare, in_config, missing = run.stdout.splitlines()
+    share = wheel_venv.parents[1] / 'share' / 'mixcvar_ros' / 'config'
+    assert bare == in_config == str(share / 'lunar_lander.yaml')
+    assert missing == (f'cannot read the params file config/nope.yaml: no such file (looked in '
+                       f'{tmp_path / "config" / "nope.yaml"}, {share / "nope.yaml"})')

@@ -90,6 +90,7 @@ class CommandLine(NamedTuple):
     assignments: dict[str, str]        # -p NAME:=VALUE (text as given)
     files: list[tuple[str, dict]]      # (path, its mapping of node sections)
     stray: list[str]                   # arguments outside --ros-args
+    argv: tuple[str, ...] = ()         # the command line with each params file resolved
 
 
 def parse(argv: Sequence[str]) -> CommandLine:
@@ -113,6 +114,7 @@ def parse(argv: Sequence[str]) -> CommandLine:
         elif in_ros and arg == '--params-file':
             if i + 1 >= len(args):
                 raise ValueError('--params-file needs a file name')
+            args[i + 1] = str(resolve_params_file(args[i + 1]))
             files.append((args[i + 1], read_params_file(args[i + 1])))
             i += 1
         i += 1
@@ -120,7 +122,35 @@ def parse(argv: Sequence[str]) -> CommandLine:
         stray = [a for a in remove_ros_args([a for a in args if a not in ('-h', '--help')])[1:]]
     except Exception as exc:    # rclpy's RCLInvalidROSArgsError
         raise ValueError(f'invalid ROS arguments: {exc}') from None
-    return CommandLine(assignments, files, stray)
+    return CommandLine(assignments, files, stray, tuple(args))
+
+
+def resolve_params_file(path: str) -> Path:
+    """Return the params file a --params-file argument names; ValueError saying where it looked.
+
+    A path that exists is taken as it is. A bare name (`lunar_lander.yaml`, `lunar_lander`) or
+    `config/<name>` that does not exist here is the package's own params YAML: config/ of a
+    source checkout, else the installed share/mixcvar_ros/config, so the README's commands work
+    from any directory.
+    """
+    given = Path(path)
+    if given.exists():
+        return given
+    looked = [given.absolute()]
+    if not given.is_absolute() and given.parent in (Path('.'), Path('config')):
+        from mixcvar_ros.core.errors import CoreInputError
+        from mixcvar_ros.core.experiment import config_dir
+        try:
+            folder = config_dir()
+        except CoreInputError:
+            folder = None
+        names = [given.name] + ([] if given.suffix else [given.name + '.yaml'])
+        for name in names if folder is not None else ():
+            if (folder / name).is_file():
+                return folder / name
+            looked.append(folder / name)
+    raise ValueError(f'cannot read the params file {path}: no such file (looked in '
+                     f'{", ".join(str(p) for p in looked)})')
 
 
 def read_params_file(path: str) -> dict:
@@ -203,7 +233,7 @@ def check_command_line(executable: str, argv: Sequence[str],
                         and not isinstance(value, bool)):
                     raise ValueError(f'{path}: {section}: {name} is a floating-point '
                                      f'parameter: write {value}.0, not {value}')
-    out = list(argv)
+    out = list(line.argv)          # a bare params-file name: the package's own YAML
     for i, arg in enumerate(out[:-1]):
         if arg in ('-p', '--param') and ':=' in out[i + 1]:
             name, _, text = out[i + 1].partition(':=')
