@@ -46,8 +46,9 @@ class StoreWarning(UserWarning):
 
     file: str
     problem: str
-    messages_kept: int
+    messages_kept: int | None      # None: a problem of no file's messages (metadata.yaml)
 
     def __str__(self) -> str:
         """Say file, problem and what was kept in one line."""
-        return f'{self.file}: {self.problem} ({self.messages_kept} messages kept)'
+        kept = '' if self.messages_kept is None else f' ({self.messages_kept} messages kept)'
+        return f'{self.file}: {self.problem}{kept}'

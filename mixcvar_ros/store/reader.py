@@ -512,7 +512,7 @@ class BagReader:
             for problem in self.problems:
                 warnings.warn(problem, stacklevel=2)
 
-    def _note(self, file: Path, problem: str, kept: int) -> None:
+    def _note(self, file: Path, problem: str, kept: int | None) -> None:
         self.problems.append(StoreWarning(str(file), problem, kept))
 
     def _collect(self, mcap_file: _McapFile) -> None:
@@ -533,7 +533,7 @@ class BagReader:
                 # ValueError: bytes that are not UTF-8 (a garbage file) are no metadata either
                 unreadable = True
                 self._note(meta_path, f'unreadable metadata.yaml ({type(err).__name__}: '
-                           f'{err}); reading the .mcap files present in split order', 0)
+                           f'{err}); reading the .mcap files present in split order', None)
         if listed is None:
             if not present:
                 raise StoreError(str(self.path), 'not a bag: no metadata.yaml and no .mcap '

@@ -450,7 +450,7 @@ class TransitionIndex:
         if meta is None:
             if present and not self._live:
                 self._problem(str(self.path / 'metadata.yaml'), 'metadata', 'missing: indexing '
-                              'the .mcap files present in split order', 0)
+                              'the .mcap files present in split order', None)
             return present_names, None
         listed = set(meta)
         for name in meta:
@@ -481,7 +481,7 @@ class TransitionIndex:
         except (OSError, ValueError, yaml.YAMLError, KeyError, TypeError) as err:
             self._problem(str(path), 'metadata', f'unreadable metadata.yaml '
                           f'({type(err).__name__}: {err}); indexing the .mcap files present '
-                          'in split order', 0)
+                          'in split order', None)
             names = None
         self._meta_names = names
         return names
@@ -913,7 +913,7 @@ class TransitionIndex:
 
     # -- helpers ---------------------------------------------------------------------------
 
-    def _problem(self, file: str, key: str, problem: str, kept: int) -> None:
+    def _problem(self, file: str, key: str, problem: str, kept: int | None) -> None:
         """Record a problem once per (file, key)."""
         if (file, key) in self._reported:
             return

@@ -157,3 +157,20 @@ def test_a_pi_neutral_checkpoint_is_rolled_out_alone(tmp_path, capsys):
     assert main(['--checkpoint', str(path), '--experiment', 'lunar_lander', '--algorithm',
                  'cvar_pg', '--episodes', '4']) == 2
     assert 'holds a pi_neutral: evaluate it with --algorithm mix' in capsys.readouterr().err
+
+
+@pytest.mark.parametrize('damage', ['garbage', 'empty', 'truncated'])
+def test_unreadable_checkpoints_are_named_by_evaluate_and_export(tmp_path, capsys, damage):
+    from mixcvar_ros.experiments.evaluate import main
+    from mixcvar_ros.experiments.export import main as export_main
+    path = tmp_path / 'checkpoints' / 'policy.safetensors'
+    save_checkpoint(path, TabularSoftmaxPolicy(36, 4), 'policy', 3)
+    data = path.read_bytes()
+    path.write_bytes({'garbage': b'\x93' * 100, 'empty': b'',
+                      'truncated': data[:len(data) // 2]}[damage])
+    given = ['--checkpoint', str(tmp_path), '--experiment', 'maze', '--algorithm', 'reinforce']
+    assert main([*given, '--episodes', '2']) == 2
+    assert export_main([*given, '--out', str(tmp_path / 'p.onnx')]) == 2
+    evaluated, exported = capsys.readouterr().err.splitlines()
+    assert evaluated.startswith(f'evaluate: {path}: ')
+    assert exported.startswith(f'export: {path}: ')

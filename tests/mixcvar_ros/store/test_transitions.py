@@ -534,3 +534,21 @@ def test_a_resumed_epoch_supersedes_the_steps_made_after_its_checkpoint(tmp_path
         index.refresh()
         assert_transitions(index.all(), expected(old[:5] + new))
     writer.close()
+
+
+@pytest.mark.parametrize('metadata', [b'\xff\xfe garbage', b'rosbag2_bagfile_information: 3'])
+def test_an_unreadable_metadata_yaml_counts_no_messages_as_lost(tmp_path, metadata):
+    # The problem is metadata.yaml's alone: the .mcap files are indexed whole, so the warning
+    # must not say "(0 messages kept)" before training on all of them.
+    from mixcvar_ros.store import BagReader
+    steps = make_steps(6)
+    bag = write_bag(tmp_path / 'bag', steps)
+    (bag / 'metadata.yaml').write_bytes(metadata)
+    with index_of(bag) as index:
+        (problem,) = index.problems
+        assert len(index) == len(expected(steps))
+    with BagReader(bag, warn=False) as reader:
+        problems = [str(p) for p in reader.problems]
+        assert sum(1 for _ in reader) == reader.message_count >= 3 * 6
+    for text in (str(problem), *problems):
+        assert 'unreadable metadata.yaml' in text and 'messages kept' not in text
