@@ -13,14 +13,23 @@ from mixcvar_ros.core.process import exit_now
 from mixcvar_ros.executables import EXECUTABLES, TOOLS
 
 
+HELP = '''usage: python -m mixcvar_ros <executable> [args]   (<executable> --help: its own)
+
+executables (what `ros2 run mixcvar_ros <executable>` runs): {executables}
+tools (the ros2 node/topic/param verbs, bag reindex, export, a live view, without a ROS
+install): {tools}
+
+The paper's experiments, many seeded runs in parallel with aggregate tables and figures:
+  python -m mixcvar_ros.experiments <domain> --methods mix cvar_pg --seeds 3   (--help)
+'''
+
+
 def main() -> int:
     """Dispatch to the executable (or tool) named by the first argument."""
     known = {**EXECUTABLES, **TOOLS}
     if len(sys.argv) < 2 or sys.argv[1] in ('-h', '--help'):
-        sys.stdout.write('usage: python -m mixcvar_ros <executable> [args]\n'
-                         f'executables: {", ".join(EXECUTABLES)}\n'
-                         f'tools (ros2 node/param/topic without a ROS install): '
-                         f'{", ".join(TOOLS)}\n')
+        sys.stdout.write(HELP.format(executables=', '.join(EXECUTABLES),
+                                     tools=', '.join(TOOLS)))
         return 0 if len(sys.argv) >= 2 else 2
     name = sys.argv[1]
     if name not in known:

@@ -59,8 +59,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument('--domain-base', type=int, default=None,
                    help='ROS domain id of worker slot 0; slot k uses base + k '
                    '(default: $ROS_DOMAIN_ID + 1, or 101)')
-    p.add_argument('--progress-every', type=float, default=30.0,
-                   help='seconds between progress lines (default 30)')
+    p.add_argument('--progress-every', type=float, default=None,
+                   help='seconds between progress reports (default: a live progress bar on a '
+                   'terminal, redrawn every 0.5 s; else a line every 10 s)')
     p.add_argument('--smooth', type=int, default=10,
                    help='moving-average window of the curves, in updates (default 10)')
     p.add_argument('--final-window', type=int, default=10,

@@ -187,21 +187,14 @@ def render(table: dict[str, dict], episodes: int, seed: int) -> str:
 
 # --- `python -m mixcvar_ros evaluate`: one checkpoint, from the command line ------------------
 
-USAGE = '''usage: python -m mixcvar_ros evaluate --checkpoint DIR [--episodes K] [--deterministic]
-                                    [--video FILE.gif|.mp4] [--video-episodes M] [--seed S]
-                                    [--experiment X --algorithm A] [--set NAME=VALUE ...]
-                                    [--json FILE]
-
+DESCRIPTION = """\
 Roll out a saved policy on K fresh seeded episodes (default 100, from the evaluation seed)
 and report the mean return, CVaR_alpha of the returns, the domain's risk-averse rate and how
 the episodes ended. DIR is a run directory (or its checkpoints/, or a policy.safetensors;
 a MIX run's pi_neutral.safetensors rolls out pi_neutral alone); the run's settings come from
 its checkpoints (a learner's or the local engine's run state), else give --experiment and
---algorithm. --deterministic acts by each policy's mode (the
-mixture's: its most probable action, or the mean of its heavier Gaussian component) instead
-of sampling. --video draws the first M episodes (default 3) to a GIF (or an MP4 where
-imageio-ffmpeg is installed); without a display, MuJoCo renders through EGL (MUJOCO_GL=egl).
-'''
+--algorithm. Without a display, MuJoCo renders through EGL (MUJOCO_GL=egl).
+"""
 
 
 def find_policy(path: Path) -> tuple[Path, Path]:
@@ -328,18 +321,35 @@ def main(argv: list[str] | None = None) -> int:
     import os
     import sys
 
-    parser = argparse.ArgumentParser(prog='python -m mixcvar_ros evaluate', usage=USAGE,
-                                     add_help=True)
-    parser.add_argument('--checkpoint', required=True, type=Path)
-    parser.add_argument('--episodes', type=int, default=100)
-    parser.add_argument('--deterministic', action='store_true')
-    parser.add_argument('--video', type=Path)
-    parser.add_argument('--video-episodes', type=int, default=3)
-    parser.add_argument('--seed', type=int, default=EVALUATION_SEED)
-    parser.add_argument('--experiment')
-    parser.add_argument('--algorithm')
-    parser.add_argument('--set', dest='overrides', action='append', default=[])
-    parser.add_argument('--json', type=Path)
+    parser = argparse.ArgumentParser(prog='python -m mixcvar_ros evaluate',
+                                     description=DESCRIPTION,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument('--checkpoint', required=True, type=Path, metavar='DIR',
+                        help='a run directory, its checkpoints/, or a policy.safetensors '
+                        '(pi_neutral.safetensors: pi_neutral alone)')
+    parser.add_argument('--episodes', type=int, default=100, metavar='K',
+                        help='fresh episodes to roll out (default 100)')
+    parser.add_argument('--deterministic', action='store_true',
+                        help='act by each policy\'s mode (the mixture\'s most probable action, '
+                        'or the mean of its heavier Gaussian component) instead of sampling')
+    parser.add_argument('--video', type=Path, metavar='FILE',
+                        help='also draw the first episodes to a GIF (.gif) or MP4 (.mp4, with '
+                        'imageio-ffmpeg)')
+    parser.add_argument('--video-episodes', type=int, default=3, metavar='M',
+                        help='episodes drawn to --video (default 3)')
+    parser.add_argument('--seed', type=int, default=EVALUATION_SEED,
+                        help=f'seed of the first episode (default {EVALUATION_SEED}, the '
+                        f'evaluation seed)')
+    parser.add_argument('--experiment', metavar='DOMAIN',
+                        help='the domain, for a checkpoint without a run state beside it (or '
+                        'to replace the run\'s)')
+    parser.add_argument('--algorithm',
+                        help='the algorithm that made the checkpoint, with --experiment')
+    parser.add_argument('--set', dest='overrides', action='append', default=[],
+                        metavar='NAME=VALUE', help='replace one of the run\'s settings '
+                        '(repeatable)')
+    parser.add_argument('--json', type=Path, metavar='FILE',
+                        help='also write the numbers to FILE as JSON')
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
     if args.video is not None and 'DISPLAY' not in os.environ:
         os.environ.setdefault('MUJOCO_GL', 'egl')       # before MuJoCo is imported

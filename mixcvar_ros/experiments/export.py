@@ -42,15 +42,25 @@ def main(argv: list[str] | None = None) -> int:
                                      description=__doc__.split('\n\n')[1])
     parser.add_argument('--checkpoint', required=True, type=Path,
                         help='a run directory, its checkpoints/, or a policy.safetensors')
-    parser.add_argument('--format', choices=('onnx',), default='onnx')
-    parser.add_argument('--out', required=True, type=Path)
+    parser.add_argument('--format', choices=('onnx',), default='onnx',
+                        help='the model format (default onnx)')
+    parser.add_argument('--out', required=True, type=Path, metavar='FILE',
+                        help='the model file to write')
     parser.add_argument('--check', type=int, default=1000, metavar='N',
-                        help='observations compared between onnxruntime and torch')
-    parser.add_argument('--tolerance', type=float, default=1e-5)
-    parser.add_argument('--seed', type=int, default=0)
-    parser.add_argument('--experiment')
-    parser.add_argument('--algorithm')
-    parser.add_argument('--set', dest='overrides', action='append', default=[])
+                        help='observations compared between onnxruntime and torch '
+                        '(default 1000)')
+    parser.add_argument('--tolerance', type=float, default=1e-5,
+                        help='largest difference of the deterministic actions that passes '
+                        '(default 1e-5)')
+    parser.add_argument('--seed', type=int, default=0,
+                        help='seed of the episodes the observations come from (default 0)')
+    parser.add_argument('--experiment', metavar='DOMAIN',
+                        help='the domain, for a checkpoint without a run state beside it')
+    parser.add_argument('--algorithm',
+                        help='the algorithm that made the checkpoint, with --experiment')
+    parser.add_argument('--set', dest='overrides', action='append', default=[],
+                        metavar='NAME=VALUE', help='replace one of the run\'s settings '
+                        '(repeatable)')
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
     from mixcvar_ros.core.models.export import compare, export_onnx
     from mixcvar_ros.experiments.evaluate import load_saved_policy

@@ -66,11 +66,13 @@ def learning_curves(domain: str, by_method: dict[str, dict[str, np.ndarray]],
     A row of panels per x axis: episodic methods against training episodes, off-policy ones
     against env steps (x_axis 'split', the paper's two panels), or all on env steps.
     """
-    panels = [('mean_return', 'return (batch mean)'),
-              ('cvar_return', 'CVaR_alpha of the batch returns (the objective)'),
-              ('risk_averse_rate', DOMAINS[domain].risk_averse_meaning)]
+    # (metrics column, panel title, y-axis label)
+    panels = [('mean_return', 'return (batch mean)', 'mean return of the batch'),
+              ('cvar_return', 'CVaR_alpha of the batch returns (the objective)',
+               'CVaR_alpha of the batch returns'),
+              ('risk_averse_rate', DOMAINS[domain].risk_averse_meaning, 'risk-averse rate')]
     if domain in ('half_cheetah', 'ant'):
-        panels.append(('final_x', 'final X position'))
+        panels.append(('final_x', 'final X position', 'final X (mean of the batch)'))
     if x_axis == 'env_steps':
         groups = [('env_steps', 'env steps', list(by_method))]
     else:
@@ -81,10 +83,11 @@ def learning_curves(domain: str, by_method: dict[str, dict[str, np.ndarray]],
     fig, axes = _figure(len(groups), len(panels), squeeze=False,
                         figsize=(5.2 * len(panels), 3.6 * len(groups)))
     for row, (x, label, methods) in zip(axes, groups):
-        for ax, (key, title) in zip(row, panels):
+        for ax, (key, title, y_label) in zip(row, panels):
             for method in methods:
                 _band(ax, by_method[method][x], by_method[method][key], method)
             ax.set_xlabel(label)
+            ax.set_ylabel(y_label)
             ax.set_title(title, fontsize=10)
             ax.grid(alpha=0.3)
         row[0].legend(fontsize=8)
@@ -275,6 +278,8 @@ def test_set_figure(domain: str, by_method: dict[str, dict[str, np.ndarray]],
         for method, c in by_method.items():
             _band(ax, c['episodes'], c[key], method)
         ax.set_xlabel('training episodes')
+        ax.set_ylabel('CVaR_alpha of the test-set returns' if 'cvar' in key
+                      else 'mean return on the test set')
         ax.set_title(title, fontsize=10)
         ax.grid(alpha=0.3)
     axes[0][0].legend(fontsize=8)

@@ -284,12 +284,59 @@ class _Running:
     earlier_s: float = 0.0                       # wall time of the attempts it continues
 
 
+# Seconds between progress reports: the live line on a terminal, printed lines otherwise.
+LIVE_EVERY_S, LINES_EVERY_S = 0.5, 10.0
+
+
+class LiveLine:
+    """One status line redrawn in place on a terminal; printed lines go above it."""
+
+    def __init__(self, stream=None) -> None:
+        self.stream = stream or sys.stdout
+        self.shown = False
+
+    def show(self, text: str) -> None:
+        """Replace the status line with text (cut to the terminal's width: no wrapping)."""
+        import shutil
+        width = shutil.get_terminal_size().columns - 1
+        self.stream.write(f'\r\x1b[K{text[:width]}')
+        self.stream.flush()
+        self.shown = True
+
+    def print(self, line: str) -> None:
+        """Print a line above the status line (which the next show() draws again)."""
+        self.stream.write(('\r\x1b[K' if self.shown else '') + line + '\n')
+        self.stream.flush()
+        self.shown = False
+
+    def close(self) -> None:
+        """End the status line."""
+        if self.shown:
+            self.stream.write('\n')
+            self.stream.flush()
+            self.shown = False
+
+
+def progress_bar(fraction: float, width: int = 24) -> str:
+    """Return `[#####.....]  42%` for a fraction in [0, 1]."""
+    fraction = min(max(fraction, 0.0), 1.0)
+    filled = int(round(fraction * width))
+    return f'[{"#" * filled}{"." * (width - filled)}] {100 * fraction:3.0f}%'
+
+
 class Runner:
-    """Starts the planned runs, at most `jobs` at a time, and reports progress."""
+    """Starts the planned runs, at most `jobs` at a time, and reports progress.
+
+    On a terminal (`live`, default: stdout is one) a status line with a progress bar is
+    redrawn every LIVE_EVERY_S; otherwise a progress line is printed every `progress_every`
+    seconds (default LINES_EVERY_S).
+    """
 
     def __init__(self, specs: Sequence[RunSpec], jobs: int, domain_base: int,
-                 print_fn: Callable[[str], None] | None = None, progress_every: float = 30.0,
-                 python: str = sys.executable, cwd: Path | None = None):
+                 print_fn: Callable[[str], None] | None = None,
+                 progress_every: float | None = None,
+                 python: str = sys.executable, cwd: Path | None = None,
+                 live: bool | None = None, stream=None):
         if jobs < 1:
             raise ExperimentError(f'jobs must be >= 1, got {jobs}')
         if not 0 <= domain_base or domain_base + jobs - 1 > 232:
@@ -298,8 +345,12 @@ class Runner:
         self.specs = list(specs)
         self.jobs = jobs
         self.domain_base = domain_base
-        self.print = print_fn or (lambda line: print(line, flush=True))
-        self.progress_every = progress_every
+        stream = stream or sys.stdout
+        self.live = LiveLine(stream) if (stream.isatty() if live is None else live) else None
+        self.print = print_fn or (self.live.print if self.live is not None
+                                  else lambda line: print(line, file=stream, flush=True))
+        self.progress_every = (progress_every if progress_every is not None else
+                               LIVE_EVERY_S if self.live is not None else LINES_EVERY_S)
         self.python = python
         self.cwd = cwd
         self.stop_requested = False
@@ -335,6 +386,18 @@ class Runner:
         complete = run.record.updates >= run.budget
         run.record.status = 'done' if returncode == 0 and complete else 'failed'
         write_record(run.spec.run_dir, run.record)
+
+    def _report(self, running: list[_Running], finished: int) -> None:
+        """Say how far the campaign is: each running run's updates, finished runs."""
+        done = {id(r): min(last_update(r.spec.run_dir), r.budget) for r in running}
+        states = ', '.join(f'{r.spec.name} {done[id(r)]}/{r.budget}' for r in running)
+        line = f'[{finished}/{len(self.specs)} finished] running: {states}'
+        if self.live is None:
+            self.print(line)
+            return
+        # The bar: finished runs whole, running ones by their share of updates.
+        share = finished + sum(done[id(r)] / max(r.budget, 1) for r in running)
+        self.live.show(f'{progress_bar(share / len(self.specs))} {line}')
 
     def _stop(self, signum, frame) -> None:
         self.stop_requested = True
@@ -379,11 +442,10 @@ class Runner:
                                   else f'; see {run.spec.run_dir / "learner.log"}'))
                 if running and time.monotonic() - last_report >= self.progress_every:
                     last_report = time.monotonic()
-                    finished = counts['done'] + counts['failed'] + skipped
-                    states = ', '.join(f'{r.spec.name} {last_update(r.spec.run_dir)}/{r.budget}'
-                                       for r in running)
-                    self.print(f'[{finished}/{len(self.specs)} finished] running: {states}')
+                    self._report(running, counts['done'] + counts['failed'] + skipped)
         finally:
+            if self.live is not None:
+                self.live.close()
             for run in running:                  # interrupted: stop the learners cleanly
                 os.killpg(run.process.pid, signal.SIGTERM)
             for run in running:

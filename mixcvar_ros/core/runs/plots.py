@@ -93,9 +93,11 @@ def plot_run(run_dir: str | Path, title: str = '', risk_meaning: str = '',
     return out
 
 
-# (eval.csv column, panel title) of plots/evaluation.png.
-EVAL_PANELS = (('mean_return', 'return'), ('cvar_return', 'CVaR of the return'),
-               ('risk_averse_rate', 'risk measure'), ('final_x', 'final X'))
+# (eval.csv column, panel title, y label) of plots/evaluation.png.
+EVAL_PANELS = (('mean_return', 'return', 'mean return of the test set'),
+               ('cvar_return', 'CVaR of the return', 'CVaR_alpha of the test-set returns'),
+               ('risk_averse_rate', 'risk measure', 'risk-averse rate'),
+               ('final_x', 'final X', 'final X (mean over the test set)'))
 
 
 def plot_evaluations(run_dir: str | Path, title: str = '', risk_meaning: str = '') -> Path | None:
@@ -116,15 +118,15 @@ def plot_evaluations(run_dir: str | Path, title: str = '', risk_meaning: str = '
     panels = [p for p in EVAL_PANELS if np.isfinite([r[p[0]] for r in rows]).any()]
     fig = Figure(figsize=(4.2 * len(panels), 3.4))
     axes = np.atleast_1d(fig.subplots(1, len(panels)))
-    for ax, (key, name) in zip(axes, panels):
+    for ax, (key, name, label) in zip(axes, panels):
         for policy in dict.fromkeys(names):
             chosen = [r for r, n in zip(rows, names) if n == policy]
             ax.plot([r['episodes'] for r in chosen], [r[key] for r in chosen], marker='.',
                     label=policy)
         ax.set_title(name, fontsize=10)
         ax.set_xlabel('training episodes')
-        if key == 'risk_averse_rate' and risk_meaning:
-            ax.set_ylabel(textwrap.fill(risk_meaning, 40), fontsize=8)
+        ax.set_ylabel(textwrap.fill(risk_meaning, 40) if key == 'risk_averse_rate'
+                      and risk_meaning else label, fontsize=8)
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=7)
     if title:

@@ -3,6 +3,7 @@
 import csv
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -113,3 +114,38 @@ def test_the_quantile_function_is_sampled_once_per_setting(tmp_path, monkeypatch
     returns = json.loads(path.with_suffix('.json').read_text())['returns']
     assert [len(r) for r in returns.values()] == [80, 80]
     assert all(r == sorted(r) for r in returns.values())
+
+
+def test_every_panel_of_every_figure_says_what_its_y_axis_is(tmp_path, monkeypatch):
+    """Learning curves (aggregate and per run), test-set and evaluation panels: a y label each."""
+    from matplotlib.figure import Figure
+
+    from mixcvar_ros.core.runs.plots import plot_evaluations, plot_run
+    from mixcvar_ros.experiments.figures import test_set_figure
+
+    drawn = {}
+    real = Figure.savefig
+
+    def savefig(fig, path, *args, **kwargs):
+        drawn[Path(path).name] = [ax for ax in fig.axes if ax.has_data()
+                                  and ax.get_label() != '<colorbar>']
+        return real(fig, path, *args, **kwargs)
+    monkeypatch.setattr(Figure, 'savefig', savefig)
+    specs = plan('inverted_pendulum', ['mix', 'sac'], [0], tmp_path)
+    for spec in specs:
+        fake_run(spec, [0.1, 0.2, 0.3], [1, 2, 3], [0.5, 0.4, 0.3])
+    aggregate(specs, tmp_path / 'aggregate', window=1, final_window=2)
+    curves = {'episodes': np.array([10, 20])} | {
+        key: np.array([[1.0, 2.0], [2.0, 3.0]]) for key in (
+            'sampled_mean_return', 'sampled_cvar_return', 'greedy_mean_return',
+            'greedy_cvar_return')}
+    test_set_figure('driving', {'mix': curves}, tmp_path / 'test_set.png')
+    plot_run(specs[0].run_dir, 'title', 'final X > 0 rate')
+    (specs[0].run_dir / 'eval.csv').write_text(
+        'update,episodes,policy,mean_return,cvar_return,risk_averse_rate,final_x\n'
+        '1,50,sampled,1.0,0.5,0.2,\n2,100,sampled,2.0,1.0,0.4,\n')
+    plot_evaluations(specs[0].run_dir, 'title')
+    assert {'learning_curves.png', 'grad_norm.png', 'test_set.png', 'evaluation.png'} <= set(
+        drawn)
+    for name, axes in drawn.items():
+        assert axes and all(ax.get_ylabel().strip() for ax in axes), name

@@ -232,3 +232,38 @@ def test_mix_dqn_is_mix_with_the_appendixs_pretrained_pi_neutral(tmp_path):
     assert (cfg.algorithm, cfg.neutral_source, cfg.neutral_pretrain_episodes,
             cfg.neutral_temperature) == ('mix', 'dqn', 3000, 1.0)
     assert cfg.learns_neutral and cfg.dqn_config().temperature == 1.0
+
+
+FAKE_LEARNER = '''#!/bin/sh
+# Stands in for `python -m mixcvar_ros learner ...`: a metrics row every 0.25 s.
+for arg in "$@"; do case "$arg" in run_dir:=*) dir="${arg#run_dir:=}";; esac; done
+echo update,episodes > "$dir/metrics.csv"
+for i in 1 2 3 4 5 6 7 8; do sleep 0.25; echo "$i,$i" >> "$dir/metrics.csv"; done
+'''
+
+
+@pytest.mark.parametrize('live', [True, False])
+def test_progress_is_shown_while_the_runs_go(tmp_path, live):
+    """A terminal gets a bar redrawn in place; a log gets lines (every 10 s by default)."""
+    python = tmp_path / 'fake-python'
+    python.write_text(FAKE_LEARNER)
+    python.chmod(0o755)
+    specs = plan('maze', ['mix', 'reinforce'], [0], tmp_path / 'out',
+                 (('max_updates', '8'),), tensorboard=False)
+    stream = io.StringIO()
+    runner = Runner(specs, 2, 150, python=str(python), live=live, stream=stream,
+                    progress_every=None if live else 0.3)
+    assert Runner(specs, 2, 150, live=False, stream=stream).progress_every == 10.0
+    assert runner.run()['done'] == 2
+    text = stream.getvalue()
+    assert 'done mix-seed0: 8 updates' in text and 'done reinforce-seed0: 8 updates' in text
+    middle = ('mix-seed0 3/8', 'mix-seed0 4/8', 'mix-seed0 5/8')
+    if live:
+        frames = text.split('\r\x1b[K')
+        bars = [f for f in frames if f.startswith('[#') or f.startswith('[.')]
+        assert len(bars) >= 3 and any(m in f for f in bars for m in middle)
+        assert '100%' not in bars[0] and text.endswith('\n')
+    else:
+        assert '\r' not in text
+        assert any(m in line for line in text.splitlines() for m in middle
+                   if line.startswith('[0/2 finished] running:'))
