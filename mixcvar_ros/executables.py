@@ -20,8 +20,10 @@ EXECUTABLES = {
 # What `python -m mixcvar_ros` also runs, for the pip route that has no ros2 CLI: stand-ins for
 # `ros2 node/param/topic`. Not console scripts (names like `echo` must not land on PATH).
 TOOLS = {
-    'status': 'mixcvar_ros.nodes.tools:main',
+    'topic': 'mixcvar_ros.nodes.tools:main',
+    'node': 'mixcvar_ros.nodes.tools:main',
     'param': 'mixcvar_ros.nodes.tools:main',
+    'status': 'mixcvar_ros.nodes.tools:main',
     'echo': 'mixcvar_ros.nodes.tools:main',
     'export': 'mixcvar_ros.experiments.export:main',
     'foxglove': 'mixcvar_ros.nodes.live_view:main',      # the live view, by what it serves

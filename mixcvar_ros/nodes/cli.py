@@ -38,7 +38,8 @@ NODES = {
 }
 HOSTED_BY_DEFAULT = ('sim_bridge', 'policy', 'rollout', 'iql')
 HOSTABLE = (*HOSTED_BY_DEFAULT, 'live_view')
-ROS_PARAMETERS = ('use_sim_time',)          # what rclpy declares on every node itself
+# What rclpy declares on every node itself (a `param dump` lists them too).
+ROS_PARAMETERS = ('use_sim_time', 'start_type_description_service')
 
 
 class Known(NamedTuple):

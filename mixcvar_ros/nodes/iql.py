@@ -76,6 +76,8 @@ class IQLNode(Node):
         if not self.active:
             self.get_logger().info(f'pi_neutral comes from {cfg.neutral_source!r} for '
                                    f'{cfg.algorithm}: idle')
+            add_status_service(self, lambda: {'idle': f'pi_neutral comes from '
+                                              f'{cfg.neutral_source!r} for {cfg.algorithm}'})
             return
         if not bag and not cfg.run_dir:
             raise ValueError('iql needs `bag` or `run_dir` (the store is run_dir/bag)')
