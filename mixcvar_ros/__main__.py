@@ -16,8 +16,8 @@ from mixcvar_ros.executables import EXECUTABLES, TOOLS
 HELP = '''usage: python -m mixcvar_ros <executable> [args]   (<executable> --help: its own)
 
 executables (what `ros2 run mixcvar_ros <executable>` runs): {executables}
-tools (the ros2 node/topic/param verbs, bag reindex, export, a live view, without a ROS
-install): {tools}
+tools (without a ROS install: the ros2 topic/node/param verbs on any graph, status, ONNX
+export, a Foxglove live view): {tools}
 
 The paper's experiments, many seeded runs in parallel with aggregate tables and figures:
   python -m mixcvar_ros.experiments <domain> --methods mix cvar_pg --seeds 3   (--help)
