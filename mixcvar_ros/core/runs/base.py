@@ -18,7 +18,9 @@ from mixcvar_ros.core.experiment import ExperimentConfig
 from mixcvar_ros.core.runs.hooks import EnvHooks
 from mixcvar_ros.core.runs.metrics import MetricsWriter, TensorBoardWriter
 from mixcvar_ros.core.runs.plots import plot_run
-from mixcvar_ros.core.runs.runstate import check_new_run_dir, load_state, run_contents, save_state
+from mixcvar_ros.core.runs.runstate import (RunDirError, check_new_run_dir, load_state,
+                                            metrics_rows, never_started, run_contents,
+                                            save_state, set_aside_attempt)
 
 
 def default_run_dir(cfg: ExperimentConfig) -> Path:
@@ -97,6 +99,23 @@ class Run:
         self._tensorboard = tensorboard
         self.metrics: MetricsWriter | None = None
         self.tensorboard: TensorBoardWriter | None = None
+
+    def no_resume_point(self, missing: str) -> None:
+        """Resuming with nothing to resume from: start afresh if the run never started.
+
+        A run killed before its first metrics row (during start-up) has no complete
+        checkpoint and nothing to lose: what it left is kept as `<name>.attempt<k>` and the
+        run starts from the beginning. Anything else raises RunDirError: `missing` says what
+        a resume would need.
+        """
+        if not never_started(self.run_dir):
+            raise RunDirError(f'run_dir {self.run_dir} holds a run ({metrics_rows(self.run_dir)} '
+                              f'metrics rows) but {missing} to resume from; choose a new '
+                              f'run_dir')
+        kept = set_aside_attempt(self.run_dir)
+        self.log(f'run_dir {self.run_dir} held a run that never wrote a metrics row: starting '
+                 f'it afresh (kept {", ".join(p.name for p in kept)})')
+        self.resuming = False
 
     def open_records(self) -> None:
         """Open metrics.csv/jsonl (cut after the resume point) and the TensorBoard writer."""

@@ -33,7 +33,7 @@ from mixcvar_ros.core.runs.checkpoint import load_into, save_checkpoint, to_byte
 from mixcvar_ros.core.runs.hooks import EnvHooks
 from mixcvar_ros.core.runs.metrics import EVAL_COLUMNS, MetricsWriter
 from mixcvar_ros.core.runs.plots import plot_evaluations
-from mixcvar_ros.core.runs.runstate import (RunDirError, checkpoint_updates, load_state,
+from mixcvar_ros.core.runs.runstate import (checkpoint_updates, load_state,
                                             node_state_path, save_state, update_dir)
 
 # The seed stream of the evaluation envs (core.data.collect, sim_bridge.vector): never a
@@ -127,8 +127,8 @@ class TrainingRun(Run):
         if self.resuming:       # from the newest checkpoint whose every part is on disk
             self.resumed_from = self.resume_point()
             if self.resumed_from is None:
-                raise RunDirError(f'run_dir {self.run_dir} holds a run but no complete '
-                                  f'checkpoint to resume from; choose a new run_dir')
+                self.no_resume_point('no complete checkpoint')
+        if self.resuming:
             self.resume_state = load_state(
                 node_state_path(self.run_dir, self.resumed_from, self.STATE_NAME),
                 self.STATE_NAME)

@@ -30,7 +30,7 @@ from mixcvar_ros.core.runs.build import (ACTING_COMPONENT, acting_module, build_
                                          check_supported)
 from mixcvar_ros.core.runs.checkpoint import save_checkpoint, to_bytes
 from mixcvar_ros.core.runs.hooks import EnvHooks
-from mixcvar_ros.core.runs.runstate import (RunDirError, generator_state, load_state,
+from mixcvar_ros.core.runs.runstate import (generator_state, load_state,
                                             restore_generator, save_state, state_dir)
 
 
@@ -79,10 +79,9 @@ class OffPolicyRun(Run):
         self.row_losses: dict[str, list[float]] = {}
         self.buffer_parts = BufferParts(self.state_path.parent / 'buffer')
         self.state_saved_at = -1
+        if self.resuming and not self.state_path.exists():
+            self.no_resume_point(f'no resume state ({self.state_path})')
         if self.resuming:
-            if not self.state_path.exists():
-                raise RunDirError(f'run_dir {self.run_dir} holds a run but no resume state '
-                                  f'({self.state_path}); choose a new run_dir')
             self.resume_state = self.load_run_state()
             self.resumed_from = self.env_steps
         self.open_records()

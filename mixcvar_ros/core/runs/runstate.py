@@ -215,12 +215,51 @@ def run_contents(run_dir: str | os.PathLike) -> list[str]:
     return found
 
 
+# What a start-up writes besides RUN_MARKERS; set aside with them when a run starts afresh.
+STARTUP_OUTPUTS = (*RUN_MARKERS, 'tb', 'plots', 'eval.csv')
+
+
+def metrics_rows(run_dir: str | os.PathLike) -> int:
+    """Return how many metrics rows run_dir/metrics.csv holds (0 without one)."""
+    try:
+        with (Path(run_dir) / 'metrics.csv').open() as fh:
+            return max(0, sum(1 for line in fh if line.strip()) - 1)
+    except OSError:
+        return 0
+
+
+def never_started(run_dir: str | os.PathLike) -> bool:
+    """Return True if run_dir holds only what a start-up wrote: no metrics row at all.
+
+    Such a run (killed before its first update, say) has nothing to resume or to lose; a
+    resume starts it afresh (set_aside_attempt keeps what it left).
+    """
+    return bool(run_contents(run_dir)) and metrics_rows(run_dir) == 0
+
+
+def set_aside_attempt(run_dir: str | os.PathLike) -> list[Path]:
+    """Rename what a run left in run_dir to `<name>.attempt<k>` (one k for all); return them."""
+    folder = Path(run_dir)
+    present = [folder / name for name in STARTUP_OUTPUTS if (folder / name).exists()]
+    k = 1
+    while any(p.with_name(f'{p.name}.attempt{k}').exists() for p in present):
+        k += 1
+    kept = []
+    for path in present:
+        kept.append(path.rename(path.with_name(f'{path.name}.attempt{k}')))
+    return kept
+
+
 def check_new_run_dir(run_dir: str | os.PathLike, resume: bool) -> None:
     """Refuse a run_dir that holds a run unless resuming, before anything in it is written."""
     folder = Path(run_dir)
     if folder.exists() and not folder.is_dir():
         raise RunDirError(f'run_dir {folder} is a file, not a directory')
     held = run_contents(folder)
+    if held and not resume and never_started(folder):
+        raise RunDirError(f'run_dir {folder} holds a run that never wrote a metrics row '
+                          f'({", ".join(held)}): -p resume:=true starts it afresh, keeping '
+                          f'what is there as <name>.attempt<k>; or choose a new run_dir')
     if held and not resume:
         raise RunDirError(f'run_dir {folder} already holds a run ({", ".join(held)}); '
                           f'continue it with -p resume:=true or choose a new run_dir')

@@ -76,6 +76,35 @@ def test_a_run_dir_that_holds_a_run_is_refused_and_left_as_it_was(tmp_path):
     assert len(rows(run)) == 3
 
 
+def test_a_learner_killed_during_start_up_is_started_afresh_by_resume(tmp_path):
+    # Killed before its first metrics row: metrics.csv (a header), checkpoints/run/epoch.json,
+    # maybe a bag; no complete checkpoint. Neither message points at the other any more.
+    run = tmp_path / 'run'
+    slow = start('learner', ['-p', 'batch_size:=100000', '-p', 'num_envs:=8',
+                             '-p', f'run_dir:={run}'])
+    deadline = time.monotonic() + 120
+    while not ((run / 'metrics.csv').exists() and (run / 'checkpoints').exists()):
+        assert slow.poll() is None and time.monotonic() < deadline, finish(slow)
+        time.sleep(0.02)
+    slow.send_signal(signal.SIGKILL)
+    slow.wait(timeout=30)
+    assert rows(run) == []
+    left = sorted(p.name for p in run.iterdir())
+    again = start('learner', [*MAZE, '-p', 'max_updates:=3', '-p', f'run_dir:={run}'])
+    err = finish(again)
+    assert again.returncode == 2
+    assert f'run_dir {run} holds a run that never wrote a metrics row' in err
+    assert '-p resume:=true starts it afresh' in err
+    resumed = start('learner', [*MAZE, '-p', 'max_updates:=3', '-p', f'run_dir:={run}',
+                                '-p', 'resume:=true'])
+    err = finish(resumed)
+    assert resumed.returncode == 0, err
+    assert 'held a run that never wrote a metrics row: starting it afresh' in err
+    assert [int(r['update']) for r in rows(run)] == [1, 2, 3]
+    assert all((run / f'{name}.attempt1').exists() for name in left)
+    assert (run / 'checkpoints.attempt1' / 'run' / 'epoch.json').is_file()
+
+
 @pytest.mark.parametrize('args, kill_after', [(MAZE, 27), (PENDULUM, 13)],
                          ids=['maze', 'pendulum_with_iql'])
 def test_sigkill_then_resume_ends_as_the_run_that_was_not_killed(tmp_path, args, kill_after):

@@ -131,3 +131,27 @@ def test_a_state_file_killed_while_written_is_the_old_or_the_new_one(tmp_path):
         process.wait()
         state = load_state(path, 'test')             # never torn: a whole earlier version
         assert state['big'].shape == (500_000,) and np.all(state['big'] == state['i'])
+
+
+def test_a_run_with_rows_but_no_checkpoint_is_refused_without_pointing_at_resume(tmp_path):
+    from mixcvar_ros.core.experiment import load_experiment
+    from mixcvar_ros.core.runs.local import LocalTrainer
+    from sim_bridge.hooks import ENV_HOOKS
+    run = tmp_path / 'run'
+    (run / 'checkpoints').mkdir(parents=True)
+    (run / 'metrics.csv').write_text('update\n1\n2\n')
+    cfg = load_experiment('maze', {'run_dir': str(run), 'batch_size': 4})
+    with pytest.raises(RunDirError) as refused:
+        LocalTrainer(cfg, ENV_HOOKS, log=lambda line: None, resume=True)
+    assert str(refused.value) == (f'run_dir {run} holds a run (2 metrics rows) but no complete '
+                                  f'checkpoint to resume from; choose a new run_dir')
+    (run / 'metrics.csv').write_text('update\n')          # a header only: never started
+    with pytest.raises(RunDirError, match='never wrote a metrics row.*resume:=true starts it'):
+        check_new_run_dir(run, resume=False)
+    said = []
+    trainer = LocalTrainer(cfg, ENV_HOOKS, log=said.append, resume=True)
+    trainer.step()
+    trainer.finish()
+    assert said[0].endswith('starting it afresh (kept metrics.csv.attempt1, '
+                            'checkpoints.attempt1)')
+    assert (run / 'metrics.csv.attempt1').read_text() == 'update\n'
