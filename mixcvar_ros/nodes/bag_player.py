@@ -10,7 +10,6 @@ docs/store.md, "Replay". At the end it logs a summary and reports `finished`.
 
 from __future__ import annotations
 
-import importlib
 import sys
 import time
 from collections import Counter
@@ -27,6 +26,7 @@ from rclpy.publisher import Publisher
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from mixcvar_ros.nodes.params import NodeParam, declare_node_params
+from mixcvar_ros.nodes.tools.messages import message_class
 from mixcvar_ros.store import BagMessage, BagReader, StoreError, StoreWarning, TopicSummary
 from mixcvar_ros.store.reindex import reindex_hint
 from msg_schemas.qos import qos_for, topic_key
@@ -40,23 +40,6 @@ DRAIN_TIMEOUT_NS = 10_000_000_000  # at the end: how long to wait for the last a
 WAIT_PERIOD_S = 0.05               # how often subscriber counts are checked before the start
 REPORT_EVERY_NS = 10_000_000_000   # progress / waiting lines in the log
 EARLY_NS = 200_000                 # a message this close to its time is published now
-
-
-def message_class(type_name: str) -> type:
-    """Return the rclpy message class of a type name: 'pkg/msg/Type' or 'pkg/Type'."""
-    parts = type_name.split('/')
-    if len(parts) == 2:
-        parts = [parts[0], 'msg', parts[1]]
-    if len(parts) != 3 or not all(parts):
-        raise ValueError(f'not a ROS type name: {type_name!r}')
-    package, kind, name = parts
-    try:
-        cls = getattr(importlib.import_module(f'{package}.{kind}'), name)
-    except (ImportError, AttributeError) as exc:
-        raise ValueError(f'message type {type_name!r} is not installed ({exc})') from None
-    if not hasattr(type(cls), '__import_type_support__'):
-        raise ValueError(f'{type_name!r} is not a ROS message class')
-    return cls
 
 
 _POLICIES = {

@@ -15,6 +15,7 @@ import time
 from pathlib import Path
 
 from rclpy.node import Node
+from rclpy.qos import HistoryPolicy, QoSProfile
 
 from mixcvar_ros.core.data.assembler import EpisodeAssembler
 from mixcvar_ros.nodes.exits import EXIT_FAILED, Stop
@@ -27,6 +28,21 @@ from msg_schemas.records import INFO_FIELDS, EpisodeRecord, ShutdownNotice, seq_
 from msg_schemas.qos import offered_qos_yaml, qos_for, type_name
 
 RECORDED = ('state', 'action', 'reward', 'collect', 'metrics')
+
+
+def recorder_qos(name: str) -> QoSProfile:
+    """Return the rollout's reader QoS of a recorded topic: the topic's, but keep-all.
+
+    A keep-last reader drops the oldest samples it holds when its callbacks fall behind, even
+    on a reliable topic (a replay at full speed from another process lost 7% of its steps and
+    so a third of its episodes); a reliable keep-all reader acknowledges only what it holds,
+    so the writer waits for it instead (DDS flow control).
+    """
+    profile = qos_for(name)
+    return QoSProfile(history=HistoryPolicy.KEEP_ALL, reliability=profile.reliability,
+                      durability=profile.durability)
+
+
 COMPRESSIONS = ('zstd', 'lz4', 'none')
 METRICS_WAIT_S = 2.0      # how long a shutdown notice waits for the learner's last metrics row
 SHARED = ('run_dir', 'algorithm', 'neutral_source', 'neutral_checkpoint')
@@ -88,7 +104,8 @@ class RolloutNode(Node):
                                else 'not recording (record:=false)')
         self.topics = {name: self.resolve_topic_name(name) for name in RECORDED}
         for name, topic in self.topics.items():
-            self.io.subscribe(name, self._recorder(name, topic), raw=True)
+            self.io.subscribe(name, self._recorder(name, topic), raw=True,
+                              qos=recorder_qos(name))
         self.io.subscribe('shutdown', self.on_shutdown)
         if self.record and self.config.learns_neutral:
             self.io.subscribe('iql_request', self.on_iql_request)

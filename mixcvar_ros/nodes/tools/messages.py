@@ -20,7 +20,7 @@ import numpy as np
 TRUNCATE_LENGTH = 128
 
 
-class UnknownTypeError(LookupError):
+class UnknownTypeError(ValueError):
     """A message type whose Python package is not installed, or a malformed type name."""
 
 
@@ -33,11 +33,13 @@ def message_class(type_name: str) -> type:
         raise UnknownTypeError(f'{type_name!r} is not a message type name (pkg/msg/Type)')
     package, kind, name = parts
     try:
-        module = importlib.import_module(f'{package}.{kind}')
-        return getattr(module, name)
+        cls = getattr(importlib.import_module(f'{package}.{kind}'), name)
     except (ImportError, AttributeError):
         raise UnknownTypeError(f'the message type {type_name} is not installed here (its '
                                f'Python package {package} is missing)') from None
+    if not hasattr(type(cls), '__import_type_support__'):
+        raise UnknownTypeError(f'{type_name!r} is not a ROS message class')
+    return cls
 
 
 def to_data(msg: Any, truncate: int | None = TRUNCATE_LENGTH, arrays: bool = True,

@@ -104,7 +104,7 @@ def _subscribe(session: Session, args, callback, raw: bool = False) -> str:
     name, types = session.find_topic(args.topic, args.timeout)
     try:
         cls = message_class(types[0])
-    except LookupError as exc:
+    except ValueError as exc:
         raise ToolError(f'{name}: {exc}') from None
     session.settle(min(args.timeout, 2.0), quiet=0.2)      # its publishers' QoS
     session.node.create_subscription(cls, name, callback, matching_qos(session, name),
