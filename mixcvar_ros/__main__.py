@@ -39,7 +39,11 @@ def main() -> int:
     module_name, function = known[name].split(':')
     # ros2 run starts the console script with argv[0] = the executable's path.
     sys.argv = [name, *sys.argv[2:]]
-    return getattr(importlib.import_module(module_name), function)() or 0
+    try:
+        return getattr(importlib.import_module(module_name), function)() or 0
+    except KeyboardInterrupt:       # Ctrl-C in a command without handlers: no traceback
+        sys.stderr.write(f'{name}: interrupted\n')
+        return 130
 
 
 if __name__ == '__main__':

@@ -84,3 +84,23 @@ def test_the_offline_recipe_runs_as_written(tmp_path):
         assert (len(b), b.episodes_ended) == (len(a), a.episodes_ended) and a.episodes_ended >= 30
     assert 'episodes dropped' not in said, said
     assert stopped_in < 2.0, stopped_in
+
+    # Offline IQL stops on SIGTERM after the gradient step under way (it used to run all its
+    # updates): the checkpoint holds the updates done.
+    checkpoint = tmp_path / 'stopped.safetensors'
+    offline = subprocess.Popen(
+        [sys.executable, '-m', 'mixcvar_ros', 'iql', '--ros-args',
+         '-p', 'experiment:=lunar_lander', '-p', 'offline:=true', '-p', f'bag:={runs / "ll1" / "bag"}', '-p', 'offline_updates:=500',
+         '-p', f'checkpoint:={checkpoint}'], cwd=tmp_path, env=env, stderr=subprocess.PIPE,
+        text=True)
+    for line in offline.stderr:
+        if 'IQL update 1 on' in line:          # training, well past the start
+            break
+    asked = time.monotonic()
+    offline.send_signal(signal.SIGTERM)
+    rest = offline.communicate(timeout=60)[1]
+    stopped_in = time.monotonic() - asked
+    assert offline.returncode == 0, rest
+    assert 'stopped by signal after' in rest and stopped_in < 2.0, (stopped_in, rest)
+    info, _ = read_info(checkpoint.read_bytes())
+    assert 1 <= info.version < 500

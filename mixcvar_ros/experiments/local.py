@@ -13,6 +13,7 @@ from its last checkpoint (a run_dir that holds a run is refused without it);
 
 from __future__ import annotations
 
+import os
 import signal
 import sys
 
@@ -59,16 +60,23 @@ def main(argv: list[str] | None = None) -> int:
         sys.stderr.write(f'local: {exc}\n')
         return 2
     stop = []
-    previous = {s: signal.signal(s, lambda *_: stop.append(s))
-                for s in (signal.SIGINT, signal.SIGTERM)}
+
+    def on_signal(signum, frame) -> None:
+        if stop:        # a second signal: at once (the state of the last update is on disk)
+            os.write(2, f'{signal.Signals(signum).name} again: exiting now\n'.encode())
+            os._exit(128 + signum)
+        stop.append(signum)
+    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
-        while not trainer.done and not stop:
-            trainer.step()
-            print(trainer.progress_line(), flush=True)
+        try:
+            while not trainer.done and not stop:
+                trainer.step()
+                print(trainer.progress_line(), flush=True)
+        finally:
+            run_dir = trainer.finish()      # the run's state first, then the plots
     finally:
         for s, handler in previous.items():
             signal.signal(s, handler)
-        run_dir = trainer.finish()
     print(f'{"stopped by signal" if stop else "budget reached"} after {trainer.updates} '
           f'updates\nrun directory: {run_dir.resolve()}', flush=True)
     return 0

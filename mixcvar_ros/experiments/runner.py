@@ -354,6 +354,7 @@ class Runner:
         self.python = python
         self.cwd = cwd
         self.stop_requested = False
+        self._running: list[_Running] = []
 
     def _start(self, spec: RunSpec, slot: int, fresh: bool = False) -> _Running:
         previous = read_record(spec.run_dir)
@@ -400,6 +401,12 @@ class Runner:
         self.live.show(f'{progress_bar(share / len(self.specs))} {line}')
 
     def _stop(self, signum, frame) -> None:
+        if self.stop_requested:     # a second signal: the runs are killed, the runner exits
+            for run in self._running:
+                os.killpg(run.process.pid, signal.SIGKILL)
+            os.write(2, f'{signal.Signals(signum).name} again: runs killed, exiting now\n'
+                     .encode())
+            os._exit(128 + signum)
         self.stop_requested = True
 
     def run(self) -> dict[str, int]:
@@ -412,6 +419,7 @@ class Runner:
         previous = {sig: signal.signal(sig, self._stop)
                     for sig in (signal.SIGINT, signal.SIGTERM)}
         running: list[_Running] = []
+        self._running = running
         free = list(range(self.jobs))
         last_report = time.monotonic()
         try:

@@ -94,9 +94,9 @@ class IQLNode(Node):
         self.problems_logged = 0
         self.rng = np.random.default_rng(cfg.seed)
         self.version = 0
-        if self.offline:
-            self.train_offline(Path(checkpoint) if checkpoint else
-                               self.bag_path.parent / 'pi_neutral_offline.safetensors')
+        if self.offline:       # trains in start(), where a signal can stop it
+            self.checkpoint_path = (Path(checkpoint) if checkpoint else
+                                    self.bag_path.parent / 'pi_neutral_offline.safetensors')
             return
         self.requests: list[IQLRequest] = []
         self.served = (-1, 0)         # (epoch, neutral_version) of the last request served
@@ -193,14 +193,17 @@ class IQLNode(Node):
                                         self.action_space.high)
         return TransitionBatch.from_arrays(arrays, self.iql.discrete)
 
-    def train_once(self) -> bool:
-        """Run one IQL update on the store; False if it holds too few transitions."""
+    def train_once(self, should_stop=None) -> bool:
+        """Run one IQL update on the store; False if it holds too few transitions.
+
+        should_stop() is asked after each gradient step (an offline run told to stop).
+        """
         stored = self.refresh_index()
         if stored < self.config.iql_batch_size:
             self.get_logger().warning(f'{self.bag_path}: only {stored} transitions; '
                                       f'IQL update {self.version + 1} skipped')
             return False
-        stats = self.iql.train(self.sample)
+        stats = self.iql.train(self.sample, should_stop=should_stop)
         if self._tensorboard_wanted and self.tensorboard is None:
             from mixcvar_ros.core.runs.metrics import TensorBoardWriter
             self.tensorboard = TensorBoardWriter(Path(self.config.run_dir) / 'tb' / 'iql')
@@ -296,17 +299,31 @@ class IQLNode(Node):
 
     # --- offline ----------------------------------------------------------------------------
 
+    def start(self) -> None:
+        """Offline: train from the bag now (the process's signal handlers are in place)."""
+        if self.offline:
+            self.train_offline(self.checkpoint_path)
+
     def train_offline(self, checkpoint: Path) -> None:
-        """Train offline_updates IQL updates from the bag and write pi_neutral."""
+        """Train offline_updates IQL updates from the bag and write pi_neutral.
+
+        SIGINT / SIGTERM stop it after the gradient step under way: the checkpoint then holds
+        the updates completed (its version) and the steps of the one it stopped in.
+        """
+        from mixcvar_ros.nodes.launch import signalled
         stored = self.refresh_index()
         self.get_logger().info(f'offline IQL on {self.bag_path}: {stored} transitions, '
                                f'{self.offline_updates} updates')
         for _ in range(self.offline_updates):
-            if self.train_once():
+            if signalled():
+                break
+            if self.train_once(should_stop=signalled) and not signalled():
                 self.version += 1
+        if signalled():
+            self.get_logger().info(f'stopped by signal after {self.version} of '
+                                   f'{self.offline_updates} updates')
         save_checkpoint(checkpoint, self.iql.actor, 'pi_neutral', self.version)
         self.get_logger().info(f'wrote {checkpoint} (pi_neutral version {self.version})')
-        self.checkpoint_path = checkpoint
         self.finished = True
 
 

@@ -3,8 +3,8 @@
 `run_node` is every executable's `main` (`ros2 run mixcvar_ros <node>`). rclpy 7.1.6's
 MultiThreadedExecutor is unusable here (PLATFORM.md), so every process drives one executor
 with a spin_once loop; SIGINT/SIGTERM end the loop, the primary node concludes (the learner
-writes its checkpoints and plots), and the nodes are destroyed in order (the rollout closes
-its store).
+writes its checkpoints, then its plots), and the nodes are destroyed in order (the rollout
+closes its store); a second signal exits at once.
 
 The executor is chosen per process with the `executor` parameter: `single` (default,
 rclpy's SingleThreadedExecutor) or `events` (rclpy.experimental.EventsExecutor, driven by
@@ -58,7 +58,15 @@ def make_executor(kind: str, context: rclpy.Context | None = None) -> Executor:
 
 
 class StopFlag:
-    """Set by SIGINT / SIGTERM; the spin loop checks it between callbacks."""
+    """Set by SIGINT / SIGTERM; the spin loop checks it between callbacks.
+
+    The first signal asks the process to stop: the loop ends within one callback, what a
+    resume needs is written, then plots and metadata. A second signal exits at once (exit
+    128 + its number), skipping what is left of that. `signalled()` tells long work that
+    runs outside the spin loop (offline training) to stop.
+    """
+
+    current: StopFlag | None = None      # the flag of this process's run_node, if any
 
     def __init__(self) -> None:
         self.requested = False
@@ -68,15 +76,25 @@ class StopFlag:
         """Install the handlers."""
         for sig in (signal.SIGINT, signal.SIGTERM):
             self._previous[sig] = signal.signal(sig, self._handle)
+        StopFlag.current = self
         return self
 
     def _handle(self, signum, frame) -> None:
+        if self.requested:
+            os.write(2, f'{signal.Signals(signum).name} again: exiting now\n'.encode())
+            os._exit(128 + signum)
         self.requested = True
 
     def __exit__(self, *exc: object) -> None:
         """Restore the previous handlers."""
         for sig, handler in self._previous.items():
             signal.signal(sig, handler)
+        StopFlag.current = None
+
+
+def signalled() -> bool:
+    """Return True once SIGINT or SIGTERM asked this process's run_node to stop."""
+    return StopFlag.current is not None and StopFlag.current.requested
 
 
 def wants_help(argv: Sequence[str]) -> bool:
@@ -177,8 +195,10 @@ def run_node(node_cls: type, args: list[str] | None, name: str, doc: str) -> int
     rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
     node, hosted = None, []
     memory = MemoryTrace()
-    try:
-        with StopFlag() as stop:
+    # The handlers stay until the end: a second signal while the run concludes (plots) or
+    # the nodes close (the store's footer) exits at once.
+    with StopFlag() as stop:
+        try:
             try:
                 node = node_cls()
                 kind = declare_executor(node)
@@ -194,23 +214,23 @@ def run_node(node_cls: type, args: list[str] | None, name: str, doc: str) -> int
             if hasattr(node, 'wind_down'):
                 node.wind_down(lambda until: spin(nodes, stop, until=until, executor=kind))
             bus = local_bus(node.context)
-            if bus is not None:
+            if bus is not None and not stop.requested:
                 bus.flush()     # what the last callbacks published, for the hosted readers
-        ended = stop_requested(nodes)
-        if hasattr(node, 'conclude'):
-            code = node.conclude(ended, stop.requested)
-        elif ended is not None:
-            node.get_logger().info(f'stopping: {ended.reason}')
-            code = ended.code
-        else:
-            code = 0
-        memory.finish()
-        return code
-    finally:
-        for hosted_node in reversed(hosted):
-            hosted_node.destroy_node()
-        if node is not None:
-            node.destroy_node()
-            disable_local_delivery(node.context)
-        if rclpy.ok():
-            rclpy.shutdown()
+            ended = stop_requested(nodes)
+            if hasattr(node, 'conclude'):
+                code = node.conclude(ended, stop.requested)
+            elif ended is not None:
+                node.get_logger().info(f'stopping: {ended.reason}')
+                code = ended.code
+            else:
+                code = 0
+            memory.finish()
+            return code
+        finally:
+            for hosted_node in reversed(hosted):
+                hosted_node.destroy_node()
+            if node is not None:
+                node.destroy_node()
+                disable_local_delivery(node.context)
+            if rclpy.ok():
+                rclpy.shutdown()

@@ -252,14 +252,18 @@ class LearnerNode(Node):
         reason = (ended.reason if ended is not None else
                   'stopped by signal' if signalled else 'budget reached')
         code = ended.code if ended is not None else 0
-        self.announce_end(reason)
         log = self.get_logger()
+        if signalled:       # at once: the resume state is the last checkpoint's, on disk
+            log.info(f'{reason} after {self.run.updates} updates; writing the final weights, '
+                     f'then the plots (a second signal skips them)')
+        self.announce_end(reason)
         try:
             run_dir = self.run.finish()
         except OSError as exc:
             log.error(f'could not write the final checkpoint and plots: {exc}')
             run_dir, code = self.run_dir, code or EXIT_FAILED
-        log.info(f'{reason} after {self.run.updates} updates')
+        if not signalled:
+            log.info(f'{reason} after {self.run.updates} updates')
         sys.stdout.write(f'run directory: {Path(run_dir).resolve()}\n')
         return code
 

@@ -140,8 +140,10 @@ class DQN:
         return {'q_loss': float(loss.detach()), 'mean_q': float(q.detach().mean())}
 
     def train(self, sample: Callable[[int], TransitionBatch],
-              num_transitions: int | None = None) -> DQNStats:
+              num_transitions: int | None = None,
+              should_stop: Callable[[], bool] | None = None) -> DQNStats:
         """Run one update: draw num_transitions transitions, one pass in minibatches."""
         total = self.config.transitions_per_update if num_transitions is None else num_transitions
-        steps, means = minibatch_pass(sample, total, self.config.batch_size, self.gradient_step)
+        steps, means = minibatch_pass(sample, total, self.config.batch_size, self.gradient_step,
+                                      should_stop)
         return DQNStats(steps=steps, **means)

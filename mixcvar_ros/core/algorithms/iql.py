@@ -103,19 +103,28 @@ def expectile_loss(diff: torch.Tensor, expectile: float) -> torch.Tensor:
 
 
 def minibatch_pass(sample: Callable[[int], TransitionBatch], total: int, batch_size: int,
-                   gradient_step: Callable[[TransitionBatch], dict[str, float]]
+                   gradient_step: Callable[[TransitionBatch], dict[str, float]],
+                   should_stop: Callable[[], bool] | None = None
                    ) -> tuple[int, dict[str, float]]:
-    """Draw `total` transitions, step once per consecutive minibatch; return steps, mean stats."""
+    """Draw `total` transitions, step once per consecutive minibatch; return steps, mean stats.
+
+    should_stop() is asked after each step: True ends the pass there (a process told to
+    stop), with the steps taken so far.
+    """
     if int(total) < 1:
         raise CoreInputError(f'num_transitions must be >= 1, got {total}')
     data = sample(int(total))
     steps = math.ceil(int(total) / batch_size)
     sums: dict[str, float] = {}
+    taken = 0
     for step in range(steps):
         rows = slice(step * batch_size, (step + 1) * batch_size)
         for key, value in gradient_step(TransitionBatch(*[t[rows] for t in data])).items():
             sums[key] = sums.get(key, 0.0) + value
-    return steps, {k: v / steps for k, v in sums.items()}
+        taken += 1
+        if should_stop is not None and should_stop():
+            break
+    return taken, {k: v / taken for k, v in sums.items()}
 
 
 class IQL:
@@ -207,7 +216,8 @@ class IQL:
                 'mean_advantage': float(advantage.detach().mean())}
 
     def train(self, sample: Callable[[int], TransitionBatch],
-              num_transitions: int | None = None) -> IQLStats:
+              num_transitions: int | None = None,
+              should_stop: Callable[[], bool] | None = None) -> IQLStats:
         """Run one IQL update: draw num_transitions transitions, then step on minibatches.
 
         The appendix says each IQL update "samples 2e5 transitions from the buffer" (1e5 for
@@ -218,8 +228,9 @@ class IQL:
         a CVaR-PG update per IQL update, which the paper's training budgets do not suggest.
 
         sample(k) must return a TransitionBatch of k transitions drawn uniformly (with
-        replacement) from the buffer or store.
+        replacement) from the buffer or store. should_stop: see minibatch_pass.
         """
         total = self.config.transitions_per_update if num_transitions is None else num_transitions
-        steps, means = minibatch_pass(sample, total, self.config.batch_size, self.gradient_step)
+        steps, means = minibatch_pass(sample, total, self.config.batch_size, self.gradient_step,
+                                      should_stop)
         return IQLStats(steps=steps, **means)

@@ -130,13 +130,45 @@ def test_sigterm_stops_cleanly_with_checkpoint_and_plots(tmp_path):
         if (tmp_path / 'metrics.csv').exists() and len(rows(tmp_path)) >= 2:
             break
         time.sleep(0.2)
+    asked = time.time()
     proc.send_signal(signal.SIGTERM)
     out, err = proc.communicate(timeout=60)
     assert proc.returncode == 0, err
-    assert 'stopped by signal' in err
+    # Stopped (no more updates; the resume state is the last checkpoint's) within 2 s: the
+    # log line's wall-clock stamp. The final weights, then the plots, come after it.
+    stamp = float(re.search(r'\[(\d+\.\d+)\] \[learner\]: stopped by signal after', err).group(1))
+    assert stamp - asked < 2.0, err
     assert (tmp_path / 'checkpoints' / 'policy.safetensors').exists()
     assert (tmp_path / 'plots' / 'learning_curves.png').exists()
     assert 2 <= len(rows(tmp_path)) < 100000
+
+
+def test_a_second_signal_exits_at_once_and_the_run_still_resumes(tmp_path):
+    # Each in its own namespace: the first leaves no DDS goodbye (it exits at once).
+    proc = run_learner(['-p', 'max_updates:=100000', '-p', 'checkpoint_every:=2',
+                        '-p', 'batch_size:=20', '-p', 'num_envs:=8', '-r', '__ns:=/twice',
+                        '-p', f'run_dir:={tmp_path}'])
+    deadline = time.monotonic() + 120
+    while not (tmp_path / 'metrics.csv').exists() or len(rows(tmp_path)) < 3:
+        assert time.monotonic() < deadline and proc.poll() is None
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGTERM)
+    time.sleep(0.05)
+    asked = time.monotonic()
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 128 + signal.SIGTERM, err
+    assert 'SIGTERM again: exiting now' in err and time.monotonic() - asked < 1.0
+    again = run_learner(['-p', 'max_updates:=100000', '-p', 'checkpoint_every:=2',
+                         '-p', 'batch_size:=20', '-p', 'num_envs:=8', '-r', '__ns:=/again',
+                         '-p', f'run_dir:={tmp_path}', '-p', 'resume:=true'])
+    done = len(rows(tmp_path))
+    while len(rows(tmp_path)) <= done:
+        assert time.monotonic() < deadline + 120 and again.poll() is None
+        time.sleep(0.05)
+    again.send_signal(signal.SIGTERM)
+    _, err = again.communicate(timeout=60)
+    assert again.returncode == 0 and 'resumed from the checkpoint at update' in err, err
 
 
 ALL_BUT_SHUTDOWN = {'state', 'action', 'reward', 'episodes', 'collect', 'weights/policy',
