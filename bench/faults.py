@@ -4,9 +4,11 @@
 
 Scenarios: kill-<node> for each node of the five-process layout, kill-learner-one-process,
 kills-during-checkpoints (8 kills, checkpoint_every 1) and full-disk (a 3 MB tmpfs, root only),
-each in its own ROS domain on InvertedPendulum with IQL. Reports exit codes, closed episodes
-lost (must be 0), whether the metrics equal an unkilled run's, and how soon the others noticed;
-writes <out>/faults.json and <out>/faults.md (docs/reliability.md, "Fault tests").
+each in its own ROS domain on InvertedPendulum with IQL; signals (every command stopped by
+SIGTERM or SIGINT, and by a second signal, with two busy loops on the cores). Reports exit
+codes, closed episodes lost (must be 0), whether the metrics equal an unkilled run's, how soon
+the others noticed, and how soon each command stopped; writes <out>/faults.json and
+<out>/faults.md (docs/reliability.md, "Fault tests" and "Signals").
 """
 
 from __future__ import annotations
@@ -224,6 +226,158 @@ def full_disk(out: Path, domain: int) -> dict:
     return scenario.result
 
 
+# --- signals: how soon each command stops on SIGTERM / SIGINT, with both cores busy ---------
+
+STOPPED = re.compile(r'\[(\d+\.\d+)\] \[[^]]*\]: stopped by signal')
+
+
+class Busy:
+    """Two busy loops (both cores of the build machines), for as long as the block runs."""
+
+    def __enter__(self) -> Busy:
+        """Start them."""
+        self.loops = [subprocess.Popen([sys.executable, '-c', 'while True: pass'])
+                      for _ in range(2)]
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        """Stop them."""
+        for loop in self.loops:
+            loop.kill()
+            loop.wait()
+
+
+def wait_for(predicate, timeout: float = 180.0) -> bool:
+    """Poll predicate() every 20 ms; return whether it held before the timeout."""
+    deadline = time.monotonic() + timeout
+    while not predicate():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.02)
+    return True
+
+
+def signal_one(scenario: Scenario, name: str, argv: list[str], ready, signum: int,
+               again: bool = False) -> dict:
+    """Start a command, wait until ready(log text), signal it; time its stop and exit.
+
+    'stopped' is the wall-clock stamp of its "stopped by signal" log line, where it logs one
+    (what resume needs is on disk from then on); 'exited' is when the process ended. With
+    again=True a second signal follows 0.1 s after the first, and is what is timed.
+    """
+    log_path = scenario.folder / f'{name}.log'
+    with log_path.open('w') as log:
+        process = subprocess.Popen(argv, cwd=REPO, env=scenario.env, stdout=log,
+                                   stderr=subprocess.STDOUT)
+    text = lambda: log_path.read_text(errors='replace')      # noqa: E731
+    if not wait_for(lambda: ready(text()) or process.poll() is not None):
+        process.kill()
+        return {'command': name, 'signal': signal.Signals(signum).name, 'error': 'not ready'}
+    if process.poll() is not None:
+        return {'command': name, 'signal': signal.Signals(signum).name,
+                'error': f'ended before the signal (exit {process.returncode})'}
+    process.send_signal(signum)
+    asked_wall, asked = time.time(), time.monotonic()
+    if again:
+        time.sleep(0.1)
+        asked_wall, asked = time.time(), time.monotonic()
+        process.send_signal(signum)
+    try:
+        code = process.wait(timeout=120)
+    except subprocess.TimeoutExpired:
+        process.kill()
+        code = None
+    exited = time.monotonic() - asked
+    stamps = [float(t) for t in STOPPED.findall(text())]
+    return {'command': name, 'signal': signal.Signals(signum).name + (' twice' if again else ''),
+            'stopped_s': round(stamps[0] - asked_wall, 2) if stamps and not again else None,
+            'exited_s': round(exited, 2), 'exit': code,
+            'tracebacks': text().count('Traceback')}
+
+
+def rows_at_least(run_dir: Path, n: int):
+    """Return a ready() that waits for n metrics rows."""
+    return lambda _text: len(rows(run_dir)) >= n
+
+
+def signals(out: Path, domain: int) -> list[dict]:
+    """Time every command's stop on SIGTERM (and SIGINT, and a second signal), under load."""
+    scenario = Scenario(out, 'signals', domain)
+    py = [sys.executable, '-m', 'mixcvar_ros']
+    found = []
+
+    def learner(run: str, *extra: str) -> list[str]:
+        return [*py, 'learner', '--ros-args', *ARGS, '-p', 'max_updates:=100000',
+                '-r', f'__ns:=/{run.replace("-", "_")}',
+                '-p', f'run_dir:={scenario.folder / run}', *extra]
+    with Busy():
+        for signum in (signal.SIGTERM, signal.SIGINT):
+            tag = signal.Signals(signum).name.lower()
+            found.append(signal_one(scenario, 'learner', learner(f'learner-{tag}'),
+                                    rows_at_least(scenario.folder / f'learner-{tag}', 2), signum))
+        found.append(signal_one(scenario, 'learner', learner('learner-twice'),
+                                rows_at_least(scenario.folder / 'learner-twice', 2),
+                                signal.SIGTERM, again=True))
+        bag = scenario.folder / 'learner-sigterm' / 'bag'
+        found.append(signal_one(scenario, 'iql (offline)', [
+            *py, 'iql', '--ros-args', *ARGS, '-p', 'offline:=true', '-p', f'bag:={bag}',
+            '-p', 'offline_updates:=1000', '-p', 'iql_transitions:=100000'],
+            lambda text: 'IQL update 1 on' in text, signal.SIGTERM))
+        found.append(signal_one(scenario, 'replay', [
+            *py, 'replay', '--ros-args', '-p', f'bag:={bag}', '-p', 'rate:=1.0',
+            '-p', 'wait_for_subscribers:=0', '-r', '__ns:=/replayed'],
+            lambda text: 'replaying' in text, signal.SIGTERM))
+        found.append(signal_one(scenario, 'foxglove (live view)', [
+            *py, 'foxglove', '--ros-args', '-p', 'port:=0', '-r', '__ns:=/viewed'],
+            lambda text: 'Foxglove live view' in text, signal.SIGTERM))
+        found.append(signal_one(scenario, 'topic hz', [*py, 'topic', 'hz', '/rosout'],
+                                lambda text: 'Subscribed to' in text, signal.SIGINT))
+        local = scenario.folder / 'local'
+        found.append(signal_one(scenario, 'experiments.local', [
+            sys.executable, '-m', 'mixcvar_ros.experiments.local', 'experiment:=maze',
+            'max_updates:=100000', f'run_dir:={local}'], rows_at_least(local, 2),
+            signal.SIGTERM))
+        campaign = scenario.folder / 'campaign'
+        found.append(signal_one(scenario, 'experiments (runner)', [
+            sys.executable, '-m', 'mixcvar_ros.experiments', 'maze', '--methods', 'mix',
+            '--seeds', '1', '--jobs', '1', '--no-tensorboard', '--set', 'max_updates=100000',
+            '--out', str(campaign), '--domain-base', str(domain + 1)],
+            rows_at_least(campaign / 'mix-seed0', 2), signal.SIGTERM))
+        # The five-process layout: each helper signalled in turn while the others run.
+        five = Scenario(out, 'signals-five', domain + 2)
+        for node in NODES:
+            five.start(node, '-p', 'max_updates:=100000')
+        if wait_for(lambda: len(rows(five.run_dir)) >= 2):
+            for node in ('sim_bridge', 'policy', 'rollout', 'iql', 'learner'):
+                process = five.procs[node][-1]
+                process.send_signal(signal.SIGTERM)
+                asked = time.monotonic()
+                try:
+                    code = process.wait(timeout=60)
+                except subprocess.TimeoutExpired:
+                    process.kill()
+                    code = None
+                found.append({'command': f'{node} (five processes)', 'signal': 'SIGTERM',
+                              'stopped_s': None, 'exited_s': round(time.monotonic() - asked, 2),
+                              'exit': code, 'tracebacks': five.logs().count('Traceback')})
+        five.close()
+    return found
+
+
+def signal_table(found: list[dict]) -> str:
+    """Return the markdown table of docs/reliability.md, "Signals"."""
+    lines = ['| command | signal | stopped after | exited after | exit | tracebacks |',
+             '|---|---|---|---|---|---|']
+    for r in found:
+        if 'error' in r:
+            lines.append(f'| {r["command"]} | {r["signal"]} | {r["error"]} | | | |')
+            continue
+        stopped = f'{r["stopped_s"]} s' if r['stopped_s'] is not None else ''
+        lines.append(f'| {r["command"]} | {r["signal"]} | {stopped} | {r["exited_s"]} s | '
+                     f'{r["exit"]} | {r["tracebacks"]} |')
+    return '\n'.join(lines) + '\n'
+
+
 def table(results: list[dict]) -> str:
     """Return the markdown table of docs/reliability.md."""
     lines = ['| scenario | what happened | lost (closed episodes) | time to notice |',
@@ -273,8 +427,9 @@ def main() -> int:
     wanted = set(args.scenarios)
     everything = 'all' in wanted
     started = time.monotonic()
-    expected = reference(out, domain)
     results = []
+    kills = everything or any(w.startswith(('kill', 'full')) for w in wanted)
+    expected = reference(out, domain) if kills else []
     for victim in NODES:
         if everything or f'kill-{victim}' in wanted:
             results.append(kill_in_five(out, victim, rng.randint(5, 30), domain + 1, expected))
@@ -293,11 +448,17 @@ def main() -> int:
     if everything or 'full-disk' in wanted:
         results.append(full_disk(out, domain + 5))
         print(json.dumps(results[-1]), flush=True)
+    stops = []
+    if everything or 'signals' in wanted:
+        stops = signals(out, domain + 6)
+        print(json.dumps(stops), flush=True)
     (out / 'faults.json').write_text(json.dumps({'seed': args.seed, 'args': ARGS,
                                                  'seconds': round(time.monotonic() - started),
-                                                 'results': results}, indent=1))
-    (out / 'faults.md').write_text(table(results))
-    sys.stdout.write(table(results))
+                                                 'results': results, 'signals': stops},
+                                                indent=1))
+    text = table(results) + ('\n' + signal_table(stops) if stops else '')
+    (out / 'faults.md').write_text(text)
+    sys.stdout.write(text)
     return 0
 
 

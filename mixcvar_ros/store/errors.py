@@ -35,6 +35,10 @@ class StoreClosedError(StoreError):
     """A writer or reader was used after ``close()``."""
 
 
+class StoreFullError(StoreError):
+    """The disk filled up: the writer took its reserve to close the bag, and takes no more."""
+
+
 @dataclass(eq=False)
 class StoreWarning(UserWarning):
     """A problem found in one store file; the readable part of the file was kept.

@@ -6,7 +6,9 @@ readable, but rosbags and mcap's seeking reader need the summary. `repair_file` 
 file with every message of its complete chunks, in file order, and a full summary; `reindex`
 repairs every file of a bag directory and writes metadata.yaml listing them all. Complete files
 are left as they are. A rewrite goes to a temporary file that replaces the original only once
-it is complete and fsynced, so an interrupted reindex loses nothing.
+it is complete and fsynced, so an interrupted reindex loses nothing; the command keeps the
+original as `<name>.orig` (unless --no-backup), and a rewrite that does not fit on the disk is
+removed again, leaving the bag as it was.
 """
 
 from __future__ import annotations
@@ -18,8 +20,9 @@ from typing import NamedTuple
 
 from .errors import StoreError, StoreWarning
 from .reader import _McapFile
-from .writer import (COMPRESSIONS, METADATA_FILE, BagFileInfo, TopicInfo, _OpenFile,
-                     _parse_qos_yaml, bag_metadata, finish_file, write_metadata_file)
+from .writer import (COMPRESSIONS, METADATA_FILE, RESERVE_FILE, BagFileInfo, TopicInfo,
+                     _OpenFile, _parse_qos_yaml, bag_metadata, finish_file,
+                     write_metadata_file)
 
 _SPLIT_INDEX = re.compile(r'_(\d+)\.mcap$')
 
@@ -97,13 +100,17 @@ def _complete_info(path: Path, source: _McapFile, topics: dict[int, TopicInfo]) 
 
 
 def repair_file(path: str | os.PathLike, compression: str = 'zstd',
-                chunk_size: int = 1024 * 1024, fsync: bool = True) -> RepairedFile:
+                chunk_size: int = 1024 * 1024, fsync: bool = True,
+                backup: bool = False) -> RepairedFile:
     """Give an incomplete .mcap its summary by rewriting its readable messages (else no-op).
 
-    Raises StoreError if nothing in the file is readable.
+    With backup=True the original is kept as `<name>.orig`. Raises StoreError if nothing in
+    the file is readable, OSError if the rewrite cannot be written (a full disk): then the
+    partial rewrite is removed and the original is as it was.
     """
     path = Path(path)
     source = _McapFile(path)
+    tmp = path.with_name(f'.{path.name}.reindex')
     try:
         problems = list(source.report.problems)
         if not source.report.opened:
@@ -112,26 +119,34 @@ def repair_file(path: str | os.PathLike, compression: str = 'zstd',
         if source.report.complete:
             return RepairedFile(path, _complete_info(path, source, topics),
                                 list(topics.values()), False, problems)
-        tmp = path.with_name(f'.{path.name}.reindex')
         tmp.unlink(missing_ok=True)
-        out = _OpenFile(tmp, COMPRESSIONS[compression], chunk_size)
-        by_name = {t.name: t for t in topics.values()}
-        for topic in by_name.values():
-            out.add_topic(topic)
-        for message in source.messages():
-            channel_id = out.channel_ids[message.topic]
-            out.add_message(channel_id, message.log_time_ns, message.data, message.log_time_ns,
-                            out.message_count & 0xFFFFFFFF)
-            out.counts[channel_id] += 1
-            if out.message_count == 0:
-                out.start_ns = out.end_ns = message.log_time_ns
-            out.start_ns = min(out.start_ns, message.log_time_ns)
-            out.end_ns = max(out.end_ns, message.log_time_ns)
-            out.message_count += 1
-        info = finish_file(out, by_name.values(), fsync)
+        out = None
+        try:
+            out = _OpenFile(tmp, COMPRESSIONS[compression], chunk_size)
+            by_name = {t.name: t for t in topics.values()}
+            for topic in by_name.values():
+                out.add_topic(topic)
+            for message in source.messages():
+                channel_id = out.channel_ids[message.topic]
+                out.add_message(channel_id, message.log_time_ns, message.data,
+                                message.log_time_ns, out.message_count & 0xFFFFFFFF)
+                out.counts[channel_id] += 1
+                if out.message_count == 0:
+                    out.start_ns = out.end_ns = message.log_time_ns
+                out.start_ns = min(out.start_ns, message.log_time_ns)
+                out.end_ns = max(out.end_ns, message.log_time_ns)
+                out.message_count += 1
+            info = finish_file(out, by_name.values(), fsync)
+        except BaseException:
+            if out is not None:
+                out.stream.close()
+            tmp.unlink(missing_ok=True)      # its space back; the original is untouched
+            raise
         info.path = path.name
     finally:
         source.close()
+    if backup:
+        os.replace(path, path.with_name(path.name + '.orig'))
     os.replace(tmp, path)
     if fsync:
         folder = os.open(path.parent, os.O_RDONLY)
@@ -142,25 +157,30 @@ def repair_file(path: str | os.PathLike, compression: str = 'zstd',
     return RepairedFile(path, info, list(by_name.values()), True, problems)
 
 
-def adopt_files(bag: Path, compression: str = 'zstd', fsync: bool = True
-                ) -> ReindexReport:
+def adopt_files(bag: Path, compression: str = 'zstd', fsync: bool = True,
+                backup: bool = False) -> ReindexReport:
     """Repair every .mcap of a bag directory, in split order; return what each holds."""
     files, skipped = [], []
     for path in sorted(bag.glob('*.mcap'), key=split_key):
         try:
-            files.append(repair_file(path, compression, fsync=fsync))
+            files.append(repair_file(path, compression, fsync=fsync, backup=backup))
         except StoreError as err:
             skipped.append(StoreWarning(str(path), err.problem, 0))
     return ReindexReport(bag, files, skipped)
 
 
-def reindex(bag: str | os.PathLike, compression: str = 'zstd',
-            fsync: bool = True) -> ReindexReport:
-    """Repair every file of a bag directory and (re)write its metadata.yaml listing them."""
+def reindex(bag: str | os.PathLike, compression: str = 'zstd', fsync: bool = True,
+            backup: bool = True) -> ReindexReport:
+    """Repair every file of a bag directory and (re)write its metadata.yaml listing them.
+
+    Each rewritten file's original is kept as `<name>.orig` unless backup=False. The space
+    reserve a crashed writer left (writer.RESERVE_FILE) is removed first.
+    """
     bag = Path(bag)
     if not bag.is_dir():
         raise StoreError(str(bag), 'not a bag directory')
-    report = adopt_files(bag, compression, fsync)
+    (bag / RESERVE_FILE).unlink(missing_ok=True)
+    report = adopt_files(bag, compression, fsync, backup)
     if not report.files:
         raise StoreError(str(bag), 'no readable .mcap file to index'
                          + ''.join(f'; {Path(w.file).name}: {w.problem}' for w in report.skipped))
@@ -173,13 +193,14 @@ def reindex(bag: str | os.PathLike, compression: str = 'zstd',
     return report
 
 
-USAGE = '''usage: python -m mixcvar_ros reindex BAG [--compression zstd|lz4|none]
+USAGE = '''usage: python -m mixcvar_ros reindex BAG [--compression zstd|lz4|none] [--no-backup]
 
 Make a bag left by a crash (a killed rollout, a full disk) readable by every tool: each .mcap
 without its summary is rewritten with every message of its complete chunks and a full summary,
 and metadata.yaml is written listing every file (what `ros2 bag reindex` does). Files that are
-complete already are left as they are; the original of a rewritten file is replaced only once
-its rewrite is complete.
+complete already are left as they are; the original of a rewritten file is kept as
+<name>.orig (--no-backup: replaced), and only once its rewrite is complete. A rewrite that
+does not fit on the disk is removed and the bag left as it was (exit 1).
 '''
 
 
@@ -199,18 +220,30 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         compression = args[at + 1]
         del args[at:at + 2]
+    backup = '--no-backup' not in args
+    args = [a for a in args if a != '--no-backup']
     if len(args) != 1:
         sys.stderr.write(USAGE)
         return 2
     try:
-        report = reindex(args[0], compression)
+        report = reindex(args[0], compression, backup=backup)
+    except OSError as exc:      # a full disk: the partial rewrite is gone, the bag unchanged
+        where = f'{exc.filename}: ' if exc.filename else ''
+        sys.stderr.write(f'reindex: {args[0]}: {where}{exc.strerror or exc}; nothing was '
+                         f'changed (free some space and run it again)\n')
+        return 1
     except StoreError as exc:
+        if isinstance(exc.__cause__, OSError):      # metadata.yaml could not be written
+            sys.stderr.write(f'reindex: {exc}\n')
+            return 1
         sys.stderr.write(f'reindex: {exc}\n')
         return 2
     for repaired in report.files:
         what = 'repaired' if repaired.rewritten else 'complete'
+        kept = (f' (the original kept as {repaired.path.name}.orig)'
+                if repaired.rewritten and backup else '')
         sys.stdout.write(f'{repaired.path.name}: {what}, {repaired.info.message_count} '
-                         f'messages\n')
+                         f'messages{kept}\n')
         if repaired.rewritten:
             for problem in repaired.problems:
                 sys.stdout.write(f'    was: {problem.problem}\n')

@@ -11,10 +11,17 @@ unbuffered, so every chunk reaches the OS as soon as it is finished, and a ``kil
 the open file readable up to its last complete chunk. Closed files are complete (summary and
 indexes written, fsynced) before ``metadata.yaml`` is rewritten to list them (temp file +
 ``os.replace``). This module does not need rclpy.
+
+A full disk: ``metadata.yaml`` exists from the start, and the writer keeps a preallocated
+reserve (``.store_reserve``, a chunk and the summary's worth) in the bag directory. The write
+that finds the disk full is undone, the reserve freed and the write done again; the writer
+then refuses further messages (``StoreFullError``) and ``close()`` finishes the file and
+``metadata.yaml`` in the reserve's space, so third-party readers open the bag.
 """
 
 from __future__ import annotations
 
+import errno
 import io
 import os
 from dataclasses import dataclass, field
@@ -29,6 +36,7 @@ from .errors import (
     StoreClosedError,
     StoreConfigError,
     StoreError,
+    StoreFullError,
     UnknownTopicError,
 )
 from .msgdefs import full_definition, normalize_type_name, type_description_hash
@@ -150,6 +158,38 @@ class DroppedFile(NamedTuple):
     total_bytes_after: int
 
 
+RESERVE_FILE = '.store_reserve'
+# Bytes the reserve holds besides one chunk: the summary (schemas, channels, chunk indexes,
+# statistics), the footer and two copies of metadata.yaml.
+RESERVE_EXTRA = 256 * 1024
+
+
+class _Reserve:
+    """Preallocated space in the bag directory, freed when the disk fills (see the module doc)."""
+
+    def __init__(self, folder: Path, size: int) -> None:
+        self.path = folder / RESERVE_FILE
+        self.released = False
+        try:
+            with open(self.path, 'wb') as out:
+                os.posix_fallocate(out.fileno(), 0, size)
+        except OSError:          # no room for it now: the bag goes on without one
+            self.path.unlink(missing_ok=True)
+            self.released = True
+
+    def release(self) -> bool:
+        """Free the space; return False if it was freed already (nothing left to give)."""
+        if self.released:
+            return False
+        self.released = True
+        self.path.unlink(missing_ok=True)
+        return True
+
+    def remove(self) -> None:
+        """Delete the reserve (the bag is closed)."""
+        self.path.unlink(missing_ok=True)
+
+
 class _ChunkFlushingFile:
     """Unbuffered file for the MCAP writer: each record group it writes reaches the OS at once.
 
@@ -158,19 +198,32 @@ class _ChunkFlushingFile:
     here rather than asked of the OS.
     """
 
-    def __init__(self, path: Path) -> None:
+    def __init__(self, path: Path, reserve: _Reserve | None = None) -> None:
         self._file = io.FileIO(str(path), 'xb')
         self.position = 0
+        self.reserve = reserve
 
     def write(self, data: bytes) -> int:
+        try:
+            self._write_all(data)
+        except OSError as err:
+            # A full disk: undo the partial record, free the reserve and write it again, so
+            # the file stays whole and can still be closed (the writer then stops).
+            if err.errno != errno.ENOSPC or self.reserve is None or not self.reserve.release():
+                raise
+            self._file.seek(self.position)
+            self._file.truncate()
+            self._write_all(data)
+        self.position += len(data)
+        return len(data)
+
+    def _write_all(self, data: bytes) -> None:
         view = memoryview(data)
         while view:
             written = self._file.write(view)
             if written is None:  # pragma: no cover - only for non-blocking files
                 continue
             view = view[written:]
-        self.position += len(data)
-        return len(data)
 
     def tell(self) -> int:
         return self.position
@@ -188,9 +241,10 @@ class _ChunkFlushingFile:
 class _OpenFile:
     """The file being written: its MCAP writer, channel ids and running statistics."""
 
-    def __init__(self, path: Path, compression: CompressionType, chunk_size: int) -> None:
+    def __init__(self, path: Path, compression: CompressionType, chunk_size: int,
+                 reserve: _Reserve | None = None) -> None:
         self.path = path
-        self.stream = _ChunkFlushingFile(path)
+        self.stream = _ChunkFlushingFile(path, reserve)
         self.mcap = McapWriter(self.stream, chunk_size=chunk_size, compression=compression)
         self.mcap.start(profile='ros2', library=LIBRARY)
         self.schema_ids: dict[str, int] = {}
@@ -337,8 +391,11 @@ class BagWriter:
         self._next_index = 0
         self._open: _OpenFile | None = None
         self._closed = False
+        self._reserve = _Reserve(self.path, chunk_size + RESERVE_EXTRA)
         if existing:
             self._adopt(on_repair)
+        else:
+            self._write_metadata()     # a bag directory always has one (a full disk later)
 
     def _adopt(self, on_repair: Callable[[Any], None] | None) -> None:
         """Take over an existing bag's files (repairing crashed ones) and continue after them."""
@@ -411,6 +468,11 @@ class BagWriter:
         elif log_time_ns < current.start_ns:
             current.start_ns = log_time_ns
         current.message_count = count = count + 1
+        if self._reserve.released and current.stream.reserve is not None:
+            current.stream.reserve = None        # what is left is for closing the bag
+            raise StoreFullError(str(current.path), 'the disk is full: the bag keeps the '
+                                 f'{self.message_count} messages written and closes in its '
+                                 'reserve; no more are taken')
         if ((self.max_file_messages and count >= self.max_file_messages)
                 or (self.max_file_bytes and current.stream.position >= self.max_file_bytes)):
             self._close_current()
@@ -436,6 +498,12 @@ class BagWriter:
         if self._closed:
             return
         self._closed = True
+        try:
+            self._close()
+        finally:
+            self._reserve.remove()
+
+    def _close(self) -> None:
         if self._open is None and not self.files and not self.dropped_files:
             self._open_next()  # a bag always has a file, as rosbag2 writes one
         if self._open is None:
@@ -499,7 +567,8 @@ class BagWriter:
         self._next_index += 1
         try:
             current = _OpenFile(self.path / name, COMPRESSIONS[self.compression],
-                                self.chunk_size)
+                                self.chunk_size, None if self._reserve.released
+                                else self._reserve)
         except FileExistsError:
             raise BagExistsError(str(self.path / name), 'exists already; another writer '
                                  'uses this bag directory') from None
@@ -562,4 +631,5 @@ def write_metadata_file(target: Path, metadata: dict[str, Any], fsync: bool = Tr
             finally:
                 os.close(directory)
     except OSError as err:
+        temp.unlink(missing_ok=True)        # a full disk: give its space back
         raise StoreError(str(target), f'cannot write metadata: {err}') from err

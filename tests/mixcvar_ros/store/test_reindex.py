@@ -127,3 +127,29 @@ def test_a_bag_continued_in_new_files_keeps_the_old_ones(tmp_path):
     assert len(values_read_by_rosbags(bag)) == meta['message_count']
     with pytest.raises(StoreError, match='already holds a bag'):
         BagWriter(bag)
+
+
+def test_reindex_on_a_full_disk_refuses_cleanly_and_keeps_a_backup(small_disk, fill_disk):
+    bag = killed_bag(small_disk, per_file=100000, total=3000)      # one crashed file
+    crashed = bag / 'bag_0.mcap'
+    original = crashed.read_bytes()
+    (bag / '.store_reserve').unlink(missing_ok=True)     # a full disk has none left either
+    fill_disk(small_disk)
+    command = [sys.executable, '-m', 'mixcvar_ros', 'reindex', str(bag)]
+    full = subprocess.run(command, cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert full.returncode == 1 and 'Traceback' not in full.stderr
+    assert full.stderr.startswith(f'reindex: {bag}: ') and 'No space left on device' in \
+        full.stderr and 'nothing was changed' in full.stderr
+    assert sorted(p.name for p in bag.iterdir()) == ['bag_0.mcap', 'metadata.yaml']
+    assert crashed.read_bytes() == original
+    (small_disk / 'filler').unlink()
+    done = subprocess.run(command, cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    assert 'bag_0.mcap: repaired' in done.stdout and 'kept as bag_0.mcap.orig' in done.stdout
+    assert (bag / 'bag_0.mcap.orig').read_bytes() == original
+    assert len(values_read_by_rosbags(bag)) > 2000
+    (bag / 'bag_0.mcap').write_bytes(original)                  # crashed again
+    plain = subprocess.run([*command, '--no-backup'], cwd=REPO, capture_output=True, text=True,
+                           timeout=60)
+    assert plain.returncode == 0 and '.orig' not in plain.stdout
+    assert (bag / 'bag_0.mcap.orig').read_bytes() == original   # the first backup, untouched

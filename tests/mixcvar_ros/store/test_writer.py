@@ -498,3 +498,28 @@ if __name__ == '__main__':
         print(f"| {row['compression']} | {row['write']:,.0f} | {row['raw_write']:,.0f} | "
               f"{row['write'] / row['raw_write']:.2f} | {row['read']:,.0f} | "
               f"{row['raw_read']:,.0f} |")
+
+
+@pytest.mark.parametrize('filled_by', ['the bag', 'another file'])
+def test_a_full_disk_still_ends_with_a_bag_every_reader_opens(small_disk, fill_disk, filled_by):
+    """metadata.yaml from the start; the write that fills the disk goes into the reserve."""
+    from rosbags.highlevel import AnyReader
+
+    from mixcvar_ros.store.errors import StoreFullError
+    bag = small_disk / 'bag'
+    writer = BagWriter(bag, chunk_size=64 * 1024)
+    writer.add_topic('/exp/state', F64, qos_profile_yaml(depth=10))
+    assert (bag / 'metadata.yaml').is_file()
+    with pytest.raises(StoreFullError, match='the disk is full'):
+        for i in range(10**6):
+            writer.write('/exp/state', f64_cdr([float(i)] * 100), 1_000 + i)
+            if i == 200 and filled_by == 'another file':
+                fill_disk(small_disk)           # as a run's checkpoints would
+    kept = writer.message_count
+    writer.close()
+    assert sorted(p.name for p in bag.iterdir()) == ['bag_0.mcap', 'metadata.yaml']
+    with AnyReader([bag]) as reader:
+        values = [reader.deserialize(raw, c.msgtype).data[0] for c, _, raw in reader.messages()]
+    assert values == [float(i) for i in range(kept)] and kept > 200
+    listed = yaml.safe_load((bag / 'metadata.yaml').read_text())['rosbag2_bagfile_information']
+    assert listed['message_count'] == kept and listed['relative_file_paths'] == ['bag_0.mcap']
