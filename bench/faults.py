@@ -265,7 +265,7 @@ def signal_one(scenario: Scenario, name: str, argv: list[str], ready, signum: in
     (what resume needs is on disk from then on); 'exited' is when the process ended. With
     again=True a second signal follows 0.1 s after the first, and is what is timed.
     """
-    log_path = scenario.folder / f'{name}.log'
+    log_path = scenario.folder / f'{name} {signal.Signals(signum).name}{" twice" * again}.log'
     with log_path.open('w') as log:
         process = subprocess.Popen(argv, cwd=REPO, env=scenario.env, stdout=log,
                                    stderr=subprocess.STDOUT)

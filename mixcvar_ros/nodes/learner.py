@@ -173,6 +173,10 @@ class LearnerNode(Node):
 
     def start(self) -> None:
         """Publish the initial weights and the first collect request (or wait for pi_neutral)."""
+        import threading
+
+        from mixcvar_ros.core.runs.plots import preload
+        threading.Thread(target=preload, name='preload-plots', daemon=True).start()
         self.io.publish('weights/policy', self.run.policy_blob())
         if self.run.resumed_from is not None:
             self.get_logger().info(self.run.resume_text(self.epoch))

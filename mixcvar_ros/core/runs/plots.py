@@ -21,6 +21,16 @@ PANELS = (('mean_return', 'return', 'mean return of the batch'),
 SMOOTH_FRACTION = 0.02      # the smoothing window: 2% of the updates, at least 5 (or a 5th)
 
 
+def preload() -> None:
+    """Import matplotlib's figure and Agg backend now (a second of CPU), not when drawing.
+
+    A learner calls it in a thread while it trains, so that a run stopped by a signal only
+    draws its plots.
+    """
+    import matplotlib.backends.backend_agg  # noqa: F401
+    import matplotlib.figure  # noqa: F401
+
+
 def smoothed(values: np.ndarray, window: int) -> np.ndarray:
     """Return the trailing moving average of the finite values (NaN where none)."""
     out = np.full(len(values), math.nan)
