@@ -90,7 +90,8 @@ def test_the_offline_recipe_runs_as_written(tmp_path):
     checkpoint = tmp_path / 'stopped.safetensors'
     offline = subprocess.Popen(
         [sys.executable, '-m', 'mixcvar_ros', 'iql', '--ros-args',
-         '-p', 'experiment:=lunar_lander', '-p', 'offline:=true', '-p', f'bag:={runs / "ll1" / "bag"}', '-p', 'offline_updates:=500',
+         '-p', 'experiment:=lunar_lander', '-p', 'offline:=true',
+         '-p', f'bag:={runs / "ll1" / "bag"}', '-p', 'offline_updates:=500',
          '-p', f'checkpoint:={checkpoint}'], cwd=tmp_path, env=env, stderr=subprocess.PIPE,
         text=True)
     for line in offline.stderr:
