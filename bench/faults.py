@@ -220,6 +220,12 @@ def full_disk(out: Path, domain: int) -> dict:
             metadata_written=(scenario.run_dir / 'bag' / 'metadata.yaml').is_file(),
             updates=len(rows(scenario.run_dir)))
         scenario.check_store()
+        try:                          # what a third-party reader makes of the bag
+            from rosbags.highlevel import AnyReader
+            with AnyReader([scenario.run_dir / 'bag']) as reader:
+                scenario.result['rosbags_messages'] = sum(1 for _ in reader.messages())
+        except Exception as exc:
+            scenario.result['rosbags_error'] = f'{type(exc).__name__}: {exc}'
         shutil.copytree(scenario.run_dir, scenario.folder / 'run-copy')
     finally:
         subprocess.run(['umount', str(disk)], capture_output=True)
@@ -406,6 +412,10 @@ def table(results: list[dict]) -> str:
             what.append(f'{len(r["error_lines"])} error line(s), {r["tracebacks"]} tracebacks, '
                         f'metadata.yaml {"written" if r["metadata_written"] else "MISSING"}, '
                         f'{r["updates"]} updates kept')
+        if 'rosbags_messages' in r:
+            what.append(f'rosbags reads the bag ({r["rosbags_messages"]} messages)')
+        if 'rosbags_error' in r:
+            what.append(f'rosbags cannot open the bag ({r["rosbags_error"]})')
         lost = (f'{r["lost_closed_episodes"]} of {r["trained_episodes"]}'
                 if 'lost_closed_episodes' in r else '')
         notice = f'{r["time_to_notice_s"]} s' if r.get('time_to_notice_s') is not None else ''

@@ -13,7 +13,6 @@ from its last checkpoint (a run_dir that holds a run is refused without it);
 
 from __future__ import annotations
 
-import os
 import signal
 import sys
 
@@ -62,10 +61,9 @@ def main(argv: list[str] | None = None) -> int:
     stop = []
 
     def on_signal(signum, frame) -> None:
-        if stop:        # a second signal: at once (the state of the last update is on disk)
-            os.write(2, f'{signal.Signals(signum).name} again: exiting now\n'.encode())
-            os._exit(128 + signum)
-        stop.append(signum)
+        stop.append(signum)     # a second signal: the OS ends the process at once
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, signal.SIG_DFL)
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         try:

@@ -61,9 +61,10 @@ class StopFlag:
     """Set by SIGINT / SIGTERM; the spin loop checks it between callbacks.
 
     The first signal asks the process to stop: the loop ends within one callback, what a
-    resume needs is written, then plots and metadata. A second signal exits at once (exit
-    128 + its number), skipping what is left of that. `signalled()` tells long work that
-    runs outside the spin loop (offline training) to stop.
+    resume needs is written, then plots and metadata. A second signal ends the process at
+    once, skipping what is left of that: the first one puts both signals back to the OS
+    default, which needs no Python code to run (a busy interpreter would merge two pending
+    signals into one). `signalled()` tells long work outside the spin loop to stop.
     """
 
     current: StopFlag | None = None      # the flag of this process's run_node, if any
@@ -80,10 +81,11 @@ class StopFlag:
         return self
 
     def _handle(self, signum, frame) -> None:
-        if self.requested:
-            os.write(2, f'{signal.Signals(signum).name} again: exiting now\n'.encode())
-            os._exit(128 + signum)
         self.requested = True
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, signal.SIG_DFL)
+        os.write(2, f'{signal.Signals(signum).name}: stopping (a second signal exits at '
+                    f'once)\n'.encode())
 
     def __exit__(self, *exc: object) -> None:
         """Restore the previous handlers."""

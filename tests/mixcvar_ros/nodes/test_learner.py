@@ -157,8 +157,9 @@ def test_a_second_signal_exits_at_once_and_the_run_still_resumes(tmp_path):
     asked = time.monotonic()
     proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=60)
-    assert proc.returncode == 128 + signal.SIGTERM, err
-    assert 'SIGTERM again: exiting now' in err and time.monotonic() - asked < 1.0
+    assert proc.returncode == -signal.SIGTERM, err              # ended by the OS, at once
+    assert 'SIGTERM: stopping (a second signal exits at once)' in err
+    assert time.monotonic() - asked < 1.0
     again = run_learner(['-p', 'max_updates:=100000', '-p', 'checkpoint_every:=2',
                          '-p', 'batch_size:=20', '-p', 'num_envs:=8', '-r', '__ns:=/again',
                          '-p', f'run_dir:={tmp_path}', '-p', 'resume:=true'])
