@@ -77,10 +77,16 @@ setup(
         ('share/' + PACKAGE, ['package.xml']),
         ('share/' + PACKAGE + '/config',
          sorted(glob('config/*.yaml')) + ['config/foxglove_layout.json']),
+        ('share/' + PACKAGE + '/config/deploy', sorted(glob('config/deploy/*.yaml'))),
     ],
     python_requires='>=3.10',
     install_requires=pins['core'],
-    extras_require={'ros-wheels': pins['ros-wheels'], 'test': pins['test']},
+    # deploy: the controller with onnxruntime and no torch; train: everything else (the
+    # suite needs it, so test includes it); cluster: the experiment runner's Ray backend.
+    extras_require={'deploy': pins['deploy'], 'train': pins['train'] + pins['deploy'],
+                    'ros-wheels': pins['ros-wheels'],
+                    'test': pins['train'] + pins['deploy'] + pins['test'],
+                    'cluster': pins['cluster']},
     zip_safe=True,
     maintainer='mixcvar_ros maintainers',
     maintainer_email='maintainers@mixcvar-ros.org',

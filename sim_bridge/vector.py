@@ -2,57 +2,33 @@
 
 No autoreset: a finished slot idles until ``reset([i])``, so a caller can collect batches of
 one policy version. Slot ``i`` is seeded once with ``slot_seed(seed, i)``, independent of B.
-Backends ``loop`` (default), ``gym_sync`` and ``gym_async``, and ``shards`` K > 1 (the loop
-backend over K groups of slots, K - 1 in worker processes) give the same results at different
-speeds (docs/environments.md).
+Backends give the same results at different speeds (docs/environments.md): ``batched`` (the
+default: one object steps all slots where the id has one, BATCHED_ENTRY_POINTS, else as
+``loop``), ``loop`` (per-slot gym envs), ``gym_sync`` and ``gym_async``; ``shards`` K > 1 runs
+batched or loop over K groups of slots, K - 1 in worker processes.
 """
 
 from __future__ import annotations
 
-import functools
-import os
-import pickle
-import time
-from typing import Any, Callable, NamedTuple, Sequence
+from typing import Any, NamedTuple, Sequence
 
-import gymnasium
 from gymnasium import spaces
 import numpy as np
 
-from sim_bridge.envs import DRIVING_ID, check_env_id
-from sim_bridge.envs.common import (InvalidActionError, InvalidParameterError, rng_state,
-                                    set_rng_state)
-
-BACKENDS = ('loop', 'gym_sync', 'gym_async')
-DEFAULT_BACKEND = 'loop'
-# Key under which _IdleWrapper passes a slot's true step result through gymnasium's
-# vector info merging (an object array keeps each slot's dict and flags untouched).
-_SLOT_KEY = 'mixcvar_slot'
-# Seconds each end of a shard's socket polls for the next message before it blocks: a blocked
-# process's wake-up at every step is what it saves (docs/environments.md, "Shards").
-SPIN_ENV = 'MIXCVAR_SHARD_SPIN_S'
-DEFAULT_SPIN_S = 0.002
+from sim_bridge.backends import GymVectorBackend, slot_arrays, slot_backend
+from sim_bridge.envs import batched_slots, check_env_id
+from sim_bridge.envs.common import InvalidActionError, InvalidParameterError, SlotBackend
+from sim_bridge.shards import ShardedBackend
 
 
-def shard_spin_seconds(environ: dict[str, str] | None = None) -> float:
-    """Return the shard sockets' poll time from MIXCVAR_SHARD_SPIN_S (0 blocks at once)."""
-    text = (os.environ if environ is None else environ).get(SPIN_ENV, '').strip()
-    try:
-        seconds = float(text) if text else DEFAULT_SPIN_S
-    except ValueError:
-        seconds = -1.0
-    if not 0.0 <= seconds <= 1.0:
-        raise InvalidParameterError(f'{SPIN_ENV} must be seconds in [0, 1], got {text!r}')
-    return seconds
+BACKENDS = ('batched', 'loop', 'gym_sync', 'gym_async')
 
 
-def _await(conn: Any, seconds: float) -> None:
-    """Poll conn for up to seconds; return early once a message is there."""
-    if seconds <= 0:
-        return
-    deadline = time.perf_counter() + seconds
-    while not conn.poll(0) and time.perf_counter() < deadline:
-        pass
+DEFAULT_BACKEND = 'batched'
+
+
+IN_PROCESS_BACKENDS = ('batched', 'loop')
+"""The backends that step any subset of the active slots, and can be sharded."""
 
 
 class VectorStep(NamedTuple):
@@ -72,15 +48,6 @@ class VectorStep(NamedTuple):
     """Per-slot info of this step ({} for slots that did not step)."""
 
 
-class _SlotResult(NamedTuple):
-    """One slot's outcome, carried through gymnasium vector envs by _IdleWrapper."""
-
-    stepped: bool
-    terminated: bool
-    truncated: bool
-    info: dict[str, Any]
-
-
 def slot_seed(seed: int, slot: int, stream: int = 0) -> int:
     """Return the seed of slot ``slot``'s first reset: child ``slot`` of SeedSequence(seed).
 
@@ -92,336 +59,6 @@ def slot_seed(seed: int, slot: int, stream: int = 0) -> int:
     return int(sequence.generate_state(1, dtype=np.uint64)[0])
 
 
-def _make_env(env_id: str, env_kwargs: dict[str, Any]) -> gymnasium.Env:
-    """Create one slot's environment (no passive checker: the VectorEnv validates)."""
-    # Imported for the side effect of registering the ids in a fresh worker process.
-    import sim_bridge.envs  # noqa: F401
-
-    return gymnasium.make(env_id, disable_env_checker=True, **env_kwargs)
-
-
-class _IdleWrapper(gymnasium.Wrapper):
-    """Make a finished env a no-op inside gymnasium's vector envs.
-
-    gymnasium steps every sub-env on every call and, with autoreset disabled, asserts
-    that none is stepped after it ended. This wrapper reports terminated/truncated as
-    False to gymnasium, passes the true flags in ``info[_SLOT_KEY]``, and ignores steps
-    (returning its last observation and reward 0) while its episode is over.
-    """
-
-    def __init__(self, env: gymnasium.Env) -> None:
-        """Wrap ``env``; it starts idle until its first reset."""
-        super().__init__(env)
-        self._idle = True
-        self._last_obs: Any = None
-
-    def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
-        """Reset the env and become active."""
-        obs, info = self.env.reset(**kwargs)
-        self._idle = False
-        self._last_obs = obs
-        return obs, {_SLOT_KEY: _SlotResult(False, False, False, info)}
-
-    def step(self, action: Any) -> tuple[Any, float, bool, bool, dict[str, Any]]:
-        """Step the env, or do nothing if its episode is over."""
-        if self._idle:
-            obs = self._last_obs
-            if obs is None:
-                obs = self.observation_space.sample() * 0
-            return obs, 0.0, False, False, {_SLOT_KEY: _SlotResult(False, False, False, {})}
-        obs, reward, terminated, truncated, info = self.env.step(action)
-        self._last_obs = obs
-        self._idle = bool(terminated or truncated)
-        result = _SlotResult(True, bool(terminated), bool(truncated), info)
-        return obs, float(reward), False, False, {_SLOT_KEY: result}
-
-
-def _wrapped_env(env_id: str, env_kwargs: dict[str, Any]) -> gymnasium.Env:
-    """Create one slot's env wrapped for gymnasium's vector envs (picklable factory)."""
-    return _IdleWrapper(_make_env(env_id, env_kwargs))
-
-
-class _LoopBackend:
-    """The slots' envs in this process, only the active ones stepped."""
-
-    def __init__(self, env_id: str, num_envs: int, env_kwargs: dict[str, Any]) -> None:
-        """Create ``num_envs`` envs."""
-        self.envs = [_make_env(env_id, env_kwargs) for _ in range(num_envs)]
-
-    def reset(self, slots: Sequence[int], seeds: Sequence[int | None],
-              options: Sequence[dict[str, Any] | None] | None = None
-              ) -> list[tuple[Any, dict[str, Any]]]:
-        """Reset the given slots (each with its reset options); return their (obs, info)."""
-        options = options if options is not None else [None] * len(slots)
-        return [self.envs[i].reset(seed=s, options=o) for i, s, o in zip(slots, seeds, options)]
-
-    def step(self, actions: Sequence[Any], active: np.ndarray
-             ) -> list[tuple[Any, float, bool, bool, dict[str, Any]] | None]:
-        """Step the active slots; None for the others."""
-        return [env.step(actions[i]) if on else None
-                for i, (env, on) in enumerate(zip(self.envs, active.tolist()))]
-
-    def close(self) -> None:
-        """Close every env."""
-        for env in self.envs:
-            env.close()
-
-
-def _shard_worker(conn: Any) -> None:
-    """Run one shard's envs in a worker process: answer each command on the connection.
-
-    Steps travel as raw array bytes (b'S', dtype, active flags, actions; the answer b'O' +
-    rewards, flags and observations, then the info dicts): pickling arrays costs more than
-    a cheap env step. Other commands are pickled tuples from the parent that started us.
-    """
-    import signal
-
-    signal.signal(signal.SIGINT, signal.SIG_IGN)    # Ctrl-C is the parent's; it closes us
-    env_id, count, env_kwargs, spin_s = pickle.loads(conn.recv_bytes())
-    backend = _LoopBackend(env_id, count, env_kwargs)
-    space = backend.envs[0].action_space
-    obs_dtype = backend.envs[0].observation_space.dtype
-    try:
-        while True:
-            _await(conn, spin_s)
-            message = conn.recv_bytes()
-            try:
-                if message[:1] == b'S':             # b'S', the actions' dtype char, ...
-                    active = np.frombuffer(message, bool, count, 2)
-                    actions = np.frombuffer(message, np.dtype(chr(message[1])),
-                                            offset=2 + count).reshape((count,) + space.shape)
-                    stepped = [r for r in backend.step(actions, active) if r is not None]
-                    obs, rewards, terminated, truncated, infos = (zip(*stepped) if stepped
-                                                                  else ((),) * 5)
-                    conn.send_bytes(b'O' + np.array(rewards, np.float64).tobytes()
-                                    + np.array(terminated, bool).tobytes()
-                                    + np.array(truncated, bool).tobytes()
-                                    + np.array(obs, obs_dtype).tobytes())
-                    conn.send(list(infos))
-                    continue
-                command, args = pickle.loads(message)
-                if command == 'close':
-                    break
-                if command == 'reset':
-                    answer = backend.reset(*args)
-                elif command == 'rng_get':
-                    answer = [rng_state(env) for env in backend.envs]
-                else:                               # 'rng_set'
-                    for env, state in zip(backend.envs, args[0]):
-                        set_rng_state(env, state)
-                    answer = None
-            except Exception as exc:                # the parent raises it as its own
-                conn.send_bytes(b'E' + pickle.dumps(exc))
-                continue
-            conn.send_bytes(b'O' + pickle.dumps(answer))
-    except (EOFError, KeyboardInterrupt):
-        pass                                        # the parent went away or was stopped
-    finally:
-        backend.close()
-        conn.close()
-
-
-class _ShardedBackend:
-    """The slots split into K contiguous shards: shard 0 here, the others in worker processes.
-
-    A step sends each busy worker its shard's actions, steps shard 0 meanwhile, then collects
-    the workers' results, so K shards use K cores. Each slot's env and seed are those of the
-    other backends: the results are the same, only where the envs step differs.
-    """
-
-    def __init__(self, env_id: str, num_envs: int, env_kwargs: dict[str, Any],
-                 shards: int) -> None:
-        """Start shards - 1 worker processes (spawned: no state of this process is copied)."""
-        import socket
-        import subprocess
-        import sys
-        from multiprocessing.connection import Connection
-
-        if not 2 <= shards <= num_envs:
-            raise InvalidParameterError(f'shards must be in [2, num_envs={num_envs}], got '
-                                        f'{shards}')
-        self.spin_s = shard_spin_seconds()
-        bounds = np.linspace(0, num_envs, shards + 1).round().astype(int)
-        self.ranges = [range(a, b) for a, b in zip(bounds[:-1], bounds[1:])]
-        self.local = _LoopBackend(env_id, len(self.ranges[0]), env_kwargs)
-        space = self.local.envs[0].observation_space
-        self.obs_dtype, self.obs_shape = space.dtype, space.shape
-        # Plain subprocesses (python -m sim_bridge.vector FD), not multiprocessing: nothing
-        # of the caller's main module is imported again, whatever started it.
-        self.pipes: list[Connection] = []
-        self.workers: list[subprocess.Popen] = []
-        for shard in self.ranges[1:]:
-            ours, theirs = socket.socketpair()
-            worker = subprocess.Popen([sys.executable, '-m', 'sim_bridge.vector',
-                                       str(theirs.fileno())], pass_fds=(theirs.fileno(),))
-            theirs.close()
-            pipe = Connection(ours.detach())
-            pipe.send_bytes(pickle.dumps((env_id, len(shard), env_kwargs, self.spin_s)))
-            self.pipes.append(pipe)
-            self.workers.append(worker)
-
-    def _ask(self, requests: dict[int, tuple[str, tuple]]) -> dict[int, Any]:
-        """Send each worker (by shard index >= 1) its command; return the answers."""
-        for k, request in requests.items():
-            self.pipes[k - 1].send_bytes(pickle.dumps(request))
-        return {k: pickle.loads(self._answer(k)) for k in requests}
-
-    def _answer(self, k: int) -> bytes:
-        """Return worker k's next answer (without its b'O'); raise the error it sent."""
-        try:
-            _await(self.pipes[k - 1], self.spin_s)
-            message = self.pipes[k - 1].recv_bytes()
-        except EOFError:
-            raise RuntimeError(f'sim_bridge shard {k} (pid {self.workers[k - 1].pid}) '
-                               f'exited with {self.workers[k - 1].poll()}') from None
-        if message[:1] == b'E':
-            raise pickle.loads(message[1:])
-        return message[1:]
-
-    def _split(self, slots: Sequence[int]) -> dict[int, list[int]]:
-        """Return each shard's local indices of the given slots."""
-        out: dict[int, list[int]] = {}
-        for i in slots:
-            k = next(k for k, r in enumerate(self.ranges) if i in r)
-            out.setdefault(k, []).append(i - self.ranges[k].start)
-        return out
-
-    def reset(self, slots: Sequence[int], seeds: Sequence[int | None],
-              options: Sequence[dict[str, Any] | None] | None = None
-              ) -> list[tuple[Any, dict[str, Any]]]:
-        """Reset the given slots in their shards; return their (obs, info) in order."""
-        seed_of = dict(zip(slots, seeds))
-        option_of = dict(zip(slots, options if options is not None else [None] * len(slots)))
-        by_shard = self._split(slots)
-
-        def args(k: int, local: list[int]) -> tuple:
-            where = [self.ranges[k].start + i for i in local]
-            return local, [seed_of[i] for i in where], [option_of[i] for i in where]
-
-        requests = {k: ('reset', args(k, local)) for k, local in by_shard.items() if k}
-        for k, request in requests.items():
-            self.pipes[k - 1].send_bytes(pickle.dumps(request))
-        results: dict[int, Any] = {}
-        if 0 in by_shard:
-            results[0] = self.local.reset(*args(0, by_shard[0]))
-        results.update({k: pickle.loads(self._answer(k)) for k in requests})
-        where = {self.ranges[k].start + i: (k, n) for k, local in by_shard.items()
-                 for n, i in enumerate(local)}
-        return [results[where[i][0]][where[i][1]] for i in slots]
-
-    def step(self, actions: np.ndarray, active: np.ndarray
-             ) -> list[tuple[Any, float, bool, bool, dict[str, Any]] | None]:
-        """Step the active slots of every shard at once; None for the others."""
-        busy = [k for k, r in enumerate(self.ranges) if k and active[r.start:r.stop].any()]
-        head = b'S' + actions.dtype.char.encode()
-        for k in busy:
-            r = self.ranges[k]
-            self.pipes[k - 1].send_bytes(head + active[r.start:r.stop].tobytes()
-                                         + np.ascontiguousarray(actions[r.start:r.stop])
-                                         .tobytes())
-        first = self.ranges[0]
-        results = self.local.step(actions[first.start:first.stop], active[first.start:first.stop])
-        for k, r in enumerate(self.ranges[1:], start=1):
-            part: list = [None] * len(r)
-            if k in busy:
-                part = self._results(self._answer(k), active[r.start:r.stop],
-                                     self.pipes[k - 1].recv())
-            results += part
-        return results
-
-    def _results(self, data: bytes, active: np.ndarray, infos: list) -> list:
-        """Return a worker's step answer as per-slot results (None for its idle slots)."""
-        n = len(infos)
-        rewards = np.frombuffer(data, np.float64, n)
-        flags = np.frombuffer(data, bool, 2 * n, 8 * n).reshape(2, n)
-        obs = np.frombuffer(data, self.obs_dtype, offset=10 * n).reshape((n,) + self.obs_shape)
-        results: list = [None] * len(active)
-        for m, i in enumerate(np.flatnonzero(active).tolist()):
-            results[i] = (obs[m], float(rewards[m]), bool(flags[0, m]), bool(flags[1, m]),
-                          infos[m])
-        return results
-
-    def rng_states(self) -> list[dict[str, Any]]:
-        """Return every slot's generator state (for snapshots)."""
-        answers = self._ask({k: ('rng_get', ()) for k in range(1, len(self.ranges))})
-        return [rng_state(env) for env in self.local.envs] + [
-            state for k in range(1, len(self.ranges)) for state in answers[k]]
-
-    def set_rng_states(self, states: Sequence[dict[str, Any]]) -> None:
-        """Put every slot's generators back (restore)."""
-        first = len(self.ranges[0])
-        for env, state in zip(self.local.envs, states[:first]):
-            set_rng_state(env, state)
-        self._ask({k: ('rng_set', (list(states[r.start:r.stop]),))
-                   for k, r in enumerate(self.ranges) if k})
-
-    def close(self) -> None:
-        """Stop the workers (they close their envs), then close shard 0."""
-        import subprocess
-
-        for pipe in self.pipes:
-            try:
-                pipe.send_bytes(pickle.dumps(('close', ())))
-            except (BrokenPipeError, OSError):
-                pass                            # already gone
-        for worker in self.workers:
-            try:
-                worker.wait(timeout=5)
-            except subprocess.TimeoutExpired:
-                worker.kill()
-                worker.wait()
-        for pipe in self.pipes:
-            pipe.close()
-        self.local.close()
-
-
-class _GymVectorBackend:
-    """gymnasium's SyncVectorEnv or AsyncVectorEnv with autoreset disabled."""
-
-    def __init__(self, env_id: str, num_envs: int, env_kwargs: dict[str, Any],
-                 asynchronous: bool) -> None:
-        """Create the gymnasium vector env of ``num_envs`` wrapped envs."""
-        fns: list[Callable[[], gymnasium.Env]] = [
-            functools.partial(_wrapped_env, env_id, env_kwargs) for _ in range(num_envs)]
-        mode = gymnasium.vector.AutoresetMode.DISABLED
-        self.num_envs = num_envs
-        self.vec: gymnasium.vector.VectorEnv
-        if asynchronous:
-            self.vec = gymnasium.vector.AsyncVectorEnv(fns, autoreset_mode=mode)
-        else:
-            self.vec = gymnasium.vector.SyncVectorEnv(fns, autoreset_mode=mode)
-
-    def reset(self, slots: Sequence[int], seeds: Sequence[int | None],
-              options: Sequence[dict[str, Any] | None] | None = None
-              ) -> list[tuple[Any, dict[str, Any]]]:
-        """Reset the given slots through reset_mask; return their (obs, info)."""
-        if options is not None and any(o for o in options):
-            raise InvalidParameterError('per-slot reset options need the loop backend: '
-                                        'gymnasium\'s vector envs take one options dict')
-        mask = np.zeros(self.num_envs, dtype=bool)
-        mask[list(slots)] = True
-        seed_list: list[int | None] = [None] * self.num_envs
-        for i, s in zip(slots, seeds):
-            seed_list[i] = s
-        obs, infos = self.vec.reset(seed=seed_list, options={'reset_mask': mask})
-        return [(obs[i], infos[_SLOT_KEY][i].info) for i in slots]
-
-    def step(self, actions: np.ndarray, active: np.ndarray
-             ) -> list[tuple[Any, float, bool, bool, dict[str, Any]] | None]:
-        """Step all slots (idle ones are no-ops inside _IdleWrapper)."""
-        obs, reward, _, _, infos = self.vec.step(actions)
-        results: list[tuple[Any, float, bool, bool, dict[str, Any]] | None] = []
-        for i in range(self.num_envs):
-            slot: _SlotResult = infos[_SLOT_KEY][i]
-            results.append((obs[i], float(reward[i]), slot.terminated, slot.truncated,
-                            slot.info) if slot.stepped else None)
-        return results
-
-    def close(self) -> None:
-        """Close the gymnasium vector env (and its workers)."""
-        self.vec.close()
-
-
 class VectorEnv:
     """B environments of one id, stepped together, each slot idle until told to reset."""
 
@@ -431,8 +68,8 @@ class VectorEnv:
         """Create ``num_envs`` environments of ``env_id`` (kwargs ``env_kwargs``).
 
         ``stream`` selects independent seed streams for the slots (slot_seed); 0 is the
-        default, which every earlier result used. ``shards`` > 1 (loop backend) steps the
-        slots in that many processes, the same envs and results.
+        default, which every earlier result used. ``shards`` > 1 (batched or loop backend)
+        steps the slots in that many processes, the same envs and results.
         """
         check_env_id(env_id)
         if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) \
@@ -443,9 +80,10 @@ class VectorEnv:
         if backend not in BACKENDS:
             raise InvalidParameterError(f'backend must be one of {BACKENDS}, got {backend!r}')
         if isinstance(shards, bool) or not isinstance(shards, (int, np.integer)) or not (
-                1 <= shards <= num_envs) or (shards > 1 and backend != 'loop'):
+                1 <= shards <= num_envs) or (shards > 1 and backend not in IN_PROCESS_BACKENDS):
             raise InvalidParameterError(f'shards must be an integer in [1, num_envs={num_envs}] '
-                                        f'(more than 1 with the loop backend), got {shards!r}')
+                                        f'(more than 1 with the batched or loop backend), got '
+                                        f'{shards!r}')
         self.shards = int(shards)
         self.env_id = env_id
         self.num_envs = int(num_envs)
@@ -453,29 +91,21 @@ class VectorEnv:
         self.stream = int(stream)
         self.backend = backend
         self.env_kwargs = dict(env_kwargs or {})
-        self._backend: Any      # _LoopBackend | _ShardedBackend | _GymVectorBackend | DrivingSlots
-        if backend == 'loop' and self.shards == 1 and env_id == DRIVING_ID:
-            # The same games as per-slot envs, stepped as one numpy batch.
-            from sim_bridge.envs.driving import DrivingSlots
-            self._backend = DrivingSlots(self.num_envs, self.env_kwargs)
-            first = self._backend.template
-        elif backend == 'loop' and self.shards > 1:
-            self._backend = _ShardedBackend(env_id, self.num_envs, self.env_kwargs, self.shards)
-            first = self._backend.local.envs[0]
-        elif backend == 'loop':
-            self._backend = _LoopBackend(env_id, self.num_envs, self.env_kwargs)
-            first = self._backend.envs[0]
+        self.batched = backend == 'batched' and batched_slots(env_id) is not None
+        """Whether one object steps the slots (of each shard), not one gym env per slot."""
+        self._backend: SlotBackend
+        if self.shards > 1:
+            self._backend = ShardedBackend(env_id, self.num_envs, self.env_kwargs, self.shards,
+                                           self.batched)
+        elif backend in IN_PROCESS_BACKENDS:
+            self._backend = slot_backend(env_id, self.num_envs, self.env_kwargs, self.batched)
         else:
-            # A probe env in this process fails fast, with our own exception types, on bad
-            # kwargs (a worker process would report them as a generic error).
-            first = _make_env(env_id, self.env_kwargs)
-            first.close()
-            self._backend = _GymVectorBackend(env_id, self.num_envs, self.env_kwargs,
-                                              asynchronous=backend == 'gym_async')
-        self.single_observation_space: spaces.Space = first.observation_space
-        self.single_action_space: spaces.Space = first.action_space
+            self._backend = GymVectorBackend(env_id, self.num_envs, self.env_kwargs,
+                                             asynchronous=backend == 'gym_async')
+        self.single_observation_space: spaces.Space = self._backend.observation_space
+        self.single_action_space: spaces.Space = self._backend.action_space
         # Control period in seconds (MuJoCo: frame_skip * timestep); 0 where the env has none.
-        self.dt = float(getattr(first.unwrapped, 'dt', 0.0) or 0.0)
+        self.dt = float(self._backend.dt)
         if not isinstance(self.single_action_space, (spaces.Discrete, spaces.Box)):
             self._backend.close()
             raise InvalidParameterError(
@@ -536,30 +166,32 @@ class VectorEnv:
             if mask.shape != (self.num_envs,) or mask.dtype != bool:
                 raise InvalidParameterError(f'mask must be a bool array of shape '
                                             f'({self.num_envs},), got {mask.dtype} {mask.shape}')
-            if self.backend != 'loop' and np.any(active & ~mask):
+            if self.backend not in IN_PROCESS_BACKENDS and np.any(active & ~mask):
                 raise InvalidParameterError(f'the {self.backend!r} backend steps every active '
-                                            f'slot; stepping some of them needs \'loop\'')
+                                            f'slot; stepping some of them needs \'loop\' or '
+                                            f'\'batched\'')
             active &= mask
         batch = self._check_actions(actions, active)
-        reward = np.zeros(self.num_envs, dtype=np.float64)
-        terminated = np.zeros(self.num_envs, dtype=bool)
-        truncated = np.zeros(self.num_envs, dtype=bool)
-        infos: list[dict[str, Any]] = [{} for _ in range(self.num_envs)]
-        stepped = np.zeros(self.num_envs, dtype=bool)
-        if active.any():
-            for i, result in enumerate(self._backend.step(batch, active)):
-                if result is None:
-                    continue
-                obs, r, term, trunc, info = result
-                self._obs[i] = obs
-                reward[i] = r
-                terminated[i] = term
-                truncated[i] = trunc
-                infos[i] = info
-                stepped[i] = True
-            self.episode_steps[stepped] += 1
-            self.active[terminated | truncated] = False
-        return VectorStep(self._obs.copy(), reward, terminated, truncated, stepped, infos)
+        count = np.count_nonzero(active)        # (ndarray.any/all cost a Python call more)
+        if count == 0:
+            out = slot_arrays(self.single_observation_space, self.num_envs)
+            return VectorStep(self._obs.copy(), out.reward, out.terminated, out.truncated,
+                              active, out.infos)
+        out = self._backend.step(batch, active)
+        # Every backend steps exactly the active slots; rows of the others are not results.
+        if count == self.num_envs:
+            self._obs[:] = out.obs
+            reward = np.asarray(out.reward, dtype=np.float64)
+            terminated = np.asarray(out.terminated, dtype=bool)
+            truncated = np.asarray(out.truncated, dtype=bool)
+            self.episode_steps += 1
+        else:
+            self._obs[active] = out.obs[active]
+            reward = np.where(active, out.reward, 0.0)
+            terminated, truncated = out.terminated & active, out.truncated & active
+            self.episode_steps[active] += 1
+        self.active[terminated | truncated] = False
+        return VectorStep(self._obs.copy(), reward, terminated, truncated, active, out.infos)
 
     def snapshot(self) -> dict[str, Any]:
         """Return the state that the next episodes depend on; every slot must be idle.
@@ -576,8 +208,7 @@ class VectorEnv:
                 'stream': self.stream, 'seeded': self._seeded.copy(),
                 'episode_index': self.episode_index.copy(),
                 'episode_steps': self.episode_steps.copy(), 'obs': self._obs.copy(),
-                'slots': (self._backend.rng_states() if hasattr(self._backend, 'rng_states')
-                          else [rng_state(env) for env in self._slot_envs()])}
+                'slots': self._backend.rng_states()}
 
     def restore(self, state: dict[str, Any]) -> None:
         """Return to a snapshot() of a VectorEnv of the same id, size and seed."""
@@ -586,26 +217,13 @@ class VectorEnv:
             if state[key] != getattr(self, key):
                 raise InvalidParameterError(f'snapshot of {key} {state[key]!r} does not fit '
                                             f'this VectorEnv ({getattr(self, key)!r})')
-        if hasattr(self._backend, 'set_rng_states'):
-            self._backend.set_rng_states(state['slots'])
-        else:
-            for env, slot in zip(self._slot_envs(), state['slots']):
-                set_rng_state(env, slot)
+        self._backend.set_rng_states(state['slots'])
         self.stream = int(state['stream'])
         self._seeded[:] = state['seeded']
         self.episode_index[:] = state['episode_index']
         self.episode_steps[:] = state['episode_steps']
         self._obs[:] = state['obs']
         self.active[:] = False
-
-    def _slot_envs(self) -> list[gymnasium.Env]:
-        """Return the slots' envs in this process (snapshots need them)."""
-        if isinstance(self._backend, _LoopBackend):
-            return self._backend.envs
-        if self.backend == 'gym_sync':
-            return list(self._backend.vec.envs)
-        raise InvalidParameterError(f'snapshots need the envs in this process; the '
-                                    f'{self.backend!r} backend runs them in workers')
 
     @property
     def observations(self) -> np.ndarray:
@@ -674,19 +292,15 @@ class VectorEnv:
                 f'actions for {space} must have a floating dtype, got {actions.dtype}')
         flat = actions.reshape(self.num_envs, -1)
         # NaN fails both comparisons; infinities need their own test only for open bounds.
-        inside = ((flat >= self._low) & (flat <= self._high)).all(axis=1)
+        inside = (flat >= self._low) & (flat <= self._high)
         if not self._bounded:
-            inside &= np.isfinite(flat).all(axis=1)
-        if not inside[active].all():
-            bad = active & ~inside
+            inside &= np.isfinite(flat)
+        if np.count_nonzero(inside) == inside.size:     # the common case: every action fits
+            return actions
+        bad = active & ~inside.all(axis=1)
+        if np.count_nonzero(bad):
             slots = np.flatnonzero(bad).tolist()
             raise InvalidActionError(
                 f'actions of slots {slots} are non-finite or outside the bounds '
                 f'[{space.low.tolist()}, {space.high.tolist()}]: {actions[bad].tolist()}')
         return actions
-
-
-if __name__ == '__main__':      # a shard's worker process (_ShardedBackend): FD of its socket
-    import sys
-    from multiprocessing.connection import Connection
-    _shard_worker(Connection(int(sys.argv[1])))

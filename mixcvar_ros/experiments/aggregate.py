@@ -20,6 +20,8 @@ from pathlib import Path
 import numpy as np
 
 from mixcvar_ros.core.runs.metrics import read_metrics
+from mixcvar_ros.experiments.grid import point_label
+from mixcvar_ros.experiments.stats import mean_se, mean_se_text, strict_json
 from mixcvar_ros.experiments.runner import RunSpec, finished, read_record
 
 CURVE_KEYS = ('mean_return', 'cvar_return', 'risk_averse_rate', 'grad_norm', 'mean_w',
@@ -55,25 +57,6 @@ def smooth(values: np.ndarray, window: int) -> np.ndarray:
         finite = chunk[np.isfinite(chunk)]
         out[i] = finite.mean() if len(finite) else math.nan
     return out
-
-
-def mean_se(values: Sequence[float]) -> tuple[float, float]:
-    """Return the mean and standard error of the finite values (SE nan for one value)."""
-    v = np.asarray([x for x in values if x is not None and np.isfinite(x)], dtype=float)
-    if len(v) == 0:
-        return math.nan, math.nan
-    return float(v.mean()), float(v.std(ddof=1) / math.sqrt(len(v))) if len(v) > 1 else math.nan
-
-
-def strict_json(value):
-    """Return value with every NaN or infinity replaced by None (JSON has no NaN)."""
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, dict):
-        return {k: strict_json(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [strict_json(v) for v in value]
-    return value
 
 
 def finished_runs(specs: Sequence[RunSpec]) -> dict[str, list[tuple[RunSpec, list[dict]]]]:
@@ -155,14 +138,6 @@ def write_curves(path: Path, by_method: dict[str, dict[str, np.ndarray]]) -> Non
                 writer.writerow(row)
 
 
-def mean_se_text(pair: tuple[float, float], digits: int = 2) -> str:
-    """Return 'mean ± SE', or the mean alone where there is no SE (one seed)."""
-    m, se = pair
-    if not np.isfinite(m):
-        return 'n/a'
-    return f'{m:.{digits}f}' if not np.isfinite(se) else f'{m:.{digits}f} ± {se:.{digits}f}'
-
-
 def _fmt_episodes(values: list[float | None]) -> str:
     reached = sorted(v for v in values if v is not None)
     if not reached:
@@ -215,4 +190,47 @@ def aggregate(specs: Sequence[RunSpec], out: Path, window: int = 10,
                                     'seed).\n')
     from mixcvar_ros.experiments.figures import draw_figures
     draw_figures(specs, by_method, out, x_axis)
+    return summaries
+
+
+def aggregate_campaign(specs: Sequence[RunSpec], out: Path, window: int = 10,
+                       final_window: int = 10, x_axis: str = 'split',
+                       selections: dict | None = None,
+                       final_specs: Sequence[RunSpec] = ()) -> list[MethodSummary]:
+    """Aggregate a campaign; without a grid this is aggregate() itself.
+
+    With a grid: one aggregate per grid point in out/<point label>/ (its seeds of the grid),
+    the selection with the numbers that decided it (selection.md, selection.json), and the
+    runs at each method's chosen point on the further seeds in out/selected/; summary.md
+    holds every table.
+    """
+    if all(not spec.point for spec in specs) and not final_specs and not selections:
+        return aggregate(specs, out, window, final_window, x_axis)
+    from mixcvar_ros.experiments.selection import selection_json, selection_table
+
+    out.mkdir(parents=True, exist_ok=True)
+    points: dict[str, list[RunSpec]] = {}
+    for spec in specs:
+        points.setdefault(point_label(spec.point), []).append(spec)
+    summaries, sections = [], []
+    for label, point_specs in points.items():
+        found = aggregate(point_specs, out / label, window, final_window, x_axis)
+        summaries += found
+        seeds = sorted({s.seed for s in point_specs})
+        sections.append(f'## Grid point {label} (seeds {", ".join(map(str, seeds))})\n\n'
+                        + ((out / label / 'summary.md').read_text() if found
+                           else 'no finished runs\n'))
+    if selections:
+        (out / 'selection.json').write_text(selection_json(selections))
+        (out / 'selection.md').write_text(selection_table(selections))
+        sections.append('## Selection\n\n' + selection_table(selections))
+    if final_specs:
+        found = aggregate(final_specs, out / 'selected', window, final_window, x_axis)
+        summaries += found
+        seeds = sorted({s.seed for s in final_specs})
+        sections.append(f'## Each method at its chosen point (seeds '
+                        f'{", ".join(map(str, seeds))})\n\n'
+                        + ((out / 'selected' / 'summary.md').read_text() if found
+                           else 'no finished runs\n'))
+    (out / 'summary.md').write_text('\n'.join(sections))
     return summaries

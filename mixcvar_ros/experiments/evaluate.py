@@ -22,7 +22,7 @@ from mixcvar_ros.core.data.episodes import Episode
 from mixcvar_ros.core.errors import CoreInputError
 from mixcvar_ros.core.experiment import load_experiment
 from mixcvar_ros.core.algorithms.risk import cvar
-from mixcvar_ros.experiments.aggregate import mean_se, mean_se_text, strict_json
+from mixcvar_ros.experiments.stats import mean_se, mean_se_text, strict_json
 from mixcvar_ros.experiments.runner import RunSpec, finished
 
 EVALUATION_FILE = 'evaluation.json'
@@ -138,7 +138,7 @@ def evaluate(specs: Sequence[RunSpec], episodes: int, out_dir: Path,
             result = evaluate_run(spec, episodes, seed)
             (spec.run_dir / EVALUATION_FILE).write_text(json.dumps(strict_json(result), indent=1,
                                                                    allow_nan=False))
-        print_fn(f'evaluated {spec.name}: return {result["mean_return"]:.2f}, '
+        print_fn(f'evaluated {spec.label}: return {result["mean_return"]:.2f}, '
                  f'risk-averse rate {result["risk_averse_rate"]:.3f}')
         results.append(result)
     if results:
@@ -234,7 +234,7 @@ def load_saved_policy(checkpoint: Path, experiment: str | None = None,
     from mixcvar_ros.core.models.policies import ComponentPolicy
     from mixcvar_ros.core.runs.build import build_policy, install_fixed_neutral
     from sim_bridge.hooks import ENV_HOOKS
-    from mixcvar_ros.experiments.runner import parse_overrides
+    from mixcvar_ros.experiments.grid import parse_overrides
     from sim_bridge.envs import make
 
     policy_file, run_dir = find_policy(checkpoint)

@@ -10,7 +10,6 @@ checkpoint, anything else starts again with the old attempt kept as `<name>.atte
 
 from __future__ import annotations
 
-import difflib
 import json
 import os
 import signal
@@ -23,11 +22,11 @@ from pathlib import Path
 
 import yaml
 
-from mixcvar_ros.core.errors import CoreInputError
-from mixcvar_ros.core.experiment import (DOMAINS, OFF_POLICY, ExperimentConfig, check_value,
-                                         load_experiment, parse_value)
+from mixcvar_ros.core.experiment import DOMAINS, OFF_POLICY, ExperimentConfig, load_experiment
 from mixcvar_ros.core.process import ros_child_environment
 from mixcvar_ros.core.runs.runstate import checkpoint_updates, node_state_path, state_dir
+from mixcvar_ros.experiments.progress import CampaignProgress, RunProgress
+from mixcvar_ros.experiments.grid import EMPTY_POINT, ExperimentError, Point, point_label
 
 # The methods that are an algorithm with settings: SoR and / or CeSoR's sampler (the Driving
 # Game's), and the appendix's pre-trained pi_neutral (DQN for 3k episodes, then fixed; T = 1
@@ -51,10 +50,6 @@ ENGINES = ('graph', 'local')
 RUN_FILE = 'run.json'
 
 
-class ExperimentError(CoreInputError):
-    """An experiment invocation that cannot run as given."""
-
-
 @dataclass(frozen=True)
 class RunSpec:
     """One learner process of an experiment."""
@@ -66,11 +61,17 @@ class RunSpec:
     overrides: tuple[tuple[str, str], ...] = ()   # (parameter, value as on the command line)
     engine: str = 'graph'                           # graph: the learner node; local: no ROS
     tensorboard: bool = True                        # event files in <run>/tb for each run
+    point: Point = EMPTY_POINT                      # its grid point (also in overrides)
 
     @property
     def name(self) -> str:
         """Return the run's directory name, `<method>-seed<k>`."""
         return f'{self.method}-seed{self.seed}'
+
+    @property
+    def label(self) -> str:
+        """Return the run's name in the campaign: `<grid point>/<name>`, or the name alone."""
+        return f'{point_label(self.point)}/{self.name}' if self.point else self.name
 
     def parameters(self) -> list[tuple[str, str]]:
         """Return every `-p name:=value` of the run, overrides last (they win)."""
@@ -130,45 +131,19 @@ class RunRecord:
     wall_time_s: float = 0.0         # over every attempt that this directory holds
     updates: int = 0
     resumed: int = 0                 # times the run was resumed from a checkpoint
-
-
-RUNNER_SETS = ('experiment', 'algorithm', 'seed', 'run_dir', 'resume')
-
-
-def parse_overrides(items: Sequence[str]) -> tuple[tuple[str, str], ...]:
-    """Parse and check `NAME=VALUE` strings (the runner's --set) into override pairs.
-
-    Each value is read as YAML (as ROS reads `-p NAME:=VALUE`) and checked against the
-    parameter's type, range and choices, so a bad one is refused before any run starts; the
-    pairs hold the values as both engines then receive them (an integer given for a
-    floating-point parameter becomes 1.0).
-    """
-    known = {f.name for f in fields(ExperimentConfig)}
-    pairs = []
-    for item in items:
-        name, sep, text = item.partition('=')
-        if not sep or not name or not text:
-            raise ExperimentError(f'--set expects NAME=VALUE, got {item!r}')
-        if name in RUNNER_SETS:
-            raise ExperimentError(f'--set {name}: the runner sets {", ".join(RUNNER_SETS)} '
-                                  f'itself (use --methods, --seeds, --out)')
-        if name not in known:
-            close = difflib.get_close_matches(name, sorted(known), n=1)
-            hint = f'; did you mean {close[0]}?' if close else ''
-            raise ExperimentError(f'--set {name}: no such parameter{hint}')
-        try:
-            value = check_value(name, parse_value(text))
-        except (yaml.YAMLError, CoreInputError) as exc:
-            raise ExperimentError(f'--set {item}: {exc}') from None
-        pairs.append((name, yaml.safe_dump(value, default_flow_style=True).strip()
-                      .removesuffix('...').strip() if not isinstance(value, str) else text))
-    return tuple(pairs)
+    node: str = ''                   # the Ray node of the latest attempt ('' on the local pool)
+    start_time: float = 0.0          # Unix time the latest attempt started
+    end_time: float = 0.0            # ... and ended (0 while it runs)
 
 
 def plan(domain: str, methods: Sequence[str], seeds: Sequence[int], out: Path,
          overrides: tuple[tuple[str, str], ...] = (), engine: str = 'graph',
-         tensorboard: bool = True) -> list[RunSpec]:
-    """Return the runs of an experiment, seed-major so that early results cover every method."""
+         tensorboard: bool = True, points: Sequence[Point] = (EMPTY_POINT,)) -> list[RunSpec]:
+    """Return the runs of an experiment, seed-major so that early results cover every method.
+
+    With grid points, each point's runs go to `out/<point label>/` and its values follow the
+    overrides.
+    """
     if domain not in DOMAINS:
         raise ExperimentError(f'domain must be one of {tuple(DOMAINS)}, got {domain!r}')
     bad = [m for m in methods if m not in METHODS]
@@ -190,8 +165,9 @@ def plan(domain: str, methods: Sequence[str], seeds: Sequence[int], out: Path,
         if cannot:
             raise ExperimentError(f'{domain} cannot run {", ".join(cannot)}; it supports '
                                   f'{", ".join(supported)}')
-    return [RunSpec(domain, m, s, out / f'{m}-seed{s}', overrides, engine, tensorboard)
-            for s in seeds for m in methods]
+    return [RunSpec(domain, m, s, out / point_label(p) / f'{m}-seed{s}', overrides + p, engine,
+                    tensorboard, point=p)
+            for s in seeds for p in points for m in methods]
 
 
 def read_record(run_dir: Path) -> RunRecord | None:
@@ -252,6 +228,44 @@ def last_update(run_dir: Path) -> int:
         return 0
 
 
+def begin_attempt(spec: RunSpec, domain_id: int, python: str, print_fn: Callable[[str], None],
+                  fresh: bool = False, node: str = '') -> tuple[list[str], RunRecord, bool, float]:
+    """Prepare the run directory for a new attempt and write its run.json.
+
+    An unfinished run with the same settings and a checkpoint resumes (unless fresh); anything
+    else starts from scratch with its previous attempt kept. Return the command, the record,
+    whether it resumes and the wall time of the attempts it continues.
+    """
+    previous = read_record(spec.run_dir)
+    resume = (not fresh and previous is not None and previous.engine == spec.engine
+              and previous.overrides == dict(spec.overrides) and spec.resumable())
+    if resume:
+        print_fn(f'{spec.label}: resuming from its newest checkpoint')
+    else:
+        kept = keep_previous_attempt(spec.run_dir)    # start from scratch, keep the rest
+        if kept is not None:
+            print_fn(f'{spec.label}: previous attempt kept in {kept}')
+        spec.run_dir.mkdir(parents=True)
+    command = spec.command(python, resume=resume)
+    record = RunRecord(spec.name, command, dict(spec.overrides), domain_id,
+                       engine=spec.engine, started=time.strftime('%Y-%m-%dT%H:%M:%S'),
+                       resumed=previous.resumed + 1 if resume else 0, node=node,
+                       start_time=time.time())
+    write_record(spec.run_dir, record)
+    return command, record, resume, previous.wall_time_s if resume else 0.0
+
+
+def end_attempt(run_dir: Path, record: RunRecord, returncode: int, wall_time_s: float,
+                budget: int) -> None:
+    """Write run.json at the end of an attempt: done if it exited 0 with every update."""
+    record.returncode = returncode
+    record.wall_time_s = round(wall_time_s, 1)
+    record.updates = last_update(run_dir)
+    record.status = 'done' if returncode == 0 and record.updates >= budget else 'failed'
+    record.end_time = time.time()
+    write_record(run_dir, record)
+
+
 def ros_environment(domain_id: int) -> dict[str, str]:
     """Return a run's environment: loopback discovery in its own domain, one torch thread."""
     env = ros_child_environment(domain_id)
@@ -262,7 +276,7 @@ def ros_environment(domain_id: int) -> dict[str, str]:
     return env
 
 
-def _end_with_parent() -> None:
+def end_with_parent() -> None:
     """In the child: get SIGTERM if the runner dies (even by SIGKILL), so no run is orphaned."""
     import ctypes
     try:
@@ -284,59 +298,23 @@ class _Running:
     earlier_s: float = 0.0                       # wall time of the attempts it continues
 
 
-# Seconds between progress reports: the live line on a terminal, printed lines otherwise.
-LIVE_EVERY_S, LINES_EVERY_S = 0.5, 10.0
-
-
-class LiveLine:
-    """One status line redrawn in place on a terminal; printed lines go above it."""
-
-    def __init__(self, stream=None) -> None:
-        self.stream = stream or sys.stdout
-        self.shown = False
-
-    def show(self, text: str) -> None:
-        """Replace the status line with text (cut to the terminal's width: no wrapping)."""
-        import shutil
-        width = shutil.get_terminal_size().columns - 1
-        self.stream.write(f'\r\x1b[K{text[:width]}')
-        self.stream.flush()
-        self.shown = True
-
-    def print(self, line: str) -> None:
-        """Print a line above the status line (which the next show() draws again)."""
-        self.stream.write(('\r\x1b[K' if self.shown else '') + line + '\n')
-        self.stream.flush()
-        self.shown = False
-
-    def close(self) -> None:
-        """End the status line."""
-        if self.shown:
-            self.stream.write('\n')
-            self.stream.flush()
-            self.shown = False
-
-
-def progress_bar(fraction: float, width: int = 24) -> str:
-    """Return `[#####.....]  42%` for a fraction in [0, 1]."""
-    fraction = min(max(fraction, 0.0), 1.0)
-    filled = int(round(fraction * width))
-    return f'[{"#" * filled}{"." * (width - filled)}] {100 * fraction:3.0f}%'
+# Seconds between progress lines off a terminal (on one, progress.CampaignProgress's bar).
+LINES_EVERY_S = 10.0
 
 
 class Runner:
     """Starts the planned runs, at most `jobs` at a time, and reports progress.
 
-    On a terminal (`live`, default: stdout is one) a status line with a progress bar is
-    redrawn every LIVE_EVERY_S; otherwise a progress line is printed every `progress_every`
-    seconds (default LINES_EVERY_S).
+    Progress is progress.CampaignProgress, as on the Ray backend: on a terminal (`live`,
+    default: stdout is one) a bar over every run's metrics rows, redrawn as they come;
+    otherwise a line every `progress_every` seconds (default LINES_EVERY_S).
     """
 
     def __init__(self, specs: Sequence[RunSpec], jobs: int, domain_base: int,
                  print_fn: Callable[[str], None] | None = None,
                  progress_every: float | None = None,
                  python: str = sys.executable, cwd: Path | None = None,
-                 live: bool | None = None, stream=None):
+                 on_done: Callable[[RunSpec], None] | None = None, live: bool | None = None):
         if jobs < 1:
             raise ExperimentError(f'jobs must be >= 1, got {jobs}')
         if not 0 <= domain_base or domain_base + jobs - 1 > 232:
@@ -345,60 +323,29 @@ class Runner:
         self.specs = list(specs)
         self.jobs = jobs
         self.domain_base = domain_base
-        stream = stream or sys.stdout
-        self.live = LiveLine(stream) if (stream.isatty() if live is None else live) else None
-        self.print = print_fn or (self.live.print if self.live is not None
-                                  else lambda line: print(line, file=stream, flush=True))
-        self.progress_every = (progress_every if progress_every is not None else
-                               LIVE_EVERY_S if self.live is not None else LINES_EVERY_S)
+        self.print = print_fn or (lambda line: print(line, flush=True))
+        self.live = live
+        self.progress_every = LINES_EVERY_S if progress_every is None else progress_every
         self.python = python
         self.cwd = cwd
+        self.on_done = on_done        # called with each run that finishes its budget
         self.stop_requested = False
         self._running: list[_Running] = []
 
     def _start(self, spec: RunSpec, slot: int, fresh: bool = False) -> _Running:
-        previous = read_record(spec.run_dir)
-        resume = (not fresh and previous is not None and previous.engine == spec.engine
-                  and previous.overrides == dict(spec.overrides) and spec.resumable())
-        if resume:
-            self.print(f'{spec.name}: resuming from its newest checkpoint')
-        else:
-            kept = keep_previous_attempt(spec.run_dir)    # start from scratch, keep the rest
-            if kept is not None:
-                self.print(f'{spec.name}: previous attempt kept in {kept}')
-            spec.run_dir.mkdir(parents=True)
-        command = spec.command(self.python, resume=resume)
-        record = RunRecord(spec.name, command, dict(spec.overrides), self.domain_base + slot,
-                           engine=spec.engine, started=time.strftime('%Y-%m-%dT%H:%M:%S'),
-                           resumed=previous.resumed + 1 if resume else 0)
-        write_record(spec.run_dir, record)
+        command, record, resume, earlier_s = begin_attempt(spec, self.domain_base + slot,
+                                                           self.python, self.print, fresh)
         log = (spec.run_dir / 'learner.log').open('a' if resume else 'w')
         process = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT,
                                    env=ros_environment(record.ros_domain_id), cwd=self.cwd,
-                                   start_new_session=True, preexec_fn=_end_with_parent)
+                                   start_new_session=True, preexec_fn=end_with_parent)
         return _Running(spec, slot, process, record, time.monotonic(), log, spec.max_updates(),
-                        resume, previous.wall_time_s if resume else 0.0)
+                        resume, earlier_s)
 
     def _finish(self, run: _Running, returncode: int) -> None:
         run.log.close()
-        run.record.returncode = returncode
-        run.record.wall_time_s = round(run.earlier_s + time.monotonic() - run.started, 1)
-        run.record.updates = last_update(run.spec.run_dir)
-        complete = run.record.updates >= run.budget
-        run.record.status = 'done' if returncode == 0 and complete else 'failed'
-        write_record(run.spec.run_dir, run.record)
-
-    def _report(self, running: list[_Running], finished: int) -> None:
-        """Say how far the campaign is: each running run's updates, finished runs."""
-        done = {id(r): min(last_update(r.spec.run_dir), r.budget) for r in running}
-        states = ', '.join(f'{r.spec.name} {done[id(r)]}/{r.budget}' for r in running)
-        line = f'[{finished}/{len(self.specs)} finished] running: {states}'
-        if self.live is None:
-            self.print(line)
-            return
-        # The bar: finished runs whole, running ones by their share of updates.
-        share = finished + sum(done[id(r)] / max(r.budget, 1) for r in running)
-        self.live.show(f'{progress_bar(share / len(self.specs))} {line}')
+        end_attempt(run.spec.run_dir, run.record, returncode,
+                    run.earlier_s + time.monotonic() - run.started, run.budget)
 
     def _stop(self, signum, frame) -> None:
         if self.stop_requested:     # a second signal: the runs are killed, the runner exits
@@ -421,14 +368,17 @@ class Runner:
         running: list[_Running] = []
         self._running = running
         free = list(range(self.jobs))
-        last_report = time.monotonic()
+        view = CampaignProgress([RunProgress(s.label, s.max_updates()) for s in todo], skipped,
+                                self.progress_every, self.print, self.live)
+        say = view.event
         try:
             while (todo or running) and not self.stop_requested:
                 while todo and free:
                     run = self._start(todo.pop(0), free.pop(0))
                     running.append(run)
-                    self.print(f'start {run.spec.name} (ROS_DOMAIN_ID={run.record.ros_domain_id}'
-                               f') -> {run.spec.run_dir}')
+                    view.runs[run.spec.label].state = 'running'
+                    say(f'start {run.spec.label} (ROS_DOMAIN_ID={run.record.ros_domain_id}'
+                        f') -> {run.spec.run_dir}')
                 time.sleep(0.2)
                 for run in list(running):
                     code = run.process.poll()
@@ -437,23 +387,26 @@ class Runner:
                     self._finish(run, code)
                     running.remove(run)
                     if run.resuming and code == 2:     # the learner refused to resume it
-                        self.print(f'{run.spec.name}: cannot resume (see its learner.log); '
-                                   f'starting it again from scratch')
+                        say(f'{run.spec.label}: cannot resume (see its learner.log); '
+                            f'starting it again from scratch')
                         running.append(self._start(run.spec, run.slot, fresh=True))
                         continue
                     free.append(run.slot)
                     counts['done' if run.record.status == 'done' else 'failed'] += 1
+                    if run.record.status == 'done' and self.on_done is not None:
+                        self.on_done(run.spec)
                     unit = 'metrics rows' if run.spec.method in OFF_POLICY else 'updates'
-                    self.print(f'{run.record.status} {run.spec.name}: {run.record.updates} '
-                               f'{unit} in {run.record.wall_time_s:.0f} s (exit {code})'
-                               + ('' if run.record.status == 'done'
-                                  else f'; see {run.spec.run_dir / "learner.log"}'))
-                if running and time.monotonic() - last_report >= self.progress_every:
-                    last_report = time.monotonic()
-                    self._report(running, counts['done'] + counts['failed'] + skipped)
+                    shown = view.runs[run.spec.label]
+                    shown.rows, shown.state = run.record.updates, run.record.status
+                    say(f'{run.record.status} {run.spec.label}: {run.record.updates} '
+                        f'{unit} in {run.record.wall_time_s:.0f} s (exit {code})'
+                        + ('' if run.record.status == 'done'
+                           else f'; see {run.spec.run_dir / "learner.log"}'))
+                for run in running:
+                    view.runs[run.spec.label].rows = last_update(run.spec.run_dir)
+                view.update()
         finally:
-            if self.live is not None:
-                self.live.close()
+            view.close()
             for run in running:                  # interrupted: stop the learners cleanly
                 os.killpg(run.process.pid, signal.SIGTERM)
             for run in running:

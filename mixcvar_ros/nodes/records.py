@@ -22,7 +22,7 @@ from rclpy.qos import QoSProfile
 from rclpy.serialization import deserialize_message, serialize_message
 
 from mixcvar_ros.nodes.bus import Payload, local_bus
-from mixcvar_ros.store.transitions import parse_float64_multiarray
+from msg_schemas.cdr import parse_float64_multiarray
 from msg_schemas.codec import (CDR_ENCODERS, DECODERS, ENCODERS, TRUSTED_CDR_ENCODERS,
                                SchemaError)
 from msg_schemas.qos import TOPIC_TYPES, qos_for
@@ -195,7 +195,7 @@ class RecordIO:
             def gated(payload: Payload) -> None:
                 if accept():
                     deliver(payload)
-            bus.dds_readers[topic] += 1
+            awaited = bus.add_dds_reader(topic)
             bus.add_reader(self.node, topic, deliver if accept is None else gated)
 
         def on_message(msg: Any) -> None:
@@ -205,7 +205,7 @@ class RecordIO:
             try:
                 if topic is not None:
                     data = msg                  # raw: the serialized CDR
-                    if bus.is_echo(topic, data):
+                    if bus.is_echo(awaited, data):
                         return          # already delivered in-process
                     record = decode_bytes(name, data)
                 elif table:

@@ -14,17 +14,14 @@ removed again, leaving the bag as it was.
 from __future__ import annotations
 
 import os
-import re
 from pathlib import Path
 from typing import NamedTuple
 
+from .bagfiles import (COMPRESSIONS, RESERVE_FILE, BagFileInfo, OpenFile, TopicInfo,
+                       bag_metadata, finish_file, parse_offered_qos, write_metadata_file)
 from .errors import StoreError, StoreWarning
-from .reader import _McapFile
-from .writer import (COMPRESSIONS, METADATA_FILE, RESERVE_FILE, BagFileInfo, TopicInfo,
-                     _OpenFile, _parse_qos_yaml, bag_metadata, finish_file,
-                     write_metadata_file)
-
-_SPLIT_INDEX = re.compile(r'_(\d+)\.mcap$')
+from .mcap_format import METADATA_FILE, QOS_KEY, TYPE_HASH_KEY, split_key
+from .reader import McapFile
 
 
 def reindex_hint(bag: str | os.PathLike, problems: list[StoreWarning]) -> str:
@@ -61,28 +58,22 @@ class ReindexReport(NamedTuple):
         return sum(f.info.message_count for f in self.files)
 
 
-def split_key(path: Path) -> tuple[int, str]:
-    """Return the sort key of a split file name (<bag>_<index>.mcap)."""
-    match = _SPLIT_INDEX.search(path.name)
-    return (int(match.group(1)) if match else -1, path.name)
-
-
-def _topics(source: _McapFile) -> dict[int, TopicInfo]:
+def _topics(source: McapFile) -> dict[int, TopicInfo]:
     """Return the usable channels of a file as TopicInfo, keyed by channel id."""
     topics = {}
     for channel_id, (topic, type_name) in source.usable.items():
         channel = source.channels[channel_id]
         schema = source.schemas[channel.schema_id]
-        qos = channel.metadata.get('offered_qos_profiles', '')
+        qos = channel.metadata.get(QOS_KEY, '')
         topics[channel_id] = TopicInfo(
             name=topic, type_name=type_name, offered_qos_yaml=qos,
-            offered_qos_profiles=tuple(_parse_qos_yaml(topic, qos)),
-            type_description_hash=channel.metadata.get('topic_type_hash', ''),
+            offered_qos_profiles=parse_offered_qos(topic, qos),
+            type_description_hash=channel.metadata.get(TYPE_HASH_KEY, ''),
             definition=schema.data.decode('utf-8', errors='replace'))
     return topics
 
 
-def _complete_info(path: Path, source: _McapFile, topics: dict[int, TopicInfo]) -> BagFileInfo:
+def _complete_info(path: Path, source: McapFile, topics: dict[int, TopicInfo]) -> BagFileInfo:
     """Return the listing of a complete file from what the reader counted in it."""
     units = [u for u in source.units if not u.bad and u.messages]
     counts: dict[str, int] = {}
@@ -109,7 +100,7 @@ def repair_file(path: str | os.PathLike, compression: str = 'zstd',
     partial rewrite is removed and the original is as it was.
     """
     path = Path(path)
-    source = _McapFile(path)
+    source = McapFile(path)
     tmp = path.with_name(f'.{path.name}.reindex')
     try:
         problems = list(source.report.problems)
@@ -122,7 +113,7 @@ def repair_file(path: str | os.PathLike, compression: str = 'zstd',
         tmp.unlink(missing_ok=True)
         out = None
         try:
-            out = _OpenFile(tmp, COMPRESSIONS[compression], chunk_size)
+            out = OpenFile(tmp, COMPRESSIONS[compression], chunk_size)
             by_name = {t.name: t for t in topics.values()}
             for topic in by_name.values():
                 out.add_topic(topic)
@@ -174,7 +165,7 @@ def reindex(bag: str | os.PathLike, compression: str = 'zstd', fsync: bool = Tru
     """Repair every file of a bag directory and (re)write its metadata.yaml listing them.
 
     Each rewritten file's original is kept as `<name>.orig` unless backup=False. The space
-    reserve a crashed writer left (writer.RESERVE_FILE) is removed first.
+    reserve a crashed writer left (bagfiles.RESERVE_FILE) is removed first.
     """
     bag = Path(bag)
     if not bag.is_dir():
@@ -233,11 +224,8 @@ def main(argv: list[str] | None = None) -> int:
                          f'changed (free some space and run it again)\n')
         return 1
     except StoreError as exc:
-        if isinstance(exc.__cause__, OSError):      # metadata.yaml could not be written
-            sys.stderr.write(f'reindex: {exc}\n')
-            return 1
         sys.stderr.write(f'reindex: {exc}\n')
-        return 2
+        return 1 if isinstance(exc.__cause__, OSError) else 2     # metadata.yaml unwritable
     for repaired in report.files:
         what = 'repaired' if repaired.rewritten else 'complete'
         kept = (f' (the original kept as {repaired.path.name}.orig)'

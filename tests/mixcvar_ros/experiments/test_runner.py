@@ -13,9 +13,9 @@ import pytest
 
 from mixcvar_ros.core.runs.metrics import read_metrics
 from mixcvar_ros.experiments.local import parse_assignments
-from mixcvar_ros.experiments.runner import (ExperimentError, Runner, RunRecord, is_done,
-                                            keep_previous_attempt, parse_overrides, plan,
-                                            read_record, write_record)
+from mixcvar_ros.experiments.grid import ExperimentError, parse_overrides
+from mixcvar_ros.experiments.runner import (Runner, RunRecord, is_done, keep_previous_attempt,
+                                            plan, read_record, write_record)
 
 REPO = Path(__file__).resolve().parents[3]
 
@@ -243,27 +243,24 @@ for i in 1 2 3 4 5 6 7 8; do sleep 0.25; echo "$i,$i" >> "$dir/metrics.csv"; don
 
 
 @pytest.mark.parametrize('live', [True, False])
-def test_progress_is_shown_while_the_runs_go(tmp_path, live):
-    """A terminal gets a bar redrawn in place; a log gets lines (every 10 s by default)."""
+def test_progress_is_shown_while_the_runs_go(tmp_path, live, capsys):
+    """A terminal gets a bar redrawn as rows come; a log gets lines (every 10 s by default)."""
     python = tmp_path / 'fake-python'
     python.write_text(FAKE_LEARNER)
     python.chmod(0o755)
     specs = plan('maze', ['mix', 'reinforce'], [0], tmp_path / 'out',
                  (('max_updates', '8'),), tensorboard=False)
-    stream = io.StringIO()
-    runner = Runner(specs, 2, 150, python=str(python), live=live, stream=stream,
+    runner = Runner(specs, 2, 150, python=str(python), live=live,
                     progress_every=None if live else 0.3)
-    assert Runner(specs, 2, 150, live=False, stream=stream).progress_every == 10.0
+    assert Runner(specs, 2, 150, live=False).progress_every == 10.0
     assert runner.run()['done'] == 2
-    text = stream.getvalue()
-    assert 'done mix-seed0: 8 updates' in text and 'done reinforce-seed0: 8 updates' in text
+    out, err = capsys.readouterr()
+    assert 'done mix-seed0: 8 updates' in out and 'done reinforce-seed0: 8 updates' in out
     middle = ('mix-seed0 3/8', 'mix-seed0 4/8', 'mix-seed0 5/8')
-    if live:
-        frames = text.split('\r\x1b[K')
-        bars = [f for f in frames if f.startswith('[#') or f.startswith('[.')]
-        assert len(bars) >= 3 and any(m in f for f in bars for m in middle)
-        assert '100%' not in bars[0] and text.endswith('\n')
+    if live:              # tqdm on stderr, redrawn in place, the running runs beside it
+        frames = err.split('\r')
+        assert sum('row' in f for f in frames) >= 3 and any(m in err for m in middle)
+        assert '16/16' in err
     else:
-        assert '\r' not in text
-        assert any(m in line for line in text.splitlines() for m in middle
-                   if line.startswith('[0/2 finished] running:'))
+        lines = [line for line in out.splitlines() if line.startswith('[0/2 done, 2 running')]
+        assert any(m in line for line in lines for m in middle) and '\r' not in out
