@@ -227,9 +227,7 @@ def load_saved_policy(checkpoint: Path, experiment: str | None = None,
     The settings come from the run's newest run state; `experiment` (and `algorithm`,
     `--set`-style overrides) give or replace them.
     """
-    from mixcvar_ros.core.errors import CheckpointError
-    from mixcvar_ros.core.runs.checkpoint import load_checkpoint, read_info
-    from mixcvar_ros.core.runs.runstate import read_checkpoint_bytes
+    from mixcvar_ros.core.runs.checkpoint import load_checkpoint, read_checkpoint_info
     from mixcvar_ros.core.experiment import ExperimentConfig
     from mixcvar_ros.core.models.policies import ComponentPolicy
     from mixcvar_ros.core.runs.build import build_policy, install_fixed_neutral
@@ -255,13 +253,7 @@ def load_saved_policy(checkpoint: Path, experiment: str | None = None,
     finally:
         probe.close()
     install_fixed_neutral(policy, cfg, ENV_HOOKS)
-    try:
-        component = read_info(read_checkpoint_bytes(policy_file))[0].component
-    except CheckpointError as exc:
-        message = str(exc)
-        raise CheckpointError(message if message.startswith(str(policy_file))
-                              else f'{policy_file}: {message}') from None
-    if component == 'pi_neutral':
+    if read_checkpoint_info(policy_file).component == 'pi_neutral':
         # A MIX run's pi_neutral (IQL's or DQN's) acts alone: the appendix's pre-trained one.
         if cfg.algorithm != 'mix':
             raise CoreInputError(f'{policy_file} holds a pi_neutral: evaluate it with '

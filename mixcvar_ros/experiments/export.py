@@ -164,12 +164,12 @@ def load_exportable(checkpoint: Path, experiment: str | None = None,
                     sampling: bool = True) -> Exportable:
     """Return a saved policy (episodic or off-policy) as an Exportable."""
     from mixcvar_ros.core.models.export import ExportedPolicy
-    from mixcvar_ros.core.runs.checkpoint import read_info
+    from mixcvar_ros.core.runs.checkpoint import read_checkpoint_info
     from mixcvar_ros.experiments.evaluate import find_policy, load_saved_policy
     from sim_bridge.envs import make
 
     policy_file, run_dir = find_policy(checkpoint)
-    component = read_info(policy_file.read_bytes())[0].component
+    component = read_checkpoint_info(policy_file).component
     if component in OFF_POLICY_COMPONENTS:
         cfg, actor, info, policy_file = load_actor(checkpoint, experiment, algorithm, overrides)
         steps = max(info.version, 0) * cfg.weights_every_steps

@@ -95,7 +95,8 @@ class IQLNode(Node):
         self.problems_logged = 0
         self.rng = np.random.default_rng(cfg.seed)
         self.version = 0
-        if self.offline:       # trains in start(), where a signal can stop it
+        if self.offline:       # the bag is read now (a bad one: cannot start); trained in
+            self.refresh_index()        # start(), where a signal can stop it
             self.checkpoint_path = (Path(checkpoint) if checkpoint else
                                     self.bag_path.parent / 'pi_neutral_offline.safetensors')
             return

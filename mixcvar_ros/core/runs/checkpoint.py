@@ -125,6 +125,17 @@ def save_checkpoint(path: str | os.PathLike, module: nn.Module, component: str,
     return write_atomic(path, to_bytes(module, component, version, skip))
 
 
+def read_checkpoint_info(path: str | os.PathLike) -> BlobInfo:
+    """Return a checkpoint file's BlobInfo (component, version); CheckpointError naming it."""
+    path = Path(path)
+    try:
+        return read_info(read_checkpoint_bytes(path))[0]
+    except CheckpointError as exc:
+        message = str(exc)
+        raise CheckpointError(message if message.startswith(str(path))
+                              else f'{path}: {message}') from None
+
+
 def load_checkpoint(path: str | os.PathLike, module: nn.Module, component: str,
                     skip: Iterable[str] = ()) -> BlobInfo:
     """Load a checkpoint file into the module, naming the file in any error."""
