@@ -41,8 +41,8 @@ def did_you_mean(name: str, candidates: Iterable[str]) -> str:
 
 
 # Seconds a new participant may need to discover a graph on loopback (measured: 0-1.7 s on a
-# 2-core host at load 12): a list is complete only after them.
-DISCOVERY_S = 2.0
+# 2-core host at load 12, more with a full test suite beside it): lists wait this long.
+DISCOVERY_S = 3.0
 
 
 class Session:

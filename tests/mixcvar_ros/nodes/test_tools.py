@@ -84,7 +84,8 @@ def test_the_tools_see_our_graph(graph, tmp_path):
         g.executor.spin_once(timeout_sec=0.02)
 
     readme = readme_tool_commands()
-    load = [c for c in readme if c[:2] == ['param', 'load']]
+    # The dump after every set (what it writes is then the node's now), the load after it.
+    load = [c for c in readme if c[:2] in (['param', 'dump'], ['param', 'load'])]
     ns = ('--ns', '/exp1')
     results = run_tools(spin, [c for c in readme if c not in load] + [
         ('param', 'get', 'learner', 'alpah', *ns),
@@ -94,17 +95,19 @@ def test_the_tools_see_our_graph(graph, tmp_path):
         ('param', 'set', 'learner', 'alpah', '0.2', *ns),
         ('param', 'describe', 'lerner', 'alpha', *ns), ('echo', 'nonsense', *ns),
         ('topic', 'info', 'state', *ns)], cwd=tmp_path)
-    results += run_tools(spin, load, cwd=tmp_path)       # after the dump it loads
-    failed = [(r.args, r.stderr) for r in results[:len(readme) - len(load)] + results[-1:]
+    extras = results[len(readme) - len(load):]
+    for command in load:                                 # one after the other
+        results += run_tools(spin, [command], cwd=tmp_path)
+    failed = [(r.args, r.stderr) for r in results[:len(readme) - len(load)] + results[-2:]
               if r.returncode != 0]
     assert not failed, failed                          # every README command as written
-    by_verb = {tuple(r.args[:2]): r for r in results[:len(readme) - len(load)]}
+    by_verb = {tuple(r.args[:2]): r for r in results[:len(readme) - len(load)] + results[-2:]}
     status, got, echoed, nodes, info, topics, hz, dumped, loaded = (
         by_verb[('status', '--ns')], by_verb[('param', 'get')], by_verb[('echo', 'state')],
         by_verb[('node', 'list')], by_verb[('node', 'info')], by_verb[('topic', 'list')],
-        by_verb[('topic', 'hz')], by_verb[('param', 'dump')], results[-1])
+        by_verb[('topic', 'hz')], by_verb[('param', 'dump')], by_verb[('param', 'load')])
     (typo, describe, listed, refused, whole, unknown, near, nonsense,
-     topic_info) = results[len(readme) - len(load):-1]
+     topic_info) = extras
 
     # status: every node of the experiment, the hosted live view too, one line each.
     assert status.returncode == 0, status.stderr
@@ -169,6 +172,7 @@ def test_the_tools_see_our_graph(graph, tmp_path):
     document = yaml.safe_load((tmp_path / 'exp1_learner.yaml').read_text())
     values = document['/exp1/learner']['ros__parameters']
     assert values['alpha'] == 0.1 and values['hidden_sizes'] == [128, 128]
+    assert values['max_updates'] == 200000 and values['lr'] == 0.05     # after the sets
     from mixcvar_ros.nodes.cli import check_command_line
     check_command_line('learner', ['learner', '--ros-args', '-r', '__ns:=/exp1',
                                    '--params-file', str(tmp_path / 'exp1_learner.yaml')])
