@@ -31,7 +31,7 @@ from mixcvar_ros.experiments.aggregate import aggregate_campaign
 from mixcvar_ros.experiments.evaluate import EVALUATION_SEED, evaluate
 from mixcvar_ros.experiments.grid import grid_points, parse_grid, parse_overrides, point_label
 from mixcvar_ros.experiments.keep import DataKeeper
-from mixcvar_ros.experiments.runner import ENGINES, METHODS, Runner, plan
+from mixcvar_ros.experiments.runner import ENGINES, LINES_EVERY_S, METHODS, Runner, plan
 from mixcvar_ros.experiments.selection import parse_criterion, select, selection_table
 
 BACKENDS = ('local', 'ray')
@@ -75,8 +75,9 @@ def parser() -> argparse.ArgumentParser:
                    help='ROS domain id of worker slot 0; slot k uses base + k (with '
                    '--backend ray: each host\'s pool is base..232; default: $ROS_DOMAIN_ID + 1, '
                    'or 101)')
-    p.add_argument('--progress-every', type=float, default=30.0,
-                   help='seconds between progress lines (default 30)')
+    p.add_argument('--progress-every', type=float, default=None,
+                   help='seconds between progress reports (default: a live progress bar on a '
+                   'terminal, redrawn every 0.5 s; else a line every 10 s)')
     p.add_argument('--smooth', type=int, default=10,
                    help='moving-average window of the curves, in updates (default 10)')
     p.add_argument('--final-window', type=int, default=10,
@@ -157,7 +158,8 @@ def make_runner(args, out: Path, on_done=None):
         address=args.address, cpus_per_run=args.cpus_per_run, gpus_per_run=args.gpus_per_run,
         shared_fs=not args.no_shared_fs, collect_bags=args.collect_bags, retries=args.retries,
         ship_project=args.ship_project, domain_first=domain_base,
-        progress_every=args.progress_every), out, on_done=on_done)
+        progress_every=(args.progress_every if args.progress_every is not None
+                        else LINES_EVERY_S)), out, on_done=on_done)
     return None, runner.run
 
 

@@ -164,12 +164,12 @@ def load_exportable(checkpoint: Path, experiment: str | None = None,
                     sampling: bool = True) -> Exportable:
     """Return a saved policy (episodic or off-policy) as an Exportable."""
     from mixcvar_ros.core.models.export import ExportedPolicy
-    from mixcvar_ros.core.runs.checkpoint import read_info
+    from mixcvar_ros.core.runs.checkpoint import read_checkpoint_info
     from mixcvar_ros.experiments.evaluate import find_policy, load_saved_policy
     from sim_bridge.envs import make
 
     policy_file, run_dir = find_policy(checkpoint)
-    component = read_info(policy_file.read_bytes())[0].component
+    component = read_checkpoint_info(policy_file).component
     if component in OFF_POLICY_COMPONENTS:
         cfg, actor, info, policy_file = load_actor(checkpoint, experiment, algorithm, overrides)
         steps = max(info.version, 0) * cfg.weights_every_steps
@@ -204,18 +204,28 @@ def main(argv: list[str] | None = None) -> int:
                                      description=__doc__.split('\n\n')[1])
     parser.add_argument('--checkpoint', required=True, type=Path,
                         help='a run directory, its checkpoints/, or a policy.safetensors')
-    parser.add_argument('--format', choices=('onnx',), default='onnx')
-    parser.add_argument('--out', required=True, type=Path)
+    parser.add_argument('--format', choices=('onnx',), default='onnx',
+                        help='the model format (default onnx)')
+    parser.add_argument('--out', required=True, type=Path, metavar='FILE',
+                        help='the model file to write')
     parser.add_argument('--no-sampling', action='store_true',
                         help='leave out the noise inputs and sampled_action (deterministic '
                              'action only)')
     parser.add_argument('--check', type=int, default=1000, metavar='N',
-                        help='observations compared between onnxruntime and torch')
-    parser.add_argument('--tolerance', type=float, default=1e-5)
-    parser.add_argument('--seed', type=int, default=0)
-    parser.add_argument('--experiment')
-    parser.add_argument('--algorithm')
-    parser.add_argument('--set', dest='overrides', action='append', default=[])
+                        help='observations compared between onnxruntime and torch '
+                        '(default 1000)')
+    parser.add_argument('--tolerance', type=float, default=1e-5,
+                        help='largest difference of the deterministic actions that passes '
+                        '(default 1e-5)')
+    parser.add_argument('--seed', type=int, default=0,
+                        help='seed of the episodes the observations come from (default 0)')
+    parser.add_argument('--experiment', metavar='DOMAIN',
+                        help='the domain, for a checkpoint without a run state beside it')
+    parser.add_argument('--algorithm',
+                        help='the algorithm that made the checkpoint, with --experiment')
+    parser.add_argument('--set', dest='overrides', action='append', default=[],
+                        metavar='NAME=VALUE', help='replace one of the run\'s settings '
+                        '(repeatable)')
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
     from mixcvar_ros.core.models.export import compare, export_onnx
 

@@ -59,16 +59,22 @@ def main(argv: list[str] | None = None) -> int:
         sys.stderr.write(f'local: {exc}\n')
         return 2
     stop = []
-    previous = {s: signal.signal(s, lambda *_: stop.append(s))
-                for s in (signal.SIGINT, signal.SIGTERM)}
+
+    def on_signal(signum, frame) -> None:
+        stop.append(signum)     # a second signal: the OS ends the process at once
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, signal.SIG_DFL)
+    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
-        while not trainer.done and not stop:
-            trainer.step()
-            print(trainer.progress_line(), flush=True)
+        try:
+            while not trainer.done and not stop:
+                trainer.step()
+                print(trainer.progress_line(), flush=True)
+        finally:
+            run_dir = trainer.finish()      # the run's state first, then the plots
     finally:
         for s, handler in previous.items():
             signal.signal(s, handler)
-        run_dir = trainer.finish()
     print(f'{"stopped by signal" if stop else "budget reached"} after {trainer.updates} '
           f'updates\nrun directory: {run_dir.resolve()}', flush=True)
     return 0

@@ -25,6 +25,7 @@ import yaml
 from mixcvar_ros.core.experiment import DOMAINS, OFF_POLICY, ExperimentConfig, load_experiment
 from mixcvar_ros.core.process import ros_child_environment
 from mixcvar_ros.core.runs.runstate import checkpoint_updates, node_state_path, state_dir
+from mixcvar_ros.experiments.progress import CampaignProgress, RunProgress
 from mixcvar_ros.experiments.grid import EMPTY_POINT, ExperimentError, Point, point_label
 
 # The methods that are an algorithm with settings: SoR and / or CeSoR's sampler (the Driving
@@ -297,13 +298,23 @@ class _Running:
     earlier_s: float = 0.0                       # wall time of the attempts it continues
 
 
+# Seconds between progress lines off a terminal (on one, progress.CampaignProgress's bar).
+LINES_EVERY_S = 10.0
+
+
 class Runner:
-    """Starts the planned runs, at most `jobs` at a time, and reports progress."""
+    """Starts the planned runs, at most `jobs` at a time, and reports progress.
+
+    Progress is progress.CampaignProgress, as on the Ray backend: on a terminal (`live`,
+    default: stdout is one) a bar over every run's metrics rows, redrawn as they come;
+    otherwise a line every `progress_every` seconds (default LINES_EVERY_S).
+    """
 
     def __init__(self, specs: Sequence[RunSpec], jobs: int, domain_base: int,
-                 print_fn: Callable[[str], None] | None = None, progress_every: float = 30.0,
+                 print_fn: Callable[[str], None] | None = None,
+                 progress_every: float | None = None,
                  python: str = sys.executable, cwd: Path | None = None,
-                 on_done: Callable[[RunSpec], None] | None = None):
+                 on_done: Callable[[RunSpec], None] | None = None, live: bool | None = None):
         if jobs < 1:
             raise ExperimentError(f'jobs must be >= 1, got {jobs}')
         if not 0 <= domain_base or domain_base + jobs - 1 > 232:
@@ -313,11 +324,13 @@ class Runner:
         self.jobs = jobs
         self.domain_base = domain_base
         self.print = print_fn or (lambda line: print(line, flush=True))
-        self.progress_every = progress_every
+        self.live = live
+        self.progress_every = LINES_EVERY_S if progress_every is None else progress_every
         self.python = python
         self.cwd = cwd
         self.on_done = on_done        # called with each run that finishes its budget
         self.stop_requested = False
+        self._running: list[_Running] = []
 
     def _start(self, spec: RunSpec, slot: int, fresh: bool = False) -> _Running:
         command, record, resume, earlier_s = begin_attempt(spec, self.domain_base + slot,
@@ -335,6 +348,12 @@ class Runner:
                     run.earlier_s + time.monotonic() - run.started, run.budget)
 
     def _stop(self, signum, frame) -> None:
+        if self.stop_requested:     # a second signal: the runs are killed, the runner exits
+            for run in self._running:
+                os.killpg(run.process.pid, signal.SIGKILL)
+            os.write(2, f'{signal.Signals(signum).name} again: runs killed, exiting now\n'
+                     .encode())
+            os._exit(128 + signum)
         self.stop_requested = True
 
     def run(self) -> dict[str, int]:
@@ -347,15 +366,19 @@ class Runner:
         previous = {sig: signal.signal(sig, self._stop)
                     for sig in (signal.SIGINT, signal.SIGTERM)}
         running: list[_Running] = []
+        self._running = running
         free = list(range(self.jobs))
-        last_report = time.monotonic()
+        view = CampaignProgress([RunProgress(s.label, s.max_updates()) for s in todo], skipped,
+                                self.progress_every, self.print, self.live)
+        say = view.event
         try:
             while (todo or running) and not self.stop_requested:
                 while todo and free:
                     run = self._start(todo.pop(0), free.pop(0))
                     running.append(run)
-                    self.print(f'start {run.spec.label} (ROS_DOMAIN_ID={run.record.ros_domain_id}'
-                               f') -> {run.spec.run_dir}')
+                    view.runs[run.spec.label].state = 'running'
+                    say(f'start {run.spec.label} (ROS_DOMAIN_ID={run.record.ros_domain_id}'
+                        f') -> {run.spec.run_dir}')
                 time.sleep(0.2)
                 for run in list(running):
                     code = run.process.poll()
@@ -364,8 +387,8 @@ class Runner:
                     self._finish(run, code)
                     running.remove(run)
                     if run.resuming and code == 2:     # the learner refused to resume it
-                        self.print(f'{run.spec.label}: cannot resume (see its learner.log); '
-                                   f'starting it again from scratch')
+                        say(f'{run.spec.label}: cannot resume (see its learner.log); '
+                            f'starting it again from scratch')
                         running.append(self._start(run.spec, run.slot, fresh=True))
                         continue
                     free.append(run.slot)
@@ -373,17 +396,17 @@ class Runner:
                     if run.record.status == 'done' and self.on_done is not None:
                         self.on_done(run.spec)
                     unit = 'metrics rows' if run.spec.method in OFF_POLICY else 'updates'
-                    self.print(f'{run.record.status} {run.spec.label}: {run.record.updates} '
-                               f'{unit} in {run.record.wall_time_s:.0f} s (exit {code})'
-                               + ('' if run.record.status == 'done'
-                                  else f'; see {run.spec.run_dir / "learner.log"}'))
-                if running and time.monotonic() - last_report >= self.progress_every:
-                    last_report = time.monotonic()
-                    finished = counts['done'] + counts['failed'] + skipped
-                    states = ', '.join(f'{r.spec.label} {last_update(r.spec.run_dir)}/{r.budget}'
-                                       for r in running)
-                    self.print(f'[{finished}/{len(self.specs)} finished] running: {states}')
+                    shown = view.runs[run.spec.label]
+                    shown.rows, shown.state = run.record.updates, run.record.status
+                    say(f'{run.record.status} {run.spec.label}: {run.record.updates} '
+                        f'{unit} in {run.record.wall_time_s:.0f} s (exit {code})'
+                        + ('' if run.record.status == 'done'
+                           else f'; see {run.spec.run_dir / "learner.log"}'))
+                for run in running:
+                    view.runs[run.spec.label].rows = last_update(run.spec.run_dir)
+                view.update()
         finally:
+            view.close()
             for run in running:                  # interrupted: stop the learners cleanly
                 os.killpg(run.process.pid, signal.SIGTERM)
             for run in running:

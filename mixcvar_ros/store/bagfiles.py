@@ -8,6 +8,7 @@ from them. This module does not need rclpy.
 
 from __future__ import annotations
 
+import errno
 import io
 import os
 from dataclasses import dataclass, field
@@ -63,27 +64,73 @@ class BagFileInfo:
     topic_counts: dict[str, int] = field(default_factory=dict)
 
 
+RESERVE_FILE = '.store_reserve'
+# Bytes the reserve holds besides one chunk: the summary (schemas, channels, chunk indexes,
+# statistics), the footer and two copies of metadata.yaml.
+RESERVE_EXTRA = 256 * 1024
+
+
+class Reserve:
+    """Preallocated space in a bag directory, freed when the disk fills (writer.BagWriter)."""
+
+    def __init__(self, folder: Path, size: int) -> None:
+        """Allocate `size` bytes as RESERVE_FILE (none if even that does not fit)."""
+        self.path = folder / RESERVE_FILE
+        self.released = False
+        try:
+            with open(self.path, 'wb') as out:
+                os.posix_fallocate(out.fileno(), 0, size)
+        except OSError:          # no room for it now: the bag goes on without one
+            self.path.unlink(missing_ok=True)
+            self.released = True
+
+    def release(self) -> bool:
+        """Free the space; return False if it was freed already (nothing left to give)."""
+        if self.released:
+            return False
+        self.released = True
+        self.path.unlink(missing_ok=True)
+        return True
+
+    def remove(self) -> None:
+        """Delete the reserve (the bag is closed)."""
+        self.path.unlink(missing_ok=True)
+
+
 class _ChunkFlushingFile:
     """Unbuffered file for the MCAP writer: each record group it writes reaches the OS at once.
 
     The MCAP writer buffers a chunk in memory and writes it (and its message index) when it is
     full, so unbuffered writes cost a few syscalls per chunk, not per message. ``tell`` is kept
-    here rather than asked of the OS.
+    here rather than asked of the OS. With a reserve, the write that finds the disk full is
+    undone (the file truncated to its last whole record), the reserve freed and the write done
+    again, so the file stays whole and can still be closed.
     """
 
-    def __init__(self, path: Path) -> None:
+    def __init__(self, path: Path, reserve: Reserve | None = None) -> None:
         self._file = io.FileIO(str(path), 'xb')
         self.position = 0
+        self.reserve = reserve
 
     def write(self, data: bytes) -> int:
+        try:
+            self._write_all(data)
+        except OSError as err:
+            if err.errno != errno.ENOSPC or self.reserve is None or not self.reserve.release():
+                raise
+            self._file.seek(self.position)
+            self._file.truncate()
+            self._write_all(data)
+        self.position += len(data)
+        return len(data)
+
+    def _write_all(self, data: bytes) -> None:
         view = memoryview(data)
         while view:
             written = self._file.write(view)
             if written is None:  # pragma: no cover - only for non-blocking files
                 continue
             view = view[written:]
-        self.position += len(data)
-        return len(data)
 
     def tell(self) -> int:
         return self.position
@@ -101,10 +148,11 @@ class _ChunkFlushingFile:
 class OpenFile:
     """The file being written: its MCAP writer, channel ids and running statistics."""
 
-    def __init__(self, path: Path, compression: CompressionType, chunk_size: int) -> None:
+    def __init__(self, path: Path, compression: CompressionType, chunk_size: int,
+                 reserve: Reserve | None = None) -> None:
         """Create the file (it must not exist) and write the MCAP header."""
         self.path = path
-        self.stream = _ChunkFlushingFile(path)
+        self.stream = _ChunkFlushingFile(path, reserve)
         self.mcap = McapWriter(self.stream, chunk_size=chunk_size, compression=compression)
         self.mcap.start(profile=PROFILE, library=LIBRARY)
         self.schema_ids: dict[str, int] = {}
@@ -209,4 +257,5 @@ def write_metadata_file(target: Path, metadata: dict[str, Any], fsync: bool = Tr
             finally:
                 os.close(directory)
     except OSError as err:
+        temp.unlink(missing_ok=True)        # a full disk: give its space back
         raise StoreError(str(target), f'cannot write metadata: {err}') from err

@@ -35,6 +35,10 @@ class StoreClosedError(StoreError):
     """A writer or reader was used after ``close()``."""
 
 
+class StoreFullError(StoreError):
+    """The disk filled up: the writer took its reserve to close the bag, and takes no more."""
+
+
 @dataclass(eq=False)
 class StoreWarning(UserWarning):
     """A problem found in one store file; the readable part of the file was kept.
@@ -46,8 +50,9 @@ class StoreWarning(UserWarning):
 
     file: str
     problem: str
-    messages_kept: int
+    messages_kept: int | None      # None: a problem of no file's messages (metadata.yaml)
 
     def __str__(self) -> str:
         """Say file, problem and what was kept in one line."""
-        return f'{self.file}: {self.problem} ({self.messages_kept} messages kept)'
+        kept = '' if self.messages_kept is None else f' ({self.messages_kept} messages kept)'
+        return f'{self.file}: {self.problem}{kept}'

@@ -11,6 +11,12 @@ unbuffered, so every chunk reaches the OS as soon as it is finished, and a ``kil
 the open file readable up to its last complete chunk. Closed files are complete (summary and
 indexes written, fsynced) before ``metadata.yaml`` is rewritten to list them (temp file +
 ``os.replace``). This module does not need rclpy.
+
+A full disk: ``metadata.yaml`` exists from the start, and the writer keeps a preallocated
+reserve (``.store_reserve``, a chunk and the summary's worth) in the bag directory. The write
+that finds the disk full is undone, the reserve freed and the write done again; the writer
+then refuses further messages (``StoreFullError``) and ``close()`` finishes the file and
+``metadata.yaml`` in the reserve's space, so third-party readers open the bag.
 """
 
 from __future__ import annotations
@@ -21,13 +27,14 @@ from typing import Any, Callable, Mapping, NamedTuple, Sequence
 
 import yaml
 
-from .bagfiles import (COMPRESSIONS, BagFileInfo, OpenFile, TopicInfo, bag_metadata,
-                       finish_file, parse_offered_qos, write_metadata_file)
+from .bagfiles import (COMPRESSIONS, RESERVE_EXTRA, BagFileInfo, OpenFile, Reserve, TopicInfo,
+                       bag_metadata, finish_file, parse_offered_qos, write_metadata_file)
 from .errors import (
     BagExistsError,
     StoreClosedError,
     StoreConfigError,
     StoreError,
+    StoreFullError,
     UnknownTopicError,
 )
 from .mcap_format import BAG_INFO_KEY, METADATA_FILE, split_key
@@ -105,8 +112,11 @@ class BagWriter:
         self._next_index = 0
         self._open: OpenFile | None = None
         self._closed = False
+        self._reserve = Reserve(self.path, chunk_size + RESERVE_EXTRA)
         if existing:
             self._adopt(on_repair)
+        else:
+            self._write_metadata()     # a bag directory always has one (a full disk later)
 
     def _adopt(self, on_repair: Callable[[Any], None] | None) -> None:
         """Take over an existing bag's files (repairing crashed ones) and continue after them."""
@@ -176,6 +186,11 @@ class BagWriter:
         elif log_time_ns < current.start_ns:
             current.start_ns = log_time_ns
         current.message_count = count = count + 1
+        if self._reserve.released and current.stream.reserve is not None:
+            current.stream.reserve = None        # what is left is for closing the bag
+            raise StoreFullError(str(current.path), 'the disk is full: the bag keeps the '
+                                 f'{self.message_count} messages written and closes in its '
+                                 'reserve; no more are taken')
         if ((self.max_file_messages and count >= self.max_file_messages)
                 or (self.max_file_bytes and current.stream.position >= self.max_file_bytes)):
             self._close_current()
@@ -201,6 +216,12 @@ class BagWriter:
         if self._closed:
             return
         self._closed = True
+        try:
+            self._close()
+        finally:
+            self._reserve.remove()
+
+    def _close(self) -> None:
         if self._open is None and not self.files and not self.dropped_files:
             self._open_next()  # a bag always has a file, as rosbag2 writes one
         if self._open is None:
@@ -264,7 +285,8 @@ class BagWriter:
         self._next_index += 1
         try:
             current = OpenFile(self.path / name, COMPRESSIONS[self.compression],
-                               self.chunk_size)
+                               self.chunk_size, None if self._reserve.released
+                               else self._reserve)
         except FileExistsError:
             raise BagExistsError(str(self.path / name), 'exists already; another writer '
                                  'uses this bag directory') from None
