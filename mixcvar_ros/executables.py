@@ -29,5 +29,5 @@ TOOLS = {
     'echo': 'mixcvar_ros.nodes.tools:main',
     'export': 'mixcvar_ros.experiments.export:main',
     'foxglove': 'mixcvar_ros.nodes.live_view:main',      # the live view, by what it serves
-    'lifecycle': 'mixcvar_ros.nodes.controller:lifecycle_main',   # ros2 lifecycle get/set
+    'lifecycle': 'mixcvar_ros.nodes.tools.lifecycle:lifecycle_main',   # ros2 lifecycle get/set
 }

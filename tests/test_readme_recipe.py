@@ -105,3 +105,18 @@ def test_the_offline_recipe_runs_as_written(tmp_path):
     assert 'stopped by signal after' in rest and stopped_in < 2.0, (stopped_in, rest)
     info, _ = read_info(checkpoint.read_bytes())
     assert 1 <= info.version < 500
+
+
+def test_the_python_api_example_runs_as_written(tmp_path):
+    """The README's Python API block, with 3 updates of 10 episodes instead of 100 updates."""
+    text = README.read_text()
+    after = text[text.index('## Python API'):]
+    block = re.search(r'```python\n(.*?)```', after, flags=re.S).group(1)
+    quick = block.replace("{'max_updates': 100,", "{'max_updates': 3, 'batch_size': 10,")
+    assert quick != block, 'the README example no longer sets max_updates to 100'
+    env = {**os.environ, 'PYTHONPATH': str(REPO)}
+    done = subprocess.run([sys.executable, '-c', quick], cwd=tmp_path, env=env,
+                          capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-3000:]
+    rows = read_metrics(tmp_path / 'runs' / 'api-maze' / 'metrics.csv')
+    assert [row['update'] for row in rows] == [1, 2, 3]

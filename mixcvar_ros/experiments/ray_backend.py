@@ -273,12 +273,15 @@ def supervise(spec: RunSpec, lease: domains.DomainLease, run_lock: int, desk, at
                 code = stop_process(process)
                 end_attempt(spec.run_dir, record, code, earlier_s + time.monotonic() - started,
                             budget)
-                record.status = 'failed'
-                write_record(spec.run_dir, record)
+                done = record.status == 'done'       # it had ended its budget meanwhile
+                if not done:
+                    record.status = 'failed'
+                    write_record(spec.run_dir, record)
                 if push is not None:
                     collect(push(True))
-                return {**result, 'status': 'interrupted', 'returncode': code,
-                        'updates': record.updates, 'ros_domain_id': domain_id}
+                return {**result, 'status': 'done' if done else 'interrupted', 'returncode': code,
+                        'updates': record.updates, 'wall_time_s': record.wall_time_s,
+                        'ros_domain_id': domain_id}
         end_attempt(spec.run_dir, record, code, earlier_s + time.monotonic() - started, budget)
         if resume and code == 2:               # the learner refused to resume it: start again
             desk.note.remote(spec.label, 'cannot resume (see its learner.log); starting it '

@@ -416,6 +416,11 @@ class Runner:
                     os.killpg(run.process.pid, signal.SIGKILL)
                     code = run.process.wait()
                 self._finish(run, code)
+                if run.record.status == 'done':      # it had ended its budget meanwhile
+                    counts['done'] += 1
+                    if self.on_done is not None:
+                        self.on_done(run.spec)
+                    continue
                 run.record.status = 'failed'
                 write_record(run.spec.run_dir, run.record)
                 counts['interrupted'] += 1

@@ -13,25 +13,21 @@ from __future__ import annotations
 
 import array
 import difflib
-import signal
 import sys
 import time
 from collections.abc import Sequence
-from typing import Any, NamedTuple
+from typing import Any
 
 import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseStamped, Twist, TwistStamped
-from lifecycle_msgs.srv import ChangeState, GetState
 from nav_msgs.msg import Odometry
-from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.exceptions import (NameValidationException, ParameterException,
                               ParameterUninitializedException)
-from rclpy.executors import SingleThreadedExecutor
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.lifecycle.node import LifecycleNodeMixin
-from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, qos_profile_sensor_data
 from rclpy.signals import SignalHandlerOptions
 from sensor_msgs.msg import JointState
@@ -42,48 +38,13 @@ from mixcvar_ros.deploy.maps import (ARRAY, COMMAND_TYPES, JOINT_STATE, ODOMETRY
                                      TWIST_STAMPED, ActionMap, MapError, ObservationMap)
 from mixcvar_ros.deploy.policy import DeployedPolicy, OnnxPolicy
 from mixcvar_ros.deploy.watchdog import SAFE_ACTIONS, RateMeter, Watchdog, Window
+from mixcvar_ros.nodes.standalone import NUMBERS, Param, help_text, spin_until_signal
 
 MESSAGE_CLASSES = {JOINT_STATE: JointState, ODOMETRY: Odometry, POSE: PoseStamped,
                    TWIST_STAMPED: TwistStamped, ARRAY: Float64MultiArray}
 COMMAND_QOS = QoSProfile(depth=10)       # reliable: what a forward_command_controller takes
 
 
-class Param(NamedTuple):
-    """One parameter of the controller: default (its type), description, range or choices."""
-
-    name: str
-    default: Any
-    description: str
-    low: float | None = None
-    high: float | None = None
-    choices: tuple[str, ...] = ()
-
-    def descriptor(self) -> ParameterDescriptor:
-        """Return the descriptor: description, range; arrays of numbers accept ints too."""
-        text = self.description + (f' (one of: {", ".join(self.choices)})'
-                                   if self.choices else '')
-        desc = ParameterDescriptor(name=self.name, description=text)
-        if self.default == [0.0]:
-            desc.dynamic_typing = True      # YAML [1, 2] is an integer array
-        elif isinstance(self.default, float) and self.low is not None:
-            desc.floating_point_range = [FloatingPointRange(
-                from_value=float(self.low), to_value=float(self.high), step=0.0)]
-        elif isinstance(self.default, int) and not isinstance(self.default, bool) \
-                and self.low is not None:
-            desc.integer_range = [IntegerRange(from_value=int(self.low), to_value=int(self.high),
-                                               step=1)]
-        return desc
-
-    def declared_default(self) -> Any:
-        """Return what declare_parameter takes: a value, or a type for an empty array."""
-        if self.default == []:
-            return Parameter.Type.STRING_ARRAY
-        if self.default == [0.0]:
-            return None             # not set, any type (see descriptor)
-        return self.default
-
-
-NUMBERS: list[float] = [0.0]       # marks an array of numbers (declared empty)
 PARAMETERS = (
     Param('policy', '', 'the exported policy .onnx (onnxruntime, no torch), or a run '
           'directory / policy.safetensors (torch)'),
@@ -546,36 +507,6 @@ class ControllerNode(LifecycleNode):
 
 # --- processes ------------------------------------------------------------------------------
 
-def help_text(name: str, doc: str, params: Sequence[Param]) -> str:
-    """Return --help: the module's summary and every parameter with its default."""
-    lines = [f'usage: python -m mixcvar_ros {name} [--ros-args -p NAME:=VALUE ... '
-             f'--params-file FILE]', '', doc.strip(), '', 'parameters:']
-    for p in params:
-        default = '[]' if p.default in ([], NUMBERS) else repr(p.default)
-        span = f' [{p.low:.10g}, {p.high:.10g}]' if p.low is not None else ''
-        lines.append(f'  {p.name} (default {default}{span}): {p.description}'
-                     + (f' (one of: {", ".join(p.choices)})' if p.choices else ''))
-    return '\n'.join(lines) + '\n'
-
-
-def spin_until_signal(node, others: Sequence = (), until=lambda: False) -> None:
-    """Spin the node (and others) with a spin_once loop until SIGINT, SIGTERM or until()."""
-    stop = []
-    previous = {s: signal.signal(s, lambda *_: stop.append(1))
-                for s in (signal.SIGINT, signal.SIGTERM)}
-    executor = SingleThreadedExecutor(context=node.context)
-    for n in (node, *others):
-        executor.add_node(n)
-    try:
-        while not stop and not until() and rclpy.ok(context=node.context):
-            executor.spin_once(timeout_sec=0.1)
-    finally:
-        for s, handler in previous.items():
-            signal.signal(s, handler)
-        for n in (node, *others):
-            executor.remove_node(n)
-
-
 def main(args: list[str] | None = None) -> int:
     """Run the controller until SIGINT / SIGTERM; 2 on invalid parameters."""
     argv = list(sys.argv if args is None else args)
@@ -604,56 +535,6 @@ def main(args: list[str] | None = None) -> int:
             node.destroy_node()
         if rclpy.ok():
             rclpy.shutdown()
-
-
-LIFECYCLE_USAGE = '''usage: python -m mixcvar_ros lifecycle NODE [get | configure | activate |
-                                                   deactivate | cleanup | shutdown]
-
-Get or change a lifecycle node's state (what `ros2 lifecycle get/set` does), for the pip route
-that has no ros2 CLI. NODE is its name or full name (/controller).
-'''
-
-
-def lifecycle_main(args: list[str] | None = None) -> int:
-    """`python -m mixcvar_ros lifecycle NODE [TRANSITION]`: 0 done, 1 refused, 2 no node."""
-    argv = list(sys.argv if args is None else args)
-    plain = [a for a in argv[1:] if not a.startswith('-')]
-    if any(a in ('-h', '--help') for a in argv[1:]) or not 1 <= len(plain) <= 2:
-        sys.stdout.write(LIFECYCLE_USAGE)
-        return 0 if len(plain) else 2
-    target = '/' + plain[0].lstrip('/')
-    transition = plain[1] if len(plain) == 2 else 'get'
-    rclpy.init(args=['lifecycle'])
-    node = rclpy.create_node('mixcvar_lifecycle_tool')
-    try:
-        if transition == 'get':
-            client = node.create_client(GetState, f'{target}/get_state')
-            request = GetState.Request()
-        else:
-            from lifecycle_msgs.msg import Transition
-            client = node.create_client(ChangeState, f'{target}/change_state')
-            request = ChangeState.Request(transition=Transition(label=transition))
-        if not client.wait_for_service(timeout_sec=5.0):
-            sys.stderr.write(f'lifecycle: no lifecycle node {target} answered in 5 s\n')
-            return 2
-        future = client.call_async(request)
-        executor = SingleThreadedExecutor()
-        executor.add_node(node)
-        deadline = time.monotonic() + 10.0
-        while not future.done() and time.monotonic() < deadline:
-            executor.spin_once(timeout_sec=0.1)
-        if not future.done():
-            sys.stderr.write(f'lifecycle: {target} did not answer\n')
-            return 2
-        result = future.result()
-        if transition == 'get':
-            print(f'{target}: {result.current_state.label}')
-            return 0
-        print(f'{target}: {transition} {"done" if result.success else "refused or failed"}')
-        return 0 if result.success else 1
-    finally:
-        node.destroy_node()
-        rclpy.shutdown()
 
 
 if __name__ == '__main__':

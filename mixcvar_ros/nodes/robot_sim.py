@@ -26,7 +26,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, Float64MultiArray
 
 from mixcvar_ros.deploy.watchdog import RateMeter
-from mixcvar_ros.nodes.controller import Param, help_text, spin_until_signal
+from mixcvar_ros.nodes.standalone import Param, help_text, spin_until_signal
 
 PARAMETERS = (
     Param('env', 'mixcvar/RiskyInvertedPendulum-v0', 'the environment id (a MuJoCo one)'),

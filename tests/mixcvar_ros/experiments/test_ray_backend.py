@@ -8,6 +8,7 @@ serves every test; the campaigns are maze runs of 20 updates of 10 episodes.
 import csv
 import io
 import json
+import os
 import re
 import shutil
 import signal
@@ -188,6 +189,20 @@ def wait_for(condition, timeout, what):
     raise AssertionError(f'timed out waiting for {what}')
 
 
+def learner_pid(label):
+    """Return the pid of the learner process running the run `label`, None if none."""
+    for entry in Path('/proc').iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            words = (entry / 'cmdline').read_bytes().split(b'\0')
+        except (OSError, ValueError):
+            continue
+        if b'learner' in words and any(label.encode() in w for w in words):
+            return int(entry.name)
+    return None
+
+
 def test_a_lost_node_and_ctrl_c_without_a_shared_filesystem(cluster, local_campaign, tmp_path):
     """Lose a node, then Ctrl-C, then run the same command: the local numbers.
 
@@ -199,8 +214,9 @@ def test_a_lost_node_and_ctrl_c_without_a_shared_filesystem(cluster, local_campa
             '--out', str(out)]           # args[:-3]: the same campaign's options, local
     labels = [label for label in LABELS if label.endswith('seed0')]
     victim = cluster.workers[1]
+    driver_log = tmp_path / 'driver.log'
     driver = subprocess.Popen(experiments(cluster, *args), cwd=REPO, env=cluster.env,
-                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+                              stdout=driver_log.open('w'), stderr=subprocess.STDOUT, text=True)
     try:
         def on_victim():       # a run's archive came back from the victim, mid-run
             for label in labels:
@@ -208,20 +224,37 @@ def test_a_lost_node_and_ctrl_c_without_a_shared_filesystem(cluster, local_campa
                 if record and record.node == victim and record.status == 'running':
                     return label
         lost = wait_for(on_victim, 300, 'a checkpoint from the node to remove')
+        # Freeze its learner so it cannot finish before its machine is gone, however fast
+        # this one is; what ran on the lost machine then dies with it.
+        frozen = wait_for(lambda: learner_pid(lost), 60, f'the learner of {lost}')
+        os.kill(frozen, signal.SIGSTOP)
         assert cluster.send(f'remove {victim}') == {'removed': victim}
+        os.kill(frozen, signal.SIGKILL)
         assert 'added' in cluster.send('add')               # a machine takes its place
 
         def resumed():
             record = read_record(out / lost)
             return record and record.resumed >= 1 and record.status == 'running'
         wait_for(resumed, 300, f'{lost} resuming on the other node')
-        driver.send_signal(signal.SIGINT)
-        output, _ = driver.communicate(timeout=300)
+        # Hold the resumed learner while Ctrl-C is sent, so that the interruption finds it
+        # mid-run however fast the machine (its SIGTERM is then handled when it goes on).
+        learner = wait_for(lambda: learner_pid(lost), 60, f'the learner of {lost}')
+        os.kill(learner, signal.SIGSTOP)
+        try:
+            driver.send_signal(signal.SIGINT)
+            time.sleep(2.0)
+        finally:
+            os.kill(learner, signal.SIGCONT)
+        driver.wait(timeout=300)
+    except AssertionError as exc:       # say what the campaign printed meanwhile
+        raise AssertionError(f'{exc}; the campaign printed:\n'
+                             + driver_log.read_text()[-3000:]) from None
     finally:
         if driver.poll() is None:
             driver.kill()
         while len(cluster.workers) < 2:
             cluster.send('add')
+    output = driver_log.read_text()
     assert driver.returncode == 1, output[-3000:]
     assert 'interrupted' in output
     started = [label for label in labels if read_record(out / label) is not None]
