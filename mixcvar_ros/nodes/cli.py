@@ -235,12 +235,34 @@ def check_command_line(executable: str, argv: Sequence[str],
                     raise ValueError(f'{path}: {section}: {name} is a floating-point '
                                      f'parameter: write {value}.0, not {value}')
     out = list(line.argv)          # a bare params-file name: the package's own YAML
+    bare = []
     for i, arg in enumerate(out[:-1]):
         if arg in ('-p', '--param') and ':=' in out[i + 1]:
             name, _, text = out[i + 1].partition(':=')
             if name.rpartition(':')[2] in floating and _is_int(text):
                 out[i + 1] = f'{name}:={int(text)}.0'
-    return out
+            if ':' not in name:
+                bare.append(out[i + 1])
+    extra = _over_node_sections(bare, line.files)
+    return out + (['--ros-args', *extra] if extra else [])
+
+
+def _over_node_sections(assignments: list[str], files: list[tuple[str, dict]]) -> list[str]:
+    """Return `-p node:name:=value` for each bare -p that a file's node section also sets.
+
+    rcl gives a params file's `learner:` section precedence over a bare `-p` (a `/**`
+    value) whatever their order, so `--params-file X -p max_updates:=2` would keep X's value;
+    the explicit -p wins here, as the help says.
+    """
+    extra = []
+    for assignment in assignments:
+        name = assignment.partition(':=')[0]
+        for node in sorted({section.rsplit('/', 1)[-1] for _, document in files
+                            for section, body in document.items()
+                            if '*' not in section
+                            and name in (body.get('ros__parameters') or {})}):
+            extra += ['-p', f'{node}:{assignment}']
+    return extra
 
 
 def _is_int(text: str) -> bool:

@@ -89,8 +89,10 @@ class PolicyNode(Node):
         if cfg.off_policy:
             self.actor = OffPolicyActor(cfg, obs_space, self.action_space)
             if self.checkpoint.endswith('.onnx'):
-                raise CheckpointError(f'{self.checkpoint}: ONNX export covers the episodic '
-                                      f'policies; deploy {cfg.algorithm}\'s policy.safetensors')
+                raise CheckpointError(f'{self.checkpoint}: this node runs an ONNX export of '
+                                      f'the episodic policies only; deploy {cfg.algorithm}\'s '
+                                      f'policy.safetensors here, or run the .onnx with '
+                                      f'`python -m mixcvar_ros controller` (docs/deploy.md)')
             if self.deployed:
                 self.version = self.actor.load_file(self.checkpoint).version
                 self.get_logger().info(f'deploying {self.checkpoint} ({cfg.algorithm}, '

@@ -126,3 +126,24 @@ def test_the_command_lines_of_a_user_who_trips(tmp_path):
     assert integer.returncode == 0, integer.stderr
     with (tmp_path / 'lr' / 'metrics.csv').open() as fh:
         assert float(next(csv.DictReader(fh))['lr']) == 1.0
+
+
+def test_an_explicit_p_wins_over_a_params_files_node_section(tmp_path):
+    """rcl alone keeps the file's `learner:` value over a later bare -p; the argv fixes that."""
+    import rclpy
+    from rclpy.context import Context
+    params = tmp_path / 'p.yaml'
+    params.write_text('learner:\n  ros__parameters:\n    max_updates: 1000\n    lr: 0.1\n')
+    argv = check_command_line('learner', ['learner', '--ros-args', '--params-file', str(params),
+                                          '-p', 'max_updates:=2', '-p', 'batch_size:=7'])
+    assert argv[-3:] == ['--ros-args', '-p', 'learner:max_updates:=2']    # only what the file sets
+    context = Context()
+    rclpy.init(args=argv, context=context)
+    try:
+        node = rclpy.create_node('learner', context=context)
+        values = [node.declare_parameter(name, default).value
+                  for name, default in (('max_updates', 0), ('batch_size', 0), ('lr', 0.0))]
+        assert values == [2, 7, 0.1]
+        node.destroy_node()
+    finally:
+        rclpy.shutdown(context=context)
