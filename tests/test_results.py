@@ -1,0 +1,46 @@
+"""docs/results.md's protocol tables are what `--aggregate-only` rebuilds from the kept data."""
+
+from __future__ import annotations
+
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+DATA = REPO / 'docs' / 'results' / 'data'
+RESULTS = (REPO / 'docs' / 'results.md').read_text()
+
+
+def seeds_and_methods(campaign: Path) -> tuple[list[str], int]:
+    """Return the methods kept for a campaign (in the runner's order) and the seed count."""
+    runs = [re.fullmatch(r'(\w+)-seed(\d+)', p.name) for p in campaign.iterdir() if p.is_dir()]
+    methods = sorted({m[1] for m in runs if m}, key=['mix', 'cvar_pg', 'reinforce'].index)
+    return methods, 1 + max(int(m[2]) for m in runs if m)
+
+
+def table_lines(text: str) -> list[str]:
+    return [line for line in text.splitlines() if line.startswith('| ') and '---' not in line]
+
+
+@pytest.mark.parametrize('campaign, evaluate', [('inverted_pendulum', 100)])
+def test_the_tables_rebuild_from_the_kept_data(tmp_path, campaign, evaluate):
+    kept = DATA / campaign
+    if not kept.is_dir():
+        pytest.skip(f'no kept data for {campaign} yet')
+    out = tmp_path / campaign
+    shutil.copytree(kept, out, ignore=shutil.ignore_patterns('aggregate'))
+    methods, seeds = seeds_and_methods(out)
+    done = subprocess.run(
+        [sys.executable, '-m', 'mixcvar_ros.experiments', campaign, '--methods', *methods,
+         '--seeds', str(seeds), '--out', str(out), '--aggregate-only',
+         '--evaluate', str(evaluate)], cwd=REPO, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    for name in ('summary.md', 'evaluation.md'):
+        lines = table_lines((out / 'aggregate' / name).read_text())
+        assert len(lines) == 1 + len(methods), name            # the header and one per method
+        missing = [line for line in lines if line not in RESULTS]
+        assert not missing, f'docs/results.md lacks these rows of {name}:\n' + '\n'.join(missing)
