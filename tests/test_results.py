@@ -26,8 +26,11 @@ def table_lines(text: str) -> list[str]:
     return [line for line in text.splitlines() if line.startswith('| ') and '---' not in line]
 
 
-@pytest.mark.parametrize('campaign, evaluate', [('inverted_pendulum', 100)])
-def test_the_tables_rebuild_from_the_kept_data(tmp_path, campaign, evaluate):
+@pytest.mark.parametrize('domain, campaign, evaluate', [
+    ('inverted_pendulum', 'inverted_pendulum', 100),
+    ('driving', 'driving_diagnosis', 1000),
+])
+def test_the_tables_rebuild_from_the_kept_data(tmp_path, domain, campaign, evaluate):
     kept = DATA / campaign
     if not kept.is_dir():
         pytest.skip(f'no kept data for {campaign} yet')
@@ -35,7 +38,7 @@ def test_the_tables_rebuild_from_the_kept_data(tmp_path, campaign, evaluate):
     shutil.copytree(kept, out, ignore=shutil.ignore_patterns('aggregate'))
     methods, seeds = seeds_and_methods(out)
     done = subprocess.run(
-        [sys.executable, '-m', 'mixcvar_ros.experiments', campaign, '--methods', *methods,
+        [sys.executable, '-m', 'mixcvar_ros.experiments', domain, '--methods', *methods,
          '--seeds', str(seeds), '--out', str(out), '--aggregate-only',
          '--evaluate', str(evaluate)], cwd=REPO, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-3000:]
