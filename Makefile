@@ -17,7 +17,8 @@ export AMENT_PREFIX_PATH := $(abspath $(VENV))$(if $(AMENT_PREFIX_PATH),:$(AMENT
 export PYTHONDONTWRITEBYTECODE := 1
 
 ARGS ?=
-PYTEST_ARGS ?=
+# The slowest tests are listed at the end, to keep the suite near its ~15-minute budget.
+PYTEST_ARGS ?= --durations=25
 
 .PHONY: run test install clean
 

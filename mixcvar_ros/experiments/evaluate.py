@@ -220,23 +220,17 @@ def run_settings(run_dir: Path) -> dict | None:
     return None
 
 
-def load_saved_policy(checkpoint: Path, experiment: str | None = None,
-                      algorithm: str | None = None, overrides: Sequence[str] = ()):
-    """Return (config, policy with its weights, BlobInfo, file) of a saved policy.
+def saved_config(run_dir: Path, settings: dict | None, experiment: str | None,
+                 algorithm: str | None, overrides: Sequence[str]):
+    """Return the ExperimentConfig of a saved run: its settings, else the experiment's.
 
-    The settings come from the run's newest run state; `experiment` (and `algorithm`,
-    `--set`-style overrides) give or replace them.
+    `experiment` replaces settings of another experiment; `algorithm` and `--set`-style
+    overrides go on top. CoreInputError when there is nothing to take them from.
     """
-    from mixcvar_ros.core.runs.checkpoint import load_checkpoint, read_checkpoint_info
     from mixcvar_ros.core.experiment import ExperimentConfig
-    from mixcvar_ros.core.models.policies import ComponentPolicy
-    from mixcvar_ros.core.runs.build import build_policy, install_fixed_neutral
-    from sim_bridge.hooks import ENV_HOOKS
     from mixcvar_ros.experiments.grid import parse_overrides
-    from sim_bridge.envs import make
 
-    policy_file, run_dir = find_policy(checkpoint)
-    settings = run_settings(run_dir) or {}
+    settings = dict(settings or {})
     if experiment and settings.get('experiment') != experiment:
         settings = dict(load_experiment(experiment).__dict__)
     if not settings:
@@ -246,7 +240,24 @@ def load_saved_policy(checkpoint: Path, experiment: str | None = None,
         settings['algorithm'] = algorithm
     settings.update({name: yaml.safe_load(value) for name, value in parse_overrides(overrides)})
     settings['run_dir'] = ''
-    cfg = ExperimentConfig(**settings)
+    return ExperimentConfig(**settings)
+
+
+def load_saved_policy(checkpoint: Path, experiment: str | None = None,
+                      algorithm: str | None = None, overrides: Sequence[str] = ()):
+    """Return (config, policy with its weights, BlobInfo, file) of a saved policy.
+
+    The settings come from the run's newest run state; `experiment` (and `algorithm`,
+    `--set`-style overrides) give or replace them.
+    """
+    from mixcvar_ros.core.runs.checkpoint import load_checkpoint, read_checkpoint_info
+    from mixcvar_ros.core.models.policies import ComponentPolicy
+    from mixcvar_ros.core.runs.build import build_policy, install_fixed_neutral
+    from sim_bridge.hooks import ENV_HOOKS
+    from sim_bridge.envs import make
+
+    policy_file, run_dir = find_policy(checkpoint)
+    cfg = saved_config(run_dir, run_settings(run_dir), experiment, algorithm, overrides)
     probe = make(cfg.env_id, **cfg.env_kwargs())
     try:
         policy, _ = build_policy(cfg, probe.observation_space, probe.action_space)

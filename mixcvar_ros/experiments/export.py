@@ -131,26 +131,13 @@ def off_policy_settings(run_dir: Path) -> dict | None:
 def load_actor(checkpoint: Path, experiment: str | None, algorithm: str | None,
                overrides: Sequence[str]):
     """Return (config, OffPolicyActor with its weights, BlobInfo, file) of an off-policy run."""
-    import yaml
-
-    from mixcvar_ros.core.experiment import ExperimentConfig, load_experiment
     from mixcvar_ros.core.models.actor import OffPolicyActor
-    from mixcvar_ros.experiments.evaluate import find_policy, run_settings
-    from mixcvar_ros.experiments.grid import parse_overrides
+    from mixcvar_ros.experiments.evaluate import find_policy, run_settings, saved_config
     from sim_bridge.envs import make
 
     policy_file, run_dir = find_policy(checkpoint)
-    settings = run_settings(run_dir) or off_policy_settings(run_dir) or {}
-    if experiment and settings.get('experiment') != experiment:
-        settings = dict(load_experiment(experiment).__dict__)
-    if not settings:
-        raise CoreInputError(f'{run_dir} holds no run state to take the settings from: give '
-                             f'--experiment and --algorithm')
-    if algorithm:
-        settings['algorithm'] = algorithm
-    settings.update({name: yaml.safe_load(value) for name, value in parse_overrides(overrides)})
-    settings['run_dir'] = ''
-    cfg = ExperimentConfig(**settings)
+    cfg = saved_config(run_dir, run_settings(run_dir) or off_policy_settings(run_dir),
+                       experiment, algorithm, overrides)
     probe = make(cfg.env_id, **cfg.env_kwargs())
     try:
         actor = OffPolicyActor(cfg, probe.observation_space, probe.action_space)
