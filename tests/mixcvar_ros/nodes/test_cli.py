@@ -129,7 +129,7 @@ def test_the_command_lines_of_a_user_who_trips(tmp_path):
 
 
 def test_an_explicit_p_wins_over_a_params_files_node_section(tmp_path):
-    """rcl alone keeps the file's `learner:` value over a later bare -p; the argv fixes that."""
+    """Without the fix rcl keeps the file's `learner:` value over a later bare -p."""
     import rclpy
     from rclpy.context import Context
     params = tmp_path / 'p.yaml'
