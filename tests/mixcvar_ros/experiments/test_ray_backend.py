@@ -189,8 +189,41 @@ def wait_for(condition, timeout, what):
     raise AssertionError(f'timed out waiting for {what}')
 
 
-def learner_pid(label):
-    """Return the pid of the learner process running the run `label`, None if none."""
+def learners():
+    """Yield (pid, run_dir, resuming) of every learner process of the runner on this host."""
+    for entry in Path('/proc').iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            words = (entry / 'cmdline').read_bytes().decode().split('\0')
+        except (OSError, ValueError):
+            continue
+        run_dir = next((w.partition(':=')[2] for w in words if w.startswith('run_dir:=')), None)
+        if 'learner' in words and run_dir:
+            yield int(entry.name), Path(run_dir), 'resume:=true' in words
+
+
+def past_update_0(run_dir):
+    """Return whether a run directory holds a checkpoint after its first update."""
+    return max(checkpoint_updates(run_dir) or [0]) > 0
+
+
+def parent_pid(pid):
+    """Return a process's parent pid."""
+    status = Path(f'/proc/{pid}/status').read_text()
+    return int(re.search(r'^PPid:\s+(\d+)', status, flags=re.M).group(1))
+
+
+def alive(pid):
+    """Return whether a process exists and is not a zombie."""
+    try:
+        return not re.search(r'^State:\s+Z', Path(f'/proc/{pid}/status').read_text(), flags=re.M)
+    except OSError:
+        return False
+
+
+def learner_pid(label, resuming=False):
+    """Return the pid of a learner process running the run `label` (resuming it), or None."""
     for entry in Path('/proc').iterdir():
         if not entry.name.isdigit():
             continue
@@ -198,7 +231,8 @@ def learner_pid(label):
             words = (entry / 'cmdline').read_bytes().split(b'\0')
         except (OSError, ValueError):
             continue
-        if b'learner' in words and any(label.encode() in w for w in words):
+        if (b'learner' in words and any(label.encode() in w for w in words)
+                and (not resuming or b'resume:=true' in words)):
             return int(entry.name)
     return None
 
@@ -218,29 +252,41 @@ def test_a_lost_node_and_ctrl_c_without_a_shared_filesystem(cluster, local_campa
     driver = subprocess.Popen(experiments(cluster, *args), cwd=REPO, env=cluster.env,
                               stdout=driver_log.open('w'), stderr=subprocess.STDOUT, text=True)
     try:
-        def on_victim():       # a run's archive came back from the victim, mid-run
-            for label in labels:
-                record = read_record(out / label)
-                if record and record.node == victim and record.status == 'running':
-                    return label
-        lost = wait_for(on_victim, 300, 'a checkpoint from the node to remove')
-        # Freeze its learner so it cannot finish before its machine is gone, however fast
-        # this one is; what ran on the lost machine then dies with it.
-        frozen = wait_for(lambda: learner_pid(lost), 60, f'the learner of {lost}')
-        os.kill(frozen, signal.SIGSTOP)
-        assert cluster.send(f'remove {victim}') == {'removed': victim}
-        os.kill(frozen, signal.SIGKILL)
-        assert 'added' in cluster.send('add')               # a machine takes its place
+        # Freeze each learner once it has a checkpoint, so none can finish before its
+        # machine is gone however fast this one is, until the victim's run has sent that
+        # checkpoint to the driver; what ran on the lost machine then dies with it.
+        frozen = {}
 
-        def resumed():
-            record = read_record(out / lost)
-            return record and record.resumed >= 1 and record.status == 'running'
-        wait_for(resumed, 300, f'{lost} resuming on the other node')
-        # Hold the resumed learner while Ctrl-C is sent, so that the interruption finds it
-        # mid-run however fast the machine (its SIGTERM is then handled when it goes on).
-        learner = wait_for(lambda: learner_pid(lost), 60, f'the learner of {lost}')
+        def on_victim():
+            for pid, run_dir, _ in list(learners()):
+                label = '/'.join(run_dir.parts[-2:])          # <scratch>/<point>/<run>
+                if pid not in frozen and label in labels and past_update_0(run_dir):
+                    os.kill(pid, signal.SIGSTOP)
+                    frozen[pid] = label
+            for pid, label in frozen.items():
+                record = read_record(out / label)
+                if record and record.node == victim and past_update_0(out / label):
+                    return pid, label
+        victim_pid, lost = wait_for(on_victim, 300, 'a checkpoint from the node to remove')
+        supervisor = parent_pid(victim_pid)         # the lost node's Ray worker
+        assert cluster.send(f'remove {victim}') == {'removed': victim}
+        # As on a lost machine, the task's worker is gone before the learner dies: a worker
+        # that saw its learner killed would report the run failed, not lost.
+        wait_for(lambda: not alive(supervisor), 120, "the lost node's worker to die")
+        os.kill(victim_pid, signal.SIGKILL)
+        for pid in frozen:
+            if pid != victim_pid:
+                os.kill(pid, signal.SIGCONT)
+
+        # Its retry resumes it on another node; hold that learner while Ctrl-C is sent, so
+        # the interruption finds it mid-run however fast the machine (a quiet one ends the
+        # run before an archive shows the resumed run to the driver). Its SIGTERM is handled
+        # when it goes on.
+        learner = wait_for(lambda: learner_pid(lost, resuming=True), 300,
+                           f'{lost} resuming on the other node')
         os.kill(learner, signal.SIGSTOP)
         try:
+            assert 'added' in cluster.send('add')           # a machine takes its place
             driver.send_signal(signal.SIGINT)
             time.sleep(2.0)
         finally:
@@ -276,7 +322,9 @@ def test_a_lost_node_and_ctrl_c_without_a_shared_filesystem(cluster, local_campa
         log = (out / label / 'learner.log').read_text()
         assert log.count('budget reached') == 1, label        # run to the end once
         local_files = files_of(local_campaign / label)
-        assert files_of(out / label) == {p for p in local_files if p[0] != 'bag'}, label
+        # A run stopped before its first row was started afresh: its leftovers are kept aside.
+        kept = {p for p in files_of(out / label) if '.attempt' not in p[0]}
+        assert kept == {p for p in local_files if p[0] != 'bag'}, label
     assert read_record(out / lost).resumed >= 2          # the lost node, then Ctrl-C
     assert most_at_once([read_record(out / label) for label in labels]) == 1   # 1 CPU each
     # The lost node's learners and the cancelled ones gave their domain ids back.

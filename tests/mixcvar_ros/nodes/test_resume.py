@@ -83,7 +83,8 @@ def test_a_learner_killed_during_start_up_is_started_afresh_by_resume(tmp_path):
     slow = start('learner', ['-p', 'batch_size:=100000', '-p', 'num_envs:=8',
                              '-p', f'run_dir:={run}'])
     deadline = time.monotonic() + 120
-    while not ((run / 'metrics.csv').exists() and (run / 'checkpoints').exists()):
+    while not ((run / 'metrics.csv').exists()
+               and (run / 'checkpoints' / 'run' / 'epoch.json').exists()):
         assert slow.poll() is None and time.monotonic() < deadline, finish(slow)
         time.sleep(0.02)
     slow.send_signal(signal.SIGKILL)
