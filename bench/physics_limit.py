@@ -1,24 +1,10 @@
 """The env layer next to the physics: raw mj_step, per-slot gym VectorEnv, batched VectorEnv.
 
-For each MuJoCo domain and one batch size B, in one process pinned to one core, rounds of
-three measurements in rotating order (so that load drifts hit all alike):
+Rounds of the measurements in rotating order, in one process pinned to one core; --training
+adds the in-process loop and the graph on the same core. docs/performance.md ("HalfCheetah and
+Ant against raw mj_step") says what each row is and has the results::
 
-- raw: B MjData of the env's model in a plain Python loop, ``mj_step(nstep=frame_skip)``
-  per slot with random controls (each slot restarted at the env's horizon); Ant also has
-  raw+post, raw with the ``mj_rnePostConstraint`` its contact forces need (the v5 env and
-  the batched slots call it after every step);
-- gym: ``VectorEnv(backend='loop')``, one gymnasium env per slot;
-- batched: ``VectorEnv()`` (the default backend: sim_bridge.envs.mujoco_batch).
-
-The VectorEnv rows step random actions of the space's dtype and reset a finished slot at
-once (resets count). --rollout adds mujoco.rollout's physics (one env step per call, 1 and
-2 threads) for the choice of the batched physics loop. --training adds the training loops on
-the same core, MIX with N = B (IQL off: bench/throughput.py times it): `local` (the
-in-process loop, python -m mixcvar_ros.experiments.local) and `graph` (the learner hosting
-every node), each rate the env steps per second of its metrics rows after the first.
-docs/performance.md has the results.
-
-    ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST .venv/bin/python bench/physics_limit.py \
+    ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST .venv/bin/python bench/physics_limit.py \\
         --rounds 3 --seconds 3 --training --json physics.json
 """
 

@@ -1,43 +1,11 @@
 # Size: every layout of the graph and its references in one bench, so one run compares them all.
 """Env steps/s of the node graph next to the plain script a user would write, in one run.
 
-Rows (all on the same env, the same torch mixture policy and the same N and B; see
-docs/performance.md for what each column means and how to read the targets):
+Every row (raw mujoco, the plain loops, the graph's layouts and lanes, recording on/off, k
+graphs side by side, the targets, IQL, the store) runs in its own process; docs/performance.md
+("bench/throughput.py") says what each row and column is and how to run it, e.g.::
 
-- raw mujoco: ``mj_step`` on the env's model, reported per env step (frame_skip mj_steps);
-- plain B=1: one gymnasium env + the mixture policy + a CVaR-PG update per N episodes, no ROS;
-- plain vec: the same loop stepping B envs per policy forward pass (+ MCAP: also logging every
-  step to a BagWriter, as the rollout node does);
-- graph 1 proc, recording / no recording: the one-process graph at B = N (CVaR-PG) with the
-  rollout's ``record`` on and off, for what MCAP recording costs the graph;
-- graph 1 proc: ``python -m mixcvar_ros learner`` hosting sim_bridge, policy, rollout and iql;
-- graph 5 procs: learner, sim_bridge, policy, rollout and iql as five processes; graph 3 procs
-  (split): learner hosting sim_bridge and policy + rollout + iql; graph 2 procs (bridge): learner
-  hosting policy, rollout and iql + sim_bridge; each with the bridge's ``lanes`` = 1 (lockstep)
-  and 2 (two states in flight: the bridge steps one half of the slots while the policy acts on
-  the other) unless ``--lanes`` says otherwise;
-- bridges k: k independent graphs (learner hosting policy/rollout/iql + its own sim_bridge
-  process, one ROS domain each) side by side: total env steps/s;
-- targets: the rows the targets compare (plain B=1, plain vec and graph 1 proc at B = N;
-  graph 1 proc, 5 procs and the split at each B >= 16), all in turn, ``--target-rounds``
-  times: each ratio is taken inside one round, and its verdict is the median over rounds;
-- IQL: gradient steps/s of mixcvar_ros.core.algorithms.iql next to bench/iql_reference.py;
-- store: index and sampling memory vs the number of stored episodes (bench/store_sampling.py
-  writes the bags).
-
-Every row runs in its own process; env steps/s is the median over ``--repeats`` windows of
-at least ``--seconds`` each, taken from update boundaries after a warm-up update (the graph's
-metrics.csv, the plain loop's own counters). N is max(domain N, B).
-
-Run (ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST and a free ROS_DOMAIN_ID are set for the
-children; ``--domain`` picks the first id, up to 3 more are used)::
-
-    .venv/bin/python bench/throughput.py                 # 4 s windows
-    .venv/bin/python bench/throughput.py --quick         # 1.5 s windows
-    .venv/bin/python bench/throughput.py --envs half_cheetah --batches 16 --sections graph
-
-``--before DIR`` adds graph rows run from another source tree (e.g. a copy of the tree before
-a change) for before/after ratios measured in the same run.
+    ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST .venv/bin/python bench/throughput.py --quick
 """
 
 from __future__ import annotations

@@ -29,6 +29,7 @@ def table_lines(text: str) -> list[str]:
 @pytest.mark.parametrize('domain, campaign, evaluate', [
     ('inverted_pendulum', 'inverted_pendulum', 100),
     ('driving', 'driving_diagnosis', 1000),
+    ('lunar_lander', 'lunar_lander_reinforce', 100),
 ])
 def test_the_tables_rebuild_from_the_kept_data(tmp_path, domain, campaign, evaluate):
     kept = DATA / campaign
@@ -47,3 +48,25 @@ def test_the_tables_rebuild_from_the_kept_data(tmp_path, domain, campaign, evalu
         assert len(lines) == 1 + len(methods), name            # the header and one per method
         missing = [line for line in lines if line not in RESULTS]
         assert not missing, f'docs/results.md lacks these rows of {name}:\n' + '\n'.join(missing)
+
+
+def test_the_grid_selection_rebuilds_from_the_kept_data(tmp_path):
+    """LunarLander's declared grid: the selection table and the chosen cell's further seeds."""
+    kept = DATA / 'lunar_lander'
+    if not kept.is_dir():
+        pytest.skip('no kept data for lunar_lander yet')
+    out = tmp_path / 'lunar_lander'
+    shutil.copytree(kept, out, ignore=shutil.ignore_patterns('aggregate'))
+    # Every cell has seeds 0-1; the chosen one also has the --then-seeds ones, once run.
+    further = max(seeds_and_methods(point)[1] for point in out.iterdir()) - 2
+    done = subprocess.run(
+        [sys.executable, '-m', 'mixcvar_ros.experiments', 'lunar_lander', '--methods', 'mix',
+         '--seeds', '2', '--grid', 'lr=1e-3,7e-4,3e-4,1e-4', '--select', 'cvar_return:final',
+         *(['--then-seeds', str(further)] if further else []), '--evaluate', '100',
+         '--out', str(out), '--aggregate-only'],
+        cwd=REPO, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    lines = table_lines((out / 'aggregate' / 'selection.md').read_text())
+    assert len(lines) == 1 + 4                   # the header and one per grid point
+    missing = [line for line in lines if line not in RESULTS]
+    assert not missing, 'docs/results.md lacks these rows of selection.md:\n' + '\n'.join(missing)

@@ -1,17 +1,10 @@
 """Running nodes: one primary node per process, with the nodes it hosts, on one executor.
 
-`run_node` is every executable's `main` (`ros2 run mixcvar_ros <node>`). rclpy 7.1.6's
-MultiThreadedExecutor is unusable (single-digit msg/s, rclpy#1452), so every process drives
-one executor with a spin_once loop; SIGINT/SIGTERM end the loop, the primary node concludes
-(the learner writes its checkpoints, then its plots), and the nodes are destroyed in order
-(the rollout closes its store); a second signal exits at once.
-
-The executor is chosen per process with the `executor` parameter: `single` (default,
-rclpy's SingleThreadedExecutor) or `events` (rclpy.experimental.EventsExecutor, driven by
-spin_once: its spin() busy-loops without running callbacks). Every process also limits torch
-to `MIXCVAR_TORCH_THREADS` intra-op threads (default 1): the graph's forward passes are
-small, and two processes that each spin two torch threads on two cores slow each other down
-many times over (docs/performance.md).
+`run_node` is every executable's `main` (`ros2 run mixcvar_ros <node>`). Each process drives
+one executor (`executor`: `single` or `events`) with a spin_once loop, as rclpy's
+MultiThreadedExecutor is unusable here (docs/performance.md); SIGINT/SIGTERM end the loop, the
+primary node concludes (checkpoints, then plots) and the nodes are destroyed in order; a second
+signal exits at once. Torch gets `MIXCVAR_TORCH_THREADS` intra-op threads (default 1).
 """
 
 from __future__ import annotations

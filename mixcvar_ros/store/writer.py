@@ -1,22 +1,8 @@
 """Write a rosbag2 bag directory of split, chunked MCAP files from already-serialized CDR.
 
-A bag is what ``ros2 bag record -s mcap`` leaves: ``metadata.yaml`` (rosbag2 BagMetadata
-version 9) and ``<bagname>_0.mcap``, ``<bagname>_1.mcap``, ... Each MCAP has profile ``ros2``,
-one ``ros2msg`` schema per type with the full concatenated definition (see ``msgdefs``), one
-``cdr`` channel per topic whose metadata holds ``offered_qos_profiles`` (and
-``topic_type_hash``), and chunks compressed with zstd, lz4 or nothing.
-
-Crash safety: the MCAP writer emits whole records only, a chunk at a time; the file is opened
-unbuffered, so every chunk reaches the OS as soon as it is finished, and a ``kill -9`` leaves
-the open file readable up to its last complete chunk. Closed files are complete (summary and
-indexes written, fsynced) before ``metadata.yaml`` is rewritten to list them (temp file +
-``os.replace``). This module does not need rclpy.
-
-A full disk: ``metadata.yaml`` exists from the start, and the writer keeps a preallocated
-reserve (``.store_reserve``, a chunk and the summary's worth) in the bag directory. The write
-that finds the disk full is undone, the reserve freed and the write done again; the writer
-then refuses further messages (``StoreFullError``) and ``close()`` finishes the file and
-``metadata.yaml`` in the reserve's space, so third-party readers open the bag.
+A bag is what ``ros2 bag record -s mcap`` leaves: ``metadata.yaml`` (BagMetadata version 9) and
+``<bagname>_<k>.mcap`` files of profile ``ros2`` with zstd, lz4 or uncompressed chunks. What a
+crash or a full disk leaves is docs/store.md's "Crash safety". This module does not need rclpy.
 """
 
 from __future__ import annotations
