@@ -430,10 +430,11 @@ class GaussianMixturePolicy(Policy):
         mean, w_logit = self._adjustable(obs)
         pick_adj = torch.rand(w_logit.shape, generator=generator,
                               dtype=mean.dtype) < torch.sigmoid(w_logit)
-        neutral = ~pick_adj
-        if bool(neutral.any()):     # pi_neutral's net only on the rows that drew it
-            mean = mean.clone()
-            mean[neutral] = self.neutral.mean(obs[neutral])
+        # pi_neutral's net only on the rows that drew it; integer indices, as boolean-mask
+        # indexing costs several times more at these sizes.
+        neutral = (~pick_adj).nonzero().squeeze(-1)
+        if len(neutral):
+            mean = mean.index_copy(0, neutral, self.neutral.mean(obs.index_select(0, neutral)))
         log_std = torch.where(pick_adj.unsqueeze(-1),
                               self.log_std.clamp(LOG_STD_MIN, LOG_STD_MAX),
                               self.neutral.clamped_log_std())
