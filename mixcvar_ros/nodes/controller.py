@@ -19,7 +19,6 @@ from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseStamped, Twist, TwistStamped
 from nav_msgs.msg import Odometry
@@ -29,7 +28,6 @@ from rclpy.exceptions import (NameValidationException, ParameterException,
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.lifecycle.node import LifecycleNodeMixin
 from rclpy.qos import QoSProfile, qos_profile_sensor_data
-from rclpy.signals import SignalHandlerOptions
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, Float64MultiArray
 
@@ -38,7 +36,7 @@ from mixcvar_ros.deploy.maps import (ARRAY, COMMAND_TYPES, JOINT_STATE, ODOMETRY
                                      TWIST_STAMPED, ActionMap, MapError, ObservationMap)
 from mixcvar_ros.deploy.policy import DeployedPolicy, OnnxPolicy
 from mixcvar_ros.deploy.watchdog import SAFE_ACTIONS, RateMeter, Watchdog, Window
-from mixcvar_ros.nodes.standalone import NUMBERS, Param, help_text, spin_until_signal
+from mixcvar_ros.nodes.standalone import NUMBERS, Param, spin_until_signal, standalone_main
 
 MESSAGE_CLASSES = {JOINT_STATE: JointState, ODOMETRY: Odometry, POSE: PoseStamped,
                    TWIST_STAMPED: TwistStamped, ARRAY: Float64MultiArray}
@@ -507,34 +505,27 @@ class ControllerNode(LifecycleNode):
 
 # --- processes ------------------------------------------------------------------------------
 
+def run_controller(node: ControllerNode) -> int:
+    """Spin until SIGINT / SIGTERM, then send the safe command once; 2 if it never activated."""
+    if node.get_parameter('autostart').value and node.lifecycle_state != 'active':
+        sys.stderr.write(f'controller: cannot start: {node.error or "activation failed"}\n')
+        return 2
+    spin_until_signal(node)
+    if node.lifecycle_state == 'active':
+        node.request('deactivate')
+    return 0
+
+
+def shut_down(node: ControllerNode) -> None:
+    """Take the node through its lifecycle's shutdown before it is destroyed."""
+    if node.lifecycle_state != 'finalized':
+        node.trigger_shutdown()
+
+
 def main(args: list[str] | None = None) -> int:
     """Run the controller until SIGINT / SIGTERM; 2 on invalid parameters."""
-    argv = list(sys.argv if args is None else args)
-    if any(a in ('-h', '--help') for a in argv[1:]):
-        sys.stdout.write(help_text('controller', __doc__, PARAMETERS))
-        return 0
-    rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
-    node = None
-    try:
-        try:
-            node = ControllerNode()
-        except (ValueError, TypeError, ParameterException) as exc:
-            sys.stderr.write(f'controller: cannot start: {exc}\n')
-            return 2
-        if node.get_parameter('autostart').value and node.lifecycle_state != 'active':
-            sys.stderr.write(f'controller: cannot start: {node.error or "activation failed"}\n')
-            return 2
-        spin_until_signal(node)
-        if node.lifecycle_state == 'active':
-            node.request('deactivate')        # the safe command, once
-        return 0
-    finally:
-        if node is not None:
-            if node.lifecycle_state not in ('finalized',):
-                node.trigger_shutdown()
-            node.destroy_node()
-        if rclpy.ok():
-            rclpy.shutdown()
+    return standalone_main('controller', __doc__, PARAMETERS, ControllerNode, run_controller,
+                           args, before_destroy=shut_down)
 
 
 if __name__ == '__main__':

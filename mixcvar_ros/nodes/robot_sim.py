@@ -15,18 +15,15 @@ import array
 import sys
 import time
 import numpy as np
-import rclpy
 import yaml
 from nav_msgs.msg import Odometry
-from rclpy.exceptions import ParameterException
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, qos_profile_sensor_data
-from rclpy.signals import SignalHandlerOptions
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, Float64MultiArray
 
 from mixcvar_ros.deploy.watchdog import RateMeter
-from mixcvar_ros.nodes.standalone import Param, help_text, spin_until_signal
+from mixcvar_ros.nodes.standalone import Param, spin_until_signal, standalone_main
 
 PARAMETERS = (
     Param('env', 'mixcvar/RiskyInvertedPendulum-v0', 'the environment id (a MuJoCo one)'),
@@ -203,27 +200,15 @@ class RobotSimNode(Node):
         super().destroy_node()
 
 
+def run_robot_sim(node: RobotSimNode) -> int:
+    """Spin until SIGINT / SIGTERM or until its episodes are done."""
+    spin_until_signal(node, until=lambda: node.finished)
+    return 0
+
+
 def main(args: list[str] | None = None) -> int:
     """Run robot_sim until SIGINT / SIGTERM (or its episodes are done); 2 on bad parameters."""
-    argv = list(sys.argv if args is None else args)
-    if any(a in ('-h', '--help') for a in argv[1:]):
-        sys.stdout.write(help_text('robot_sim', __doc__, PARAMETERS))
-        return 0
-    rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
-    node = None
-    try:
-        try:
-            node = RobotSimNode()
-        except (ValueError, TypeError, ParameterException) as exc:
-            sys.stderr.write(f'robot_sim: cannot start: {exc}\n')
-            return 2
-        spin_until_signal(node, until=lambda: node.finished)
-        return 0
-    finally:
-        if node is not None:
-            node.destroy_node()
-        if rclpy.ok():
-            rclpy.shutdown()
+    return standalone_main('robot_sim', __doc__, PARAMETERS, RobotSimNode, run_robot_sim, args)
 
 
 if __name__ == '__main__':

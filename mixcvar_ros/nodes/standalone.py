@@ -1,19 +1,24 @@
 """What the deploy-side nodes (controller, robot_sim) share, without torch or the experiments.
 
-Their parameters with descriptors and ranges, their --help, and a spin loop that ends on
-SIGINT / SIGTERM; these nodes run in the torch-free [deploy] install (docs/deploy.md).
+Their parameters with descriptors and ranges, their --help, a spin loop that ends on
+SIGINT / SIGTERM, and their main; these nodes run in the torch-free [deploy] install
+(docs/deploy.md).
 """
 
 from __future__ import annotations
 
 import signal
-from collections.abc import Sequence
+import sys
+from collections.abc import Callable, Sequence
 from typing import Any, NamedTuple
 
 import rclpy
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rclpy.exceptions import ParameterException
 from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
 from rclpy.parameter import Parameter
+from rclpy.signals import SignalHandlerOptions
 
 
 class Param(NamedTuple):
@@ -82,3 +87,32 @@ def spin_until_signal(node, others: Sequence = (), until=lambda: False) -> None:
             signal.signal(s, handler)
         for n in (node, *others):
             executor.remove_node(n)
+
+
+def standalone_main(name: str, doc: str, params: Sequence[Param], make_node: Callable[[], Node],
+                    run: Callable[[Any], int], argv: Sequence[str] | None = None,
+                    before_destroy: Callable[[Any], None] = lambda node: None) -> int:
+    """Answer --help, or start rclpy, build the node (2 on invalid parameters) and run(node).
+
+    rclpy's own signal handlers stay off, so that SIGINT / SIGTERM end `spin_until_signal`
+    and the node's ending (`before_destroy`) still runs.
+    """
+    argv = list(sys.argv if argv is None else argv)
+    if any(a in ('-h', '--help') for a in argv[1:]):
+        sys.stdout.write(help_text(name, doc, params))
+        return 0
+    rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
+    node = None
+    try:
+        try:
+            node = make_node()
+        except (ValueError, TypeError, ParameterException) as exc:
+            sys.stderr.write(f'{name}: cannot start: {exc}\n')
+            return 2
+        return run(node)
+    finally:
+        if node is not None:
+            before_destroy(node)
+            node.destroy_node()
+        if rclpy.ok():
+            rclpy.shutdown()
