@@ -21,7 +21,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from mixcvar_ros.core.algorithms.device import CPU
-from mixcvar_ros.core.errors import CoreInputError, NonFiniteUpdateError
+from mixcvar_ros.core.errors import (COUNT, CoreInputError, NonFiniteUpdateError, POSITIVE,
+                                     require, UNIT_INTERVAL)
 from mixcvar_ros.core.algorithms.iql import TransitionBatch, minibatch_pass
 from mixcvar_ros.core.models.networks import CategoricalActor, DiscreteQNet
 from mixcvar_ros.core.algorithms.optim import make_optimizer
@@ -46,15 +47,9 @@ class DQNConfig:
 
     def __post_init__(self) -> None:
         """Validate every field, naming the one that is wrong."""
-        for name in ('gamma', 'tau'):
-            if not (0.0 < getattr(self, name) <= 1.0):
-                raise CoreInputError(f'{name} must be in (0, 1], got {getattr(self, name)}')
-        for name in ('temperature', 'lr', 'max_grad_norm'):
-            if not getattr(self, name) > 0:
-                raise CoreInputError(f'{name} must be > 0, got {getattr(self, name)}')
-        for name in ('batch_size', 'transitions_per_update'):
-            if int(getattr(self, name)) < 1:
-                raise CoreInputError(f'{name} must be >= 1, got {getattr(self, name)}')
+        require(self, ('gamma', 'tau'), UNIT_INTERVAL)
+        require(self, ('temperature', 'lr', 'max_grad_norm'), POSITIVE)
+        require(self, ('batch_size', 'transitions_per_update'), COUNT)
         if self.target not in TARGETS:
             raise CoreInputError(f'target must be one of {TARGETS}, got {self.target!r}')
 

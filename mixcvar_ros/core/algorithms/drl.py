@@ -22,7 +22,9 @@ import torch
 from torch import nn
 
 from mixcvar_ros.core.algorithms.device import CPU, batch_to
-from mixcvar_ros.core.errors import CheckpointError, CoreInputError, NonFiniteUpdateError
+from mixcvar_ros.core.errors import (CheckpointError, CLOSED_UNIT_INTERVAL, COUNT, CoreInputError,
+                                     NON_NEGATIVE, NonFiniteUpdateError, POSITIVE, require,
+                                     UNIT_INTERVAL)
 from mixcvar_ros.core.models.networks import ArchModule, GaussianActor, gaussian_log_prob, mlp
 from mixcvar_ros.core.algorithms.optim import make_optimizer
 from mixcvar_ros.core.algorithms.quantile import (ContinuousQuantileNet, DiscreteQuantileNet,
@@ -65,22 +67,11 @@ class DRLConfig:
             if getattr(self, name) not in allowed:
                 raise CoreInputError(f'{name} must be one of {allowed}, got '
                                      f'{getattr(self, name)!r}')
-        for name in ('alpha', 'gamma', 'tau'):
-            if not (0.0 < getattr(self, name) <= 1.0):
-                raise CoreInputError(f'{name} must be in (0, 1], got {getattr(self, name)}')
-        for name in ('eps_start', 'eps_end'):
-            if not (0.0 <= getattr(self, name) <= 1.0):
-                raise CoreInputError(f'{name} must be in [0, 1], got {getattr(self, name)}')
-        for name in ('lr', 'k_scale'):
-            if not (getattr(self, name) > 0 and math.isfinite(getattr(self, name))):
-                raise CoreInputError(f'{name} must be finite and > 0, got {getattr(self, name)}')
-        for name in ('actor_lr', 'explore_std'):
-            if not (getattr(self, name) >= 0 and math.isfinite(getattr(self, name))):
-                raise CoreInputError(f'{name} must be finite and >= 0, got '
-                                     f'{getattr(self, name)}')
-        for name in ('n_quantiles', 'batch_size', 'target_every'):
-            if int(getattr(self, name)) < 1:
-                raise CoreInputError(f'{name} must be >= 1, got {getattr(self, name)}')
+        require(self, ('alpha', 'gamma', 'tau'), UNIT_INTERVAL)
+        require(self, ('eps_start', 'eps_end'), CLOSED_UNIT_INTERVAL)
+        require(self, ('lr', 'k_scale'), POSITIVE)
+        require(self, ('actor_lr', 'explore_std'), NON_NEGATIVE)
+        require(self, ('n_quantiles', 'batch_size', 'target_every'), COUNT)
         if int(self.eps_steps) < 0:
             raise CoreInputError(f'eps_steps must be >= 0, got {self.eps_steps}')
         self.hidden = tuple(int(h) for h in self.hidden)

@@ -23,7 +23,8 @@ import torch
 from torch import nn
 
 from mixcvar_ros.core.algorithms.device import CPU, batch_to
-from mixcvar_ros.core.errors import CoreInputError, NonFiniteUpdateError
+from mixcvar_ros.core.errors import (COUNT, CoreInputError, NonFiniteUpdateError, POSITIVE,
+                                     require, UNIT_INTERVAL)
 from mixcvar_ros.core.models.networks import (CategoricalActor, ContinuousQNet, DiscreteQNet,
                                               GaussianActor, ValueNet)
 from mixcvar_ros.core.algorithms.optim import make_optimizer
@@ -71,15 +72,9 @@ class IQLConfig:
         """Validate every field, naming the one that is wrong."""
         if not (0.0 < self.expectile < 1.0):
             raise CoreInputError(f'expectile must be in (0, 1), got {self.expectile}')
-        for name in ('gamma', 'tau'):
-            if not (0.0 < getattr(self, name) <= 1.0):
-                raise CoreInputError(f'{name} must be in (0, 1], got {getattr(self, name)}')
-        for name in ('beta', 'lr', 'exp_adv_max'):
-            if not getattr(self, name) > 0:
-                raise CoreInputError(f'{name} must be > 0, got {getattr(self, name)}')
-        for name in ('batch_size', 'transitions_per_update'):
-            if int(getattr(self, name)) < 1:
-                raise CoreInputError(f'{name} must be >= 1, got {getattr(self, name)}')
+        require(self, ('gamma', 'tau'), UNIT_INTERVAL)
+        require(self, ('beta', 'lr', 'exp_adv_max'), POSITIVE)
+        require(self, ('batch_size', 'transitions_per_update'), COUNT)
 
     @property
     def steps_per_update(self) -> int:

@@ -20,7 +20,8 @@ import torch
 from torch import nn
 
 from mixcvar_ros.core.algorithms.device import CPU, batch_to
-from mixcvar_ros.core.errors import CoreInputError, NonFiniteUpdateError
+from mixcvar_ros.core.errors import (COUNT, CoreInputError, NON_NEGATIVE, NonFiniteUpdateError,
+                                     POSITIVE, require, UNIT_INTERVAL)
 from mixcvar_ros.core.models.networks import (ArchModule, ContinuousQNet, LOG_STD_MAX, LOG_STD_MIN,
                                               trunk)
 from mixcvar_ros.core.algorithms.optim import make_optimizer
@@ -45,20 +46,13 @@ class SACConfig:
 
     def __post_init__(self) -> None:
         """Validate every field, naming the one that is wrong."""
-        for name in ('gamma', 'tau'):
-            if not (0.0 < getattr(self, name) <= 1.0):
-                raise CoreInputError(f'{name} must be in (0, 1], got {getattr(self, name)}')
-        if not (self.lr > 0 and math.isfinite(self.lr)):
-            raise CoreInputError(f'lr must be a finite number > 0, got {self.lr}')
-        if not (self.alpha >= 0 and math.isfinite(self.alpha)):
-            raise CoreInputError(f'alpha must be a finite number >= 0, got {self.alpha}')
+        require(self, ('gamma', 'tau'), UNIT_INTERVAL)
+        require(self, ('lr',), POSITIVE)
+        require(self, ('alpha',), NON_NEGATIVE)
         self.hidden = tuple(self.hidden)
         if not self.hidden or any(int(size) != size or size < 1 for size in self.hidden):
             raise CoreInputError(f'hidden must be positive layer sizes, got {self.hidden}')
-        for name in ('batch_size', 'policy_frequency', 'target_frequency'):
-            value = getattr(self, name)
-            if isinstance(value, bool) or int(value) != value or value < 1:
-                raise CoreInputError(f'{name} must be an integer >= 1, got {value}')
+        require(self, ('batch_size', 'policy_frequency', 'target_frequency'), COUNT)
         if not isinstance(self.autotune, bool):
             raise CoreInputError(f'autotune must be a bool, got {self.autotune!r}')
 
