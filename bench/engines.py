@@ -4,7 +4,8 @@ Each row runs the command a user runs: the learner (`python -m mixcvar_ros learn
 node hosted in one process) and the ROS-free local engine (`python -m
 mixcvar_ros.experiments.local`), on the same experiment, seed and budget. Rows of one domain
 alternate engines; the verdict is the median ratio over rounds. --runner also times the
-experiment runner outside training; --before DIR also runs the graph from an older checkout.
+experiment runner outside training; --before DIR also runs the graph from an older checkout;
+--sharding compares `shards:=K` with one process, --turns the in-process delivery turn lengths.
 
     ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST .venv/bin/python bench/engines.py --rounds 3 \
         --domain 150 --out engines.json
@@ -28,6 +29,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from mixcvar_ros.core.process import ros_child_environment  # noqa: E402
+from mixcvar_ros.nodes.bus import TURN_ENV  # noqa: E402
 
 # Budgets per domain: the maze's default run, and fixed budgets for the MuJoCo domains.
 BUDGETS = {
@@ -139,6 +141,35 @@ def sharding(domains: list[str], args: argparse.Namespace, work: Path,
     return 0
 
 
+def turns(domains: list[str], args: argparse.Namespace, work: Path,
+          env: dict[str, str], extra: dict[str, str]) -> int:
+    """Run the graph at each delivery turn length (MIXCVAR_BUS_TURN_S) in rotating order."""
+    rows = []
+    for domain in domains:
+        for k in range(args.rounds):
+            shift = k % len(args.turns)
+            for turn in args.turns[shift:] + args.turns[:shift]:
+                run_dir = work / f'{domain}-turn{turn}-{k}'
+                row = run_row('graph', domain, run_dir, {**BUDGETS[domain], **extra},
+                              {**env, TURN_ENV: str(turn)}, args.timeout)
+                row.update(round=k, turn_s=turn)
+                rows.append(row)
+                print(f'{domain:13s} round {k} turn {turn:5.3f} s: {row["steps_per_s"]:8,.0f} '
+                      f'env steps/s, steal {row["steal_pct"]:.0f}%  {row["last"]}', flush=True)
+    print('\n| domain | ' + ' | '.join(f'turn {t} s' for t in args.turns)
+          + ' | each / the first, per round |')
+    print('|---|' + '---|' * (len(args.turns) + 1))
+    for domain in domains:
+        by = {(r['round'], r['turn_s']): r['steps_per_s'] for r in rows if r['domain'] == domain}
+        med = [statistics.median(by[(k, t)] for k in range(args.rounds)) for t in args.turns]
+        ratios = '; '.join(', '.join(f'{by[(k, t)] / by[(k, args.turns[0])]:.2f}'
+                                     for k in range(args.rounds)) for t in args.turns[1:])
+        print(f'| {domain} | ' + ' | '.join(f'{m:,.0f}' for m in med) + f' | {ratios} |')
+    if args.out:
+        args.out.write_text(json.dumps({'rows': rows}, indent=1))
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the rounds, print the table and the verdicts."""
     p = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
@@ -150,6 +181,9 @@ def main(argv: list[str] | None = None) -> int:
                    help='instead: the graph with sim_bridge shards:=K against shards:=1 on '
                         'these domains (default both) at B = 16')
     p.add_argument('--shards', type=int, default=2, help='K for --sharding (default 2)')
+    p.add_argument('--turns', nargs='+', type=float, default=None, metavar='SECONDS',
+                   help='compare the graph at these delivery turn lengths (the first is the '
+                        'reference), on --domains')
     p.add_argument('--before', type=Path, default=None, metavar='DIR',
                    help='also run the graph from this checkout (e.g. a clone of an older '
                         'commit) in each round, for before/after ratios')
@@ -165,6 +199,8 @@ def main(argv: list[str] | None = None) -> int:
     work = args.work or Path(tempfile.mkdtemp(prefix='engines-'))
     if args.sharding is not None:
         return sharding(args.sharding or list(SHARDING), args, work, env)
+    if args.turns:
+        return turns(args.domains, args, work, env, extra)
     rows, runner = [], []
     for domain in args.domains:
         for k in range(args.rounds):

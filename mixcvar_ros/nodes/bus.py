@@ -8,6 +8,8 @@ both). Details and measurements: docs/performance.md.
 
 from __future__ import annotations
 
+import math
+import os
 import time
 from collections import Counter, deque
 from collections.abc import Callable, Sequence
@@ -37,6 +39,23 @@ class Payload:
         return self._data
 
 
+TURN_ENV = 'MIXCVAR_BUS_TURN_S'
+
+
+def turn_seconds(environ: dict[str, str] | None = None) -> float:
+    """Return the seconds of deliveries per executor turn: MIXCVAR_BUS_TURN_S, else TURN_S."""
+    text = (os.environ if environ is None else environ).get(TURN_ENV, '').strip()
+    if not text:
+        return LocalBus.TURN_S
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not 0.0 < value <= 10.0:
+        raise ValueError(f'{TURN_ENV} must be seconds in (0, 10], got {text!r}')
+    return value
+
+
 class LocalBus:
     """In-process delivery of record topics for the nodes of one rclpy context."""
 
@@ -62,6 +81,7 @@ class LocalBus:
         self.delivered = 0
         self._node: Node | None = None      # whose executor runs the deliveries
         self._scheduled = False
+        self.turn_s = turn_seconds()        # bench/engines.py --turns compares lengths
 
     def add_reader(self, node: Node, topic: str, deliver: Callable[[Payload], None]) -> None:
         """Register a subscriber of the (resolved) topic in this process; give it the history."""
@@ -145,13 +165,13 @@ class LocalBus:
                 break
 
     def drain(self) -> None:
-        """Deliver for up to TURN_S seconds, then give the executor its turn.
+        """Deliver for up to turn_s seconds, then give the executor its turn.
 
         The step loop of one process keeps its queue full, and the executor must get its
         turn for timers, services and DDS messages (a turn costs more than a delivery).
         """
         try:
-            self._deliver(self.TURN_S)    # still marked scheduled: its publications run here
+            self._deliver(self.turn_s)    # still marked scheduled: its publications run here
         finally:
             self._scheduled = False
             if self.pending:

@@ -1,6 +1,8 @@
 """In-process delivery: the LocalBus's bookkeeping of the DDS copies it expects."""
 
-from mixcvar_ros.nodes.bus import LocalBus
+import pytest
+
+from mixcvar_ros.nodes.bus import LocalBus, TURN_ENV, turn_seconds
 
 
 def test_no_awaited_copy_is_forgotten_however_many_a_turn_publishes():
@@ -28,3 +30,12 @@ def test_each_local_reader_awaits_its_own_copy():
     assert bus.echoes == {'/state': 1}
     assert bus.is_echo(second, b'state 1')
     assert not bus.echoes
+
+
+def test_the_turn_length_comes_from_the_environment_or_is_refused_by_name():
+    assert turn_seconds({}) == LocalBus.TURN_S == 0.05
+    assert turn_seconds({TURN_ENV: '0.2'}) == 0.2
+    for bad in ('0', '-1', 'fast', 'nan', '11'):
+        with pytest.raises(ValueError, match=f"MIXCVAR_BUS_TURN_S must be seconds in "
+                                             f"\\(0, 10\\], got '{bad}'"):
+            turn_seconds({TURN_ENV: bad})
