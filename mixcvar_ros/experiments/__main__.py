@@ -243,6 +243,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f'{args.domain}: {len(phase_specs)} runs ({what}, engine {args.engine}), '
               f'{at_once} -> {out}', flush=True)
         if keeper is not None:          # done before: kept again (the same bytes)
+            restored = [spec.label for spec in phase_specs if keeper.restore(spec)]
+            if restored:
+                print(f'{len(restored)} done runs restored from {args.keep_data} (their '
+                      f'metrics, evaluation and run.json; no checkpoints or bags)', flush=True)
             for spec in phase_specs:
                 keeper.keep(spec)
         phase = run_specs(phase_specs)

@@ -3,7 +3,9 @@
 run.json and evaluation.json as they are, metrics.csv and eval.csv gzipped, in the run
 directory's place under the data folder, so `--out DATA --aggregate-only` rebuilds the
 tables and figures from them after the machine that ran the campaign is gone. Bags and
-checkpoints stay out. With `--commit-data` each run's files are committed on their own.
+checkpoints stay out. With `--commit-data` each run's files are committed on their own. A run
+that the output folder lacks but the data folder holds as done is restored from it, so the same
+command on a fresh machine skips it.
 """
 
 from __future__ import annotations
@@ -14,7 +16,7 @@ import subprocess
 from collections.abc import Callable
 from pathlib import Path
 
-from mixcvar_ros.experiments.runner import RunSpec, finished
+from mixcvar_ros.experiments.runner import read_record, RUN_FILE, RunSpec, finished
 
 AS_IS = ('run.json', 'evaluation.json')
 GZIPPED = ('metrics.csv', 'eval.csv')
@@ -53,6 +55,29 @@ class DataKeeper:
         if self.commit and written:
             self.commit_files(written, f'results data: {spec.domain} {spec.label}')
         return written
+
+    def restore(self, spec: RunSpec) -> bool:
+        """Copy a done run's kept files back into a run directory that has none; True if so.
+
+        Only where the data folder's run.json says done with the run's own overrides and
+        engine; a run directory that exists (an interrupted run, say) is never touched.
+        """
+        target = self.target(spec)
+        record = read_record(target)
+        if (spec.run_dir / RUN_FILE).exists() or record is None or record.status != 'done' \
+                or record.overrides != dict(spec.overrides) or record.engine != spec.engine:
+            return False
+        spec.run_dir.mkdir(parents=True, exist_ok=True)
+        for name in GZIPPED:
+            if (target / f'{name}.gz').is_file():
+                with gzip.open(target / f'{name}.gz', 'rb') as packed, \
+                        open(spec.run_dir / name, 'wb') as raw:
+                    shutil.copyfileobj(packed, raw)
+        for name in AS_IS:          # run.json last: the run counts as done once it is there
+            if name != RUN_FILE and (target / name).is_file():
+                shutil.copyfile(target / name, spec.run_dir / name)
+        shutil.copyfile(target / RUN_FILE, spec.run_dir / RUN_FILE)
+        return True
 
     def commit_files(self, paths: list[Path], message: str) -> None:
         """Commit exactly these files in the repository that holds them (a failure is said)."""

@@ -45,3 +45,25 @@ def test_finished_runs_are_kept_and_committed_and_the_tables_rebuild_from_them(t
     assert rebuilt.returncode == 0, rebuilt.stderr
     assert (data / 'aggregate' / 'summary.md').read_text() == \
         (out / 'aggregate' / 'summary.md').read_text()
+    # The same command on a fresh machine (no output folder): the kept runs are restored as
+    # done and skipped, nothing trains, and the aggregate is the one of the original runs.
+    fresh = tmp_path / 'fresh'
+    restarted = experiments(*common, '--out', str(fresh), '--keep-data', str(data),
+                            '--commit-data')
+    assert restarted.returncode == 0, restarted.stdout + restarted.stderr
+    assert '2 done runs restored from' in restarted.stdout
+    assert '2 of 2 runs already done: skipped' in restarted.stdout
+    for run in ('mix-seed0', 'cvar_pg-seed0'):
+        assert not (fresh / run / 'learner.log').exists()
+        assert (fresh / run / 'metrics.csv').read_bytes() == \
+            (out / run / 'metrics.csv').read_bytes()
+    assert (fresh / 'aggregate' / 'summary.md').read_text() == \
+        (out / 'aggregate' / 'summary.md').read_text()
+    # (the rebuilt aggregate above is the only untracked thing there)
+    assert subprocess.run(['git', '-C', str(data_repo), 'status', '--porcelain',
+                           '--untracked-files=no'],
+                          capture_output=True, text=True, check=True).stdout == ''
+    # Other settings are another run: nothing is restored for them.
+    other = experiments(*common[:-1], '--set', 'lr=0.5', '--no-tensorboard', '--out',
+                        str(tmp_path / 'other'), '--keep-data', str(tmp_path / 'other-data'))
+    assert other.returncode == 0 and 'restored' not in other.stdout
