@@ -134,6 +134,11 @@ def evaluate(specs: Sequence[RunSpec], episodes: int, out_dir: Path,
         if not finished(spec):
             continue
         result = cached(spec, episodes, seed)
+        if result is None and not (spec.run_dir / 'checkpoints' / 'policy.safetensors').is_file():
+            # A run restored from kept data has its evaluation.json and no weights.
+            print_fn(f'not evaluated {spec.label}: no checkpoints/policy.safetensors and no '
+                     f'{EVALUATION_FILE} of {episodes} episodes from seed {seed}')
+            continue
         if result is None:
             result = evaluate_run(spec, episodes, seed)
             (spec.run_dir / EVALUATION_FILE).write_text(json.dumps(strict_json(result), indent=1,

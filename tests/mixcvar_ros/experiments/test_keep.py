@@ -63,6 +63,11 @@ def test_finished_runs_are_kept_and_committed_and_the_tables_rebuild_from_them(t
     assert subprocess.run(['git', '-C', str(data_repo), 'status', '--porcelain',
                            '--untracked-files=no'],
                           capture_output=True, text=True, check=True).stdout == ''
+    # Its weights did not come back: another evaluation says so and goes on.
+    evaluated = experiments(*common, '--out', str(fresh), '--aggregate-only', '--evaluate', '3')
+    assert evaluated.returncode == 0, evaluated.stderr
+    assert 'not evaluated mix-seed0: no checkpoints/policy.safetensors and no evaluation.json ' \
+        'of 3 episodes' in evaluated.stdout
     # Other settings are another run: nothing is restored for them.
     other = experiments(*common[:-1], '--set', 'lr=0.5', '--no-tensorboard', '--out',
                         str(tmp_path / 'other'), '--keep-data', str(tmp_path / 'other-data'))
