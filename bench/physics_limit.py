@@ -2,10 +2,10 @@
 
 Rounds of the measurements in rotating order, in one process pinned to one core; --training
 adds the in-process loop and the graph on the same core. docs/performance.md ("HalfCheetah and
-Ant against raw mj_step") says what each row is and has the results::
+Ant against raw mj_step") says what each row is and has the results. With
+ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST set::
 
-    ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST .venv/bin/python bench/physics_limit.py \\
-        --rounds 3 --seconds 3 --training --json physics.json
+    .venv/bin/python bench/physics_limit.py --rounds 3 --seconds 3 --training --json physics.json
 """
 
 from __future__ import annotations

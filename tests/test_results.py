@@ -51,7 +51,7 @@ def test_the_tables_rebuild_from_the_kept_data(tmp_path, domain, campaign, evalu
 
 
 def test_the_grid_selection_rebuilds_from_the_kept_data(tmp_path):
-    """LunarLander's declared grid: the selection table and the chosen cell's further seeds."""
+    """The LunarLander grid's selection table, the chosen cell's further seeds included."""
     kept = DATA / 'lunar_lander'
     if not kept.is_dir():
         pytest.skip('no kept data for lunar_lander yet')

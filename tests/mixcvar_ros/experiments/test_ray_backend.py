@@ -222,6 +222,16 @@ def alive(pid):
         return False
 
 
+def signal_pending(pid, sig):
+    """Return whether a signal waits for a process (one that SIGSTOP holds, say)."""
+    try:
+        status = Path(f'/proc/{pid}/status').read_text()
+    except OSError:
+        return False
+    masks = re.findall(r'^(?:ShdPnd|SigPnd):\s+([0-9a-f]+)', status, flags=re.M)
+    return any(int(mask, 16) >> (sig - 1) & 1 for mask in masks)
+
+
 def learner_pid(label, resuming=False):
     """Return the pid of a learner process running the run `label` (resuming it), or None."""
     for entry in Path('/proc').iterdir():
@@ -278,17 +288,18 @@ def test_a_lost_node_and_ctrl_c_without_a_shared_filesystem(cluster, local_campa
             if pid != victim_pid:
                 os.kill(pid, signal.SIGCONT)
 
-        # Its retry resumes it on another node; hold that learner while Ctrl-C is sent, so
-        # the interruption finds it mid-run however fast the machine (a quiet one ends the
-        # run before an archive shows the resumed run to the driver). Its SIGTERM is handled
-        # when it goes on.
+        # Its retry resumes it on another node; hold that learner until Ctrl-C's SIGTERM
+        # waits for it, so the interruption finds it mid-run however fast the machine and
+        # however slowly the cancel travels (a quiet one ends the run before the driver sees
+        # it resumed; a loaded one delivered the cancel after the run had ended).
         learner = wait_for(lambda: learner_pid(lost, resuming=True), 300,
                            f'{lost} resuming on the other node')
         os.kill(learner, signal.SIGSTOP)
         try:
             assert 'added' in cluster.send('add')           # a machine takes its place
             driver.send_signal(signal.SIGINT)
-            time.sleep(2.0)
+            wait_for(lambda: signal_pending(learner, signal.SIGTERM) or not alive(learner),
+                     120, "Ctrl-C's SIGTERM to reach the resumed learner")
         finally:
             os.kill(learner, signal.SIGCONT)
         driver.wait(timeout=300)
