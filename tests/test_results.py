@@ -26,21 +26,23 @@ def table_lines(text: str) -> list[str]:
     return [line for line in text.splitlines() if line.startswith('| ') and '---' not in line]
 
 
-@pytest.mark.parametrize('domain, campaign, evaluate', [
-    ('inverted_pendulum', 'inverted_pendulum', 100),
-    ('driving', 'driving_diagnosis', 1000),
-    ('lunar_lander', 'lunar_lander_reinforce', 100),
+@pytest.mark.parametrize('domain, campaign, evaluate, settings', [
+    ('inverted_pendulum', 'inverted_pendulum', 100, []),
+    ('driving', 'driving_diagnosis', 1000, []),
+    ('lunar_lander', 'lunar_lander_reinforce', 100, []),
+    # LunarLander's chosen cell on all its seeds: the grid's two and the three further ones.
+    ('lunar_lander', 'lunar_lander/lr=0.0007', 100, ['--set', 'lr=7e-4']),
 ])
-def test_the_tables_rebuild_from_the_kept_data(tmp_path, domain, campaign, evaluate):
+def test_the_tables_rebuild_from_the_kept_data(tmp_path, domain, campaign, evaluate, settings):
     kept = DATA / campaign
     if not kept.is_dir():
         pytest.skip(f'no kept data for {campaign} yet')
-    out = tmp_path / campaign
+    out = tmp_path / 'campaign'
     shutil.copytree(kept, out, ignore=shutil.ignore_patterns('aggregate'))
     methods, seeds = seeds_and_methods(out)
     done = subprocess.run(
         [sys.executable, '-m', 'mixcvar_ros.experiments', domain, '--methods', *methods,
-         '--seeds', str(seeds), '--out', str(out), '--aggregate-only',
+         '--seeds', str(seeds), *settings, '--out', str(out), '--aggregate-only',
          '--evaluate', str(evaluate)], cwd=REPO, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-3000:]
     for name in ('summary.md', 'evaluation.md'):

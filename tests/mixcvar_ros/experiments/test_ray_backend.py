@@ -26,6 +26,7 @@ from ray_cluster import namespace_problem, SimulatedCluster  # noqa: E402
 
 from mixcvar_ros.core.runs.runstate import checkpoint_updates  # noqa: E402
 from mixcvar_ros.experiments import domains  # noqa: E402
+from mixcvar_ros.experiments.ray_backend import CANCEL_WAIT_S  # noqa: E402
 from mixcvar_ros.experiments.runner import read_record  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[3]
@@ -298,8 +299,10 @@ def test_a_lost_node_and_ctrl_c_without_a_shared_filesystem(cluster, local_campa
         try:
             assert 'added' in cluster.send('add')           # a machine takes its place
             driver.send_signal(signal.SIGINT)
+            # A cancel that does not arrive (seen under load) is forced after CANCEL_WAIT_S:
+            # the worker dies and the learner gets its parent-death SIGTERM instead.
             wait_for(lambda: signal_pending(learner, signal.SIGTERM) or not alive(learner),
-                     120, "Ctrl-C's SIGTERM to reach the resumed learner")
+                     CANCEL_WAIT_S + 60, "Ctrl-C's SIGTERM to reach the resumed learner")
         finally:
             os.kill(learner, signal.SIGCONT)
         driver.wait(timeout=300)
