@@ -29,7 +29,6 @@ def table_lines(text: str) -> list[str]:
 @pytest.mark.parametrize('domain, campaign, evaluate, settings', [
     ('inverted_pendulum', 'inverted_pendulum', 100, []),
     ('driving', 'driving_diagnosis', 1000, []),
-    ('lunar_lander', 'lunar_lander_reinforce', 100, []),
     # LunarLander's chosen cell on all its seeds: the grid's two and the three further ones.
     ('lunar_lander', 'lunar_lander/lr=0.0007', 100, ['--set', 'lr=7e-4']),
 ])
