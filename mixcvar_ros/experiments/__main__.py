@@ -1,20 +1,9 @@
 """`python -m mixcvar_ros.experiments <domain> --methods ... --seeds N`: reproduce a figure.
 
-Runs every (method, seed) as its own `python -m mixcvar_ros learner` process (or, with
-`--engine local`, the same training loop without ROS) with the domain's
-params YAML (the appendix's hyperparameters) plus any `--set NAME=VALUE`, up to --jobs at a time
-(default: the number of cores), each worker slot in its own ROS domain id, then aggregates:
-<out>/<method>-seed<k>/ per run, <out>/aggregate/ with summary.md, summary.json, curves.csv
-and the figures. Finished runs are skipped when the command is run again; unfinished ones
-resume from their newest checkpoint (or restart, their attempt kept, when they have none).
-`--aggregate-only` redraws from what is there; `--evaluate K` also rolls out each finished
-run's final policy on K fresh episodes (aggregate/evaluation.md).
-
-`--grid NAME=V1,V2,...` runs the cross product of parameter values (runs in
-<out>/<point>/<method>-seed<k>/), `--select METRIC[:final|:auc]` picks each method's best point
-over its seeds and `--then-seeds K` runs K further seeds there (docs/algorithms.md).
-`--backend ray` runs each run as a task on a Ray cluster (`pip install mixcvar_ros[cluster]`;
-docs/cluster.md).
+Runs every (method, seed, grid point) as its own learner process, --jobs at a time or on a Ray
+cluster (--backend ray), skips done runs and resumes the rest, then aggregates into
+<out>/aggregate/. README ("Reproducing the paper's experiments") and docs/cluster.md describe
+every option.
 """
 
 from __future__ import annotations
