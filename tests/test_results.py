@@ -31,6 +31,7 @@ def table_lines(text: str) -> list[str]:
     ('driving', 'driving_diagnosis', 1000, []),
     # LunarLander's chosen cell on all its seeds: the grid's two and the three further ones.
     ('lunar_lander', 'lunar_lander/lr=0.0007', 100, ['--set', 'lr=7e-4']),
+    ('lunar_lander', 'lunar_lander_reinforce', 100, []),
 ])
 def test_the_tables_rebuild_from_the_kept_data(tmp_path, domain, campaign, evaluate, settings):
     kept = DATA / campaign
