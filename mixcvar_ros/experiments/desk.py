@@ -7,6 +7,8 @@ newest one from here. It imports neither torch nor the runner, so the actor star
 
 from __future__ import annotations
 
+import json
+import os
 from pathlib import Path
 
 from mixcvar_ros.experiments.archive import pack_run, unpack_run
@@ -43,6 +45,20 @@ class CampaignDesk:
         info = unpack_run(data, self.out / label)
         return {'accepted': True, 'files': info.files, 'bytes': info.bytes,
                 'archive_bytes': info.archive_bytes}
+
+    def record(self, label: str, attempt: str, text: str) -> bool:
+        """Take a resumed attempt's new run.json into the driver's copy of the run.
+
+        A worker lost before its next archive leaves the count of resumes right all the same.
+        """
+        run_dir = self.out / label
+        if self.current.get(label) != attempt or not run_dir.is_dir():
+            return False
+        json.loads(text)                 # a broken record must not replace a readable one
+        tmp = run_dir / 'run.json.tmp'
+        tmp.write_text(text)
+        os.replace(tmp, run_dir / 'run.json')
+        return True
 
     def fetch(self, label: str) -> bytes | None:
         """Return the run's directory as the driver holds it (None: not there yet)."""

@@ -64,6 +64,8 @@ class CampaignProgress:
 
     def eta_s(self) -> float | None:
         """Return the seconds left at the campaign's rate so far (None before any progress)."""
+        for r in self.runs.values():    # a resume rolls a run's rows back to its checkpoint
+            self.start_rows[r.label] = min(self.start_rows[r.label], r.rows)
         made = sum(min(r.rows, r.budget) - min(self.start_rows[r.label], r.budget)
                    for r in self.runs.values())
         left = sum(r.budget - min(r.rows, r.budget) for r in self.runs.values()

@@ -36,7 +36,7 @@ from mixcvar_ros.experiments.archive import pack_run, unpack_run
 from mixcvar_ros.experiments.desk import CampaignDesk
 from mixcvar_ros.experiments.progress import CampaignProgress, RunProgress
 from mixcvar_ros.experiments.grid import ExperimentError
-from mixcvar_ros.experiments.runner import (RunSpec, begin_attempt, end_attempt,
+from mixcvar_ros.experiments.runner import (RUN_FILE, RunSpec, begin_attempt, end_attempt,
                                             end_with_parent, is_done, keep_previous_attempt,
                                             read_record, ros_environment, write_record)
 
@@ -258,6 +258,9 @@ def supervise(spec: RunSpec, lease: domains.DomainLease, run_lock: int, desk, at
         command, record, resume, earlier_s = begin_attempt(
             spec, domain_id, sys.executable, lambda text: desk.note.remote(spec.label, text),
             fresh, node=node)
+        if push is not None and resume:
+            collect(desk.record.remote(spec.label, attempt,
+                                       (spec.run_dir / RUN_FILE).read_text()))
         env = ros_environment(domain_id)
         env['PYTHONPATH'] = os.pathsep.join([*env_roots, env.get('PYTHONPATH', '')]).strip(
             os.pathsep)

@@ -248,9 +248,6 @@ def learner_pid(label, resuming=False):
     return None
 
 
-# Known flaky under load (issue 33, open): one failure in three clean-clone runs here left the
-# lost run's `resumed` at 1 after the re-run; a fresh campaign is tried again, at most twice.
-@pytest.mark.flaky(reruns=2)
 def test_a_lost_node_and_ctrl_c_without_a_shared_filesystem(cluster, local_campaign, tmp_path):
     """Lose a node, then Ctrl-C, then run the same command: the local numbers.
 
@@ -299,6 +296,9 @@ def test_a_lost_node_and_ctrl_c_without_a_shared_filesystem(cluster, local_campa
         learner = wait_for(lambda: learner_pid(lost, resuming=True), 300,
                            f'{lost} resuming on the other node')
         os.kill(learner, signal.SIGSTOP)
+        # The driver's copy counts the resume before the learner starts: a cancel that has to
+        # be forced (no final archive) then still leaves the right count for the next resume.
+        assert read_record(out / lost).resumed == 1
         try:
             assert 'added' in cluster.send('add')           # a machine takes its place
             driver.send_signal(signal.SIGINT)
