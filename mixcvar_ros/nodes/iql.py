@@ -24,7 +24,8 @@ import torch
 from rclpy.node import Node
 
 from mixcvar_ros.core.runs.checkpoint import save_checkpoint, to_bytes
-from mixcvar_ros.core.algorithms.iql import TransitionBatch
+from mixcvar_ros.core.algorithms.dqn import DQNStats
+from mixcvar_ros.core.algorithms.iql import IQLStats, TransitionBatch
 from mixcvar_ros.core.runs.runstate import (generator_state, load_state, read_json,
                                             restore_generator, save_state, state_dir)
 from mixcvar_ros.core.runs.build import loss_text, make_neutral_learner
@@ -195,16 +196,17 @@ class IQLNode(Node):
                                         self.action_space.high)
         return TransitionBatch.from_arrays(arrays, self.iql.discrete)
 
-    def train_once(self, should_stop=None) -> bool:
-        """Run one IQL update on the store; False if it holds too few transitions.
+    def train_once(self, should_stop=None) -> IQLStats | DQNStats | None:
+        """Run one IQL update on the store; None if it holds too few transitions.
 
-        should_stop() is asked after each gradient step (an offline run told to stop).
+        should_stop() is asked after each gradient step (an offline run told to stop); the
+        stats' steps say how many were taken.
         """
         stored = self.refresh_index()
         if stored < self.config.iql_batch_size:
             self.get_logger().warning(f'{self.bag_path}: only {stored} transitions; '
                                       f'IQL update {self.version + 1} skipped')
-            return False
+            return None
         stats = self.iql.train(self.sample, should_stop=should_stop)
         if self._tensorboard_wanted and self.tensorboard is None:
             from mixcvar_ros.core.runs.metrics import TensorBoardWriter
@@ -214,7 +216,7 @@ class IQLNode(Node):
         self.get_logger().info(
             f'{self.learner_name} update {self.version + 1} on {stored} stored transitions: '
             f'{loss_text(stats)}')
-        return True
+        return stats
 
     # --- online -----------------------------------------------------------------------------
 
@@ -319,7 +321,9 @@ class IQLNode(Node):
         for _ in range(self.offline_updates):
             if signalled():
                 break
-            if self.train_once(should_stop=signalled) and not signalled():
+            stats = self.train_once(should_stop=signalled)
+            # A signal after the update's last step leaves it whole: it counts.
+            if stats is not None and stats.steps == self.iql.config.steps_per_update:
                 self.version += 1
         if signalled():
             self.get_logger().info(f'stopped by signal after {self.version} of '

@@ -23,7 +23,7 @@ from torch import nn
 from mixcvar_ros.core.algorithms.device import CPU
 from mixcvar_ros.core.errors import (COUNT, CoreInputError, NonFiniteUpdateError, POSITIVE,
                                      require, UNIT_INTERVAL)
-from mixcvar_ros.core.algorithms.iql import TransitionBatch, minibatch_pass
+from mixcvar_ros.core.algorithms.iql import TransitionBatch, minibatch_pass, pass_steps
 from mixcvar_ros.core.models.networks import CategoricalActor, DiscreteQNet
 from mixcvar_ros.core.algorithms.optim import make_optimizer
 
@@ -52,6 +52,11 @@ class DQNConfig:
         require(self, ('batch_size', 'transitions_per_update'), COUNT)
         if self.target not in TARGETS:
             raise CoreInputError(f'target must be one of {TARGETS}, got {self.target!r}')
+
+    @property
+    def steps_per_update(self) -> int:
+        """Return the gradient steps of one update: transitions_per_update / batch_size."""
+        return pass_steps(self.transitions_per_update, self.batch_size)
 
 
 @dataclass

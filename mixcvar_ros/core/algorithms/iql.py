@@ -79,7 +79,7 @@ class IQLConfig:
     @property
     def steps_per_update(self) -> int:
         """Return the gradient steps of one IQL update: transitions_per_update / batch_size."""
-        return math.ceil(self.transitions_per_update / self.batch_size)
+        return pass_steps(self.transitions_per_update, self.batch_size)
 
 
 @dataclass
@@ -99,6 +99,11 @@ def expectile_loss(diff: torch.Tensor, expectile: float) -> torch.Tensor:
     return (weight * diff.pow(2)).mean()
 
 
+def pass_steps(total: int, batch_size: int) -> int:
+    """Return the gradient steps of one pass over total transitions in minibatches."""
+    return math.ceil(int(total) / batch_size)
+
+
 def minibatch_pass(sample: Callable[[int], TransitionBatch], total: int, batch_size: int,
                    gradient_step: Callable[[TransitionBatch], dict[str, float]],
                    device: torch.device = CPU,
@@ -113,7 +118,7 @@ def minibatch_pass(sample: Callable[[int], TransitionBatch], total: int, batch_s
     if int(total) < 1:
         raise CoreInputError(f'num_transitions must be >= 1, got {total}')
     data = batch_to(sample(int(total)), device)
-    steps = math.ceil(int(total) / batch_size)
+    steps = pass_steps(total, batch_size)
     sums: dict[str, float] = {}
     taken = 0
     for step in range(steps):

@@ -7,9 +7,13 @@ import sys
 from pathlib import Path
 
 import pytest
+import rclpy
 import torch
+from rclpy.parameter import Parameter
 
 from mixcvar_ros.core.runs.checkpoint import read_info
+from mixcvar_ros.nodes import launch
+from mixcvar_ros.nodes.iql import IQLNode
 
 REPO = Path(__file__).resolve().parents[3]
 SMALL = ['-p', 'experiment:=inverted_pendulum', '-p', 'hidden_sizes:=[32, 32]',
@@ -41,6 +45,40 @@ def test_offline_iql_from_a_bag_then_a_fixed_pretrained_pi_neutral(graph, tmp_pa
         state = policy.neutral.state_dict()
         assert all(torch.equal(state[name], tensors[name]) for name in tensors)
     assert fixed.node('iql').active is False           # nothing trains pi_neutral now
+
+
+def test_a_stop_asked_after_an_update_s_last_step_keeps_that_update(graph, tmp_path, monkeypatch):
+    # The signal lands between the update's last gradient step and the loop's check of it
+    # (seen under load): the update is whole, so the checkpoint counts it.
+    g = graph(*SMALL, '-p', 'max_updates:=3', '-p', 'batch_size:=6', '-p', 'iql_every:=100',
+              '-p', f'run_dir:={tmp_path / "first"}')
+    g.run()
+    g.close()
+    checkpoint = tmp_path / 'stopped.safetensors'
+    context = rclpy.Context()
+    rclpy.init(args=['iql', '--ros-args', *SMALL], context=context)
+    try:
+        node = IQLNode(context=context, parameter_overrides=[
+            Parameter('offline', value=True), Parameter('offline_updates', value=5),
+            Parameter('bag', value=str(tmp_path / 'first' / 'bag')),
+            Parameter('checkpoint', value=str(checkpoint))])
+        steps, asked = [], []
+        train_once = node.train_once
+
+        def train_then_signal(should_stop=None):
+            stats = train_once(should_stop=should_stop)
+            steps.append(stats.steps)
+            asked.append(True)                # SIGTERM arrives now, after the last step
+            return stats
+        node.train_once = train_then_signal
+        monkeypatch.setattr(launch, 'signalled', lambda: bool(asked))
+        node.start()
+        node.destroy_node()
+    finally:
+        rclpy.shutdown(context=context)
+    assert steps == [256 // 32]                            # one whole update, then the stop
+    info, _ = read_info(checkpoint.read_bytes())
+    assert info.version == 1
 
 
 def test_offline_iql_on_a_missing_bag_exits_2_naming_it(tmp_path):
