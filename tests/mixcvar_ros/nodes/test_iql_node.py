@@ -62,16 +62,15 @@ def test_a_stop_asked_after_an_update_s_last_step_keeps_that_update(graph, tmp_p
             Parameter('offline', value=True), Parameter('offline_updates', value=5),
             Parameter('bag', value=str(tmp_path / 'first' / 'bag')),
             Parameter('checkpoint', value=str(checkpoint))])
-        steps, asked = [], []
+        steps = []
         train_once = node.train_once
 
         def train_then_signal(should_stop=None):
             stats = train_once(should_stop=should_stop)
-            steps.append(stats.steps)
-            asked.append(True)                # SIGTERM arrives now, after the last step
+            steps.append(stats.steps)         # SIGTERM arrives now, after the last step
             return stats
         node.train_once = train_then_signal
-        monkeypatch.setattr(launch, 'signalled', lambda: bool(asked))
+        monkeypatch.setattr(launch, 'signalled', lambda: bool(steps))
         node.start()
         node.destroy_node()
     finally:
