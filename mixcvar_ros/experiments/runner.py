@@ -10,7 +10,9 @@ checkpoint, anything else starts again with the old attempt kept as `<name>.atte
 
 from __future__ import annotations
 
+import csv
 import json
+import math
 import os
 import signal
 import subprocess
@@ -24,6 +26,7 @@ import yaml
 
 from mixcvar_ros.core.experiment import DOMAINS, OFF_POLICY, ExperimentConfig, load_experiment
 from mixcvar_ros.core.process import ros_child_environment
+from mixcvar_ros.core.runs.metrics import read_metrics
 from mixcvar_ros.core.runs.runstate import checkpoint_updates, node_state_path, state_dir
 from mixcvar_ros.experiments.progress import CampaignProgress, RunProgress
 from mixcvar_ros.experiments.grid import EMPTY_POINT, ExperimentError, Point, point_label
@@ -250,16 +253,29 @@ def begin_attempt(spec: RunSpec, domain_id: int, python: str, print_fn: Callable
     record = RunRecord(spec.name, command, dict(spec.overrides), domain_id,
                        engine=spec.engine, started=time.strftime('%Y-%m-%dT%H:%M:%S'),
                        resumed=previous.resumed + 1 if resume else 0, node=node,
-                       start_time=time.time())
+                       start_time=time.time(),
+                       wall_time_s=previous.wall_time_s if resume else 0.0)   # the attempts so far
     write_record(spec.run_dir, record)
-    return command, record, resume, previous.wall_time_s if resume else 0.0
+    return command, record, resume, record.wall_time_s
+
+
+def learner_wall_time(run_dir: Path) -> float:
+    """Return the learner's own clock at its last metrics row, or 0.0 without one."""
+    try:
+        rows = read_metrics(run_dir / 'metrics.csv')
+        wall = rows[-1].get('wall_time_s', math.nan) if rows else math.nan
+    except (OSError, ValueError, csv.Error):
+        return 0.0
+    return wall if math.isfinite(wall) else 0.0
 
 
 def end_attempt(run_dir: Path, record: RunRecord, returncode: int, wall_time_s: float,
                 budget: int) -> None:
     """Write run.json at the end of an attempt: done if it exited 0 with every update."""
     record.returncode = returncode
-    record.wall_time_s = round(wall_time_s, 1)
+    # An attempt lost with its machine never wrote its time; the learner's clock, restored from
+    # the checkpoint it resumed from, still counts that attempt up to the checkpoint.
+    record.wall_time_s = round(max(wall_time_s, learner_wall_time(run_dir)), 1)
     record.updates = last_update(run_dir)
     record.status = 'done' if returncode == 0 and record.updates >= budget else 'failed'
     record.end_time = time.time()

@@ -14,8 +14,10 @@ import pytest
 from mixcvar_ros.core.runs.metrics import read_metrics
 from mixcvar_ros.experiments.local import parse_assignments
 from mixcvar_ros.experiments.grid import ExperimentError, parse_overrides
-from mixcvar_ros.experiments.runner import (Runner, RunRecord, is_done, keep_previous_attempt,
-                                            plan, read_record, write_record)
+from mixcvar_ros.core.runs.runstate import node_state_path
+from mixcvar_ros.experiments.runner import (Runner, RunRecord, begin_attempt, end_attempt, is_done,
+                                            keep_previous_attempt, plan, read_record,
+                                            write_record)
 
 REPO = Path(__file__).resolve().parents[3]
 
@@ -168,6 +170,32 @@ def test_records_of_other_versions_and_kept_attempts(tmp_path):
     assert keep_previous_attempt(spec.run_dir) == tmp_path / 'mix-seed0.attempt2'
     assert not spec.run_dir.exists()
     assert (tmp_path / 'mix-seed0.attempt1' / 'run.json').read_text() == '{"name": '
+
+
+def test_wall_time_counts_every_attempt_also_one_lost_with_its_machine(tmp_path):
+    spec = plan('maze', ['mix'], [0], tmp_path)[0]
+    spec.run_dir.mkdir(parents=True)
+    # A lost machine: run.json still says running, with no time; the learner's clock (restored
+    # from its checkpoint on resume) reached 1,500 s at its last metrics row.
+    write_record(spec.run_dir, RunRecord(spec.name, [], {}, 7, status='running'))
+    node_state_path(spec.run_dir, 900, 'learner').parent.mkdir(parents=True)
+    node_state_path(spec.run_dir, 900, 'learner').write_bytes(b'')
+    (spec.run_dir / 'metrics.csv').write_text('update,wall_time_s\n899,1499.0\n900,1500.0\n')
+    _, record, resume, earlier_s = begin_attempt(spec, 7, 'python', print)
+    assert resume and earlier_s == 0.0 and record.resumed == 1
+    with (spec.run_dir / 'metrics.csv').open('a') as fh:
+        fh.write('901,1501.5\n')
+    end_attempt(spec.run_dir, record, 0, earlier_s + 120.0, 901)
+    assert read_record(spec.run_dir).wall_time_s == 1501.5      # not the 120 s of this attempt
+    # A stopped attempt wrote its time: the next one starts from it and records it at once.
+    _, record, _, earlier_s = begin_attempt(spec, 7, 'python', print)
+    assert earlier_s == 1501.5 and read_record(spec.run_dir).wall_time_s == 1501.5
+    end_attempt(spec.run_dir, record, 0, earlier_s + 60.0, 901)
+    assert read_record(spec.run_dir).wall_time_s == 1561.5
+    # No metrics to read (or a broken file): the runner's own count stands.
+    (spec.run_dir / 'metrics.csv').write_text('update,wall_time_s\n1,not-a-number\n')
+    end_attempt(spec.run_dir, record, 1, 30.0, 901)
+    assert read_record(spec.run_dir).wall_time_s == 30.0
 
 
 def test_bad_command_line_exits_2(tmp_path):
