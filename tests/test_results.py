@@ -57,17 +57,23 @@ def test_the_grid_selection_rebuilds_from_the_kept_data(tmp_path):
     kept = DATA / 'lunar_lander'
     if not kept.is_dir():
         pytest.skip('no kept data for lunar_lander yet')
+    # A copy as --keep-data, and an empty --out: the aggregate restores every kept run first,
+    # the chosen cell's further seeds included.
+    data = tmp_path / 'kept'
+    shutil.copytree(kept, data, ignore=shutil.ignore_patterns('aggregate'))
     out = tmp_path / 'lunar_lander'
-    shutil.copytree(kept, out, ignore=shutil.ignore_patterns('aggregate'))
     # Every cell has seeds 0-1; the chosen one also has the --then-seeds ones, once run.
-    further = max(seeds_and_methods(point)[1] for point in out.iterdir()) - 2
+    further = max(seeds_and_methods(point)[1] for point in data.iterdir()) - 2
     done = subprocess.run(
         [sys.executable, '-m', 'mixcvar_ros.experiments', 'lunar_lander', '--methods', 'mix',
          '--seeds', '2', '--grid', 'lr=1e-3,7e-4,3e-4,1e-4', '--select', 'cvar_return:final',
          *(['--then-seeds', str(further)] if further else []), '--evaluate', '100',
-         '--out', str(out), '--aggregate-only'],
+         '--out', str(out), '--keep-data', str(data), '--aggregate-only'],
         cwd=REPO, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-3000:]
+    assert '8 done runs restored from' in done.stdout            # the grid's 4 cells x 2 seeds
+    if further:
+        assert f'{further} done runs restored from' in done.stdout
     lines = table_lines((out / 'aggregate' / 'selection.md').read_text())
     assert len(lines) == 1 + 4                   # the header and one per grid point
     missing = [line for line in lines if line not in RESULTS]

@@ -175,7 +175,7 @@ def check_options(args) -> None:
         raise CoreInputError('--select needs --grid (the points to choose from)')
 
 
-def then_phase(args, criterion, specs, out: Path, overrides, counts, run_phase):
+def then_phase(args, criterion, specs, out: Path, overrides, counts, run_phase, restore):
     """Select each method's point (with --select), then run the further seeds there.
 
     Return the selections, the further runs' specs and the methods left without a choice.
@@ -193,7 +193,9 @@ def then_phase(args, criterion, specs, out: Path, overrides, counts, run_phase):
         elif then:
             final_specs += plan(args.domain, [method], then, out, overrides, args.engine,
                                 not args.no_tensorboard, [tuple(chosen.chosen_values.items())])
-    if final_specs and not args.aggregate_only and not counts['interrupted']:
+    if final_specs and args.aggregate_only:
+        restore(final_specs)
+    elif final_specs and not counts['interrupted']:
         run_phase(final_specs, f'{args.then_seeds} further seeds at each chosen point')
     return selections, final_specs, unselected
 
@@ -227,17 +229,21 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     counts = {'done': 0, 'skipped': 0, 'failed': 0, 'interrupted': 0}
 
+    def restore_phase(phase_specs) -> None:
+        if keeper is None:
+            return
+        restored = [spec.label for spec in phase_specs if keeper.restore(spec)]
+        if restored:
+            print(f'{len(restored)} done runs restored from {args.keep_data} (their '
+                  f'metrics, evaluation and run.json; no checkpoints or bags)', flush=True)
+
     def run_phase(phase_specs, what: str) -> None:
         at_once = f'{jobs} at a time' if jobs else f'backend {args.backend}'
         print(f'{args.domain}: {len(phase_specs)} runs ({what}, engine {args.engine}), '
               f'{at_once} -> {out}', flush=True)
-        if keeper is not None:          # done before: kept again (the same bytes)
-            restored = [spec.label for spec in phase_specs if keeper.restore(spec)]
-            if restored:
-                print(f'{len(restored)} done runs restored from {args.keep_data} (their '
-                      f'metrics, evaluation and run.json; no checkpoints or bags)', flush=True)
-            for spec in phase_specs:
-                keeper.keep(spec)
+        restore_phase(phase_specs)
+        for spec in phase_specs if keeper is not None else ():
+            keeper.keep(spec)           # done before: kept again (the same bytes)
         phase = run_specs(phase_specs)
         print(f'runs: {phase}', flush=True)
         for key, value in phase.items():
@@ -245,10 +251,12 @@ def main(argv: list[str] | None = None) -> int:
 
     grid_text = f' at {len(specs) // len(args.methods) // args.seeds} grid points' if axes else ''
     try:
-        if not args.aggregate_only:
+        if args.aggregate_only:
+            restore_phase(specs)        # from --keep-data into an --out that lacks them
+        else:
             run_phase(specs, f'{", ".join(args.methods)} x {args.seeds} seeds{grid_text}')
-        selections, final_specs, unselected = then_phase(args, criterion, specs, out,
-                                                         overrides, counts, run_phase)
+        selections, final_specs, unselected = then_phase(args, criterion, specs, out, overrides,
+                                                         counts, run_phase, restore_phase)
     except CoreInputError as exc:       # e.g. a cluster that cannot be joined
         sys.stderr.write(f'experiments: {exc}\n')
         return 2

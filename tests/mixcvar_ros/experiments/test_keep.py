@@ -45,6 +45,13 @@ def test_finished_runs_are_kept_and_committed_and_the_tables_rebuild_from_them(t
     assert rebuilt.returncode == 0, rebuilt.stderr
     assert (data / 'aggregate' / 'summary.md').read_text() == \
         (out / 'aggregate' / 'summary.md').read_text()
+    # ... or into an empty --out, from --keep-data, which restores the kept runs there first.
+    redrawn = experiments(*common, '--out', str(tmp_path / 'redrawn'), '--keep-data', str(data),
+                          '--aggregate-only')
+    assert redrawn.returncode == 0, redrawn.stderr
+    assert '2 done runs restored from' in redrawn.stdout
+    assert (tmp_path / 'redrawn' / 'aggregate' / 'summary.md').read_text() == \
+        (out / 'aggregate' / 'summary.md').read_text()
     # The same command on a fresh machine (no output folder): the kept runs are restored as
     # done and skipped, nothing trains, and the aggregate is the one of the original runs.
     fresh = tmp_path / 'fresh'
