@@ -17,7 +17,7 @@ from mixcvar_ros.core.errors import CoreInputError
 from mixcvar_ros.core.experiment import DOMAINS
 from mixcvar_ros.core.process import exit_now, limit_torch_threads
 from mixcvar_ros.experiments.aggregate import aggregate_campaign
-from mixcvar_ros.experiments.evaluate import EVALUATION_SEED, evaluate
+from mixcvar_ros.experiments.evaluate import EVALUATION_SEED, evaluate, evaluate_one
 from mixcvar_ros.experiments.grid import grid_points, parse_grid, parse_overrides, point_label
 from mixcvar_ros.experiments.keep import DataKeeper
 from mixcvar_ros.experiments.runner import ENGINES, LINES_EVERY_S, METHODS, Runner, plan
@@ -152,6 +152,25 @@ def make_runner(args, out: Path, on_done=None):
     return None, runner.run
 
 
+def run_finished(args, keeper: DataKeeper | None):
+    """Return what the runner calls as each run finishes: evaluate it (--evaluate), keep it."""
+    if not args.evaluate and keeper is None:
+        return None
+
+    def finished(spec) -> None:
+        if args.evaluate:
+            # Now, while its weights are here: the evaluation is kept with the run's data, so a
+            # machine lost before the campaign's end loses none (the end reuses it).
+            try:
+                evaluate_one(spec, args.evaluate, args.evaluation_seed)
+            except Exception as exc:     # noqa: B902 - one run's evaluation must not end the pool
+                print(f'evaluation of {spec.label} failed ({exc}); tried again at the end',
+                      flush=True)
+        if keeper is not None:
+            keeper.keep(spec)
+    return finished
+
+
 def check_options(args) -> None:
     """Refuse option combinations that would be silently ignored."""
     if args.backend == 'local':
@@ -223,7 +242,7 @@ def main(argv: list[str] | None = None) -> int:
                      overrides, args.engine, not args.no_tensorboard, grid_points(axes))
         keeper = (DataKeeper(out, args.keep_data, args.commit_data)
                   if args.keep_data is not None else None)
-        jobs, run_specs = make_runner(args, out, keeper.keep if keeper else None)
+        jobs, run_specs = make_runner(args, out, run_finished(args, keeper))
     except (CoreInputError, ValueError) as exc:
         sys.stderr.write(f'experiments: {exc}\n')
         return 2

@@ -126,26 +126,29 @@ def cached(spec: RunSpec, episodes: int, seed: int) -> dict | None:
     return data if same else None
 
 
+def evaluate_one(spec: RunSpec, episodes: int, seed: int = EVALUATION_SEED,
+                 print_fn=print) -> dict | None:
+    """Evaluate a finished run (reusing a matching evaluation.json); None without its weights."""
+    result = cached(spec, episodes, seed)
+    if result is None and not (spec.run_dir / 'checkpoints' / 'policy.safetensors').is_file():
+        # A run restored from kept data has its evaluation.json and no weights.
+        print_fn(f'not evaluated {spec.label}: no checkpoints/policy.safetensors and no '
+                 f'{EVALUATION_FILE} of {episodes} episodes from seed {seed}')
+        return None
+    if result is None:
+        result = evaluate_run(spec, episodes, seed)
+        (spec.run_dir / EVALUATION_FILE).write_text(json.dumps(strict_json(result), indent=1,
+                                                               allow_nan=False))
+    print_fn(f'evaluated {spec.label}: return {result["mean_return"]:.2f}, '
+             f'risk-averse rate {result["risk_averse_rate"]:.3f}')
+    return result
+
+
 def evaluate(specs: Sequence[RunSpec], episodes: int, out_dir: Path,
              seed: int = EVALUATION_SEED, print_fn=print) -> list[dict]:
     """Evaluate every finished run (reusing a matching evaluation.json); write the summary."""
-    results = []
-    for spec in specs:
-        if not finished(spec):
-            continue
-        result = cached(spec, episodes, seed)
-        if result is None and not (spec.run_dir / 'checkpoints' / 'policy.safetensors').is_file():
-            # A run restored from kept data has its evaluation.json and no weights.
-            print_fn(f'not evaluated {spec.label}: no checkpoints/policy.safetensors and no '
-                     f'{EVALUATION_FILE} of {episodes} episodes from seed {seed}')
-            continue
-        if result is None:
-            result = evaluate_run(spec, episodes, seed)
-            (spec.run_dir / EVALUATION_FILE).write_text(json.dumps(strict_json(result), indent=1,
-                                                                   allow_nan=False))
-        print_fn(f'evaluated {spec.label}: return {result["mean_return"]:.2f}, '
-                 f'risk-averse rate {result["risk_averse_rate"]:.3f}')
-        results.append(result)
+    results = [result for spec in specs if finished(spec)
+               if (result := evaluate_one(spec, episodes, seed, print_fn)) is not None]
     if results:
         out_dir.mkdir(parents=True, exist_ok=True)
         table = summary_by_method(results)

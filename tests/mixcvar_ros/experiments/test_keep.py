@@ -1,6 +1,7 @@
 """--keep-data: small outputs committed as runs finish, and the tables rebuilt from them."""
 
 import gzip
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -79,3 +80,34 @@ def test_finished_runs_are_kept_and_committed_and_the_tables_rebuild_from_them(t
     other = experiments(*common[:-1], '--set', 'lr=0.5', '--no-tensorboard', '--out',
                         str(tmp_path / 'other'), '--keep-data', str(tmp_path / 'other-data'))
     assert other.returncode == 0 and 'restored' not in other.stdout
+
+
+def test_with_evaluate_each_run_is_evaluated_and_kept_as_it_finishes(tmp_path):
+    data_repo = tmp_path / 'repo'
+    data = data_repo / 'maze-eval'
+    data.mkdir(parents=True)
+    for step in (['init', '--quiet'], ['config', 'user.email', 'ci@example.org'],
+                 ['config', 'user.name', 'ci']):
+        subprocess.run(['git', '-C', str(data_repo), *step], check=True)
+    out = tmp_path / 'runs'
+    ran = experiments('maze', '--methods', 'mix', '--seeds', '2', '--jobs', '1', '--set',
+                      'max_updates=2', '--set', 'batch_size=10', '--no-tensorboard',
+                      '--evaluate', '4', '--out', str(out), '--keep-data', str(data),
+                      '--commit-data')
+    assert ran.returncode == 0, ran.stdout + ran.stderr
+    # Seed 0 was evaluated before seed 1 started, and its commit holds the evaluation: a
+    # machine lost after it keeps what the verdicts need.
+    assert ran.stdout.index('evaluated mix-seed0') < ran.stdout.index('start mix-seed1')
+    for run in ('mix-seed0', 'mix-seed1'):
+        files = subprocess.run(['git', '-C', str(data_repo), 'log', '--format=', '--name-only',
+                                '--grep', f'maze {run}$'], capture_output=True, text=True,
+                               check=True).stdout.split()
+        assert sorted(Path(f).name for f in files) == ['evaluation.json', 'metrics.csv.gz',
+                                                        'run.json'], run
+        kept = json.loads((data / run / 'evaluation.json').read_text())
+        assert kept == json.loads((out / run / 'evaluation.json').read_text())
+        assert kept['episodes'] == 4 and kept['policy_version'] == 2
+    # The campaign's end reused them: nothing changed, so nothing more was committed.
+    log = subprocess.run(['git', '-C', str(data_repo), 'log', '--format=%s'],
+                         capture_output=True, text=True, check=True).stdout.splitlines()
+    assert sorted(log) == ['results data: maze mix-seed0', 'results data: maze mix-seed1']
