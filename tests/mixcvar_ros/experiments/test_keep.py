@@ -102,8 +102,8 @@ def test_with_evaluate_each_run_is_evaluated_and_kept_as_it_finishes(tmp_path):
         files = subprocess.run(['git', '-C', str(data_repo), 'log', '--format=', '--name-only',
                                 '--grep', f'maze {run}$'], capture_output=True, text=True,
                                check=True).stdout.split()
-        assert sorted(Path(f).name for f in files) == ['evaluation.json', 'metrics.csv.gz',
-                                                        'run.json'], run
+        names = sorted(Path(f).name for f in files)
+        assert names == ['evaluation.json', 'metrics.csv.gz', 'run.json'], run
         kept = json.loads((data / run / 'evaluation.json').read_text())
         assert kept == json.loads((out / run / 'evaluation.json').read_text())
         assert kept['episodes'] == 4 and kept['policy_version'] == 2
