@@ -61,9 +61,9 @@ def parser() -> argparse.ArgumentParser:
                    help='graph: each run is the learner node hosting the others (default); '
                    'local: the same training loop without ROS (see docs/results.md)')
     p.add_argument('--domain-base', type=int, default=None,
-                   help='ROS domain id of worker slot 0; slot k uses base + k (with '
-                   '--backend ray: each host\'s pool is base..232; default: $ROS_DOMAIN_ID + 1, '
-                   'or 101)')
+                   help='the lowest ROS domain id a run may take: each run leases the lowest '
+                   'id in base..232 that no other run on this host holds (both backends; '
+                   'default: $ROS_DOMAIN_ID + 1, or 101)')
     p.add_argument('--progress-every', type=float, default=None,
                    help='seconds between progress reports (default: a live progress bar on a '
                    'terminal, redrawn every 0.5 s; else a line every 10 s)')

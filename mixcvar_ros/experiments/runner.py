@@ -1,11 +1,11 @@
 """Run many (method, seed) learner processes of one domain, in parallel and resumably.
 
 Each run is the user's own command (engine `graph`: `python -m mixcvar_ros learner`; engine
-`local`: the same TrainingRun without ROS) with its run directory and a ROS domain id per
-worker slot. `run.json` records command, overrides, domain, status and wall time: a `done` run
-is skipped next time, an unfinished one with the same settings resumes from its newest
-checkpoint, anything else starts again with the old attempt kept as `<name>.attempt<k>`
-(docs/reliability.md).
+`local`: the same TrainingRun without ROS) with its run directory and a ROS domain id leased
+from this host's pool (experiments/domains.py) for as long as its learner lives. `run.json`
+records command, overrides, domain, status and wall time: a `done` run is skipped next time,
+an unfinished one with the same settings resumes from its newest checkpoint, anything else
+starts again with the old attempt kept as `<name>.attempt<k>` (docs/reliability.md).
 """
 
 from __future__ import annotations
@@ -28,6 +28,7 @@ from mixcvar_ros.core.experiment import DOMAINS, OFF_POLICY, ExperimentConfig, l
 from mixcvar_ros.core.process import ros_child_environment
 from mixcvar_ros.core.runs.metrics import read_metrics
 from mixcvar_ros.core.runs.runstate import checkpoint_updates, node_state_path, state_dir
+from mixcvar_ros.experiments import domains
 from mixcvar_ros.experiments.progress import CampaignProgress, RunProgress
 from mixcvar_ros.experiments.grid import EMPTY_POINT, ExperimentError, Point, point_label
 
@@ -310,6 +311,7 @@ class _Running:
     started: float
     log: object
     budget: int                                  # the run's max_updates, read once
+    lease: domains.DomainLease                   # its ROS domain id, the learner holds it too
     resuming: bool = False
     earlier_s: float = 0.0                       # wall time of the attempts it continues
 
@@ -333,9 +335,9 @@ class Runner:
                  on_done: Callable[[RunSpec], None] | None = None, live: bool | None = None):
         if jobs < 1:
             raise ExperimentError(f'jobs must be >= 1, got {jobs}')
-        if not 0 <= domain_base or domain_base + jobs - 1 > 232:
+        if not 0 <= domain_base or domain_base + jobs - 1 > domains.LAST_DOMAIN_ID:
             raise ExperimentError(f'domain ids {domain_base}..{domain_base + jobs - 1} are '
-                                  f'outside 0..232')
+                                  f'outside 0..{domains.LAST_DOMAIN_ID}')
         self.specs = list(specs)
         self.jobs = jobs
         self.domain_base = domain_base
@@ -348,18 +350,30 @@ class Runner:
         self.stop_requested = False
         self._running: list[_Running] = []
 
-    def _start(self, spec: RunSpec, slot: int, fresh: bool = False) -> _Running:
-        command, record, resume, earlier_s = begin_attempt(spec, self.domain_base + slot,
-                                                           self.python, self.print, fresh)
-        log = (spec.run_dir / 'learner.log').open('a' if resume else 'w')
-        process = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT,
-                                   env=ros_environment(record.ros_domain_id), cwd=self.cwd,
-                                   start_new_session=True, preexec_fn=end_with_parent)
+    def _lease(self, spec: RunSpec) -> domains.DomainLease | None:
+        # The lowest id in base..232 that no campaign, test or Ray worker on this host holds.
+        return domains.try_acquire(self.domain_base, domains.LAST_DOMAIN_ID, spec.label)
+
+    def _start(self, spec: RunSpec, slot: int, lease: domains.DomainLease,
+               fresh: bool = False) -> _Running:
+        try:
+            command, record, resume, earlier_s = begin_attempt(spec, lease.domain_id,
+                                                               self.python, self.print, fresh)
+            log = (spec.run_dir / 'learner.log').open('a' if resume else 'w')
+            # The learner inherits the lease, so the id stays taken until it has exited.
+            process = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT,
+                                       env=ros_environment(record.ros_domain_id), cwd=self.cwd,
+                                       start_new_session=True, preexec_fn=end_with_parent,
+                                       pass_fds=[lease.fd])
+        except BaseException:
+            lease.release()
+            raise
         return _Running(spec, slot, process, record, time.monotonic(), log, spec.max_updates(),
-                        resume, earlier_s)
+                        lease, resume, earlier_s)
 
     def _finish(self, run: _Running, returncode: int) -> None:
         run.log.close()
+        run.lease.release()
         end_attempt(run.spec.run_dir, run.record, returncode,
                     run.earlier_s + time.monotonic() - run.started, run.budget)
 
@@ -387,10 +401,21 @@ class Runner:
         view = CampaignProgress([RunProgress(s.label, s.max_updates()) for s in todo], skipped,
                                 self.progress_every, self.print, self.live)
         say = view.event
+        waiting = False                  # said that every domain id is taken, until one frees
+        fresh: set[str] = set()          # runs whose learner refused to resume: start anew
         try:
             while (todo or running) and not self.stop_requested:
                 while todo and free:
-                    run = self._start(todo.pop(0), free.pop(0))
+                    if (lease := self._lease(todo[0])) is None:
+                        if not waiting:
+                            say(f'every ROS domain id in {self.domain_base}..'
+                                f'{domains.LAST_DOMAIN_ID} is taken on this host '
+                                f'({domains.pool_dir()}); waiting for one')
+                        waiting = True
+                        break
+                    waiting = False
+                    spec = todo.pop(0)
+                    run = self._start(spec, free.pop(0), lease, fresh=spec.label in fresh)
                     running.append(run)
                     view.runs[run.spec.label].state = 'running'
                     say(f'start {run.spec.label} (ROS_DOMAIN_ID={run.record.ros_domain_id}'
@@ -402,12 +427,13 @@ class Runner:
                         continue
                     self._finish(run, code)
                     running.remove(run)
+                    free.append(run.slot)
                     if run.resuming and code == 2:     # the learner refused to resume it
                         say(f'{run.spec.label}: cannot resume (see its learner.log); '
                             f'starting it again from scratch')
-                        running.append(self._start(run.spec, run.slot, fresh=True))
+                        todo.insert(0, run.spec)
+                        fresh.add(run.spec.label)
                         continue
-                    free.append(run.slot)
                     counts['done' if run.record.status == 'done' else 'failed'] += 1
                     if run.record.status == 'done' and self.on_done is not None:
                         self.on_done(run.spec)

@@ -7,11 +7,13 @@ import os
 import shutil
 import subprocess
 import sys
+import threading
 from pathlib import Path
 
 import pytest
 
 from mixcvar_ros.core.runs.metrics import read_metrics
+from mixcvar_ros.experiments import domains
 from mixcvar_ros.experiments.local import parse_assignments
 from mixcvar_ros.experiments.grid import ExperimentError, parse_overrides
 from mixcvar_ros.core.runs.runstate import node_state_path
@@ -89,7 +91,13 @@ def run_experiments(out, base, *extra):
 def test_smoke_two_seeds_then_resume(tmp_path):
     base = int(os.environ['ROS_DOMAIN_ID']) % 100 + 110    # 110..210: never the suite's own
     out = tmp_path / 'maze'
-    first = run_experiments(out, base)
+    # Another campaign on this host holds the base id: the runs lease the next free ones.
+    other = domains.try_acquire(base, base, 'another campaign')
+    try:
+        first = run_experiments(out, base)
+    finally:
+        if other is not None:
+            other.release()
     assert first.returncode == 0, first.stdout + first.stderr
     names = ['mix-seed0', 'cvar_pg-seed0', 'mix-seed1', 'cvar_pg-seed1']
     domain_ids = set()
@@ -103,7 +111,9 @@ def test_smoke_two_seeds_then_resume(tmp_path):
         assert [r['episodes'] for r in rows] == [10, 20, 30]
         assert (out / name / 'checkpoints' / 'policy.safetensors').is_file()
         assert (out / name / 'bag' / 'metadata.yaml').is_file()
-    assert domain_ids == {base, base + 1}      # one domain per worker slot, never the shell's
+    # One id per worker slot, above the held one (and never the shell's), freed at the end.
+    assert len(domain_ids) == 2 and min(domain_ids) > base
+    assert domains.held_ids(min(domain_ids), max(domain_ids)) == []
     # One TensorBoard run per run: `tensorboard --logdir <out>` compares seeds and methods.
     from tensorboard.backend.event_processing.event_multiplexer import EventMultiplexer
     board = EventMultiplexer().AddRunsFromDirectory(str(out))
@@ -221,6 +231,29 @@ def test_local_engine_command_and_run(tmp_path):
     assert not (spec.run_dir / 'bag').exists()          # the local engine records no MCAP
     with pytest.raises(ExperimentError, match='engine must be one of'):
         plan('maze', ['mix'], [0], tmp_path, engine='rocket')
+
+
+def test_a_run_waits_for_a_free_domain_id_and_holds_it_while_it_lives(tmp_path, monkeypatch):
+    monkeypatch.setenv(domains.POOL_ENV, str(tmp_path / 'pool'))
+    spec = plan('maze', ['mix'], [0], tmp_path / 'runs', (('max_updates', '2'),
+                ('batch_size', '10')), engine='local')[0]
+    other = domains.try_acquire(232, 232, 'another campaign')       # the only id it may take
+    lines, seen_held = [], []
+
+    def watch(line):
+        lines.append(line)
+        if line.startswith('start '):
+            seen_held.append(domains.held_ids(232, 232))
+
+    threading.Timer(2.0, other.release).start()
+    counts = Runner([spec], jobs=1, domain_base=232, print_fn=watch, live=False,
+                    cwd=REPO).run()
+    assert counts['done'] == 1
+    assert any('every ROS domain id in 232..232 is taken on this host' in line
+               for line in lines), lines
+    assert seen_held == [[232]]                     # taken by the run once the other let go
+    assert read_record(spec.run_dir).ros_domain_id == 232
+    assert domains.held_ids(232, 232) == []         # freed when the learner ended
 
 
 @pytest.mark.parametrize('argument, message', [
