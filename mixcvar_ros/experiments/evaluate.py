@@ -147,8 +147,11 @@ def evaluate_one(spec: RunSpec, episodes: int, seed: int = EVALUATION_SEED,
 def evaluate(specs: Sequence[RunSpec], episodes: int, out_dir: Path,
              seed: int = EVALUATION_SEED, print_fn=print) -> list[dict]:
     """Evaluate every finished run (reusing a matching evaluation.json); write the summary."""
-    results = [result for spec in specs if finished(spec)
-               if (result := evaluate_one(spec, episodes, seed, print_fn)) is not None]
+    results = []
+    for spec in filter(finished, specs):
+        result = evaluate_one(spec, episodes, seed, print_fn)
+        if result is not None:
+            results.append(result)
     if results:
         out_dir.mkdir(parents=True, exist_ok=True)
         table = summary_by_method(results)

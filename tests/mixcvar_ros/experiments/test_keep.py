@@ -15,13 +15,19 @@ def experiments(*args, cwd=REPO):
                           capture_output=True, text=True, timeout=600)
 
 
-def test_finished_runs_are_kept_and_committed_and_the_tables_rebuild_from_them(tmp_path):
-    data_repo = tmp_path / 'repo'
-    data = data_repo / 'results' / 'maze-keep'
-    data.mkdir(parents=True)
+def git_repo(path):
+    """Return a new git repository at path, with a committer, for --commit-data."""
+    path.mkdir(parents=True)
     for step in (['init', '--quiet'], ['config', 'user.email', 'ci@example.org'],
                  ['config', 'user.name', 'ci']):
-        subprocess.run(['git', '-C', str(data_repo), *step], check=True)
+        subprocess.run(['git', '-C', str(path), *step], check=True)
+    return path
+
+
+def test_finished_runs_are_kept_and_committed_and_the_tables_rebuild_from_them(tmp_path):
+    data_repo = git_repo(tmp_path / 'repo')
+    data = data_repo / 'results' / 'maze-keep'
+    data.mkdir(parents=True)
     out = tmp_path / 'runs'
     common = ['maze', '--methods', 'mix', 'cvar_pg', '--seeds', '1', '--jobs', '2',
               '--set', 'max_updates=3', '--set', 'batch_size=10', '--no-tensorboard']
@@ -83,12 +89,9 @@ def test_finished_runs_are_kept_and_committed_and_the_tables_rebuild_from_them(t
 
 
 def test_with_evaluate_each_run_is_evaluated_and_kept_as_it_finishes(tmp_path):
-    data_repo = tmp_path / 'repo'
+    data_repo = git_repo(tmp_path / 'repo')
     data = data_repo / 'maze-eval'
     data.mkdir(parents=True)
-    for step in (['init', '--quiet'], ['config', 'user.email', 'ci@example.org'],
-                 ['config', 'user.name', 'ci']):
-        subprocess.run(['git', '-C', str(data_repo), *step], check=True)
     out = tmp_path / 'runs'
     ran = experiments('maze', '--methods', 'mix', '--seeds', '2', '--jobs', '1', '--set',
                       'max_updates=2', '--set', 'batch_size=10', '--no-tensorboard',
