@@ -81,9 +81,10 @@ def test_the_controller_runs_in_the_venv_without_torch(deploy_venv, tmp_path):
         env=child_environment(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         deadline = time.monotonic() + 60
-        while sim.steps < 50 or 'acting on the policy' not in statuses:
+        # The sim steps on its own clock: count the commands it took, not its steps.
+        while sim.commands < 50 or 'acting on the policy' not in statuses:
             assert controller.poll() is None, controller.stdout.read()
-            assert time.monotonic() < deadline, 'the torch-free controller drove no steps'
+            assert time.monotonic() < deadline, 'the torch-free controller sent under 50 commands'
             executor.spin_once(timeout_sec=0.05)
         controller.send_signal(signal.SIGINT)
         end = time.monotonic() + 10
