@@ -52,29 +52,38 @@ def test_the_tables_rebuild_from_the_kept_data(tmp_path, domain, campaign, evalu
         assert not missing, f'docs/results.md lacks these rows of {name}:\n' + '\n'.join(missing)
 
 
-def test_the_grid_selection_rebuilds_from_the_kept_data(tmp_path):
-    """The LunarLander grid's selection table, the chosen cell's further seeds included."""
-    kept = DATA / 'lunar_lander'
+@pytest.mark.parametrize('domain, methods, grid', [
+    ('lunar_lander', ['mix'], ['--grid', 'lr=1e-3,7e-4,3e-4,1e-4']),
+    ('half_cheetah', ['mix', 'cvar_pg'],
+     ['--grid', 'lr=7e-4,3e-4,1e-4', '--grid', 'init_log_std=0,-1']),
+])
+def test_the_grid_selection_rebuilds_from_the_kept_data(tmp_path, domain, methods, grid):
+    """A grid's selection table, the chosen cells' further seeds included once run."""
+    kept = DATA / domain
     if not kept.is_dir():
-        pytest.skip('no kept data for lunar_lander yet')
+        pytest.skip(f'no kept data for {domain} yet')
     # A copy as --keep-data, and an empty --out: the aggregate restores every kept run first,
-    # the chosen cell's further seeds included.
+    # the chosen cells' further seeds included.
     data = tmp_path / 'kept'
     shutil.copytree(kept, data, ignore=shutil.ignore_patterns('aggregate'))
-    out = tmp_path / 'lunar_lander'
-    # Every cell has seeds 0-1; the chosen one also has the --then-seeds ones, once run.
-    further = max(seeds_and_methods(point)[1] for point in data.iterdir()) - 2
+    out = tmp_path / domain
+    points = sorted(p for p in data.iterdir() if p.is_dir())
+    # Every cell has seeds 0-1; the chosen ones also have the --then-seeds ones, once run.
+    further = max(seeds_and_methods(point)[1] for point in points) - 2
     done = subprocess.run(
-        [sys.executable, '-m', 'mixcvar_ros.experiments', 'lunar_lander', '--methods', 'mix',
-         '--seeds', '2', '--grid', 'lr=1e-3,7e-4,3e-4,1e-4', '--select', 'cvar_return:final',
+        [sys.executable, '-m', 'mixcvar_ros.experiments', domain, '--methods', *methods,
+         '--seeds', '2', *grid, '--select', 'cvar_return:final',
          *(['--then-seeds', str(further)] if further else []), '--evaluate', '100',
          '--out', str(out), '--keep-data', str(data), '--aggregate-only'],
         cwd=REPO, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-3000:]
-    assert '8 done runs restored from' in done.stdout            # the grid's 4 cells x 2 seeds
-    if further:
-        assert f'{further} done runs restored from' in done.stdout
+    grid_runs = 2 * len(methods) * len(points)
+    assert f'{grid_runs} done runs restored from' in done.stdout     # every cell's two seeds
+    further_runs = sum(1 for point in points for run in point.iterdir()
+                       if re.fullmatch(r'\w+-seed([2-9]|\d\d+)', run.name))
+    if further_runs:
+        assert f'{further_runs} done runs restored from' in done.stdout
     lines = table_lines((out / 'aggregate' / 'selection.md').read_text())
-    assert len(lines) == 1 + 4                   # the header and one per grid point
+    assert len(lines) == 1 + len(methods) * len(points)     # the header, one per method and cell
     missing = [line for line in lines if line not in RESULTS]
     assert not missing, 'docs/results.md lacks these rows of selection.md:\n' + '\n'.join(missing)
