@@ -305,7 +305,6 @@ def end_with_parent() -> None:
 @dataclass
 class _Running:
     spec: RunSpec
-    slot: int
     process: subprocess.Popen
     record: RunRecord
     started: float
@@ -354,7 +353,7 @@ class Runner:
         # The lowest id in base..232 that no campaign, test or Ray worker on this host holds.
         return domains.try_acquire(self.domain_base, domains.LAST_DOMAIN_ID, spec.label)
 
-    def _start(self, spec: RunSpec, slot: int, lease: domains.DomainLease,
+    def _start(self, spec: RunSpec, lease: domains.DomainLease,
                fresh: bool = False) -> _Running:
         try:
             command, record, resume, earlier_s = begin_attempt(spec, lease.domain_id,
@@ -368,7 +367,7 @@ class Runner:
         except BaseException:
             lease.release()
             raise
-        return _Running(spec, slot, process, record, time.monotonic(), log, spec.max_updates(),
+        return _Running(spec, process, record, time.monotonic(), log, spec.max_updates(),
                         lease, resume, earlier_s)
 
     def _finish(self, run: _Running, returncode: int) -> None:
@@ -397,7 +396,6 @@ class Runner:
                     for sig in (signal.SIGINT, signal.SIGTERM)}
         running: list[_Running] = []
         self._running = running
-        free = list(range(self.jobs))
         view = CampaignProgress([RunProgress(s.label, s.max_updates()) for s in todo], skipped,
                                 self.progress_every, self.print, self.live)
         say = view.event
@@ -405,7 +403,7 @@ class Runner:
         fresh: set[str] = set()          # runs whose learner refused to resume: start anew
         try:
             while (todo or running) and not self.stop_requested:
-                while todo and free:
+                while todo and len(running) < self.jobs:
                     if (lease := self._lease(todo[0])) is None:
                         if not waiting:
                             say(f'every ROS domain id in {self.domain_base}..'
@@ -415,7 +413,7 @@ class Runner:
                         break
                     waiting = False
                     spec = todo.pop(0)
-                    run = self._start(spec, free.pop(0), lease, fresh=spec.label in fresh)
+                    run = self._start(spec, lease, fresh=spec.label in fresh)
                     running.append(run)
                     view.runs[run.spec.label].state = 'running'
                     say(f'start {run.spec.label} (ROS_DOMAIN_ID={run.record.ros_domain_id}'
@@ -427,7 +425,6 @@ class Runner:
                         continue
                     self._finish(run, code)
                     running.remove(run)
-                    free.append(run.slot)
                     if run.resuming and code == 2:     # the learner refused to resume it
                         say(f'{run.spec.label}: cannot resume (see its learner.log); '
                             f'starting it again from scratch')
