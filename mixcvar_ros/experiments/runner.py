@@ -396,7 +396,9 @@ class Runner:
                     for sig in (signal.SIGINT, signal.SIGTERM)}
         running: list[_Running] = []
         self._running = running
-        view = CampaignProgress([RunProgress(s.label, s.max_updates()) for s in todo], skipped,
+        # A resumed run's rows so far are not this campaign's progress: the ETA counts from them.
+        view = CampaignProgress([RunProgress(s.label, s.max_updates(), last_update(s.run_dir))
+                                 for s in todo], skipped,
                                 self.progress_every, self.print, self.live)
         say = view.event
         waiting = False                  # said that every domain id is taken, until one frees

@@ -325,3 +325,37 @@ def test_progress_is_shown_while_the_runs_go(tmp_path, live, capsys):
     else:
         lines = [line for line in out.splitlines() if line.startswith('[0/2 done, 2 running')]
         assert any(m in line for line in lines for m in middle) and '\r' not in out
+
+
+RESUMING_LEARNER = '''#!/bin/sh
+# A learner that resumes at its checkpoint's row: 2 s to start, then a row every 0.25 s.
+for arg in "$@"; do case "$arg" in run_dir:=*) dir="${arg#run_dir:=}";; esac; done
+sleep 2
+for i in 13 14 15 16 17 18 19 20; do sleep 0.25; echo "$i,$i" >> "$dir/metrics.csv"; done
+'''
+
+
+def test_a_resumed_run_s_earlier_rows_give_no_eta(tmp_path):
+    """The ETA is the rate of this campaign's rows: a resumed run's 12 earlier ones are not."""
+    python = tmp_path / 'fake-python'
+    python.write_text(RESUMING_LEARNER)
+    python.chmod(0o755)
+    spec, = plan('maze', ['mix'], [0], tmp_path / 'out', (('max_updates', '20'),),
+                 tensorboard=False)
+    spec.run_dir.mkdir(parents=True)
+    write_record(spec.run_dir, RunRecord(spec.name, [], dict(spec.overrides), 0,
+                                         status='failed', updates=12))
+    (spec.run_dir / 'metrics.csv').write_text(
+        'update,episodes\n' + ''.join(f'{i},{i}\n' for i in range(1, 13)))
+    checkpoint = node_state_path(spec.run_dir, 12, 'learner')
+    checkpoint.parent.mkdir(parents=True)
+    checkpoint.write_bytes(b'')
+    lines = []
+    runner = Runner([spec], 1, 150, python=str(python), live=False, progress_every=0.3,
+                    print_fn=lines.append)
+    assert runner.run()['done'] == 1
+    progress = [line for line in lines if line.startswith('[0/1 done, 1 running')]
+    before = [line for line in progress if 'mix-seed0 12/20' in line]
+    after = [line for line in progress if 'mix-seed0 1' in line and '12/20' not in line]
+    assert before and not any('ETA' in line for line in before), progress
+    assert after and all('ETA' in line for line in after), progress
