@@ -15,31 +15,37 @@ DATA = REPO / 'docs' / 'results' / 'data'
 RESULTS = (REPO / 'docs' / 'results.md').read_text()
 
 
-def seeds_and_methods(campaign: Path) -> tuple[list[str], int]:
+def seeds_and_methods(campaign: Path, only: str | None = None) -> tuple[list[str], int]:
     """Return the methods kept for a campaign (in the runner's order) and the seed count."""
     runs = [re.fullmatch(r'(\w+)-seed(\d+)', p.name) for p in campaign.iterdir() if p.is_dir()]
-    methods = sorted({m[1] for m in runs if m}, key=['mix', 'cvar_pg', 'reinforce'].index)
-    return methods, 1 + max(int(m[2]) for m in runs if m)
+    runs = [m for m in runs if m and only in (None, m[1])]
+    methods = sorted({m[1] for m in runs}, key=['mix', 'cvar_pg', 'reinforce'].index)
+    return methods, 1 + max(int(m[2]) for m in runs)
 
 
 def table_lines(text: str) -> list[str]:
     return [line for line in text.splitlines() if line.startswith('| ') and '---' not in line]
 
 
-@pytest.mark.parametrize('domain, campaign, evaluate, settings', [
-    ('inverted_pendulum', 'inverted_pendulum', 100, []),
-    ('driving', 'driving_diagnosis', 1000, []),
-    # LunarLander's chosen cell on all its seeds: the grid's two and the three further ones.
-    ('lunar_lander', 'lunar_lander/lr=0.0007', 100, ['--set', 'lr=7e-4']),
-    ('lunar_lander', 'lunar_lander_reinforce', 100, []),
+@pytest.mark.parametrize('domain, campaign, only, evaluate, settings', [
+    ('inverted_pendulum', 'inverted_pendulum', None, 100, []),
+    ('driving', 'driving_diagnosis', None, 1000, []),
+    # A chosen cell on all its seeds (the grid's two and the further ones), for the chosen method.
+    ('lunar_lander', 'lunar_lander/lr=0.0007', None, 100, ['--set', 'lr=7e-4']),
+    ('lunar_lander', 'lunar_lander_reinforce', None, 100, []),
+    ('half_cheetah', 'half_cheetah/lr=0.0003,init_log_std=-1.0', 'mix', 100,
+     ['--set', 'lr=3e-4', '--set', 'init_log_std=-1']),
+    ('half_cheetah', 'half_cheetah/lr=0.0001,init_log_std=-1.0', 'cvar_pg', 100,
+     ['--set', 'lr=1e-4', '--set', 'init_log_std=-1']),
 ])
-def test_the_tables_rebuild_from_the_kept_data(tmp_path, domain, campaign, evaluate, settings):
+def test_the_tables_rebuild_from_the_kept_data(tmp_path, domain, campaign, only, evaluate,
+                                               settings):
     kept = DATA / campaign
     if not kept.is_dir():
         pytest.skip(f'no kept data for {campaign} yet')
     out = tmp_path / 'campaign'
     shutil.copytree(kept, out, ignore=shutil.ignore_patterns('aggregate'))
-    methods, seeds = seeds_and_methods(out)
+    methods, seeds = seeds_and_methods(out, only)
     done = subprocess.run(
         [sys.executable, '-m', 'mixcvar_ros.experiments', domain, '--methods', *methods,
          '--seeds', str(seeds), *settings, '--out', str(out), '--aggregate-only',
